@@ -1,0 +1,68 @@
+"""The `streamvln-jax` command. Each subcommand lives in its own module, imported only when used,
+so `--help` is fast and a subcommand's heavy imports (JAX, torch) stay out of the others.
+
+A subcommand module defines `add_arguments(parser)` and `run(args) -> int | None`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from streamvln_jax.config import ConfigError
+from streamvln_jax.errors import UserError
+
+# name -> (module, one-line help)
+SUBCOMMANDS = {
+    "quickstart": ("streamvln_jax.quickstart", "the whole job on the embedded simulator: data, training, evaluation"),
+    "convert": ("streamvln_jax.convert.cli", "convert a PyTorch (safetensors) checkpoint to an orbax checkpoint"),
+    "make-tiny": ("streamvln_jax.convert.tiny", "write a tiny random checkpoint in a PyTorch layout (for trying things)"),
+    "parity": ("streamvln_jax.convert.parity", "compare a converted checkpoint with transformers' PyTorch modules"),
+    "train": ("streamvln_jax.train.cli", "train or fine-tune from a YAML config with key=value overrides"),
+    "make-episodes": ("streamvln_jax.sim.cli", "generate GridWorld-CE scenes and R2R-CE / RxR-CE episode files"),
+    "eval": ("streamvln_jax.eval.cli", "evaluate a policy on episodes (jitted rollouts on GridWorld-CE)"),
+    "collect": ("streamvln_jax.eval.collect", "collect oracle or DAgger trajectories in the StreamVLN format"),
+    "serve": ("streamvln_jax.serve.cli", "run the websocket policy server"),
+}
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+    parser = argparse.ArgumentParser(
+        prog="streamvln-jax",
+        description="StreamVLN in JAX: convert, train, evaluate and serve streaming VLN agents.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    modules = {}
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as e:
+            if e.name and e.name.startswith("streamvln_jax"):
+                continue  # subcommand not part of this build
+            raise
+        p = sub.add_parser(name, help=help_text, description=(module.__doc__ or help_text).strip().splitlines()[0])
+        module.add_arguments(p)
+        modules[name] = module
+    return parser, modules
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser, modules = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        code = modules[args.command].run(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (UserError, ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

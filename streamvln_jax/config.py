@@ -1,0 +1,287 @@
+"""Typed, frozen (hashable) configs, loaded from YAML with `key=value` overrides.
+
+Every section is a frozen dataclass so a config can be a static argument of `jax.jit`.
+`load_config("configs/tiny.yaml", ["train.learning_rate=1e-4"])` returns a `Config`.
+Unknown keys and values of the wrong type raise `ConfigError` naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config file or override is malformed; the message names the file and key."""
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    # SigLIP so400m as LLaVA-Video builds it (REFERENCE Part I §1.1): 27 layers, the last deleted -> 26.
+    hidden_size: int = 1152
+    intermediate_size: int = 4304
+    num_layers: int = 26
+    num_heads: int = 16
+    patch_size: int = 14
+    image_size: int = 384
+    layer_norm_eps: float = 1e-6
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch_size
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid * self.grid
+
+    @property
+    def head_dim(self) -> int:
+        return self.hidden_size // self.num_heads
+
+
+@dataclass(frozen=True)
+class LLMConfig:
+    # Qwen2-7B (REFERENCE Part I §1.6).
+    hidden_size: int = 3584
+    intermediate_size: int = 18944
+    num_layers: int = 28
+    num_heads: int = 28
+    num_kv_heads: int = 4
+    head_dim: int = 128
+    vocab_size: int = 152064
+    rope_theta: float = 1_000_000.0
+    rms_norm_eps: float = 1e-6
+    max_position_embeddings: int = 32768
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    llm: LLMConfig = field(default_factory=LLMConfig)
+    # 2x2 bilinear pooling after the projector; the stride is hard-coded to 2 upstream (Part I §1.4).
+    pool_stride: int = 2
+    dtype: str = "bfloat16"  # activations
+    param_dtype: str = "bfloat16"  # weights as stored and used at inference
+    remat: str = "none"  # none | full | dots: rematerialisation policy of the layer scan (training)
+
+    @property
+    def pooled_grid(self) -> int:
+        return math.ceil(self.vision.grid / self.pool_stride)
+
+    @property
+    def tokens_per_frame(self) -> int:
+        return self.pooled_grid**2
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    # StreamVLN streaming (REFERENCE Part I §0, §5): 8 turns x 4 actions a window, 8 memory frames.
+    window_turns: int = 8
+    actions_per_turn: int = 4
+    memory_frames: int = 8
+    cache_capacity: int = 4096
+    frame_store_capacity: int = 128  # stored frames per row; halved uniformly when full
+    prompt_style: str = "train"  # train | official_eval (Part I §8.2-8.3)
+    repetition_penalty: float = 1.0  # 1.05 reproduces the released generation_config (§5.5)
+    max_instruction_tokens: int = 256
+    turn_text_tokens: int = 32  # static budget for a turn's text tokens
+    seed: int = 0
+    pruning: str = "none"  # none | memory | all (Part I §6)
+    voxel_size: float = 0.2
+    prune_stride: int = 8
+    prune_threshold: float = 0.1
+    depth_reduce: str = "center"
+    max_depth: float = 10.0
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    folders: tuple[str, ...] = ()
+    num_frames: int = 32  # window length in steps (Part I §4.2)
+    augment: bool = False
+    unmask_special_in_user: bool = True  # Part I §3.5 / §8.10
+    length_buckets: tuple[int, ...] = (1024, 2048, 4096)
+    num_workers: int = 0
+    seed: int = 42
+    max_frames_per_sample: int = 16  # memory (8) + turns (8)
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    data: int = 1
+    fsdp: int = -1  # -1: all remaining devices
+    tensor: int = 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 0  # 0: one epoch
+    batch_size: int = 128  # global, in windows
+    grad_accum: int = 1
+    learning_rate: float = 2e-5
+    vision_learning_rate: float = 5e-6
+    projector_learning_rate: float = 2e-5
+    min_learning_rate: float = 1.85e-5
+    warmup_ratio: float = 0.075
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    tunable_parts: tuple[str, ...] = ("mm_vision_tower", "mm_mlp_adapter", "mm_language_model")
+    master_dtype: str = "float32"
+    seed: int = 42
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 3
+    log_every: int = 10
+    init_checkpoint: str = ""  # a converted checkpoint (params only)
+    out_dir: str = "runs/train"
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    height: int = 384
+    width: int = 384
+    hfov: float = 79.0
+    squash_from: tuple[int, int] = (480, 640)  # intrinsics of a 640x480 sensor squashed to (height, width)
+    forward_step: float = 0.25
+    turn_angle: float = 15.0
+    max_steps: int = 500
+    success_distance: float = 3.0
+    allow_sliding: bool = True
+    camera_height: float = 1.25
+    max_depth: float = 10.0
+    render: bool = True
+
+
+@dataclass(frozen=True)
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+
+# ----------------------------------------------------------------------------------------------
+# dict <-> dataclass
+
+
+def _coerce(value: Any, typ: Any, where: str) -> Any:
+    origin = typing.get_origin(typ)
+    if dataclasses.is_dataclass(typ):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, found {type(value).__name__}")
+        return from_dict(typ, value, where)
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, found {value!r}")
+        args = typing.get_args(typ)
+        elem = args[0] if args else Any
+        if len(args) == 2 and args[1] is Ellipsis or len(args) == 1:
+            return tuple(_coerce(v, elem, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{where}: expected {len(args)} values, found {len(value)}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{where}: expected true/false, found {value!r}")
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, (int, str)):
+            raise ConfigError(f"{where}: expected an integer, found {value!r}")
+        try:
+            return int(value)
+        except ValueError:
+            raise ConfigError(f"{where}: expected an integer, found {value!r}") from None
+    if typ is float:
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a number, found {value!r}") from None
+    if typ is str:
+        if not isinstance(value, (str, int, float)):
+            raise ConfigError(f"{where}: expected a string, found {value!r}")
+        return str(value)
+    return value
+
+
+def from_dict(cls: type, data: dict, where: str = "config") -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known keys are {sorted(names)}")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def to_dict(cfg: Any) -> dict:
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            v = to_dict(v)
+        elif isinstance(v, tuple):
+            v = list(v)
+        out[f.name] = v
+    return out
+
+
+def _set_dotted(tree: dict, dotted: str, value: Any, where: str) -> None:
+    keys = dotted.split(".")
+    node = tree
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{where}: '{k}' in '{dotted}' is not a section")
+    node[keys[-1]] = value
+
+
+def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override '{item}': expected key=value, e.g. train.learning_rate=1e-4")
+        key, raw = item.split("=", 1)
+        value = yaml.safe_load(raw) if raw else ""
+        _set_dotted(data, key.strip(), value, f"override '{item}'")
+    return data
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: Sequence[str] = ()) -> Config:
+    """Load a YAML config (or the defaults when path is None) and apply `key=value` overrides."""
+    data: dict = {}
+    where = "config"
+    if path is not None:
+        where = str(path)
+        try:
+            with open(path) as f:
+                data = yaml.safe_load(f) or {}
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {path}") from None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{path}: not valid YAML: {e}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: the top level must be a mapping")
+    data = apply_overrides(data, overrides)
+    return from_dict(Config, data, where)
+
+
+def save_config(cfg: Config, path: str | os.PathLike) -> None:
+    with open(path, "w") as f:
+        yaml.safe_dump(to_dict(cfg), f, sort_keys=False, allow_unicode=True)
+
+
+def model_config_from_dict(data: dict, where: str = "model config") -> ModelConfig:
+    return from_dict(ModelConfig, data, where)

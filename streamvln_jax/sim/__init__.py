@@ -1,0 +1,1 @@
+"""streamvln_jax.sim"""
