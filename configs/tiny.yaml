@@ -1,0 +1,34 @@
+# A tiny random model for tests and CPU runs: same code paths as the 7B, small widths.
+# 112 px frames with 14 px patches -> an 8x8 grid -> 4x4 = 16 visual tokens per frame after 2x2 pooling.
+model:
+  vision: {hidden_size: 64, intermediate_size: 128, num_layers: 2, num_heads: 4, patch_size: 14, image_size: 112}
+  llm:
+    hidden_size: 128
+    intermediate_size: 352
+    num_layers: 2
+    num_heads: 4
+    num_kv_heads: 2
+    head_dim: 32
+    vocab_size: 1024
+    rope_theta: 10000.0
+  dtype: float32
+  param_dtype: float32
+agent:
+  cache_capacity: 1024
+  frame_store_capacity: 64
+  max_instruction_tokens: 96
+sim:
+  height: 112
+  width: 112
+train:
+  batch_size: 8
+  learning_rate: 1.0e-3
+  vision_learning_rate: 1.0e-3
+  projector_learning_rate: 1.0e-3
+  min_learning_rate: 1.0e-4
+  warmup_ratio: 0.05
+  checkpoint_every: 50
+  log_every: 5
+data:
+  length_buckets: [512, 1024]
+mesh: {data: 1, fsdp: -1, tensor: 1}
