@@ -1,0 +1,135 @@
+"""Tokenizers: the real Qwen2 tokenizer from a checkpoint folder, or a tiny byte-level BPE built in code.
+
+How action text is tokenised (read this before building prompts in the agent):
+  An assistant turn's content is `actions_to_text(actions)`, the symbols concatenated with no separator
+  ("↑↑←←", "↑STOP"; REFERENCE Part I §3.4), and it is encoded as ordinary text by the tokenizer, exactly as the
+  official `preprocess_qwen` does. The real Qwen2 BPE may merge neighbouring symbols ("↑↑" as one token, "↑STOP"
+  even shares one pre-token under Qwen2's split regex), so the number of tokens per turn is NOT the number of
+  actions. The agent must therefore (a) build teacher-forced/replayed turns with `dialogue.encode_actions`, never
+  by concatenating per-action ids, and (b) parse generated text with the regex `STOP|↑|←|→` after decoding
+  (REFERENCE Part I §5.3). `action_token_ids` gives one id per action for the tiny tokenizer and for checks;
+  in the tiny tokenizer every action string is an added token, so each action is exactly one token and "↑↑"
+  is always two.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Iterable, NamedTuple
+
+from streamvln_jax.errors import UserError
+
+ENDOFTEXT = "<|endoftext|>"
+IM_START = "<|im_start|>"
+IM_END = "<|im_end|>"
+IMAGE_TOKEN = "<image>"
+MEMORY_TOKEN = "<memory>"
+# REFERENCE Part I §3.4: ids 0 STOP, 1 ↑ forward, 2 ← left, 3 → right.
+ACTION_STRINGS = ("STOP", "↑", "←", "→")
+
+# Qwen2's pre-tokenizer split (the pattern in its tokenizer.json), so the tiny BPE splits text as Qwen2 does.
+QWEN2_SPLIT_PATTERN = (
+    r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"
+)
+TINY_SPECIAL_TOKENS = (ENDOFTEXT, IM_START, IM_END, IMAGE_TOKEN)
+
+
+class SpecialIds(NamedTuple):
+    im_start: int
+    im_end: int
+    newline: int
+    pad: int
+    eos: int
+
+
+def load_tokenizer(path: str | os.PathLike):
+    """A transformers fast tokenizer from a local folder (tokenizer.json + tokenizer_config.json); no hub access."""
+    from transformers import AutoTokenizer
+
+    path = os.fspath(path)
+    if not os.path.isdir(path):
+        raise UserError(f"tokenizer folder not found: {path}")
+    try:
+        tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True, use_fast=True)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path}: cannot load a tokenizer ({type(e).__name__}: {e})") from None
+    for token in (IM_START, IM_END):
+        if tokenizer.convert_tokens_to_ids(token) in (None, tokenizer.unk_token_id):
+            raise UserError(f"{path}: the tokenizer lacks the Qwen2 special token {token}")
+    return tokenizer
+
+
+def single_token_id(tokenizer, text: str) -> int:
+    """The id of `text`, which must encode to exactly one token."""
+    ids = tokenizer.encode(text, add_special_tokens=False)
+    if len(ids) != 1:
+        raise ValueError(f"{text!r} must be a single token for this tokenizer, it encodes to {ids}")
+    return ids[0]
+
+
+def action_token_ids(tokenizer) -> tuple[int, int, int, int]:
+    """Token ids of STOP, ↑, ←, → (action ids 0..3), found by encoding each string, never hard-coded."""
+    return tuple(single_token_id(tokenizer, s) for s in ACTION_STRINGS)  # type: ignore[return-value]
+
+
+def special_ids(tokenizer) -> SpecialIds:
+    im_start = single_token_id(tokenizer, IM_START)
+    im_end = single_token_id(tokenizer, IM_END)
+    newline = single_token_id(tokenizer, "\n")  # 198 in Qwen2 (REFERENCE Part I §1.7)
+    # REFERENCE Part I §1.7: pad is <|endoftext|>, eos <|im_end|> in LLaVA-Video-7B-Qwen2.
+    pad = tokenizer.pad_token_id
+    if pad is None:
+        pad = single_token_id(tokenizer, ENDOFTEXT)
+    eos = tokenizer.eos_token_id if tokenizer.eos_token_id is not None else im_end
+    return SpecialIds(im_start=im_start, im_end=im_end, newline=newline, pad=int(pad), eos=int(eos))
+
+
+def _tiny_training_corpus(texts: Iterable[str]) -> list[str]:
+    from streamvln_jax.text import dialogue
+
+    fixed = [dialogue.SYSTEM_MESSAGE, dialogue.INSTRUCTION_PROMPT, *dialogue.MEMORY_PHRASES.values(), *dialogue.CONJUNCTIONS]
+    fixed += ["system\n", "user\n", "assistant\n"]
+    return fixed + [t for t in texts]
+
+
+def build_tiny_tokenizer(texts: Iterable[str], vocab_size: int = 1024, out_dir: str | os.PathLike | None = None):
+    """A small byte-level BPE with Qwen2's split regex and special tokens, trained here on `texts` plus the
+    dialogue's fixed strings. len(tokenizer) <= vocab_size (the BPE gets what the added tokens leave).
+
+    Added tokens: <|endoftext|> (pad), <|im_start|>, <|im_end|> (eos), <image> as special tokens, and the
+    action strings "STOP", "↑", "←", "→" as plain added tokens, so each is exactly one token and "↑↑" never
+    merges. "\\n" is a byte of the alphabet and Qwen2's regex isolates newlines, so it is one token.
+    Saved with save_pretrained when out_dir is given (read back with load_tokenizer).
+    """
+    from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    num_added = len(TINY_SPECIAL_TOKENS) + len(ACTION_STRINGS)
+    alphabet = pre_tokenizers.ByteLevel.alphabet()
+    if vocab_size < len(alphabet) + num_added:
+        raise ValueError(f"vocab_size={vocab_size} is too small: the byte alphabet and added tokens need {len(alphabet) + num_added}")
+    bpe = Tokenizer(models.BPE())
+    bpe.pre_tokenizer = pre_tokenizers.Sequence(
+        [
+            pre_tokenizers.Split(Regex(QWEN2_SPLIT_PATTERN), behavior="isolated", invert=False),
+            pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+        ]
+    )
+    bpe.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size - num_added, initial_alphabet=alphabet, show_progress=False)
+    bpe.train_from_iterator(_tiny_training_corpus(texts), trainer)
+    # Added after training so, as in Qwen2, the special ids follow the BPE vocabulary.
+    bpe.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in TINY_SPECIAL_TOKENS])
+    bpe.add_tokens([AddedToken(t, special=False, normalized=False) for t in ACTION_STRINGS])
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=bpe,
+        eos_token=IM_END,
+        pad_token=ENDOFTEXT,
+        additional_special_tokens=[IM_START, IM_END],
+        model_max_length=32768,
+        padding_side="right",
+    )
+    if out_dir is not None:
+        os.makedirs(out_dir, exist_ok=True)
+        tokenizer.save_pretrained(os.fspath(out_dir))
+    return tokenizer
