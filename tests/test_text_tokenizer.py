@@ -1,0 +1,60 @@
+"""The tiny byte-level BPE and the tokenizer helpers (action ids, special ids, save/load)."""
+
+import pytest
+from test_data_helpers import INSTRUCTIONS, tiny_tokenizer
+
+from streamvln_jax.errors import UserError
+from streamvln_jax.text.tokenizer import (
+    ACTION_STRINGS,
+    action_token_ids,
+    build_tiny_tokenizer,
+    load_tokenizer,
+    special_ids,
+)
+
+
+def test_action_strings_are_single_tokens_and_never_merge():
+    tok = tiny_tokenizer()
+    stop, up, left, right = action_token_ids(tok)
+    assert len({stop, up, left, right}) == 4
+    assert [tok.convert_ids_to_tokens(i) for i in (stop, up, left, right)] == list(ACTION_STRINGS)
+    # Repeated arrows stay one token per action (the real Qwen2 BPE may merge them; see tokenizer.py).
+    assert tok.encode("↑↑←←", add_special_tokens=False) == [up, up, left, left]
+    assert tok.encode("↑STOP", add_special_tokens=False) == [up, stop]
+    assert tok.encode("→→→→", add_special_tokens=False) == [right] * 4
+
+
+def test_special_ids_and_newline():
+    tok = tiny_tokenizer()
+    ids = special_ids(tok)
+    assert tok.convert_ids_to_tokens([ids.im_start, ids.im_end, ids.pad]) == ["<|im_start|>", "<|im_end|>", "<|endoftext|>"]
+    assert ids.eos == ids.im_end  # LLaVA-Video-7B-Qwen2: eos <|im_end|>, pad <|endoftext|> (REFERENCE §1.7)
+    assert tok.encode("\n", add_special_tokens=False) == [ids.newline]
+    assert tok.encode("<image>", add_special_tokens=False) == [tok.convert_tokens_to_ids("<image>")]
+    # Special ids follow the BPE vocabulary, as in Qwen2.
+    assert min(ids.im_start, ids.im_end, ids.pad) > max(tok.encode("Go past the door.", add_special_tokens=False))
+
+
+def test_vocab_size_is_an_upper_bound_and_too_small_is_refused():
+    tok = build_tiny_tokenizer(INSTRUCTIONS * 20, vocab_size=300)
+    assert len(tok) <= 300
+    with pytest.raises(ValueError, match="vocab_size=100"):
+        build_tiny_tokenizer(INSTRUCTIONS, vocab_size=100)
+
+
+def test_save_and_load_round_trip(tmp_path):
+    built = build_tiny_tokenizer(INSTRUCTIONS, vocab_size=600, out_dir=tmp_path / "tok")
+    loaded = load_tokenizer(tmp_path / "tok")
+    text = "<|im_start|>user\nGo past the red chair. you can see <image>.<|im_end|>\n↑↑STOP"
+    assert loaded.encode(text, add_special_tokens=False) == built.encode(text, add_special_tokens=False)
+    assert special_ids(loaded) == special_ids(built)
+    assert action_token_ids(loaded) == action_token_ids(built)
+    assert len(loaded) == len(built)
+
+
+def test_load_tokenizer_errors_name_the_folder(tmp_path):
+    with pytest.raises(UserError, match="not found"):
+        load_tokenizer(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UserError, match="empty"):
+        load_tokenizer(tmp_path / "empty")
