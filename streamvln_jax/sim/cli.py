@@ -1,0 +1,32 @@
+"""Generate GridWorld-CE scenes and R2R-CE / RxR-CE episode files (with the oracle's gt locations and actions)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="output directory (scenes/ and episodes/ are written under it)")
+    parser.add_argument("--scenes", type=int, default=10, help="number of scenes (default 10)")
+    parser.add_argument("--episodes-per-scene", type=int, default=10, help="episodes per scene (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--val-fraction", type=float, default=0.2,
+                        help="fraction of scenes held out as val_unseen (default 0.2, at least one scene)")
+
+
+def run(args) -> int:
+    from streamvln_jax.errors import UserError
+
+    if args.scenes < 1 or args.episodes_per_scene < 1:
+        raise UserError("--scenes and --episodes-per-scene must be at least 1")
+    if not 0.0 <= args.val_fraction < 1.0:
+        raise UserError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
+    from streamvln_jax.sim.episodes_gen import make_dataset
+
+    summary = make_dataset(args.out, args.scenes, args.episodes_per_scene, args.seed, args.val_fraction)
+    print(
+        f"wrote {summary['scenes']} scenes, {summary['train']} train and {summary['val_unseen']} val_unseen episodes "
+        f"to {args.out} (oracle success {summary['oracle_success']:.3f}, SPL {summary['oracle_spl']:.3f}, "
+        f"vocabulary {summary['vocab']} words)"
+    )
+    return 0
