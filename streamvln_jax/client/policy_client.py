@@ -54,8 +54,11 @@ class PolicyClient:
         self.image_size: Optional[Sequence[int]] = None
         self.steps = 0
         self._ids = itertools.count(1)
-        self._connection = connect(url, open_timeout=timeout, close_timeout=min(timeout, 5.0),
-                                   max_size=max_message_bytes, compression=None)
+        connection = connect(url, open_timeout=timeout, close_timeout=min(timeout, 5.0),
+                             max_size=max_message_bytes, compression=None)
+        # Entering the context is how websockets >= 17 marks a directly held connection as intended; older
+        # versions return the same connection from __enter__. disconnect() closes it.
+        self._connection = connection.__enter__()
 
     # --------------------------------------------------------------------------------------------------------
     # Requests
@@ -76,7 +79,7 @@ class PolicyClient:
             request["hfov"] = float(hfov)
         if options:
             request["options"] = dict(options)
-        reply = self._request(request, "open_reply")
+        reply = self._request(request)
         self.session, self.image_size, self.steps = reply["session"], reply["image_size"], 0
         return self.session
 
@@ -92,14 +95,13 @@ class PolicyClient:
             request["depth"] = protocol.encode_depth(depth, self.depth_encoding)
         if pose is not None:
             request["pose"] = np.asarray(pose, dtype=np.float64)
-        reply = self._request(request, "step_reply")
+        reply = self._request(request)
         self.steps += 1
         return {"actions": list(reply["actions"]), "timings": dict(reply["timings"]), "step": reply.get("step")}
 
     def reset(self, instruction: str) -> None:
         """Starts a new episode in the same session with a new instruction (memory and cache cleared)."""
-        self._request({"type": "reset", "session": self._require_session(), "instruction": instruction},
-                      "reset_reply")
+        self._request({"type": "reset", "session": self._require_session(), "instruction": instruction})
         self.steps = 0
 
     def close(self) -> None:
@@ -107,19 +109,24 @@ class PolicyClient:
         if self.session is None:
             return
         try:
-            self._request({"type": "close", "session": self.session}, "close_reply")
+            self._request({"type": "close", "session": self.session})
+        except ServerError as err:
+            if err.code not in (protocol.UNKNOWN_SESSION, protocol.SESSION_CLOSED):
+                raise  # a session the server already dropped (idle timeout) is closed as far as we care
         finally:
             self.session = None
 
     def info(self) -> Dict[str, Any]:
         """Server health: model, config, sessions in use, max sessions, protocol version."""
-        return self._request({"type": "info"}, "info_reply")
+        return self._request({"type": "info"})
 
     def disconnect(self) -> None:
         """Closes the session if one is open, then the websocket."""
         try:
             if self.session is not None:
                 self.close()
+        except (ConnectionError, ServerTimeout):
+            pass  # the server is gone; it frees the session when the connection drops
         finally:
             self._connection.close()
 
@@ -137,20 +144,31 @@ class PolicyClient:
             raise RuntimeError("no open session; call open() first")
         return self.session
 
-    def _request(self, request: Dict[str, Any], reply_type: str) -> Dict[str, Any]:
+    def _request(self, request: Dict[str, Any]) -> Dict[str, Any]:
+        from websockets.exceptions import ConnectionClosed
+
         request["id"] = next(self._ids)
-        self._connection.send(protocol.encode_message(request))
-        while True:
-            try:
-                data = self._connection.recv(timeout=self.timeout)
-            except TimeoutError:
-                raise ServerTimeout(f"no reply to {request['type']} within {self.timeout} s from {self.url}") from None
-            reply = protocol.decode_message(data)
-            if reply.get("id") not in (None, request["id"]):
-                continue  # a late reply to an earlier request that timed out
-            if reply["type"] == "error":
-                raise ServerError(reply)
-            if reply["type"] != reply_type:
-                raise protocol.ProtocolError(f"expected {reply_type}, got {reply['type']}", "type",
-                                             protocol.BAD_MESSAGE)
-            return reply
+        try:
+            self._connection.send(protocol.encode_message(request))
+            while True:
+                reply = self._receive(request)
+                if reply is not None:
+                    return reply
+        except ConnectionClosed as err:
+            raise ConnectionError(f"connection to {self.url} closed during {request['type']}: {err}") from None
+
+    def _receive(self, request: Dict[str, Any]) -> Optional[Dict[str, Any]]:
+        """The reply to `request`, or None for a stale reply to an earlier request."""
+        reply_type = request["type"] + "_reply"
+        try:
+            data = self._connection.recv(timeout=self.timeout)
+        except TimeoutError:
+            raise ServerTimeout(f"no reply to {request['type']} within {self.timeout} s from {self.url}") from None
+        reply = protocol.decode_message(data)
+        if reply.get("id") not in (None, request["id"]):
+            return None  # a late reply to an earlier request that timed out
+        if reply["type"] == "error":
+            raise ServerError(reply)
+        if reply["type"] != reply_type:
+            raise protocol.ProtocolError(f"expected {reply_type}, got {reply['type']}", "type", protocol.BAD_MESSAGE)
+        return reply
