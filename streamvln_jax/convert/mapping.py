@@ -164,3 +164,12 @@ def params_from_state_dict(cfg: ModelConfig, tensors: dict[str, np.ndarray], lay
             node = node.setdefault(key, {})
         node[t.path[-1]] = value
     return params
+
+
+def from_llava_name(name: str, layout: str) -> str:
+    """Inverse of `to_llava_name`: the name a LLaVA-layout tensor has in `layout` (for error messages)."""
+    pairs = [(repl, pattern.lstrip("^").rstrip("$").replace("\\.", ".")) for pattern, repl in _RENAMES.get(layout, [])]
+    for llava_prefix, theirs in sorted(pairs, key=lambda p: -len(p[0])):  # longest prefix first
+        if name.startswith(llava_prefix):
+            return theirs + name[len(llava_prefix):]
+    return name

@@ -1,0 +1,201 @@
+"""Random PyTorch-layout checkpoints (the `make-tiny` command's implementation; numpy + safetensors, no torch).
+
+The tensor list is derived from `mapping.targets` (every tensor the converter needs, torch shapes), plus the
+tensors real checkpoints carry and the converter ignores: SigLIP's post_layernorm and image_newline
+(REFERENCE Part I §1.5, §2.1). The LlavaOnevision layouts also pad the vocabulary like the HF converter (§2.2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from streamvln_jax.config import LLMConfig, ModelConfig, VisionConfig, load_config
+from streamvln_jax.convert.mapping import VISION_PREFIX, from_llava_name, targets
+from streamvln_jax.convert.source import CONFIG_FILE, INDEX_FILE, SINGLE_FILE, SO400M_HEADS
+from streamvln_jax.errors import UserError
+
+TINY_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tiny.yaml"
+# Qwen2-0.5B's LLM (hidden 896, 24 layers, 14 heads, 2 kv heads) with a small 384 px SigLIP.
+MID = ModelConfig(
+    vision=VisionConfig(hidden_size=384, intermediate_size=1536, num_layers=6, num_heads=6, patch_size=14,
+                        image_size=384),
+    llm=LLMConfig(hidden_size=896, intermediate_size=4864, num_layers=24, num_heads=14, num_kv_heads=2, head_dim=64,
+                  vocab_size=151936, rope_theta=1_000_000.0, rms_norm_eps=1e-6, max_position_embeddings=32768),
+    dtype="float32", param_dtype="float32")
+VOCAB_TOKENS_PADDED = ("model.embed_tokens.weight", "lm_head.weight")
+SAMPLE_TEXTS = (  # the tiny tokenizer's training text (plus the dialogue's fixed strings)
+    "Walk forward past the sofa, turn left at the kitchen and stop next to the fridge.",
+    "Go up the stairs, then turn right and wait by the open door of the bedroom.",
+    "Exit the bathroom, walk down the hallway and stop in front of the painting.",
+)
+
+
+def model_config_for(size: str) -> ModelConfig:
+    if size == "mid":
+        return MID
+    if size == "tiny":
+        if not TINY_CONFIG.is_file():
+            raise UserError(f"{TINY_CONFIG}: not found (make-tiny reads the tiny size from it)")
+        return load_config(TINY_CONFIG).model
+    raise UserError(f"--size {size!r}: expected tiny or mid")
+
+
+def padded_vocab(vocab: int) -> int:
+    """The HF LlavaOnevision converter's vocabulary: vocab + 2 rounded up to a multiple of 64 (§2.2)."""
+    return -(-(vocab + 2) // 64) * 64
+
+
+def llava_tensor_shapes(cfg: ModelConfig, layout: str) -> dict[str, tuple[int, ...]]:
+    """LLaVA-layout name -> torch shape of every tensor the checkpoint holds."""
+    shapes = {}
+    for t in targets(cfg):
+        for name in t.sources:
+            shapes[name] = t.source_shape
+    dv = cfg.vision.hidden_size
+    shapes[VISION_PREFIX + "post_layernorm.weight"] = (dv,)
+    shapes[VISION_PREFIX + "post_layernorm.bias"] = (dv,)
+    shapes["model.image_newline"] = (cfg.llm.hidden_size,)
+    if layout != "llava":
+        for name in VOCAB_TOKENS_PADDED:
+            shapes[name] = (padded_vocab(cfg.llm.vocab_size), cfg.llm.hidden_size)
+    return shapes
+
+
+def random_tensor(name: str, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Like the parity reference: N(0, 0.02) matrices, norms 1 + N(0, 0.1), biases N(0, 0.1)."""
+    if len(shape) == 1 and ("norm" in name or name.endswith("layer_norm1.weight") or name.endswith("layer_norm2.weight")):
+        return (1.0 + 0.1 * rng.standard_normal(shape, np.float32)).astype(np.float32)
+    if name.endswith("bias") or len(shape) == 1:
+        return (0.1 * rng.standard_normal(shape, np.float32)).astype(np.float32)
+    return (0.02 * rng.standard_normal(shape, np.float32)).astype(np.float32)
+
+
+def _qwen2_fields(c: LLMConfig, layout: str) -> dict:
+    fields = {
+        "hidden_size": c.hidden_size, "intermediate_size": c.intermediate_size, "num_hidden_layers": c.num_layers,
+        "num_attention_heads": c.num_heads, "num_key_value_heads": c.num_kv_heads, "head_dim": c.head_dim,
+        "vocab_size": c.vocab_size, "rms_norm_eps": c.rms_norm_eps, "hidden_act": "silu",
+        "max_position_embeddings": c.max_position_embeddings, "tie_word_embeddings": False,
+        "use_sliding_window": False,
+    }
+    if layout == "onevision":  # transformers 5 style
+        fields["rope_parameters"] = {"rope_type": "default", "rope_theta": c.rope_theta}
+    else:
+        fields["rope_theta"] = c.rope_theta
+    return fields
+
+
+def config_json(cfg: ModelConfig, layout: str, dtype: str, token_ids: dict) -> dict:
+    """config.json as each layout's writer saves it (REFERENCE Part I §2.3; LLaVA has no vision dims)."""
+    v = cfg.vision
+    if layout == "llava":
+        out = {"architectures": ["StreamVLNForCausalLM"], "model_type": "qwen2", **_qwen2_fields(cfg.llm, layout),
+               "mm_vision_tower": "google/siglip-so400m-patch14-384", "mm_hidden_size": v.hidden_size,
+               "mm_projector_type": "mlp2x_gelu", "mm_vision_select_layer": -2, "mm_vision_select_feature": "patch",
+               "mm_patch_merge_type": "flat", "mm_spatial_pool_mode": "bilinear", "mm_spatial_pool_stride": None,
+               "mm_newline_position": "grid", "mm_use_im_start_end": False, "mm_use_im_patch_token": False,
+               "torch_dtype": dtype, **token_ids}
+        if v.num_heads != SO400M_HEADS:  # the only way a LLaVA config can state a non-so400m head count
+            out["vision_config"] = {"num_attention_heads": v.num_heads}
+        return out
+    return {
+        "architectures": ["LlavaOnevisionForConditionalGeneration"], "model_type": "llava_onevision",
+        "text_config": {"model_type": "qwen2", **_qwen2_fields(cfg.llm, layout), **token_ids},
+        "vision_config": {"model_type": "siglip_vision_model", "hidden_size": v.hidden_size,
+                          "intermediate_size": v.intermediate_size, "num_hidden_layers": v.num_layers,
+                          "num_attention_heads": v.num_heads, "patch_size": v.patch_size,
+                          "image_size": v.image_size, "layer_norm_eps": v.layer_norm_eps, "vision_use_head": False},
+        "vision_feature_layer": -1, "vision_feature_select_strategy": "full", "projector_hidden_act": "gelu",
+        "image_token_index": token_ids.get("image_token_id", 0), "tie_word_embeddings": False,
+        "torch_dtype": dtype,
+    }
+
+
+def _shard_names(count: int) -> list[str]:
+    if count == 1:
+        return [SINGLE_FILE]
+    return [f"model-{i + 1:05d}-of-{count:05d}.safetensors" for i in range(count)]
+
+
+def _assign_shards(shapes: dict[str, tuple[int, ...]], count: int) -> list[list[str]]:
+    """Split names (in order) into `count` groups of about equal element counts."""
+    sizes = {n: int(np.prod(s)) for n, s in shapes.items()}
+    budget = sum(sizes.values()) / count
+    groups: list[list[str]] = [[] for _ in range(count)]
+    total = 0
+    for name, size in sizes.items():
+        groups[min(int(total // budget), count - 1)].append(name)
+        total += size
+    return [g for g in groups if g]
+
+
+def write_tokenizer(dst: Path, vocab_size: int) -> dict:
+    """Tiny Qwen2-style tokenizer in dst; returns the special token ids for config.json."""
+    from streamvln_jax.text.tokenizer import IMAGE_TOKEN, build_tiny_tokenizer
+
+    tok = build_tiny_tokenizer(SAMPLE_TEXTS, vocab_size=min(vocab_size, 1024), out_dir=dst)
+    ids = {"bos_token_id": tok.pad_token_id, "eos_token_id": tok.eos_token_id, "pad_token_id": tok.pad_token_id,
+           "image_token_id": tok.convert_tokens_to_ids(IMAGE_TOKEN)}
+    generation = {"eos_token_id": ids["eos_token_id"], "pad_token_id": ids["pad_token_id"], "do_sample": False}
+    (dst / "generation_config.json").write_text(json.dumps(generation, indent=2))
+    return ids
+
+
+def write_weights(dst: Path, shapes: dict[str, tuple[int, ...]], layout: str, seed: int, dtype: str,
+                  shards: int) -> list[str]:
+    """Random tensors under their `layout` names, one shard in memory at a time. Returns the file names."""
+    from safetensors.numpy import save_file
+
+    from streamvln_jax.convert.converter import numpy_dtype
+
+    np_dtype = numpy_dtype(dtype)
+    order = {name: i for i, name in enumerate(shapes)}
+    groups = _assign_shards(shapes, shards)
+    files = _shard_names(len(groups))
+    weight_map, total_bytes = {}, 0
+    for file, names in zip(files, groups):
+        tensors = {}
+        for name in names:
+            rng = np.random.default_rng([seed, order[name]])  # independent of sharding
+            theirs = from_llava_name(name, layout)
+            tensors[theirs] = random_tensor(name, shapes[name], rng).astype(np_dtype)
+            weight_map[theirs] = file
+            total_bytes += tensors[theirs].nbytes
+        save_file(tensors, str(dst / file), metadata={"format": "pt"})
+        del tensors
+    if len(files) > 1:
+        index = {"metadata": {"total_size": total_bytes}, "weight_map": weight_map}
+        (dst / INDEX_FILE).write_text(json.dumps(index, indent=2))
+    return files
+
+
+def write_tiny_checkpoint(dst, layout: str = "llava", size: str = "tiny", seed: int = 0, dtype: str = "float32",
+                          shards: int = 1, overwrite: bool = False, tokenizer: bool = True) -> ModelConfig:
+    """Write a random checkpoint folder at dst (atomically); returns its model config."""
+    from streamvln_jax.convert.converter import make_temp_dir, replace_dir
+
+    if layout not in ("llava", "onevision_legacy", "onevision"):
+        raise UserError(f"--layout {layout!r}: expected llava, onevision_legacy or onevision")
+    if shards < 1:
+        raise UserError(f"--shards {shards}: must be >= 1")
+    dst = Path(dst)
+    if dst.exists() and not overwrite:
+        raise UserError(f"{dst}: already exists (pass --overwrite to replace it)")
+    if not dst.parent.is_dir():
+        raise UserError(f"{dst.parent}: destination parent folder not found")
+    cfg = dataclasses.replace(model_config_for(size), dtype=dtype, param_dtype=dtype)
+    tmp = make_temp_dir(dst)
+    try:
+        token_ids = write_tokenizer(tmp, cfg.llm.vocab_size) if tokenizer else {}
+        write_weights(tmp, llava_tensor_shapes(cfg, layout), layout, seed, dtype, shards)
+        (tmp / CONFIG_FILE).write_text(json.dumps(config_json(cfg, layout, dtype, token_ids), indent=2))
+        replace_dir(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return cfg
