@@ -78,7 +78,8 @@ def distance_field(navigable, origin, res, source_xz, graph=None, seed_radius: f
             keep = cand & (dist <= dist[cand].min() + 1e-9)
     seeds = ii[keep] * nz + jj[keep]
     n = nx * nz + 1
-    extra = coo_matrix((dist[keep], (np.full(seeds.shape, n - 1), seeds)), shape=(n, n))
+    weights = np.maximum(dist[keep], 1e-7)  # a zero weight would be dropped as a sparse non-entry
+    extra = coo_matrix((weights, (np.full(seeds.shape, n - 1), seeds)), shape=(n, n))
     full = (graph + extra + extra.T).tocsr()
     out = dijkstra(full, directed=False, indices=n - 1)[:-1].reshape(nx, nz)
     out[~np.isfinite(out)] = UNREACHABLE
