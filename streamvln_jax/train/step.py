@@ -1,0 +1,275 @@
+"""The train step: the inference model functions (encode_frames, splice_visual, decoder_hidden,
+logits_from_hidden), a chunked float32 cross-entropy, gradient accumulation, AdamW; jitted with explicit
+shardings and a donated state.
+
+Loss normalisation: the summed token cross-entropy over the supervised tokens of the GLOBAL batch (all
+micro-batches, all devices) divided by their count. The official run (REFERENCE Part I §4.8) averaged per
+micro-batch of 2 windows, divided by the accumulation steps and averaged over 32 ranks, which weights a token in a
+short window more than one in a long window. The global token mean is independent of how the batch is split
+(devices, accumulation), which is what makes the mesh and accumulation tests exact; the two differ only in the
+per-window weighting.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from streamvln_jax.config import Config, ModelConfig
+from streamvln_jax.model import decoder_hidden, embed_tokens, encode_frames, logits_from_hidden, splice_visual
+from streamvln_jax.model.params import abstract_params
+from streamvln_jax.train import optimizer as opt_lib
+from streamvln_jax.train import sharding as shd
+
+IGNORE_INDEX = -100
+LOGITS_CHUNK = 1024  # sequence positions per float32 logits chunk: B * 1024 * 152064 * 4 bytes at 7B
+
+# The batch contract of the data pipeline: key -> ndim (fixed shapes per bucket).
+BATCH_KEYS = {"input_ids": 2, "labels": 2, "attention_mask": 2, "positions": 2, "visual_index": 2, "frames": 5,
+              "frame_mask": 2}
+
+
+class TrainState(NamedTuple):
+    step: jax.Array  # int32 scalar: updates done
+    params: dict  # master weights (TrainConfig.master_dtype)
+    opt_state: Any
+
+
+# ------------------------------------------------------------------------------------------------ forward + loss
+
+
+def normalize_frames(frames: jax.Array) -> jax.Array:
+    # REFERENCE Part I §1.2: x/255, then (x - 0.5)/0.5 -> [-1, 1]; done on device to keep batches uint8.
+    return frames.astype(jnp.float32) * (2.0 / 255.0) - 1.0
+
+
+def forward_hidden(cfg: ModelConfig, params: dict, batch: dict) -> jax.Array:
+    """Final-normed hidden [B, T, D] of a training window: every frame slot through the tower (masked slots are
+    computed and never gathered), spliced into the token embeddings, one causal forward."""
+    frames = batch["frames"]
+    b, f, s = frames.shape[:3]
+    visual = encode_frames(cfg, params, normalize_frames(frames.reshape(b * f, s, s, 3)))
+    visual = visual.reshape(b, f * cfg.tokens_per_frame, visual.shape[-1])
+    embeds = splice_visual(embed_tokens(cfg, params, batch["input_ids"]), visual, batch["visual_index"])
+    return decoder_hidden(cfg, params, embeds, batch["attention_mask"], batch["positions"])
+
+
+def shift_labels(labels: jax.Array) -> jax.Array:
+    """targets[j] = labels[j + 1] (HF shifts inside the loss, REFERENCE §3.5); the last position is ignored."""
+    pad = jnp.full_like(labels[:, :1], IGNORE_INDEX)
+    return jnp.concatenate([labels[:, 1:], pad], axis=1)
+
+
+def chunk_size(length: int, limit: int = LOGITS_CHUNK) -> int:
+    """The largest divisor of the sequence length that is at most `limit`."""
+    return max(c for c in range(1, min(length, limit) + 1) if length % c == 0)
+
+
+def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
+                      chunk: int = LOGITS_CHUNK) -> jax.Array:
+    """Summed float32 token CE over targets != IGNORE_INDEX, logits built one sequence chunk at a time and
+    recomputed in the backward pass, so the [B, T, vocab] logits never exist at once."""
+    b, t, d = hidden.shape
+    c = chunk_size(t, chunk)
+    hidden_chunks = hidden.reshape(b, t // c, c, d).swapaxes(0, 1)
+    target_chunks = targets.reshape(b, t // c, c).swapaxes(0, 1)
+
+    @jax.checkpoint
+    def chunk_loss(h, tgt):
+        logits = logits_from_hidden(cfg, params, h)  # float32
+        picked = jnp.take_along_axis(logits, jnp.maximum(tgt, 0)[..., None], axis=-1)[..., 0]
+        per_token = jax.nn.logsumexp(logits, axis=-1) - picked
+        return jnp.sum(jnp.where(tgt != IGNORE_INDEX, per_token, 0.0))
+
+    def body(total, xs):
+        return total + chunk_loss(*xs), None
+
+    total, _ = jax.lax.scan(body, jnp.zeros((), jnp.float32), (hidden_chunks, target_chunks))
+    return total
+
+
+def loss_sum(cfg: ModelConfig, params: dict, batch: dict, chunk: int = LOGITS_CHUNK) -> jax.Array:
+    hidden = forward_hidden(cfg, params, batch)
+    return cross_entropy_sum(cfg, params, hidden, shift_labels(batch["labels"]), chunk)
+
+
+def supervised_count(labels: jax.Array) -> jax.Array:
+    return jnp.sum(shift_labels(labels) != IGNORE_INDEX).astype(jnp.float32)
+
+
+# ------------------------------------------------------------------------------------------------ the step
+
+
+def cast_tree(tree: Any, dtype: str) -> Any:
+    dt = jnp.dtype(dtype)
+    return jax.tree.map(lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+def split_micro_batches(batch: dict, accum: int, mesh: Mesh | None) -> dict:
+    """[B, ...] -> [accum, B/accum, ...] with micro-batch a = rows a, a+accum, ..., so every device keeps
+    its own rows in every micro-batch (no resharding when the batch is split over data/fsdp)."""
+    def split(x):
+        y = x.reshape(x.shape[0] // accum, accum, *x.shape[1:]).swapaxes(0, 1)
+        if mesh is not None:
+            y = jax.lax.with_sharding_constraint(y, NamedSharding(mesh, P(None, shd.BATCH_AXES)))
+        return y
+
+    return {k: split(v) for k, v in batch.items()}
+
+
+def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: optax.GradientTransformation,
+               total_steps: int, mesh: Mesh | None = None, chunk: int = LOGITS_CHUNK):
+    cfg, tc = config.model, config.train
+    trainable = opt_lib.trainable_parts(tc)
+    frozen = {k: cast_tree(v, cfg.dtype) for k, v in state.params.items() if k not in trainable}
+    count = jnp.maximum(supervised_count(batch["labels"]), 1.0)
+
+    def micro_loss(train_params, micro):
+        params = {**cast_tree(train_params, cfg.dtype), **frozen}  # bf16 compute, float32 grads
+        return loss_sum(cfg, params, micro, chunk) / count
+
+    grad_fn = jax.value_and_grad(micro_loss)
+    train_params = {k: state.params[k] for k in trainable}
+    if tc.grad_accum == 1:
+        loss, grads = grad_fn(train_params, batch)
+    else:
+        def body(carry, micro):
+            loss_acc, grad_acc = carry
+            loss_m, grads_m = grad_fn(train_params, micro)
+            return (loss_acc + loss_m, jax.tree.map(jnp.add, grad_acc, grads_m)), None
+
+        zeros = jax.tree.map(jnp.zeros_like, train_params)
+        micro = split_micro_batches(batch, tc.grad_accum, mesh)
+        (loss, grads), _ = jax.lax.scan(body, (jnp.zeros((), jnp.float32), zeros), micro)
+
+    full_grads = {k: grads[k] if k in trainable else jax.tree.map(jnp.zeros_like, v)
+                  for k, v in state.params.items()}
+    updates, opt_state = optimizer.update(full_grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    lrs = opt_lib.learning_rates_at(tc, total_steps, state.step)
+    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "lr": lrs["llm"], "lr_vision": lrs["vision"],
+               "supervised_tokens": count, "tokens": jnp.sum(batch["attention_mask"]).astype(jnp.float32)}
+    return TrainState(state.step + 1, params, opt_state), metrics
+
+
+# ------------------------------------------------------------------------------------------------ shardings + jit
+
+
+def state_shardings(config: Config, mesh: Mesh, optimizer: optax.GradientTransformation) -> TrainState:
+    """Params FSDP/tensor-sharded by the rules table; optimizer moments follow their params; counts replicated."""
+    params_sh = shd.param_shardings(config.model, mesh)
+    abstract = abstract_params(config.model, config.train.master_dtype)
+    opt_abstract = jax.eval_shape(optimizer.init, abstract)
+    rep = shd.replicated(mesh)
+    by_path = {_dict_keys(path): (leaf, sh) for path, leaf, sh in _leaves_with_paths(abstract, params_sh)}
+
+    def follow_param(path, leaf):
+        # An optimizer leaf whose dict-key path ends with a param's path and has its shape is that param's moment.
+        keys = _dict_keys(path)
+        for start in range(len(keys)):
+            match = by_path.get(keys[start:])
+            if match is not None and match[0].shape == leaf.shape:
+                return match[1]
+        return rep
+
+    opt_sh = jax.tree_util.tree_map_with_path(follow_param, opt_abstract)
+    return TrainState(rep, params_sh, opt_sh)
+
+
+def _dict_keys(path) -> tuple:
+    return tuple(k.key for k in path if isinstance(k, jax.tree_util.DictKey))
+
+
+def _leaves_with_paths(tree: Any, shardings: Any):
+    paths_leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+    for (path, leaf), sh in zip(paths_leaves, jax.tree.leaves(shardings)):
+        yield path, leaf, sh
+
+
+def abstract_state(config: Config, optimizer: optax.GradientTransformation, shardings: TrainState) -> TrainState:
+    abstract = abstract_params(config.model, config.train.master_dtype)
+    shapes = TrainState(jax.ShapeDtypeStruct((), jnp.int32), abstract, jax.eval_shape(optimizer.init, abstract))
+    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), shapes, shardings)
+
+
+def batch_shardings(mesh: Mesh) -> dict:
+    return {k: shd.batch_sharding(mesh, nd) for k, nd in BATCH_KEYS.items()}
+
+
+def check_batch_size(config: Config, mesh: Mesh) -> None:
+    from streamvln_jax.errors import UserError
+
+    rows, accum, dp = config.train.batch_size, config.train.grad_accum, shd.data_parallel_size(mesh)
+    if accum < 1 or rows % (accum * dp):
+        raise UserError(f"train.batch_size={rows} must divide by train.grad_accum ({accum}) x data*fsdp ({dp})")
+
+
+def make_train_step(config: Config, mesh: Mesh, optimizer: optax.GradientTransformation, total_steps: int,
+                    shardings: TrainState | None = None, chunk: int = LOGITS_CHUNK):
+    """jit(train_step) with explicit in/out shardings; the state argument is donated."""
+    check_batch_size(config, mesh)
+    shardings = shardings or state_shardings(config, mesh, optimizer)
+    fn = functools.partial(train_step, config=config, optimizer=optimizer, total_steps=total_steps, mesh=mesh,
+                           chunk=chunk)
+    return jax.jit(fn, in_shardings=(shardings, batch_shardings(mesh)),
+                   out_shardings=(shardings, shd.replicated(mesh)), donate_argnums=0)
+
+
+def init_state(config: Config, mesh: Mesh, optimizer: optax.GradientTransformation, params: dict | None = None,
+               shardings: TrainState | None = None) -> TrainState:
+    """A fresh state: random params from train.seed, or the given (already loaded) params; optimizer init."""
+    shardings = shardings or state_shardings(config, mesh, optimizer)
+    master = config.train.master_dtype
+
+    def build(p):
+        return TrainState(jnp.zeros((), jnp.int32), p, optimizer.init(p))
+
+    if params is None:
+        params = host_init_params(config.model, config.train.seed, master)
+    params = place(cast_tree(params, master), shardings.params)
+    return jax.jit(build, in_shardings=(shardings.params,), out_shardings=shardings)(params)
+
+
+def host_init_params(cfg: ModelConfig, seed: int, dtype: str, scale: float = 0.02) -> dict:
+    """Random params drawn with NumPy (the same on every process for a seed): normal * scale for matrices, as
+    model.init_params, without compiling one RNG kernel per parameter shape (seconds each on CPU)."""
+    from streamvln_jax.model.params import ParamSpec, param_specs
+
+    rng = np.random.default_rng(seed)
+    dt = jnp.dtype(dtype)
+
+    def make(spec: ParamSpec):
+        if spec.init == "zeros":
+            return np.zeros(spec.shape, dt)
+        if spec.init == "ones":
+            return np.ones(spec.shape, dt)
+        return (scale * rng.standard_normal(spec.shape, np.float32)).astype(dt)
+
+    return jax.tree.map(make, param_specs(cfg), is_leaf=lambda x: isinstance(x, ParamSpec))
+
+
+def place(tree: Any, shardings: Any) -> Any:
+    """Host arrays (identical on every process) -> global arrays with the given shardings (multi-host safe)."""
+    def put(x, sharding):
+        if isinstance(x, jax.Array):
+            return jax.device_put(x, sharding)  # already global (a loaded checkpoint): reshard on device
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree.map(put, tree, shardings)
+
+
+def select_batch(batch: dict) -> dict:
+    """The keys the step consumes (a pipeline may add bookkeeping keys)."""
+    missing = sorted(set(BATCH_KEYS) - set(batch))
+    if missing:
+        from streamvln_jax.errors import UserError
+
+        raise UserError(f"batch: missing key(s) {missing}; expected {sorted(BATCH_KEYS)}")
+    return {k: batch[k] for k in BATCH_KEYS}

@@ -1,0 +1,182 @@
+"""The training loop: mesh, state (fresh, from a converted checkpoint, or resumed), the jitted step, async
+checkpoints, metrics, and the final model folder (loadable by `streamvln_jax.model.load_pretrained`).
+
+    out_dir/checkpoints/<step>/   orbax: state (params, optimizer state, step), data-iterator state, config
+    out_dir/metrics.jsonl         one record per step (loss, lr, grad_norm, tokens_per_s, step_time, mfu, ...)
+    out_dir/tb/                   TensorBoard events
+    out_dir/loss.png              the loss and LR curves
+    out_dir/model.yaml, params/   the final model (+ tokenizer files when a tokenizer is given)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import jax
+
+from streamvln_jax.config import Config, save_config
+from streamvln_jax.errors import UserError
+from streamvln_jax.train import checkpoints as ckpt_lib
+from streamvln_jax.train import monitor
+from streamvln_jax.train import optimizer as opt_lib
+from streamvln_jax.train import sharding as shd
+from streamvln_jax.train import step as step_lib
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """Knobs of one invocation that are not part of the experiment config."""
+
+    total_steps: int  # the schedule's length (train.steps, or one epoch)
+    stop_after: int | None = None  # stop at this step (as if killed after it); None: run to total_steps
+    async_checkpoints: bool = True
+    record_batches: bool = False  # store a fingerprint of every host batch in metrics.jsonl (tests)
+    peak_flops: float | None = None  # per device; None: looked up from the device kind
+    progress: bool = True
+    save_final: bool = True
+    num_devices: int | None = None  # use only the first n devices (tests); None: all
+
+
+@dataclasses.dataclass
+class RunResult:
+    last_step: int
+    resumed_from: int | None
+    losses: dict[int, float]
+    out_dir: Path
+
+
+def _restore_or_init(config: Config, mesh, optimizer, shardings, checkpoints, iterator):
+    """(state, resumed step or None): the latest complete checkpoint, else init_checkpoint, else random."""
+    latest = checkpoints.latest_step()
+    if latest is not None:
+        abstract = step_lib.abstract_state(config, optimizer, shardings)
+        state, iterator_state, _ = checkpoints.restore(latest, abstract)
+        if hasattr(iterator, "set_state"):
+            iterator.set_state(iterator_state)
+        log.info("resumed from %s/%d", checkpoints.directory, latest)
+        return state, latest
+    if config.train.init_checkpoint:
+        from streamvln_jax.model import load_pretrained
+
+        model_cfg, params = load_pretrained(config.train.init_checkpoint, config.train.master_dtype,
+                                            shardings.params)
+        if model_cfg != config.model:
+            _check_same_shapes(model_cfg, config)
+        return step_lib.init_state(config, mesh, optimizer, params, shardings), None
+    return step_lib.init_state(config, mesh, optimizer, None, shardings), None
+
+
+def _check_same_shapes(model_cfg, config: Config) -> None:
+    ours = dataclasses.replace(config.model, dtype=model_cfg.dtype, param_dtype=model_cfg.param_dtype,
+                               remat=model_cfg.remat)
+    if ours != model_cfg:
+        raise UserError(f"train.init_checkpoint={config.train.init_checkpoint}: its model.yaml differs from the "
+                        "config's model section (shapes); use the checkpoint's model section")
+
+
+def _step_metrics(config: Config, device_metrics: dict, host_batch: dict, seconds: float, devices: int,
+                  peak: float | None, vision_trains: bool) -> dict:
+    m = {k: float(v) for k, v in jax.device_get(device_metrics).items()}
+    flops = monitor.batch_flops(config, host_batch, vision_trains) * jax.process_count()
+    m["step_time"] = seconds
+    m["tokens_per_s"] = m["tokens"] / seconds if seconds > 0 else float("nan")
+    m["tflops_per_device"] = flops / seconds / devices / 1e12 if seconds > 0 else float("nan")
+    m["mfu"] = flops / seconds / (devices * peak) if peak and seconds > 0 else float("nan")
+    return m
+
+
+def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], out_dir: str | Path,
+                 options: RunOptions, tokenizer: Any = None) -> RunResult:
+    """Train from `make_iterator()` (this process's numpy batches) under config.mesh; resumes from out_dir."""
+    out_dir = Path(out_dir)
+    primary = ckpt_lib.is_primary()
+    devices = jax.devices()[:options.num_devices] if options.num_devices else None
+    mesh = shd.make_mesh(config.mesh, devices)
+    optimizer = opt_lib.make_optimizer(config.train, options.total_steps, config.model)
+    shardings = step_lib.state_shardings(config, mesh, optimizer)
+    step_fn = step_lib.make_train_step(config, mesh, optimizer, options.total_steps, shardings)
+    if primary:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        save_config(config, out_dir / "config.yaml")
+    checkpoints = ckpt_lib.TrainCheckpoints(out_dir / "checkpoints", config.train.checkpoint_every,
+                                            config.train.keep_checkpoints, options.async_checkpoints)
+    iterator = make_iterator()
+    state, resumed = _restore_or_init(config, mesh, optimizer, shardings, checkpoints, iterator)
+    start = int(jax.device_get(state.step))
+    stop = min(options.total_steps, options.stop_after or options.total_steps)
+    log.info("mesh %s, steps %d..%d of %d", shd.describe(mesh), start, stop, options.total_steps)
+    peak = options.peak_flops or monitor.peak_flops(jax.devices()[0].device_kind)
+    vision_trains = "vision" in opt_lib.trainable_parts(config.train)
+    logger = monitor.MetricsLogger(out_dir, options.total_steps, start, primary, options.progress)
+    losses: dict[int, float] = {}
+    pending = None  # (step, device metrics, host batch, start time): fetched after the next dispatch
+    try:
+        for step in range(start, stop):
+            host_batch = next(iterator)
+            batch = shd.global_batch(mesh, step_lib.select_batch(host_batch))
+            began = time.perf_counter()
+            state, device_metrics = step_fn(state, batch)
+            if pending is not None:
+                losses.update(_finish_step(config, logger, pending, mesh, peak, vision_trains, options))
+            pending = (step + 1, device_metrics, host_batch, began)
+            if checkpoints.should_save(step + 1, options.total_steps):
+                checkpoints.save(step + 1, state, iterator.get_state() if hasattr(iterator, "get_state") else None,
+                                 config)
+        if pending is not None:
+            losses.update(_finish_step(config, logger, pending, mesh, peak, vision_trains, options))
+        checkpoints.wait()
+        if options.save_final and stop == options.total_steps:
+            write_final_model(out_dir, config, state.params, tokenizer)
+    finally:
+        checkpoints.close()
+        logger.close()
+    return RunResult(stop, resumed, losses, out_dir)
+
+
+def _finish_step(config, logger, pending, mesh, peak, vision_trains, options) -> dict[int, float]:
+    step, device_metrics, host_batch, began = pending
+    jax.block_until_ready(device_metrics)
+    metrics = _step_metrics(config, device_metrics, host_batch, time.perf_counter() - began, mesh.devices.size,
+                            peak, vision_trains)
+    if options.record_batches:
+        from streamvln_jax.train.synthetic import fingerprint
+
+        metrics["batch"] = fingerprint(step_lib.select_batch(host_batch))
+    logger.log(step, metrics, show=step % max(1, config.train.log_every) == 0)
+    return {step: metrics["loss"]}
+
+
+def write_final_model(out_dir: Path, config: Config, params: dict, tokenizer: Any = None) -> None:
+    """model.yaml + params/ (in model.param_dtype) + tokenizer files: what eval and serve load."""
+    from streamvln_jax.model import save_pretrained
+    from streamvln_jax.train.step import cast_tree
+
+    params_dir = out_dir / "params"
+    if ckpt_lib.is_primary() and params_dir.exists():
+        shutil.rmtree(params_dir)  # a re-run of a finished job rewrites the final model
+    save_pretrained(out_dir, config.model, cast_tree(params, config.model.param_dtype))
+    if tokenizer is not None and ckpt_lib.is_primary():
+        tokenizer.save_pretrained(str(out_dir))
+
+
+def schedule_steps(config: Config, batches_per_epoch: int | None) -> int:
+    """train.steps, or one epoch of this process's batches when it is 0 (REFERENCE §4.8: one epoch)."""
+    if config.train.steps > 0:
+        return config.train.steps
+    if not batches_per_epoch:
+        raise UserError("train.steps=0 means one epoch, but the data source does not know its length")
+    return int(batches_per_epoch)
+
+
+def local_batch_size(config: Config) -> int:
+    if config.train.batch_size % jax.process_count():
+        raise UserError(f"train.batch_size={config.train.batch_size} must divide by the {jax.process_count()} "
+                        "processes")
+    return config.train.batch_size // jax.process_count()
