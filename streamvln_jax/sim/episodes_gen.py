@@ -107,7 +107,7 @@ def resample(polyline: np.ndarray, spacing: float) -> np.ndarray:
     """Points every `spacing` along a polyline, its first and last points included (the last gap may be short)."""
     seg = np.linalg.norm(np.diff(polyline, axis=0), axis=1)
     total = float(seg.sum())
-    count = max(1, int(round(total / spacing)))
+    count = max(1, int(np.ceil(total / spacing - 1e-9)))  # gaps never exceed `spacing`
     targets = np.linspace(0, total, count + 1)
     cum = np.r_[0, np.cumsum(seg)]
     out = []
