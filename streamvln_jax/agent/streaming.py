@@ -1,0 +1,140 @@
+"""`StreamingAgent`: the host-side wrapper around the pure agent functions of `agent.core`.
+
+    agent = StreamingAgent(config, params, tokenizer, batch_size=B)
+    state = agent.reset(instructions)                  # B strings
+    state, actions = agent.act(state, rgb)             # rgb uint8 [B, H, W, 3]; actions int32 [B, 4]
+    state = agent.reset_row(state, row, instruction)   # a new episode in one row
+
+The host tokenises (instructions at reset) and resizes frames (PIL bicubic, REFERENCE Part I §1.2); the device
+runs two executables: `reset_rows` and `agent_step`, both with the state donated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from streamvln_jax.agent import core
+from streamvln_jax.agent.prompts import make_layout, pad_ids, start_variants, turn_variants
+from streamvln_jax.config import AgentConfig, Config
+from streamvln_jax.data.image import preprocess_rgb
+
+PROMPT_STYLES = ("train", "official_eval")
+
+
+class StreamingAgent:
+    def __init__(self, config: Config, params: dict, tokenizer, batch_size: int = 1, **options):
+        agent_cfg = _agent_config(config.agent, options)
+        self.config = dataclasses.replace(config, agent=agent_cfg)
+        self.params = params
+        self.tokenizer = tokenizer
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        layout = make_layout(tokenizer, agent_cfg.prompt_style, agent_cfg.max_instruction_tokens)
+        self.static = core.AgentStatic(model=config.model, agent=agent_cfg, layout=layout, batch_size=batch_size)
+        if self.static.window_tokens > agent_cfg.cache_capacity:
+            raise ValueError(
+                f"agent.cache_capacity={agent_cfg.cache_capacity} is too small: one window can use "
+                f"{self.static.window_tokens} slots (raise agent.cache_capacity or lower agent.max_instruction_tokens)")
+        if agent_cfg.frame_store_capacity < 2 * agent_cfg.memory_frames or agent_cfg.frame_store_capacity % 2:
+            raise ValueError("agent.frame_store_capacity must be even and at least 2 * agent.memory_frames")
+        turn = turn_variants(tokenizer, agent_cfg.prompt_style)
+        self._turn_ids, self._turn_len = pad_ids(turn, layout.turn_text - layout.tail, layout.pad, "turn prompt")
+        self._step = jax.jit(core.agent_step, static_argnums=0, donate_argnums=2)
+        self._reset = jax.jit(core.reset_rows, static_argnums=0, donate_argnums=1)
+
+    @property
+    def batch_size(self) -> int:
+        return self.static.batch_size
+
+    # ------------------------------------------------------------------------------------------ episodes
+
+    def initial_state(self) -> core.AgentState:
+        return core.init_state(self.static, self._turn_ids, self._turn_len)
+
+    def reset(self, instructions: Sequence[str], seeds: Sequence[int] | None = None) -> core.AgentState:
+        """A fresh state with a new episode in every row."""
+        if isinstance(instructions, str) or len(instructions) != self.batch_size:
+            raise ValueError(f"reset needs a list of {self.batch_size} instructions (one per row)")
+        return self._reset_rows(self.initial_state(), list(range(self.batch_size)), list(instructions), seeds)
+
+    def reset_row(self, state: core.AgentState, row: int, instruction: str, seed: int | None = None) -> core.AgentState:
+        """A new episode in `row`; the other rows are untouched."""
+        if not isinstance(row, (int, np.integer)) or not 0 <= row < self.batch_size:
+            raise IndexError(f"row {row!r} is out of range for batch size {self.batch_size}")
+        return self._reset_rows(state, [int(row)], [instruction], None if seed is None else [seed])
+
+    def _reset_rows(self, state, rows: list[int], instructions: list[str], seeds) -> core.AgentState:
+        lay = self.static.layout
+        b = self.batch_size
+        start_ids = np.full((b, 2, core.NUM_PHRASES, lay.start_text), lay.pad, np.int32)
+        start_len = np.zeros((b, 2, core.NUM_PHRASES), np.int32)
+        seed_arr = np.zeros((b,), np.uint32)
+        for i, (row, text) in enumerate(zip(rows, instructions)):
+            if not isinstance(text, str) or not text.strip():
+                raise ValueError(f"row {row}: the instruction must be a non-empty string")
+            variants = [v for per_memory in start_variants(self.tokenizer, text, lay.style) for v in per_memory]
+            ids, lengths = pad_ids(variants, lay.start_text, lay.pad,
+                                   f"row {row}: instruction too long for agent.max_instruction_tokens")
+            start_ids[row] = ids.reshape(2, core.NUM_PHRASES, -1)
+            start_len[row] = lengths.reshape(2, core.NUM_PHRASES)
+            seed_arr[row] = seeds[i] if seeds is not None else self._default_seed(text)
+        mask = np.zeros((b,), bool)
+        mask[rows] = True
+        return self._reset(self.static, state, mask, start_ids, start_len, seed_arr)
+
+    def _default_seed(self, instruction: str) -> int:
+        return (zlib.crc32(instruction.encode()) ^ self.config.agent.seed) & 0xFFFFFFFF
+
+    # ------------------------------------------------------------------------------------------ turns
+
+    def preprocess(self, rgb) -> np.ndarray:
+        """uint8 [B, H, W, 3] of any size -> uint8 [B, S, S, 3] (PIL bicubic squash)."""
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 4 or rgb.shape[-1] != 3:
+            raise ValueError(f"rgb must be uint8 [B, H, W, 3], got shape {rgb.shape}")
+        if rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be uint8, got dtype {rgb.dtype}")
+        if rgb.shape[0] != self.batch_size:
+            raise ValueError(f"rgb has {rgb.shape[0]} rows but the agent's batch size is {self.batch_size}")
+        size = self.config.model.vision.image_size
+        if rgb.shape[1:3] == (size, size):
+            return rgb
+        return np.stack([preprocess_rgb(frame, size) for frame in rgb])
+
+    def act(self, state: core.AgentState, rgb, depth=None, pose=None, intrinsics=None):
+        """One turn: returns (state, actions int32 [B, 4]); ids 0 STOP, 1 forward, 2 left, 3 right, -1 none."""
+        state, actions, _ = self.act_with_aux(state, rgb, depth, pose, intrinsics)
+        return state, actions
+
+    def act_with_aux(self, state, rgb, depth=None, pose=None, intrinsics=None):
+        pixels = self.preprocess(rgb)
+        _check_optional(depth, "depth", self.batch_size, 3)
+        _check_optional(pose, "pose", self.batch_size, 3)
+        _check_optional(intrinsics, "intrinsics", self.batch_size, 3)
+        state, actions, aux = self._step(self.static, self.params, state, jnp.asarray(pixels))
+        return state, np.asarray(actions), aux
+
+
+def _agent_config(base: AgentConfig, options: dict) -> AgentConfig:
+    names = {f.name for f in dataclasses.fields(AgentConfig)}
+    unknown = sorted(set(options) - names)
+    if unknown:
+        raise TypeError(f"unknown agent option(s) {unknown}; options are AgentConfig fields: {sorted(names)}")
+    cfg = dataclasses.replace(base, **options)
+    if cfg.prompt_style not in PROMPT_STYLES:
+        raise ValueError(f"agent.prompt_style must be one of {PROMPT_STYLES}, got {cfg.prompt_style!r}")
+    return cfg
+
+
+def _check_optional(value, name: str, batch: int, ndim: int) -> None:
+    if value is None:
+        return
+    arr = np.asarray(value)
+    if arr.ndim != ndim or arr.shape[0] != batch:
+        raise ValueError(f"{name} must have {ndim} dims with {batch} rows, got shape {arr.shape}")
