@@ -153,7 +153,7 @@ def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: opt
     updates, opt_state = optimizer.update(full_grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     lrs = opt_lib.learning_rates_at(tc, total_steps, state.step)
-    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "lr": lrs["llm"], "lr_vision": lrs["vision"],
+    metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "lr": lrs["llm"], "lr_vision": lrs["vision"],
                "supervised_tokens": count, "tokens": jnp.sum(batch["attention_mask"]).astype(jnp.float32)}
     return TrainState(state.step + 1, params, opt_state), metrics
 

@@ -1,0 +1,98 @@
+"""Train or fine-tune StreamVLN from a YAML config with key=value overrides.
+
+    streamvln-jax train --config configs/tiny.yaml --data data/R2R,data/RxR --tokenizer ckpt/ train.steps=200
+
+Data folders come from --data or data.folders; the tokenizer from --tokenizer or the train.init_checkpoint folder.
+A run resumes from the latest complete checkpoint in train.out_dir. Multi-host: see docs/training.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="YAML config (default: the built-in defaults)")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. train.steps=100")
+    parser.add_argument("--data", help="comma-separated trajectory folders (overrides data.folders)")
+    parser.add_argument("--tokenizer", help="tokenizer folder (default: train.init_checkpoint)")
+    parser.add_argument("--out", help="output folder (overrides train.out_dir)")
+    parser.add_argument("--synthetic", action="store_true",
+                        help="train on synthetic windows instead of data (smoke tests; needs train.steps)")
+    parser.add_argument("--stop-after", type=int, help="stop after this step (the schedule still spans train.steps)")
+    parser.add_argument("--peak-tflops", type=float, help="peak TFLOP/s of one device for the MFU estimate")
+    parser.add_argument("--coordinator", help="multi-host: coordinator host:port (not needed on SLURM / TPU pods)")
+    parser.add_argument("--num-processes", type=int, help="multi-host: number of processes")
+    parser.add_argument("--process-id", type=int, help="multi-host: this process's index")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (log files only)")
+
+
+def _tokenizer(args, config):
+    from streamvln_jax.errors import UserError
+    from streamvln_jax.text.tokenizer import load_tokenizer
+
+    path = args.tokenizer or config.train.init_checkpoint
+    if not path:
+        raise UserError("no tokenizer: pass --tokenizer DIR or set train.init_checkpoint to a converted checkpoint")
+    return load_tokenizer(path)
+
+
+def _data_source(args, config):
+    """(make_iterator, batches per epoch or None, tokenizer or None, pipeline or None)."""
+    from streamvln_jax.errors import UserError
+    from streamvln_jax.train.trainer import local_batch_size
+
+    local = local_batch_size(config)
+    if args.synthetic:
+        import jax
+
+        from streamvln_jax.train.synthetic import SyntheticWindows
+
+        def make():
+            return SyntheticWindows(config, config.train.batch_size, seed=config.data.seed,
+                                    shard_index=jax.process_index(), shard_count=jax.process_count())
+
+        return make, None, None, None
+    folders = [f for f in (args.data.split(",") if args.data else config.data.folders) if f]
+    if not folders:
+        raise UserError("no training data: pass --data DIR[,DIR...] or set data.folders (or use --synthetic)")
+    from streamvln_jax.data.pipeline import make_train_pipeline
+
+    tokenizer = _tokenizer(args, config)
+    pipeline = make_train_pipeline(config, tokenizer, folders, batch_size=local, seed=config.data.seed)
+    return (lambda: iter(pipeline.dataset)), pipeline.batches_per_epoch, tokenizer, pipeline
+
+
+def run(args: argparse.Namespace) -> int:
+    from streamvln_jax.train import sharding
+
+    sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id)  # before any device use
+
+    import logging
+
+    import jax
+
+    from streamvln_jax.config import load_config
+    from streamvln_jax.train.trainer import RunOptions, run_training, schedule_steps
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    overrides = list(args.overrides)
+    if args.out:
+        overrides.append(f"train.out_dir={args.out}")
+    config = load_config(args.config, overrides)
+    make_iterator, per_epoch, tokenizer, pipeline = _data_source(args, config)
+    options = RunOptions(total_steps=schedule_steps(config, per_epoch), stop_after=args.stop_after,
+                         peak_flops=args.peak_tflops * 1e12 if args.peak_tflops else None,
+                         progress=not args.no_progress)
+    result = run_training(config, make_iterator, config.train.out_dir, options, tokenizer)
+    if jax.process_index() == 0:
+        last = result.losses.get(result.last_step)
+        resumed = f", resumed from step {result.resumed_from}" if result.resumed_from is not None else ""
+        loss = f", loss {last:.4f}" if last is not None else ""
+        print(f"trained to step {result.last_step} of {options.total_steps}{resumed}{loss}; outputs in {result.out_dir}")
+        if pipeline is not None:
+            skipped = dict(pipeline.episodes_skipped) | {f"window: {k}": v for k, v in
+                                                         pipeline.windows_skipped.counts.items()}
+            if skipped:
+                print(f"skipped: {skipped}")
+    return 0
