@@ -230,3 +230,22 @@ def test_bad_inputs_give_clear_errors(params, tokenizer):
         StreamingAgent(CFG, params, tokenizer, batch_size=1, windows=3)
     with pytest.raises(ValueError, match="agent.cache_capacity=256 is too small"):
         StreamingAgent(CFG, params, tokenizer, batch_size=1, cache_capacity=256)
+
+
+def test_rows_not_stepped_keep_their_state(params, tokenizer):
+    agent = StreamingAgent(CFG, params, tokenizer, batch_size=2)
+    mixed = agent.reset(INSTRUCTIONS)
+    ref = agent.reset(INSTRUCTIONS)
+    row1_actions, ref_actions = [], []
+    for t in range(10):
+        # Row 0 steps every call, row 1 only on even calls (it sees frames 0, 2, 4, ...).
+        mixed, actions = agent.act(mixed, frames_for(t, 2), rows=np.array([True, t % 2 == 0]))
+        if t % 2:
+            assert (actions[1] == -1).all()
+        else:
+            row1_actions.append(actions[1].tolist())
+            ref, actions_ref = agent.act(ref, frames_for(t, 2))
+            ref_actions.append(actions_ref[1].tolist())
+    assert row1_actions == ref_actions
+    assert int(mixed.turn[0]) == 10 and int(mixed.turn[1]) == 5
+    assert np.allclose(np.asarray(mixed.store_tokens[1]), np.asarray(ref.store_tokens[1]))

@@ -285,11 +285,16 @@ def decode_actions(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: 
 # ---------------------------------------------------------------------------------------------- one turn
 
 
-def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Array):
-    """One turn for every row. pixels uint8 [B, S, S, 3] already resized (REFERENCE Part I §1.2).
+def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Array,
+               step_rows: jax.Array | None = None):
+    """One turn for every row (or only the rows where step_rows [B] is True; the others keep their state, as
+    a server needs when only some sessions sent a frame). pixels uint8 [B, S, S, 3] already resized
+    (REFERENCE Part I §1.2).
 
-    Returns (state, actions int32 [B, A] with -1 after STOP and for inactive rows, aux dict)."""
+    Returns (state, actions int32 [B, A] with -1 after STOP and for rows not stepped, aux dict)."""
     lay, a = st.layout, st.agent
+    idle = jnp.zeros_like(state.active) if step_rows is None else state.active & ~step_rows
+    state = dataclasses.replace(state, active=state.active & ~idle)
     x = pixels.astype(F32) / 255.0
     frame = encode_frames(st.model, params, (x - 0.5) / 0.5)
     state = store_frame(st, state, frame)
@@ -316,10 +321,10 @@ def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Arr
         closing.append(jnp.full_like(actions[:, 0], lay.newline))  # training format: "<|im_end|>\n"
     state = dataclasses.replace(
         state, cache=cache, next_pos=next_pos,
-        active=state.active & ~stopped,
+        active=(state.active & ~stopped) | idle,
         turn=state.turn + state.active.astype(jnp.int32),
         steps=state.steps + (actions >= 0).sum(axis=1).astype(jnp.int32),
-        tail=jnp.stack(closing, axis=1),
+        tail=jnp.where(state.active[:, None], jnp.stack(closing, axis=1), state.tail),
     )
     aux = {"phrase": phrase, "window_start": starts, "hidden": hiddens, "action_logits": logits,
            "overflow": cache.overflow}

@@ -107,17 +107,22 @@ class StreamingAgent:
             return rgb
         return np.stack([preprocess_rgb(frame, size) for frame in rgb])
 
-    def act(self, state: core.AgentState, rgb, depth=None, pose=None, intrinsics=None):
-        """One turn: returns (state, actions int32 [B, 4]); ids 0 STOP, 1 forward, 2 left, 3 right, -1 none."""
-        state, actions, _ = self.act_with_aux(state, rgb, depth, pose, intrinsics)
+    def act(self, state: core.AgentState, rgb, depth=None, pose=None, intrinsics=None, rows=None):
+        """One turn: returns (state, actions int32 [B, 4]); ids 0 STOP, 1 forward, 2 left, 3 right, -1 none.
+
+        `rows` (bool [B]) steps only those rows; the others keep their state and get -1."""
+        state, actions, _ = self.act_with_aux(state, rgb, depth, pose, intrinsics, rows)
         return state, actions
 
-    def act_with_aux(self, state, rgb, depth=None, pose=None, intrinsics=None):
+    def act_with_aux(self, state, rgb, depth=None, pose=None, intrinsics=None, rows=None):
         pixels = self.preprocess(rgb)
+        step_rows = np.ones(self.batch_size, bool) if rows is None else np.asarray(rows, bool)
+        if step_rows.shape != (self.batch_size,):
+            raise ValueError(f"rows must be bool [{self.batch_size}], got shape {step_rows.shape}")
         _check_optional(depth, "depth", self.batch_size, 3)
         _check_optional(pose, "pose", self.batch_size, 3)
         _check_optional(intrinsics, "intrinsics", self.batch_size, 3)
-        state, actions, aux = self._step(self.static, self.params, state, jnp.asarray(pixels))
+        state, actions, aux = self._step(self.static, self.params, state, jnp.asarray(pixels), step_rows)
         return state, np.asarray(actions), aux
 
 
