@@ -1,0 +1,5 @@
+# Habitat-shaped observations (REFERENCE Part I §5.1): 640x480, hfov 79, no squash.
+sim:
+  height: 480
+  width: 640
+  squash_from: [480, 640]
