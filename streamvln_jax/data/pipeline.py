@@ -113,14 +113,20 @@ class WindowBuilder:
 class SkipCounter:
     """grain filter dropping the samples a worker could not build; counts them and names each episode once."""
 
-    def __init__(self):
+    def __init__(self, max_consecutive: int):
         self.counts: collections.Counter = collections.Counter()
         self._named: set[str] = set()
+        self._consecutive = 0
+        self._max_consecutive = max_consecutive  # a whole epoch skipped: the data can never fill a batch
 
     def __call__(self, sample: dict) -> bool:
         if SKIPPED not in sample:
+            self._consecutive = 0
             return True
         self.counts[sample[SKIPPED]] += 1
+        self._consecutive += 1
+        if self._consecutive >= self._max_consecutive:
+            raise UserError(f"every window of an epoch was skipped ({dict(self.counts)}); last: {sample['name']}: {sample['detail']}")
         if sample["name"] not in self._named:
             self._named.add(sample["name"])
             log.warning("skipping a window of %s: %s", sample["name"], sample["detail"])
@@ -191,7 +197,8 @@ def make_train_pipeline(
         augment=config.data.augment,
         unmask_special_in_user=config.data.unmask_special_in_user,
     )
-    skips = SkipCounter()
+    # 2 epochs of consecutive skips contain one whole epoch: no window of this shard can be built.
+    skips = SkipCounter(max_consecutive=2 * per_shard)
     pad = special_ids(tokenizer).pad
     ds = grain.MapDataset.source(WindowSource(specs)).shuffle(seed=seed).repeat()
     ds = ds[shard_index::shard_count].random_map(builder, seed=seed)
