@@ -12,6 +12,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--val-fraction", type=float, default=0.2,
                         help="fraction of scenes held out as val_unseen (default 0.2, at least one scene)")
+    parser.add_argument("--geodesic", type=float, nargs=2, default=(5.0, 20.0), metavar=("MIN", "MAX"),
+                        help="goal distance range in metres along the shortest path (default 5 20, as R2R)")
 
 
 def run(args) -> int:
@@ -21,9 +23,12 @@ def run(args) -> int:
         raise UserError("--scenes and --episodes-per-scene must be at least 1")
     if not 0.0 <= args.val_fraction < 1.0:
         raise UserError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
+    if not 0.5 <= args.geodesic[0] < args.geodesic[1]:
+        raise UserError(f"--geodesic MIN MAX needs 0.5 <= MIN < MAX, got {args.geodesic[0]} {args.geodesic[1]}")
     from streamvln_jax.sim.episodes_gen import make_dataset
 
-    summary = make_dataset(args.out, args.scenes, args.episodes_per_scene, args.seed, args.val_fraction)
+    summary = make_dataset(args.out, args.scenes, args.episodes_per_scene, args.seed, args.val_fraction,
+                           geodesic_range=tuple(args.geodesic))
     print(
         f"wrote {summary['scenes']} scenes, {summary['train']} train and {summary['val_unseen']} val_unseen episodes "
         f"to {args.out} (oracle success {summary['oracle_success']:.3f}, SPL {summary['oracle_spl']:.3f}, "

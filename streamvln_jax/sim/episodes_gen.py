@@ -194,8 +194,11 @@ def make_instruction(rng, scene, dense_xz: np.ndarray, viewpoints_xz: np.ndarray
 # Start / goal sampling
 
 
-def sample_path(rng, scene, graph, main_component: np.ndarray, tries: int = 40):
-    """A (start_xz, goal_xz, geodesic, dense path xz, viewpoints xz) with a bending 5-20 m shortest path, or None."""
+def sample_path(rng, scene, graph, main_component: np.ndarray, tries: int = 40,
+                geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC)):
+    """A (start_xz, goal_xz, geodesic, dense path xz, viewpoints xz) with a bending shortest path whose length is
+    within geodesic_range (5-20 m by default), or None."""
+    low, high = geodesic_range
     navigable = np.asarray(scene.navigable)
     cells = np.argwhere(main_component & (np.asarray(scene.obstacle_distance) >= 0.15))
     origin, res = np.asarray(scene.origin, float), float(scene.res)
@@ -206,7 +209,7 @@ def sample_path(rng, scene, graph, main_component: np.ndarray, tries: int = 40):
         geo = field[cells[:, 0], cells[:, 1]]
         euclid = np.linalg.norm(scene_lib.cell_to_world(scene, cells) - start_xz, axis=1)
         straightness = MAX_STRAIGHTNESS if attempt < tries // 2 else 0.97
-        ok = (geo >= MIN_GEODESIC) & (geo <= MAX_GEODESIC) & (euclid < straightness * geo)
+        ok = (geo >= low) & (geo <= high) & (euclid < straightness * geo)
         if not ok.any():
             continue
         goal_ij = cells[rng.choice(np.flatnonzero(ok))]
@@ -234,7 +237,8 @@ def scene_id(name: str) -> str:
     return f"gridworld/{name}/{name}.npz"
 
 
-def generate_scene_episodes(rng, scene, name: str, count: int, first_id: int, words: list) -> list:
+def generate_scene_episodes(rng, scene, name: str, count: int, first_id: int, words: list,
+                            geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC)) -> list:
     """`count` Episodes (without gt) in `scene`, ids from `first_id`."""
     from streamvln_jax.eval.episodes import Episode
 
@@ -243,9 +247,9 @@ def generate_scene_episodes(rng, scene, name: str, count: int, first_id: int, wo
     y = float(scene.floor_y)
     episodes = []
     while len(episodes) < count:
-        sample = sample_path(rng, scene, graph, component)
+        sample = sample_path(rng, scene, graph, component, geodesic_range=geodesic_range)
         if sample is None:
-            raise RuntimeError(f"scene {name}: no start/goal pair at {MIN_GEODESIC}-{MAX_GEODESIC} m geodesic")
+            raise RuntimeError(f"scene {name}: no start/goal pair at {geodesic_range[0]}-{geodesic_range[1]} m geodesic")
         start_xz, goal_xz, geodesic, dense, viewpoints = sample
         d = viewpoints[1] - viewpoints[0]
         yaw = math.atan2(-d[0], -d[1]) + float(rng.uniform(-math.pi, math.pi)) * float(rng.random() < 0.5)
@@ -310,7 +314,8 @@ def _batched_oracle(params, goal_radius: float):
 
 
 def make_dataset(out_dir: str, num_scenes: int = 10, episodes_per_scene: int = 10, seed: int = 0,
-                 val_fraction: float = 0.2, params=None, progress: bool = True) -> dict:
+                 val_fraction: float = 0.2, params=None, progress: bool = True,
+                 geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC)) -> dict:
     """Writes scenes to {out}/scenes/gridworld/<name>/<name>.npz and episodes to {out}/episodes/{train,val_unseen}
     in the R2R-CE schema ({split}/{split}.json.gz + _gt) and the RxR-CE schema ({split}_guide.json.gz + _gt).
     train and val_unseen never share a scene. Returns a summary dict."""
@@ -331,7 +336,7 @@ def make_dataset(out_dir: str, num_scenes: int = 10, episodes_per_scene: int = 1
         scene_lib.save_scene(os.path.join(out_dir, "scenes", scene_id(name)), scene)
         split = "val_unseen" if k >= num_scenes - num_val else "train"
         first = k * episodes_per_scene
-        episodes = generate_scene_episodes(rng, scene, name, episodes_per_scene, first, words)
+        episodes = generate_scene_episodes(rng, scene, name, episodes_per_scene, first, words, geodesic_range)
         scores += attach_oracle_gt(params, scene, episodes)
         splits[split].extend(episodes)
     episode_dir = os.path.join(out_dir, "episodes")
