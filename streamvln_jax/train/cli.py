@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coordinator", help="multi-host: coordinator host:port (not needed on SLURM / TPU pods)")
     parser.add_argument("--num-processes", type=int, help="multi-host: number of processes")
     parser.add_argument("--process-id", type=int, help="multi-host: this process's index")
+    parser.add_argument("--record-batches", action="store_true",
+                        help="store a hash of every batch in metrics.jsonl (to check that a resume sees the same data)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (log files only)")
 
 
@@ -83,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     make_iterator, per_epoch, tokenizer, pipeline = _data_source(args, config)
     options = RunOptions(total_steps=schedule_steps(config, per_epoch), stop_after=args.stop_after,
                          peak_flops=args.peak_tflops * 1e12 if args.peak_tflops else None,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, record_batches=args.record_batches)
     result = run_training(config, make_iterator, config.train.out_dir, options, tokenizer)
     if jax.process_index() == 0:
         last = result.losses.get(result.last_step)

@@ -1,0 +1,82 @@
+"""End to end on the data pipeline (release-format folder, real JPEG frames, tiny tokenizer): the loss falls,
+the outputs exist and load; a run killed after the step-6 checkpoint, during the step-12 save, resumes through the
+CLI from step 6 and reproduces the losses and batches of the uninterrupted run."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from streamvln_jax.data.pipeline import make_train_pipeline
+from streamvln_jax.model import load_pretrained
+from streamvln_jax.text.tokenizer import load_tokenizer
+from streamvln_jax.train.monitor import read_metrics
+from streamvln_jax.train.trainer import RunOptions, run_training
+from train_helpers import ROOT, SMALL_WINDOWS, TINY, tiny_config, write_dataset, write_tokenizer
+
+STEPS = 24
+OVERRIDES = ["train.batch_size=4", f"train.steps={STEPS}", "train.checkpoint_every=6", "train.keep_checkpoints=0",
+             "train.warmup_ratio=0.1", "mesh.fsdp=1", "train.log_every=100"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train_resume")
+    data = write_dataset(root / "data", episodes=4, length=12)
+    tok_dir = write_tokenizer(root / "tokenizer")
+    config = tiny_config(*OVERRIDES)
+    tokenizer = load_tokenizer(tok_dir)
+    pipeline = make_train_pipeline(config, tokenizer, [data], batch_size=4, seed=config.data.seed)
+    options = RunOptions(total_steps=STEPS, record_batches=True, progress=False, num_devices=1)
+    result = run_training(config, lambda: iter(pipeline.dataset), root / "run_a", options, tokenizer)
+    return root, data, tok_dir, result
+
+
+def test_loss_falls_and_outputs_load(uninterrupted):
+    root, _, _, result = uninterrupted
+    losses = np.array([result.losses[s] for s in range(1, STEPS + 1)])
+    assert np.all(np.isfinite(losses))
+    assert losses[-4:].mean() < 0.6 * losses[:4].mean(), losses
+    out = root / "run_a"
+    records = read_metrics(out / "metrics.jsonl")
+    assert [r["step"] for r in records] == list(range(1, STEPS + 1))
+    assert all(r["tokens_per_s"] > 0 and r["grad_norm"] > 0 for r in records)
+    assert (out / "loss.png").stat().st_size > 0 and any((out / "tb").iterdir())
+    model_cfg, params = load_pretrained(out)  # what eval loads
+    assert model_cfg == tiny_config().model
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(params))
+    load_tokenizer(out)  # the tokenizer travels with the model
+
+
+def test_killed_run_resumes_from_last_complete_checkpoint_via_cli(uninterrupted):
+    root, data, tok_dir, result = uninterrupted
+    run_b = root / "run_b"
+    shutil.copytree(root / "run_a" / "checkpoints", run_b / "checkpoints")
+    ckpts = run_b / "checkpoints"
+    for step in (18, 24):
+        shutil.rmtree(ckpts / str(step))
+    # The step-12 save was under way when the process died: orbax had not renamed its tmp folder yet.
+    partial = ckpts / "12.orbax-checkpoint-tmp-1765650000000000"
+    os.rename(ckpts / "12", partial)
+    shutil.rmtree(partial / "state")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_PLATFORMS="cpu")
+    cmd = [sys.executable, "-m", "streamvln_jax.cli", "train", "--config", TINY, "--data", data, "--tokenizer",
+           tok_dir, "--out", str(run_b), "--no-progress", "--record-batches", *SMALL_WINDOWS, *OVERRIDES]
+    proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "resumed from step 6" in proc.stdout
+    resumed = {r["step"]: r for r in read_metrics(run_b / "metrics.jsonl")}
+    assert sorted(resumed) == list(range(7, STEPS + 1))
+    first = {r["step"]: r for r in read_metrics(root / "run_a" / "metrics.jsonl")}
+    for step in range(7, STEPS + 1):
+        assert resumed[step]["loss"] == pytest.approx(first[step]["loss"], rel=1e-6, abs=1e-7), step
+        assert resumed[step]["batch"] == first[step]["batch"], step  # the same batch contents (hash)
+    _, pa = load_pretrained(root / "run_a")
+    _, pb = load_pretrained(run_b)
+    for a, b in zip(jax.tree.leaves(pa), jax.tree.leaves(pb)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-6)
