@@ -248,7 +248,7 @@ def test_error_destination_exists_without_overwrite(tmp_path, capsys):
 
 
 def test_failure_while_writing_removes_temp_dir(tmp_path, monkeypatch):
-    import streamvln_jax.model.checkpoint as checkpoint
+    import streamvln_jax.convert.converter as converter
 
     src = _fresh_source(tmp_path)
 
@@ -256,7 +256,7 @@ def test_failure_while_writing_removes_temp_dir(tmp_path, monkeypatch):
         Path(path, "model.yaml").write_text("partial")
         raise OSError("disk full")
 
-    monkeypatch.setattr(checkpoint, "save_pretrained", broken_save)
+    monkeypatch.setattr(converter, "save_checkpoint", broken_save)
     with pytest.raises(OSError, match="disk full"):
         convert(src, tmp_path / "dst", progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]

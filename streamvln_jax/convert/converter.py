@@ -161,10 +161,35 @@ def read_params(src: Source, cfg: ModelConfig, plan: list[Target], reads: list[_
                         buffers[t.path][...] = value
                     del value
                     bar.update()
+    return _to_host_jax_arrays(buffers)
+
+
+def _to_host_jax_arrays(buffers: dict) -> dict:
+    """numpy buffers -> CPU jax arrays, one at a time (each buffer is freed after its copy). Orbax copies numpy
+    leaves again before writing; jax leaves it reads in place."""
+    import jax
+
+    cpu = jax.local_devices(backend="cpu")[0]
     params: dict = {}
-    for p, buf in buffers.items():
-        _set_path(params, p, buf)
+    for path in list(buffers):
+        _set_path(params, path, jax.device_put(buffers.pop(path), cpu))
     return params
+
+
+def save_checkpoint(folder: Path, cfg: ModelConfig, params: dict) -> None:
+    """The folder `model.checkpoint.save_pretrained` writes (model.yaml + params/ with orbax's
+    StandardCheckpointHandler), but with at most 1 GB being written at once: orbax's default (96 GB) lets it
+    hold a second host copy of a 7B model."""
+    import orbax.checkpoint as ocp
+    import yaml
+
+    from streamvln_jax.config import to_dict
+    from streamvln_jax.model.checkpoint import MODEL_CONFIG_FILE, PARAMS_DIR
+
+    with open(folder / MODEL_CONFIG_FILE, "w") as f:
+        yaml.safe_dump(to_dict(cfg), f, sort_keys=False)
+    with ocp.Checkpointer(ocp.StandardCheckpointHandler(save_concurrent_gb=1)) as ckpt:
+        ckpt.save((folder / PARAMS_DIR).absolute(), args=ocp.args.StandardSave(params))
 
 
 def _copy_tokenizer(src_dir: Path, dst_dir: Path) -> list[str]:
@@ -214,8 +239,6 @@ def replace_dir(tmp: Path, dst: Path) -> None:
 def convert(src_dir: str | os.PathLike, dst: str | os.PathLike, dtype: str = "bfloat16", overwrite: bool = False,
             progress: bool = True, log: Callable[[str], None] | None = None) -> ConvertReport:
     """Convert the checkpoint folder src_dir into dst (see the module docstring). Returns what was done."""
-    from streamvln_jax.model.checkpoint import save_pretrained
-
     if dtype not in DTYPES:
         raise UserError(f"--dtype {dtype!r}: expected one of {', '.join(DTYPES)}")
     src_dir, dst = Path(src_dir), Path(dst)
@@ -230,7 +253,7 @@ def convert(src_dir: str | os.PathLike, dst: str | os.PathLike, dtype: str = "bf
     tmp = make_temp_dir(dst)
     try:
         params = read_params(src, cfg, plan, reads, dtype, progress)
-        save_pretrained(tmp, cfg, params)
+        save_checkpoint(tmp, cfg, params)
         del params
         copied = _copy_tokenizer(src_dir, tmp)
         replace_dir(tmp, dst)
