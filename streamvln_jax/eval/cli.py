@@ -1,0 +1,72 @@
+"""Evaluate a policy (a checkpoint folder, the oracle or random) on R2R-CE / RxR-CE episodes in GridWorld-CE.
+
+    streamvln-jax eval --policy CHECKPOINT|oracle|random --episodes PATH [--scenes DIR] [--batch B] [--out DIR]
+                       [--config YAML] [key=value ...] [--rank R --world-size W] [--video N]
+
+Writes DIR/results.jsonl (one line per episode: scene, episode id, metrics, steps, actions; resumable) and
+DIR/summary.json, and prints the summary table. See docs/evaluation.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+DEFAULT_CONFIG = os.path.join("configs", "tiny.yaml")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy", required=True, help="a checkpoint folder, 'oracle' or 'random'")
+    parser.add_argument("--episodes", required=True, help="episode file (R2R-CE json.gz; RxR with {role})")
+    parser.add_argument("--scenes", default=None,
+                        help="scene folder (default: the 'scenes' folder beside the episodes' 'episodes' folder)")
+    parser.add_argument("--sim", choices=("gridworld",), default="gridworld", help="simulator back-end")
+    parser.add_argument("--batch", type=int, default=8, help="episodes per jitted batch")
+    parser.add_argument("--out", default="runs/eval", help="output folder (results.jsonl, summary.json, videos/)")
+    parser.add_argument("--config", default=None, help=f"YAML config for agent/sim settings (default {DEFAULT_CONFIG})")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. sim.max_steps=200")
+    parser.add_argument("--rank", type=int, default=None, help="this process's shard (default: JAX process index)")
+    parser.add_argument("--world-size", type=int, default=None, help="shards (default: JAX process count)")
+    parser.add_argument("--video", type=int, default=0, metavar="N", help="write GIFs of this rank's first N episodes")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
+    parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N episodes of the file")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def default_scenes_dir(episodes_path: str) -> str:
+    """make-episodes layout: DIR/episodes/<split>/<file> -> DIR/scenes."""
+    split_dir = os.path.dirname(os.path.abspath(episodes_path))
+    return os.path.join(os.path.dirname(os.path.dirname(split_dir)), "scenes")
+
+
+def resolve_rank(rank, world_size) -> tuple[int, int]:
+    if rank is None or world_size is None:
+        import jax
+
+        rank = jax.process_index() if rank is None else rank
+        world_size = jax.process_count() if world_size is None else world_size
+    return rank, world_size
+
+
+def run(args) -> int:
+    from streamvln_jax.config import load_config
+    from streamvln_jax.errors import UserError
+    from streamvln_jax.eval import runner
+    from streamvln_jax.eval.episodes import load_episodes
+
+    if args.batch < 1:
+        raise UserError(f"--batch must be >= 1, got {args.batch}")
+    config = load_config(args.config or DEFAULT_CONFIG, args.overrides)
+    episodes = load_episodes(args.episodes)
+    if args.limit is not None:
+        episodes = episodes[: args.limit]
+    scenes_dir = args.scenes or default_scenes_dir(args.episodes)
+    if not os.path.isdir(scenes_dir):
+        raise UserError(f"--scenes {scenes_dir}: scene folder not found")
+    rank, world_size = resolve_rank(args.rank, args.world_size)
+    bundle = runner.build_policy(args.policy, config, args.batch)
+    options = runner.EvalOptions(out_dir=args.out, batch_size=args.batch, rank=rank, world_size=world_size,
+                                 videos=args.video, seed=args.seed, progress=not args.no_progress)
+    summary = runner.run_eval(bundle, episodes, scenes_dir, options)
+    runner.print_summary(summary)
+    return 0

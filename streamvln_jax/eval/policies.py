@@ -1,0 +1,214 @@
+"""Policies for evaluation, each in two forms that must agree step for step:
+
+* a pure, batched form for the jitted rollout (`eval.rollout`): a hashable dataclass (the static argument) with
+  `turn(params, state, inputs) -> (state, chunk int32 [B, 4])`, one chunk of up to 4 actions per turn, -1 = no
+  action (only after a STOP). Its state is a pytree built on the host by `initial_state`.
+* an imperative form for the Python loop over `GridEnv` (`eval.runner.run_imperative`), one episode at a time.
+
+Policies: the streaming agent (one agent turn = up to 4 actions), the oracle (habitat's greedy geodesic follower,
+REFERENCE Part II §3), and random (seeded; uniform over the 4 actions, STOP included, so most random episodes end
+early with a STOP: a floor for SR, not a wanderer).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from typing import Any, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from streamvln_jax.sim import core, oracle
+
+CHUNK = 4  # actions per turn (REFERENCE Part I §5.3: num_future_steps = 4)
+NO_ACTION = -1
+
+
+class TurnInputs(NamedTuple):
+    """What a policy sees at the start of a turn (batched over B rows)."""
+
+    rgb: Any  # uint8 [B, H, W, 3], or None when the policy does not look (needs_rgb False)
+    sim: core.State  # [B] simulator states
+    scenes: Any  # Scene [B]
+    episodes: core.EpisodeArrays  # [B]
+    turn: jax.Array  # i32 [] turn index
+
+
+def episode_seed(seed: int, scene_id: str, episode_id: str) -> int:
+    """A per-episode uint32 seed that does not depend on batching or sharding."""
+    return (zlib.crc32(f"{scene_id}/{episode_id}".encode()) ^ (seed & 0xFFFFFFFF)) & 0xFFFFFFFF
+
+
+def mask_after_stop(chunk: jax.Array) -> jax.Array:
+    """-1 for every entry after the first STOP (0) of each row: chunk int32 [..., 4]."""
+    stopped_before = jnp.cumsum(chunk == core.STOP, axis=-1) - (chunk == core.STOP)
+    return jnp.where(stopped_before > 0, NO_ACTION, chunk)
+
+
+# ------------------------------------------------------------------------------------------------ oracle
+
+
+@dataclasses.dataclass(frozen=True)
+class OraclePolicy:
+    """Greedy geodesic follower toward the goal (STOP within `goal_radius`). Its chunk is planned by stepping a
+    copy of the simulator state without rendering, so it equals querying the follower before every step."""
+
+    env: core.EnvParams
+    goal_radius: float = 0.25
+    needs_rgb = False
+
+    def initial_state(self, episodes: core.EpisodeArrays, seeds: np.ndarray, instructions: Sequence[str]):
+        return jax.vmap(oracle.init_oracle_state)(episodes)
+
+    def turn(self, params, state, inputs: TurnInputs):
+        quiet = dataclasses.replace(self.env, render=False)
+
+        def plan(scene, episode, sim, ostate):
+            def body(carry, _):
+                sim, ostate = carry
+                action, new_ostate = oracle.oracle_action(quiet, scene, episode, sim, ostate, "greedy",
+                                                          self.goal_radius)
+                ostate = jax.tree.map(lambda n, o: jnp.where(sim.done, o, n), new_ostate, ostate)
+                action = jnp.where(sim.done, NO_ACTION, action)
+                sim, _, _ = core.step(quiet, scene, episode, sim, jnp.maximum(action, 0))
+                return (sim, ostate), action
+
+            (_, ostate), actions = jax.lax.scan(body, (sim, ostate), None, length=CHUNK)
+            return ostate, actions
+
+        return jax.vmap(plan)(inputs.scenes, inputs.episodes, inputs.sim, state)
+
+
+# ------------------------------------------------------------------------------------------------ random
+
+
+def random_chunk(seed: jax.Array, turn: jax.Array) -> jax.Array:
+    """The random policy's chunk for one row: 4 uniform draws over {0,1,2,3}, -1 after a STOP."""
+    key = jax.random.fold_in(jax.random.key(seed.astype(jnp.uint32)), turn)
+    return mask_after_stop(jax.random.randint(key, (CHUNK,), 0, 4, dtype=jnp.int32))
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomPolicy:
+    """Uniform random actions, STOP allowed, seeded per episode (`episode_seed`) and turn."""
+
+    needs_rgb = False
+
+    def initial_state(self, episodes, seeds: np.ndarray, instructions: Sequence[str]):
+        return jnp.asarray(seeds, jnp.uint32)
+
+    def turn(self, params, state, inputs: TurnInputs):
+        return state, jax.vmap(random_chunk, in_axes=(0, None))(state, inputs.turn)
+
+
+# ------------------------------------------------------------------------------------------------ agent
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AgentPolicy:
+    """The streaming agent: one `agent_step` per turn over all rows; finished rows are not stepped."""
+
+    agent: Any  # StreamingAgent (not part of the hash: `static` carries everything static)
+    needs_rgb = True
+
+    def __hash__(self):
+        return hash(self.agent.static)
+
+    def __eq__(self, other):
+        return isinstance(other, AgentPolicy) and other.agent.static == self.agent.static
+
+    def initial_state(self, episodes, seeds, instructions: Sequence[str]):
+        return self.agent.reset(list(instructions))
+
+    def turn(self, params, state, inputs: TurnInputs):
+        from streamvln_jax.agent.core import agent_step
+
+        state, actions, _ = agent_step(self.agent.static, params, state, inputs.rgb, ~inputs.sim.done)
+        return state, actions
+
+
+# ------------------------------------------------------------------------------------------------ imperative
+
+
+class ImperativeOracle:
+    """Queries `GridEnv.oracle_action` (the greedy follower, radius from the env) before every step."""
+
+    def begin(self, env, episode, seed: int) -> None:
+        pass
+
+    def play_turn(self, env, obs, turn: int) -> tuple[dict, list]:
+        done = []
+        for _ in range(CHUNK):
+            if env.episode_over:
+                break
+            action = env.oracle_action("greedy")
+            obs = env.step(action)
+            done.append(action)
+        return obs, done
+
+
+def play_chunk(env, obs, chunk) -> tuple[dict, list]:
+    """Executes a chunk's actions until -1 or the end of the episode."""
+    done = []
+    for action in chunk:
+        if action < 0 or env.episode_over:
+            break
+        obs = env.step(int(action))
+        done.append(int(action))
+    return obs, done
+
+
+class ImperativeRandom:
+    def __init__(self):
+        self._chunk = jax.jit(random_chunk)
+        self._seed = 0
+
+    def begin(self, env, episode, seed: int) -> None:
+        self._seed = seed
+
+    def play_turn(self, env, obs, turn: int):
+        chunk = np.asarray(self._chunk(jnp.uint32(self._seed), jnp.int32(turn)))
+        return play_chunk(env, obs, chunk)
+
+
+class ImperativeAgent:
+    """A batch-1 StreamingAgent driven one turn at a time from the env's RGB frame."""
+
+    def __init__(self, agent):
+        if agent.batch_size != 1:
+            raise ValueError("ImperativeAgent needs a StreamingAgent with batch_size=1")
+        self.agent = agent
+        self._state = None
+
+    def begin(self, env, episode, seed: int) -> None:
+        self._state = self.agent.reset([episode.instruction])
+
+    def play_turn(self, env, obs, turn: int):
+        self._state, actions = self.agent.act(self._state, obs["rgb"][None])
+        return play_chunk(env, obs, actions[0])
+
+
+# ------------------------------------------------------------------------------------------------ tiny checkpoints
+
+
+def write_random_checkpoint(path: str, model_config, seed: int = 0, scale: float = 0.1, never_stop: bool = False):
+    """A random checkpoint folder that `eval --policy PATH` and `collect --policy PATH` load: model.yaml + params/
+    (model.save_pretrained) + a tiny tokenizer trained on the GridWorld-CE instruction corpus.
+
+    never_stop: STOP's lm_head column is zeroed and LEFT's set to minus FORWARD's, so greedy decoding never picks
+    STOP (max(FORWARD, LEFT) >= 0): episodes run to the step limit, which exercises window starts and memory."""
+    from streamvln_jax import model as M
+    from streamvln_jax.sim.episodes_gen import instruction_corpus
+    from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer
+
+    tokenizer = build_tiny_tokenizer(instruction_corpus(), vocab_size=model_config.llm.vocab_size, out_dir=path)
+    params = M.init_params(model_config, jax.random.key(seed), scale=scale)
+    if never_stop:
+        stop, forward, left, _ = action_token_ids(tokenizer)
+        head = params["llm"]["lm_head"]
+        head = head.at[:, stop].set(0.0).at[:, left].set(-head[:, forward])
+        params = {**params, "llm": {**params["llm"], "lm_head": head}}
+    M.save_pretrained(path, model_config, params)
+    return path

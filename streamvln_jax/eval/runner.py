@@ -1,0 +1,287 @@
+"""The evaluation runner: builds a policy, shards the episodes, runs jitted batches, appends one JSON line per
+episode to the results file (flushed each time, so a kill loses nothing written), resumes by skipping episodes
+already there, writes a summary JSON and episode videos. Also the imperative runner (a Python loop over GridEnv,
+one episode at a time): the reference of the tests and the baseline of tools/bench_eval.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from streamvln_jax.errors import UserError
+from streamvln_jax.eval.metrics import format_summary, summarize
+
+RESULTS = "results.jsonl"
+SUMMARY = "summary.json"
+
+
+# ------------------------------------------------------------------------------------------------ policies
+
+
+@dataclasses.dataclass
+class PolicyBundle:
+    """A policy in both forms plus what it needs: `jitted` (for eval.rollout), its `params`, an `imperative`
+    factory (batch 1) and the config (with the model section of a checkpoint)."""
+
+    name: str
+    jitted: object
+    params: object
+    config: object
+    make_imperative: object
+
+
+def env_params_for(config, policy_name: str, needs_rgb: bool):
+    """The simulator parameters of a run: SimConfig, rendering at the model's image size for the agent
+    (the frames go straight to the model, REFERENCE Part II §6.1), no rendering for oracle/random."""
+    from streamvln_jax.sim import core
+
+    if needs_rgb:
+        size = config.model.vision.image_size
+        return core.EnvParams.from_config(config.sim, height=size, width=size, render=True)
+    return core.EnvParams.from_config(config.sim, render=False)
+
+
+def build_policy(spec: str, config, batch_size: int, oracle_radius: float = 0.25) -> PolicyBundle:
+    """`oracle`, `random` or a checkpoint folder (model.yaml + params/ + tokenizer files)."""
+    from streamvln_jax.eval import policies
+
+    if spec == "oracle":
+        env = env_params_for(config, spec, False)
+        return PolicyBundle(spec, policies.OraclePolicy(env, oracle_radius), None, config, policies.ImperativeOracle)
+    if spec == "random":
+        return PolicyBundle(spec, policies.RandomPolicy(), None, config, policies.ImperativeRandom)
+    return _checkpoint_policy(spec, config, batch_size)
+
+
+def _checkpoint_policy(path: str, config, batch_size: int) -> PolicyBundle:
+    from streamvln_jax.agent import StreamingAgent
+    from streamvln_jax.eval import policies
+    from streamvln_jax.model import load_pretrained
+    from streamvln_jax.text.tokenizer import load_tokenizer
+
+    if not os.path.isdir(path):
+        raise UserError(f"--policy {path}: not 'oracle', 'random' or a checkpoint folder")
+    model_cfg, params = load_pretrained(path)
+    tokenizer = load_tokenizer(path)
+    config = dataclasses.replace(config, model=model_cfg)
+    agent = StreamingAgent(config, params, tokenizer, batch_size=batch_size)
+    make_imperative = lambda: policies.ImperativeAgent(StreamingAgent(config, params, tokenizer, 1))  # noqa: E731
+    return PolicyBundle(path, policies.AgentPolicy(agent), params, config, make_imperative)
+
+
+# ------------------------------------------------------------------------------------------------ episodes
+
+
+def shard_episodes(episodes: Sequence, rank: int, world_size: int) -> list:
+    """REFERENCE Part I §5.1: each rank takes episodes[rank::world_size] of every scene, scenes sorted."""
+    if not 0 <= rank < world_size:
+        raise UserError(f"--rank {rank} must be in [0, --world-size {world_size})")
+    by_scene: dict = {}
+    for e in episodes:
+        by_scene.setdefault(e.scene_id, []).append(e)
+    return [e for scene in sorted(by_scene) for e in by_scene[scene][rank::world_size]]
+
+
+def episode_key(scene_id: str, episode_id: str) -> str:
+    return f"{scene_id}#{episode_id}"
+
+
+def results_path(out_dir: str, rank: int, world_size: int) -> str:
+    return os.path.join(out_dir, RESULTS if world_size == 1 else f"results.rank{rank}.jsonl")
+
+
+def read_results(out_dir: str) -> list:
+    """Every complete record in the run's result files (a truncated last line, from a kill, is ignored)."""
+    records = []
+    if not os.path.isdir(out_dir):
+        return records
+    for name in sorted(os.listdir(out_dir)):
+        if name == RESULTS or (name.startswith("results.rank") and name.endswith(".jsonl")):
+            with open(os.path.join(out_dir, name), encoding="utf-8") as f:
+                for line in f:
+                    try:
+                        records.append(json.loads(line))
+                    except json.JSONDecodeError:
+                        continue
+    return records
+
+
+class ResultWriter:
+    """Appends records as JSON lines, flushed and fsynced one by one."""
+
+    def __init__(self, path: str):
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        self._repair(path)
+        self._file = open(path, "a", encoding="utf-8")
+
+    @staticmethod
+    def _repair(path: str) -> None:
+        """A kill mid-line leaves a partial last line; end it so the next record starts on its own line."""
+        if os.path.isfile(path) and os.path.getsize(path):
+            with open(path, "rb") as f:
+                f.seek(-1, os.SEEK_END)
+                last = f.read(1)
+            if last != b"\n":
+                with open(path, "ab") as f:
+                    f.write(b"\n")
+
+    def write(self, record: dict) -> None:
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def public_record(record: dict) -> dict:
+    return {k: v for k, v in record.items() if k != "positions"}
+
+
+# ------------------------------------------------------------------------------------------------ the run
+
+
+@dataclasses.dataclass
+class EvalOptions:
+    out_dir: str
+    batch_size: int = 8
+    rank: int = 0
+    world_size: int = 1
+    videos: int = 0
+    seed: int = 0
+    progress: bool = True
+    fail_after: int | None = None  # raise after writing this many records (tests of resuming)
+
+
+def _batches(items: list, size: int) -> Iterable[list]:
+    for i in range(0, len(items), size):
+        yield items[i: i + size]
+
+
+def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options: EvalOptions) -> dict:
+    """Evaluates this rank's share of `episodes`; returns the summary of every record in the results files."""
+    from tqdm import tqdm
+
+    from streamvln_jax.eval.rollout import Rollout, SceneStore, make_batch
+
+    mine = shard_episodes(episodes, options.rank, options.world_size)
+    done = {episode_key(r["scene_id"], r["episode_id"]) for r in read_results(options.out_dir)}
+    todo = [e for e in mine if episode_key(e.scene_id, e.episode_id) not in done]
+    video_keys = {episode_key(e.scene_id, e.episode_id) for e in mine[: options.videos]}
+    env = env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb)
+    writer = ResultWriter(results_path(options.out_dir, options.rank, options.world_size))
+    written = []
+    try:
+        if todo:
+            store = SceneStore(scenes_dir, [e.scene_id for e in todo])
+            program = Rollout(env, bundle.jitted, bundle.params)
+            bar = tqdm(total=len(todo), desc=f"eval {os.path.basename(bundle.name.rstrip('/'))}", unit="episode",
+                       disable=not options.progress)
+            for chunk in _batches(todo, options.batch_size):
+                batch = make_batch(store, chunk, options.batch_size, options.seed)
+                for episode, record in zip(chunk, program(batch)):
+                    writer.write(public_record(record))
+                    written.append(record)
+                    if episode_key(episode.scene_id, episode.episode_id) in video_keys:
+                        write_video(options.out_dir, env, store, episode, record)
+                    bar.update(1)
+                    running = summarize(written)
+                    bar.set_postfix(SR=f"{100 * running['success']:.1f}", SPL=f"{100 * running['spl']:.1f}")
+                    if options.fail_after is not None and len(written) >= options.fail_after:
+                        raise RuntimeError(f"injected failure after {len(written)} episodes")
+            bar.close()
+    finally:
+        writer.close()
+    summary = summarize(read_results(options.out_dir))
+    summary.update({"policy": bundle.name, "rank_episodes": len(mine), "evaluated_now": len(written)})
+    name = SUMMARY if options.world_size == 1 else f"summary.rank{options.rank}.json"
+    with open(os.path.join(options.out_dir, name), "w", encoding="utf-8") as f:
+        json.dump(summary, f, indent=1)
+    return summary
+
+
+def write_video(out_dir: str, env, store, episode, record: dict) -> str:
+    """Replays the episode's actions with rendering and writes videos/<scene>_<episode>.gif: frames beside the
+    top-down map (reference path, agent path, goal), actions on the frames."""
+    import jax
+
+    from streamvln_jax.eval.video import write_episode_video
+    from streamvln_jax.sim import core
+
+    frames_env = dataclasses.replace(env, render=True)
+    scene = store[episode.scene_id]
+    arrays = core.to_device(store.episode_arrays(episode))
+    dev_scene = core.to_device(scene)
+    step = jax.jit(core.step, static_argnums=0)
+    state, obs = core.reset(frames_env, dev_scene, arrays)
+    frames, positions, headings = [np.asarray(obs["rgb"])], [np.asarray(state.position)], [float(state.yaw)]
+    for action in record["actions"]:
+        state, obs, _ = step(frames_env, dev_scene, arrays, state, action)
+        frames.append(np.asarray(obs["rgb"]))
+        positions.append(np.asarray(state.position))
+        headings.append(float(state.yaw))
+    top_down = {"grid": np.asarray(scene.navigable), "origin_xz": np.asarray(scene.origin), "res": float(scene.res),
+                "reference_path": np.asarray(episode.reference_path), "goal": np.asarray(episode.goal_position),
+                "agent_path": np.stack(positions), "headings": np.asarray(headings)}
+    name = f"{episode.scene_name}_{episode.episode_id}.gif"
+    return write_episode_video(os.path.join(out_dir, "videos", name), np.stack(frames),
+                               list(record["actions"]) + [None], top_down)
+
+
+# ------------------------------------------------------------------------------------------------ imperative
+
+
+def run_imperative(env, policy, episodes: Sequence, seed: int = 0, max_steps: int | None = None) -> list:
+    """The reference loop: one episode at a time over a GridEnv, a policy turn then its actions one by one
+    (REFERENCE Part I §5.3). Records have the same keys as the jitted runner's."""
+    from streamvln_jax.eval.policies import episode_seed
+
+    records = []
+    env = _RecordingEnv(env)
+    for episode in episodes:
+        obs = env.reset(episode)
+        policy.begin(env, episode, episode_seed(seed, episode.scene_id, episode.episode_id))
+        actions, turn = [], 0
+        while not env.episode_over:
+            obs, taken = policy.play_turn(env, obs, turn)
+            actions += taken
+            turn += 1
+            if not taken and not env.episode_over:
+                raise RuntimeError(f"episode {episode.episode_id}: the policy emitted no action at turn {turn}")
+        metrics = env.get_metrics()
+        records.append({
+            "scene_id": episode.scene_id, "episode_id": episode.episode_id, "trajectory_id": episode.trajectory_id,
+            "metrics": metrics, "steps": len(actions), "actions": actions,
+            "positions": np.stack(env.positions),
+        })
+    return records
+
+
+class _RecordingEnv:
+    """Passes everything to the env and records the agent position after reset and every step."""
+
+    def __init__(self, env):
+        self._env = env
+        self.positions: list = []
+
+    def reset(self, episode):
+        obs = self._env.reset(episode)
+        self.positions = [self._env.agent_pose()[0]]
+        return obs
+
+    def step(self, action):
+        obs = self._env.step(action)
+        self.positions.append(self._env.agent_pose()[0])
+        return obs
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+
+def print_summary(summary: dict) -> None:
+    print(format_summary(summary))
