@@ -3,6 +3,7 @@
     agent = StreamingAgent(config, params, tokenizer, batch_size=B)
     state = agent.reset(instructions)                  # B strings
     state, actions = agent.act(state, rgb)             # rgb uint8 [B, H, W, 3]; actions int32 [B, 4]
+    state, actions = agent.act(state, rgb, depth, pose, intrinsics)   # with agent.pruning = memory | all
     state = agent.reset_row(state, row, instruction)   # a new episode in one row
 
 The host tokenises (instructions at reset) and resizes frames (PIL bicubic, REFERENCE Part I §1.2); the device
@@ -20,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from streamvln_jax.agent import core
+from streamvln_jax.agent.pruning import REDUCTIONS
 from streamvln_jax.agent.prompts import make_layout, pad_ids, start_variants, turn_variants
 from streamvln_jax.config import AgentConfig, Config
 from streamvln_jax.data.image import preprocess_rgb
@@ -110,7 +112,10 @@ class StreamingAgent:
     def act(self, state: core.AgentState, rgb, depth=None, pose=None, intrinsics=None, rows=None):
         """One turn: returns (state, actions int32 [B, 4]); ids 0 STOP, 1 forward, 2 left, 3 right, -1 none.
 
-        `rows` (bool [B]) steps only those rows; the others keep their state and get -1."""
+        `rows` (bool [B]) steps only those rows; the others keep their state and get -1. depth [B, H, W] float
+        metres (planar z-depth), pose [B, 4, 4] camera-to-world (OpenCV camera axes: x right, y down, z forward)
+        and intrinsics [B, 4, 4] of the depth image as given are used by pruning (agent.pruning != "none") and
+        ignored otherwise; they stay float32 (REFERENCE Part I §5.7)."""
         state, actions, _ = self.act_with_aux(state, rgb, depth, pose, intrinsics, rows)
         return state, actions
 
@@ -120,9 +125,15 @@ class StreamingAgent:
         if step_rows.shape != (self.batch_size,):
             raise ValueError(f"rows must be bool [{self.batch_size}], got shape {step_rows.shape}")
         _check_optional(depth, "depth", self.batch_size, 3)
-        _check_optional(pose, "pose", self.batch_size, 3)
-        _check_optional(intrinsics, "intrinsics", self.batch_size, 3)
-        state, actions, aux = self._step(self.static, self.params, state, jnp.asarray(pixels), step_rows)
+        _check_optional(pose, "pose", self.batch_size, 3, (4, 4))
+        _check_optional(intrinsics, "intrinsics", self.batch_size, 3, (4, 4))
+        geometry = ()
+        if self.static.agent.pruning != "none":
+            missing = [n for n, v in (("depth", depth), ("pose", pose), ("intrinsics", intrinsics)) if v is None]
+            if missing:
+                raise ValueError(f"agent.pruning={self.static.agent.pruning!r} needs {', '.join(missing)} every turn")
+            geometry = tuple(np.asarray(v, np.float32) for v in (depth, pose, intrinsics))
+        state, actions, aux = self._step(self.static, self.params, state, jnp.asarray(pixels), step_rows, *geometry)
         return state, np.asarray(actions), aux
 
 
@@ -134,12 +145,19 @@ def _agent_config(base: AgentConfig, options: dict) -> AgentConfig:
     cfg = dataclasses.replace(base, **options)
     if cfg.prompt_style not in PROMPT_STYLES:
         raise ValueError(f"agent.prompt_style must be one of {PROMPT_STYLES}, got {cfg.prompt_style!r}")
+    if cfg.pruning not in core.PRUNING_MODES:
+        raise ValueError(f"agent.pruning must be one of {core.PRUNING_MODES}, got {cfg.pruning!r}")
+    if cfg.depth_reduce not in REDUCTIONS:
+        raise ValueError(f"agent.depth_reduce must be one of {REDUCTIONS}, got {cfg.depth_reduce!r}")
+    if cfg.pruning != "none" and not (cfg.voxel_size > 0 and cfg.prune_stride >= 1 and 0 <= cfg.prune_threshold <= 1):
+        raise ValueError("agent.voxel_size must be > 0, agent.prune_stride >= 1 and agent.prune_threshold in [0, 1]")
     return cfg
 
 
-def _check_optional(value, name: str, batch: int, ndim: int) -> None:
+def _check_optional(value, name: str, batch: int, ndim: int, tail: tuple = ()) -> None:
     if value is None:
         return
     arr = np.asarray(value)
-    if arr.ndim != ndim or arr.shape[0] != batch:
-        raise ValueError(f"{name} must have {ndim} dims with {batch} rows, got shape {arr.shape}")
+    if arr.ndim != ndim or arr.shape[0] != batch or (tail and arr.shape[1:] != tail):
+        want = f"[{batch}, {', '.join(map(str, tail))}]" if tail else f"{ndim} dims with {batch} rows"
+        raise ValueError(f"{name} must be {want}, got shape {arr.shape}")
