@@ -1,0 +1,399 @@
+"""Score R2R-CE / RxR-CE episodes in Habitat through the policy server (issue 8), without JAX.
+
+    python -m streamvln_jax.client.habitat_worker --episodes data/r2r/val_unseen/val_unseen.json.gz \\
+        --server ws://gpu-box:8000 --out results/r2r --rank 0 --world-size 4
+    python -m streamvln_jax.client.habitat_worker --merge --out results/r2r
+
+Runs under habitat's Python (3.9, conda) with NumPy, msgpack and websockets; habitat is imported only inside the
+Habitat env factory. Each episode streams as the official loop does (REFERENCE Part I §5.3): the instruction at
+open/reset, then RGB + depth + pose each time the action queue is empty, the returned actions executed one by
+one until STOP or the step limit. Metrics come from streamvln_jax.eval.metrics (nDTW from the `_gt` files); the
+results JSONL has the records and file names of `streamvln-jax eval`, and a rerun skips the episodes done.
+`--sim gridworld --scenes DIR` drives GridWorld-CE instead (that path imports JAX), which is how it is tested.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+RESULTS = "results.jsonl"  # the names streamvln_jax.eval.runner uses
+SUMMARY = "summary.json"
+
+# REFERENCE Part I §5.1, Part II §3: StreamVLN's R2R-CE settings (config/vln_r2r.yaml on habitat-lab 0.2.4).
+HABITAT_SETTINGS = {
+    "width": 640, "height": 480, "hfov": 79.0, "forward_step_size": 0.25, "turn_angle": 15,
+    "max_episode_steps": 500, "success_distance": 3.0, "allow_sliding": True, "camera_height": 1.25,
+    "min_depth": 0.0, "max_depth": 10.0,
+}
+STOP = 0
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Episodes and results
+
+
+def shard_episodes(episodes: Sequence, rank: int, world_size: int) -> list:
+    """REFERENCE Part I §5.1: each rank takes episodes[rank::world_size] of every scene, scenes sorted."""
+    if world_size < 1 or not 0 <= rank < world_size:
+        raise ValueError(f"--rank {rank} must be in [0, --world-size {world_size})")
+    by_scene: Dict[str, list] = {}
+    for episode in episodes:
+        by_scene.setdefault(episode.scene_id, []).append(episode)
+    return [e for scene in sorted(by_scene) for e in by_scene[scene][rank::world_size]]
+
+
+def episode_key(scene_id: str, episode_id: str) -> str:
+    return f"{scene_id}#{episode_id}"
+
+
+def results_path(out_dir: str, rank: int, world_size: int) -> str:
+    return os.path.join(out_dir, RESULTS if world_size == 1 else f"results.rank{rank}.jsonl")
+
+
+def read_results(out_dir: str) -> List[dict]:
+    """Every complete record of results.jsonl and results.rank*.jsonl (a line cut by a kill is skipped)."""
+    records: List[dict] = []
+    if not os.path.isdir(out_dir):
+        return records
+    for name in sorted(os.listdir(out_dir)):
+        if name == RESULTS or (name.startswith("results.rank") and name.endswith(".jsonl")):
+            with open(os.path.join(out_dir, name), encoding="utf-8") as handle:
+                for line in handle:
+                    try:
+                        records.append(json.loads(line))
+                    except json.JSONDecodeError:
+                        continue
+    return records
+
+
+def append_record(path: str, record: dict) -> None:
+    """One JSON line, flushed and fsynced; a partial last line from a kill is ended first."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    prefix = ""
+    if os.path.isfile(path) and os.path.getsize(path):
+        with open(path, "rb") as handle:
+            handle.seek(-1, os.SEEK_END)
+            prefix = "" if handle.read(1) == b"\n" else "\n"
+    with open(path, "a", encoding="utf-8") as handle:
+        handle.write(prefix + json.dumps(record) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def merge_results(out_dir: str) -> dict:
+    """Deduplicates every rank's records into results.jsonl (first record of an episode wins), removes the rank
+    files and writes summary.json; returns the summary."""
+    from streamvln_jax.eval.metrics import summarize
+
+    merged: Dict[str, dict] = {}
+    for record in read_results(out_dir):
+        merged.setdefault(episode_key(record["scene_id"], record["episode_id"]), record)
+    tmp = os.path.join(out_dir, RESULTS + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as handle:
+        for record in merged.values():
+            handle.write(json.dumps(record) + "\n")
+    os.replace(tmp, os.path.join(out_dir, RESULTS))
+    for name in os.listdir(out_dir):
+        if name.startswith("results.rank") and name.endswith(".jsonl"):
+            os.remove(os.path.join(out_dir, name))
+    summary = summarize(list(merged.values()))
+    with open(os.path.join(out_dir, SUMMARY), "w", encoding="utf-8") as handle:
+        json.dump(summary, handle, indent=1)
+    return summary
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Geometry shared by both simulators
+
+
+def quaternion_matrix(quat_xyzw) -> np.ndarray:
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def camera_to_world(position, quat_xyzw, camera_height: float) -> np.ndarray:
+    """4x4 camera-to-world in habitat's world (y up): the OpenCV camera (x right, y down, z forward) is the
+    agent's (+x, -y, -z), at camera_height above the agent (docs/protocol.md `pose`)."""
+    pose = np.eye(4)
+    pose[:3, :3] = quaternion_matrix(quat_xyzw) @ np.diag([1.0, -1.0, -1.0])
+    pose[:3, 3] = np.asarray(position, np.float64) + np.array([0.0, camera_height, 0.0])
+    return pose
+
+
+def pinhole(height: int, width: int, hfov_deg: float) -> np.ndarray:
+    """REFERENCE Part I §5.7: fx = fy = (W/2)/tan(hfov/2), cx = (W-1)/2, cy = (H-1)/2."""
+    focal = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    return np.array([[focal, 0, (width - 1) / 2.0], [0, focal, (height - 1) / 2.0], [0, 0, 1.0]])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Simulators: reset(episode) -> obs, step(action) -> obs, episode_over, frame(obs), finish(actions) -> metrics
+
+
+class GridWorldAdapter:
+    """GridWorld-CE's imperative env (imports JAX; for tests and runs without Habitat)."""
+
+    def __init__(self, episodes, scenes_dir: str, sim_config: Optional[str], overrides: Sequence[str]):
+        from streamvln_jax.config import load_config
+        from streamvln_jax.sim import GridEnv, core, geometry
+
+        config = load_config(sim_config, list(overrides))
+        self.params = core.EnvParams.from_config(config.sim)
+        self.env = GridEnv(episodes, scenes_dir, self.params)
+        self.image_size = (self.params.height, self.params.width)
+        fx, fy, cx, cy = geometry.intrinsics_values(self.params.height, self.params.width, self.params.hfov,
+                                                    self.params.squash_from)
+        self.intrinsics = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
+    def reset(self, episode) -> dict:
+        return self.env.reset(episode)
+
+    def step(self, action: int) -> dict:
+        return self.env.step(action)
+
+    @property
+    def episode_over(self) -> bool:
+        return self.env.episode_over
+
+    def frame(self, obs: dict):
+        """(rgb uint8 [H, W, 3], depth metres [H, W], camera-to-world pose)."""
+        depth = np.asarray(obs["depth"], np.float64)[..., 0] * self.params.max_depth
+        position, rotation = self.env.agent_pose()
+        return np.asarray(obs["rgb"]), depth, camera_to_world(position, rotation, self.params.camera_height)
+
+    def finish(self, actions: List[int], episode) -> dict:
+        return self.env.get_metrics()  # streamvln_jax.eval.metrics.episode_metrics over the logged path
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class HabitatAdapter:
+    """habitat.Env with StreamVLN's settings; positions and distance_to_goal are logged after reset and every
+    step and scored with streamvln_jax.eval.metrics (the same code as the JAX runner)."""
+
+    def __init__(self, episodes_path: str, split: str, scenes_dir: Optional[str], config_path: Optional[str],
+                 dataset_type: str):
+        try:
+            import habitat  # noqa: F401  (only here: the worker's other paths never need it)
+            from habitat.config import read_write
+            from habitat.config.default import get_config
+        except ImportError as err:
+            raise SystemExit(f"error: --sim habitat needs habitat-lab 0.2.4 and habitat-sim 0.2.4 in this Python "
+                             f"({err}); see docs/habitat_evaluation.md") from None
+        config = get_config(config_path or "benchmark/nav/vln_r2r.yaml")
+        s = HABITAT_SETTINGS
+        with read_write(config):
+            hab = config.habitat
+            hab.environment.max_episode_steps = s["max_episode_steps"]
+            hab.environment.iterator_options.shuffle = False
+            hab.environment.iterator_options.max_scene_repeat_steps = 50000
+            hab.simulator.forward_step_size = s["forward_step_size"]
+            hab.simulator.turn_angle = s["turn_angle"]
+            hab.simulator.habitat_sim_v0.allow_sliding = s["allow_sliding"]
+            sensors = hab.simulator.agents.main_agent.sim_sensors
+            for name in ("rgb_sensor", "depth_sensor"):
+                sensor = sensors[name]
+                sensor.width, sensor.height, sensor.hfov = s["width"], s["height"], s["hfov"]
+                sensor.position = [0.0, s["camera_height"], 0.0]
+            sensors.depth_sensor.min_depth = s["min_depth"]
+            sensors.depth_sensor.max_depth = s["max_depth"]
+            sensors.depth_sensor.normalize_depth = True
+            hab.task.measurements.success.success_distance = s["success_distance"]
+            hab.dataset.type = dataset_type
+            hab.dataset.split = split
+            hab.dataset.data_path = episodes_path
+            if scenes_dir:
+                hab.dataset.scenes_dir = scenes_dir
+        self.env = habitat.Env(config=config)
+        self._by_id = {str(e.episode_id): e for e in self.env.episodes}
+        self.image_size = (s["height"], s["width"])
+        self.intrinsics = pinhole(s["height"], s["width"], s["hfov"])
+        self._positions: List[np.ndarray] = []
+        self._distances: List[float] = []
+
+    def _log(self) -> None:
+        self._positions.append(np.asarray(self.env.sim.get_agent_state().position, np.float64))
+        self._distances.append(float(self.env.get_metrics()["distance_to_goal"]))
+
+    def reset(self, episode) -> dict:
+        if episode.episode_id not in self._by_id:
+            raise SystemExit(f"error: episode {episode.episode_id} is not in habitat's dataset "
+                             f"{self.env._config.habitat.dataset.data_path}")
+        self.env.current_episode = self._by_id[episode.episode_id]
+        obs = self.env.reset()
+        self._positions, self._distances = [], []
+        self._log()
+        return obs
+
+    def step(self, action: int) -> dict:
+        obs = self.env.step(int(action))
+        self._log()
+        return obs
+
+    @property
+    def episode_over(self) -> bool:
+        return self.env.episode_over
+
+    def frame(self, obs: dict):
+        s = HABITAT_SETTINGS
+        depth = np.asarray(obs["depth"], np.float64)[..., 0] * (s["max_depth"] - s["min_depth"]) + s["min_depth"]
+        state = self.env.sim.get_agent_state()
+        q = state.rotation
+        return np.asarray(obs["rgb"])[..., :3], depth, camera_to_world(state.position, (q.x, q.y, q.z, q.w),
+                                                                       s["camera_height"])
+
+    def finish(self, actions: List[int], episode) -> dict:
+        from streamvln_jax.eval.metrics import episode_metrics
+
+        stopped = bool(actions) and actions[-1] == STOP
+        return episode_metrics(np.stack(self._positions), np.asarray(self._distances), stopped,
+                               episode.gt_locations, HABITAT_SETTINGS["success_distance"])
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The loop
+
+
+def run_episode(client, sim, episode, opened: bool) -> dict:
+    """One episode through the server (REFERENCE Part I §5.3): a model call whenever the action queue is empty,
+    its actions executed one by one; no action parsed means STOP, as in the official `parse_actions`."""
+    obs = sim.reset(episode)
+    if opened:
+        client.reset(episode.instruction)
+    else:
+        client.open(episode.instruction, image_size=sim.image_size, intrinsics=sim.intrinsics)
+    queue: List[int] = []
+    actions: List[int] = []
+    server_ms: List[float] = []
+    while not sim.episode_over:
+        if not queue:
+            rgb, depth, pose = sim.frame(obs)
+            reply = client.step(rgb, depth=depth, pose=pose)
+            server_ms.append(reply["timings"].get("server_ms", math.nan))
+            queue = list(reply["actions"]) or [STOP]
+        action = queue.pop(0)
+        obs = sim.step(action)
+        actions.append(int(action))
+    metrics = sim.finish(actions, episode)
+    return {"scene_id": episode.scene_id, "episode_id": episode.episode_id, "trajectory_id": episode.trajectory_id,
+            "metrics": metrics, "steps": len(actions), "actions": actions,
+            "server_ms_mean": float(np.mean(server_ms)) if server_ms else math.nan}
+
+
+def evaluate(client, sim, episodes: Sequence, out_dir: str, rank: int = 0, world_size: int = 1,
+             max_episodes: Optional[int] = None, progress: bool = True) -> List[dict]:
+    """This rank's share of `episodes` (its first `max_episodes`), skipping those already in the results files
+    (resume); appends to the rank's results file and returns the new records."""
+    mine = shard_episodes(episodes, rank, world_size)[:max_episodes]
+    done = {episode_key(r["scene_id"], r["episode_id"]) for r in read_results(out_dir)}
+    todo = [e for e in mine if episode_key(e.scene_id, e.episode_id) not in done]
+    path = results_path(out_dir, rank, world_size)
+    written: List[dict] = []
+    started = time.time()
+    for index, episode in enumerate(todo):
+        record = run_episode(client, sim, episode, opened=index > 0)
+        append_record(path, record)
+        written.append(record)
+        if progress:
+            m = record["metrics"]
+            print(f"[rank {rank}] {index + 1}/{len(todo)} {episode.episode_id}: steps {record['steps']} "
+                  f"success {m['success']:.0f} spl {m['spl']:.3f} ne {m['distance_to_goal']:.2f} "
+                  f"({time.time() - started:.0f} s)", file=sys.stderr, flush=True)
+    return written
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m streamvln_jax.client.habitat_worker",
+                                     description=__doc__.strip().splitlines()[0])
+    parser.add_argument("--episodes", help="R2R-CE / RxR-CE episode file (.json.gz); may contain {split}, {role}")
+    parser.add_argument("--server", default="ws://127.0.0.1:8000", help="policy server URL")
+    parser.add_argument("--out", default="results/habitat", help="results folder (results*.jsonl, summary.json)")
+    parser.add_argument("--rank", type=int, default=0, help="this worker's index (default 0)")
+    parser.add_argument("--world-size", type=int, default=1, help="number of workers (default 1)")
+    parser.add_argument("--split", default="val_unseen", help="split name, substituted for {split} (default val_unseen)")
+    parser.add_argument("--gt", help="the _gt file for nDTW (default: found beside --episodes)")
+    parser.add_argument("--roles", help="RxR roles, comma-separated (default: all in the file)")
+    parser.add_argument("--languages", help="RxR languages to keep, comma-separated (e.g. en-US,en-IN)")
+    parser.add_argument("--max-episodes", type=int, help="only the first N episodes of this rank (smoke tests)")
+    parser.add_argument("--sim", choices=("habitat", "gridworld"), default="habitat", help="simulator (default habitat)")
+    parser.add_argument("--scenes", help="gridworld: the scenes folder; habitat: scenes_dir (data/scene_datasets)")
+    parser.add_argument("--habitat-config", help="habitat config to start from (default benchmark/nav/vln_r2r.yaml)")
+    parser.add_argument("--dataset-type", default="R2RVLN-v1", help="habitat dataset type (default R2RVLN-v1)")
+    parser.add_argument("--sim-config", help="gridworld: YAML with a sim: section (e.g. configs/sim/tiny.yaml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="gridworld: config override, e.g. --set sim.max_steps=100 (repeatable)")
+    parser.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for each reply (default 120)")
+    parser.add_argument("--rgb-encoding", choices=("raw", "jpeg", "png"), default="raw",
+                        help="how frames travel (default raw: lossless, no Pillow needed)")
+    parser.add_argument("--merge", action="store_true", help="merge the rank files in --out and write summary.json")
+    parser.add_argument("--quiet", action="store_true", help="no per-episode lines")
+    return parser
+
+
+def _load_episodes(args) -> list:
+    from streamvln_jax.eval.episodes import load_episodes
+
+    path = args.episodes.replace("{split}", args.split)
+    roles = args.roles.split(",") if args.roles else None
+    languages = args.languages.split(",") if args.languages else None
+    episodes = load_episodes(path, gt_path=args.gt, languages=languages, roles=roles)
+    if not episodes:
+        raise SystemExit(f"error: {path}: no episodes (after the --roles / --languages filters)")
+    return episodes
+
+
+def make_sim(args, episodes):
+    if args.sim == "gridworld":
+        if not args.scenes:
+            raise SystemExit("error: --sim gridworld needs --scenes DIR")
+        return GridWorldAdapter(episodes, args.scenes, args.sim_config, args.set)
+    return HabitatAdapter(args.episodes.replace("{split}", args.split), args.split, args.scenes,
+                          args.habitat_config, args.dataset_type)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    from streamvln_jax.client.policy_client import PolicyClient
+    from streamvln_jax.errors import UserError
+    from streamvln_jax.eval.metrics import format_summary, summarize
+
+    args = build_parser().parse_args(argv)
+    if args.merge:
+        print(format_summary(merge_results(args.out)))
+        return 0
+    if not args.episodes:
+        raise SystemExit("error: --episodes is required (or --merge)")
+    try:
+        episodes = _load_episodes(args)
+        mine = shard_episodes(episodes, args.rank, args.world_size)[: args.max_episodes]
+    except (UserError, ValueError) as err:
+        raise SystemExit(f"error: {err}") from None
+    sim = make_sim(args, mine)
+    try:
+        with PolicyClient(args.server, timeout=args.timeout, rgb_encoding=args.rgb_encoding) as client:
+            records = evaluate(client, sim, episodes, args.out, args.rank, args.world_size, args.max_episodes,
+                               not args.quiet)
+    finally:
+        sim.close()
+    print(f"rank {args.rank}: {len(records)} new episodes: {format_summary(summarize(records))}" if records else
+          f"rank {args.rank}: nothing left to do in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""Run the websocket policy server: many robots or Habitat workers share one batched StreamVLN agent.
+
+    streamvln-jax serve --checkpoint ckpt/ --port 8000 --max-sessions 8 --config configs/tiny.yaml agent.pruning=none
+
+The checkpoint folder holds model.yaml, params/ and the tokenizer; the agent settings come from --config and the
+KEY=VALUE overrides (the model section always comes from the checkpoint). docs/protocol.md is the wire format,
+docs/robot_integration.md and docs/habitat_evaluation.md say how to drive it.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="converted checkpoint folder (model.yaml, params/, tokenizer)")
+    parser.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1; 0.0.0.0 for all)")
+    parser.add_argument("--port", type=int, default=8000, help="port (default 8000; 0 picks a free one)")
+    parser.add_argument("--max-sessions", type=int, default=8,
+                        help="rows of the batched agent state = concurrent sessions (default 8)")
+    parser.add_argument("--batch-window-ms", type=float, default=5.0,
+                        help="how long a step waits for other sessions' steps to share its model call "
+                             "(default 5; 0 = one call per message)")
+    parser.add_argument("--idle-timeout-s", type=float, default=300.0,
+                        help="close sessions with no request for this long (default 300)")
+    parser.add_argument("--config", help="YAML config for the agent settings (default: the built-in defaults)")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. agent.pruning=none")
+    parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+
+
+def load_agent(checkpoint: str, config_path, overrides, max_sessions: int):
+    """A StreamingAgent of B = max_sessions rows from a checkpoint folder and an agent config."""
+    import dataclasses
+
+    from streamvln_jax.agent import StreamingAgent
+    from streamvln_jax.config import load_config
+    from streamvln_jax.errors import UserError
+    from streamvln_jax.model.checkpoint import load_pretrained
+    from streamvln_jax.text.tokenizer import load_tokenizer
+
+    if max_sessions < 1:
+        raise UserError(f"--max-sessions must be at least 1, got {max_sessions}")
+    config = load_config(config_path, list(overrides or []))
+    model_config, params = load_pretrained(checkpoint)
+    config = dataclasses.replace(config, model=model_config)
+    tokenizer = load_tokenizer(checkpoint)
+    try:
+        return StreamingAgent(config, params, tokenizer, batch_size=max_sessions)
+    except (TypeError, ValueError) as err:
+        raise UserError(f"{config_path or 'config'}: {err}") from None
+
+
+def warm_up(agent) -> None:
+    """Compiles reset and one turn before the port opens, so the first client does not wait for XLA."""
+    import numpy as np
+
+    b, size = agent.batch_size, agent.config.model.vision.image_size
+    state = agent.reset(["warm up"] * b)
+    eye = np.tile(np.eye(4), (b, 1, 1))  # geometry as the server passes it (needed when pruning is on)
+    agent.act(state, np.zeros((b, size, size, 3), np.uint8), depth=np.ones((b, size, size), np.float32),
+              pose=eye, intrinsics=eye)
+
+
+def run(args) -> int:
+    import asyncio
+    import logging
+    import os
+
+    from streamvln_jax.errors import UserError
+    from streamvln_jax.serve.server import PolicyServer
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.batch_window_ms < 0 or args.idle_timeout_s <= 0:
+        raise UserError("--batch-window-ms must be >= 0 and --idle-timeout-s > 0")
+    agent = load_agent(args.checkpoint, args.config, args.overrides, args.max_sessions)
+    print("compiling the agent ...", flush=True)
+    warm_up(agent)
+    server = PolicyServer(agent, model_name=os.path.basename(os.path.normpath(args.checkpoint)),
+                          batch_window_ms=args.batch_window_ms, idle_timeout_s=args.idle_timeout_s)
+
+    def started(port: int) -> None:
+        print(f"serving {args.checkpoint} on ws://{args.host}:{port} ({args.max_sessions} sessions, "
+              f"batch window {args.batch_window_ms:g} ms)", flush=True)
+
+    try:
+        asyncio.run(server.serve(args.host, args.port, started))
+    except OSError as err:
+        raise UserError(f"cannot listen on {args.host}:{args.port}: {err}") from None
+    return 0

@@ -1,0 +1,290 @@
+"""Policy server end to end on localhost with the tiny model: sessions get the in-process agent's actions,
+errors are answered without harming other sessions, dropped and idle sessions are freed, a bounded load test."""
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from streamvln_jax.agent import StreamingAgent
+from streamvln_jax.client import PolicyClient, ServerError, protocol
+from streamvln_jax.config import load_config
+from streamvln_jax.serve import observations
+from streamvln_jax.serve.cli import load_agent
+from streamvln_jax.serve.server import BackgroundServer, PolicyServer
+from test_serve_helpers import CORPUS, write_tiny_checkpoint
+
+CFG = load_config("configs/tiny.yaml")
+S = CFG.model.vision.image_size
+MAX_SESSIONS = 16
+IMAGE_SIZE = (96, 128)  # not the model's 112 x 112, so the server's resize is exercised
+INSTRUCTIONS = CORPUS
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return write_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt")), CFG.model, never_stop=True)
+
+
+@pytest.fixture(scope="module")
+def agent(checkpoint):
+    return load_agent(checkpoint, "configs/tiny.yaml", [], MAX_SESSIONS)
+
+
+@pytest.fixture(scope="module")
+def server(agent):
+    with BackgroundServer(PolicyServer(agent, "tiny", batch_window_ms=5.0)) as background:
+        yield background
+
+
+def frame(session: int, turn: int, size=IMAGE_SIZE) -> np.ndarray:
+    return np.random.default_rng([session, turn]).integers(0, 256, (*size, 3), dtype=np.uint8)
+
+
+def depth_m(session: int, turn: int, size=IMAGE_SIZE) -> np.ndarray:
+    return np.random.default_rng([session, turn, 1]).uniform(0.1, 9.0, size)
+
+
+def in_process_actions(agent, instructions, turns):
+    """A plain loop over the same agent: rows 0..n-1 start the episodes, every turn steps them together."""
+    reference = StreamingAgent(agent.config, agent.params, agent.tokenizer, batch_size=agent.batch_size)
+    state = reference.initial_state()
+    for row, text in enumerate(instructions):
+        state = reference.reset_row(state, row, text)
+    rows = np.arange(agent.batch_size) < len(instructions)
+    out = [[] for _ in instructions]
+    for turn in range(turns):
+        rgb = np.zeros((agent.batch_size, *IMAGE_SIZE, 3), np.uint8)
+        for row in range(len(instructions)):
+            rgb[row] = frame(row, turn)
+        state, actions = reference.act(state, rgb, rows=rows)
+        for row in range(len(instructions)):
+            out[row].append([int(a) for a in actions[row] if a >= 0])
+    return out
+
+
+def run_session(url, index, instruction, turns, results, encoding="raw", latencies=None):
+    try:
+        with PolicyClient(url, timeout=120, rgb_encoding=encoding) as client:
+            client.open(instruction, image_size=IMAGE_SIZE, hfov=79.0)
+            got = []
+            for turn in range(turns):
+                started = time.perf_counter()
+                reply = client.step(frame(index, turn), depth=depth_m(index, turn), pose=np.eye(4))
+                if latencies is not None:
+                    latencies.append(time.perf_counter() - started)
+                got.append(reply)
+            client.close()
+        results[index] = got
+    except Exception as err:  # reported by the test thread
+        results[index] = err
+
+
+def run_concurrently(url, count, turns, encodings=None, latencies=None):
+    results = [None] * count
+    threads = [threading.Thread(target=run_session, args=(url, i, INSTRUCTIONS[i % len(INSTRUCTIONS)], turns,
+                                                          results, (encodings or ["raw"] * count)[i], latencies))
+               for i in range(count)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=300)
+    for r in results:
+        if isinstance(r, Exception):
+            raise r
+    return results
+
+
+def test_four_concurrent_sessions_get_the_in_process_actions(server, agent):
+    turns = 10  # crosses the window start at turn 8 (memory frames)
+    results = run_concurrently(server.url, 4, turns, encodings=["raw", "png", "raw", "png"])
+    expected = in_process_actions(agent, INSTRUCTIONS, turns)
+    for index, replies in enumerate(results):
+        assert [r["actions"] for r in replies] == expected[index], f"session {index}"
+        assert all(len(r["actions"]) == 4 for r in replies)
+        assert [r["step"] for r in replies] == list(range(turns))
+        for r in replies:
+            assert r["timings"]["model_ms"] > 0 and r["timings"]["queue_ms"] >= 0
+    assert server.server.sessions.in_use == 0
+
+
+class Raw:
+    """A bare websocket: sends any frame, returns the decoded reply."""
+
+    def __init__(self, url):
+        self.connection = connect(url, max_size=protocol.MAX_MESSAGE_BYTES, compression=None)
+
+    def send(self, message):
+        data = message if isinstance(message, (bytes, str)) else msgpack.packb(message, use_bin_type=True)
+        self.connection.send(data)
+        return msgpack.unpackb(self.connection.recv(timeout=60), raw=False)
+
+    def close(self):
+        self.connection.close()
+
+
+def expect_error(reply, code, field=None):
+    assert reply["type"] == "error", reply
+    assert reply["code"] == code, reply
+    if field is not None:
+        assert reply["field"] == field, reply
+
+
+def open_message(**extra):
+    return {"type": "open", "instruction": INSTRUCTIONS[0], "image_size": list(IMAGE_SIZE), **extra}
+
+
+def step_message(session, step, rgb=None, **extra):
+    rgb = frame(0, step) if rgb is None else rgb
+    return {"type": "step", "session": session, "step": step, "rgb": protocol.pack_array(rgb), **extra}
+
+
+def test_bad_requests_are_answered_and_other_sessions_keep_working(server):
+    with PolicyClient(server.url, timeout=120) as bystander:
+        bystander.open(INSTRUCTIONS[1], image_size=IMAGE_SIZE)
+        bystander_turn = [0]
+
+        def bystander_steps():
+            reply = bystander.step(frame(9, bystander_turn[0]))
+            bystander_turn[0] += 1
+            assert len(reply["actions"]) == 4
+
+        raw = Raw(server.url)
+        expect_error(raw.send(b"\xc1 not msgpack"), protocol.BAD_MESSAGE, "message")
+        expect_error(raw.send("a text frame"), protocol.BAD_MESSAGE, "message")
+        expect_error(raw.send([1, 2, 3]), protocol.BAD_MESSAGE, "message")
+        expect_error(raw.send({"type": "dance", "id": 7}), protocol.BAD_MESSAGE, "type")
+        reply = raw.send({"type": "step", "id": 8, "rgb": protocol.pack_array(frame(0, 0))})
+        expect_error(reply, protocol.BAD_FIELD, "step.session")
+        assert reply["id"] == 8
+        expect_error(raw.send({"type": "open", "image_size": [96, 128]}), protocol.BAD_FIELD, "open.instruction")
+        expect_error(raw.send(open_message(image_size=[96])), protocol.BAD_FIELD, "open.image_size")
+        expect_error(raw.send(open_message(options={"prompt_style": "official_eval"})), protocol.BAD_FIELD,
+                     "open.options.prompt_style")
+        expect_error(raw.send(open_message(options={"warp_drive": 1})), protocol.BAD_FIELD, "open.options.warp_drive")
+        expect_error(raw.send(open_message(hfov=200.0)), protocol.BAD_FIELD, "open.hfov")
+        expect_error(raw.send({"type": "step_reply", "session": "x", "actions": [], "timings": {}}),
+                     protocol.BAD_MESSAGE, "type")
+        expect_error(raw.send(step_message("0123456789abcdef", 0)), protocol.UNKNOWN_SESSION, "step.session")
+        bystander_steps()
+
+        opened = raw.send(open_message(id=3, options={"prompt_style": "train"}))
+        assert opened["type"] == "open_reply" and opened["id"] == 3
+        session = opened["session"]
+        expect_error(raw.send(step_message(session, 0, rgb=frame(0, 0, (112, 112)))), protocol.WRONG_IMAGE_SIZE,
+                     "step.rgb.shape")
+        bad_depth = protocol.encode_depth(np.ones((48, 64)))
+        expect_error(raw.send(step_message(session, 0, depth=bad_depth)), protocol.WRONG_IMAGE_SIZE,
+                     "step.depth.shape")
+        short = protocol.pack_array(frame(0, 0))
+        short["data"] = short["data"][:-5]
+        expect_error(raw.send({"type": "step", "session": session, "rgb": short}), protocol.BAD_FIELD, "step.rgb.data")
+        expect_error(raw.send(step_message(session, 0, pose=[[1, 2], [3, 4]])), protocol.BAD_FIELD, "step.pose.shape")
+        expect_error(raw.send(step_message(session, 5)), protocol.OUT_OF_ORDER, "step.step")
+        assert raw.send(step_message(session, 0))["type"] == "step_reply"
+        bystander_steps()
+        assert raw.send({"type": "reset", "session": session, "instruction": INSTRUCTIONS[2]})["episode"] == 1
+        assert raw.send(step_message(session, 0))["step"] == 0  # the counter restarts with the episode
+        assert raw.send({"type": "close", "session": session})["type"] == "close_reply"
+        expect_error(raw.send(step_message(session, 1)), protocol.SESSION_CLOSED, "step.session")
+        expect_error(raw.send({"type": "close", "session": session}), protocol.SESSION_CLOSED, "close.session")
+        info = raw.send({"type": "info", "id": 1})
+        assert info["type"] == "info_reply" and info["sessions_in_use"] == 1 and info["max_sessions"] == MAX_SESSIONS
+        assert info["config"]["agent"]["prompt_style"] == "train"
+        raw.close()
+        bystander_steps()
+
+
+def test_sessions_are_private_to_their_connection(server):
+    with PolicyClient(server.url, timeout=120) as owner:
+        session = owner.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
+        raw = Raw(server.url)
+        expect_error(raw.send(step_message(session, 0)), protocol.UNKNOWN_SESSION, "step.session")
+        raw.close()
+        assert len(owner.step(frame(0, 0))["actions"]) == 4
+
+
+def wait_for(condition, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_dropped_connection_frees_its_session_and_the_row_is_reused(server):
+    sessions = server.server.sessions
+    with PolicyClient(server.url, timeout=120) as keeper:
+        keeper.open(INSTRUCTIONS[1], image_size=IMAGE_SIZE)
+        before = sessions.in_use
+        quitter = PolicyClient(server.url, timeout=120)
+        quitter.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
+        quitter.step(frame(0, 0))
+        row = next(s.row for s in sessions.open_sessions() if s.id == quitter.session)
+        quitter._connection.socket.close()  # mid-episode, no close message, no websocket close handshake
+        assert wait_for(lambda: sessions.in_use == before)
+        again = PolicyClient(server.url, timeout=120)
+        again.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
+        assert next(s.row for s in sessions.open_sessions() if s.id == again.session) == row
+        # The reused row starts a fresh episode: the same actions as the dropped session's first turn.
+        assert again.step(frame(0, 0))["actions"] == in_process_actions(server.server.agent, INSTRUCTIONS[:1], 1)[0][0]
+        again.disconnect()
+        assert len(keeper.step(frame(1, 0))["actions"]) == 4
+
+
+def test_idle_sessions_time_out(agent):
+    with BackgroundServer(PolicyServer(agent, "tiny", idle_timeout_s=0.3)) as background:
+        with PolicyClient(background.url, timeout=120) as client:
+            client.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
+            assert wait_for(lambda: background.server.sessions.in_use == 0, timeout=5.0)
+            with pytest.raises(ServerError) as err:
+                client.step(frame(0, 0))
+            assert err.value.code == protocol.UNKNOWN_SESSION and "timed out" in str(err.value)
+
+
+def test_stop_ends_the_episode_until_reset(server):
+    session_table = server.server.sessions
+    with PolicyClient(server.url, timeout=120) as client:
+        client.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
+        client.step(frame(0, 0))
+        next(s for s in session_table.open_sessions() if s.id == client.session).stopped_at = 0  # as if STOP came
+        with pytest.raises(ServerError) as err:
+            client.step(frame(0, 1))
+        assert err.value.code == protocol.OUT_OF_ORDER
+        client.reset(INSTRUCTIONS[1])
+        assert len(client.step(frame(0, 0))["actions"]) == 4
+
+
+def test_load_16_sessions_100_steps(server):
+    latencies = []
+    started = time.perf_counter()
+    results = run_concurrently(server.url, 16, 100, latencies=latencies)
+    elapsed = time.perf_counter() - started
+    assert all(len(r) == 100 for r in results)  # no session lost, no error
+    assert len(latencies) == 1600
+    p50, p99 = np.percentile(np.asarray(latencies) * 1e3, [50, 99])
+    batch = max(r["timings"]["batch_size"] for replies in results for r in replies)
+    print(f"\n16 sessions x 100 steps: {elapsed:.1f} s, p50 {p50:.0f} ms, p99 {p99:.0f} ms, max batch {batch:.0f}")
+    assert batch > 1  # steps of different sessions shared model calls
+    assert server.server.sessions.in_use == 0
+
+
+def test_intrinsics_from_hfov_and_resize_match_the_reference_numbers():
+    # REFERENCE Part I §5.7: 640x480 at 79 deg -> fx = fy = 388.191, c = (319.5, 239.5); at 384: 232.915, 310.553.
+    k = observations.intrinsics_from_hfov((480, 640), 79.0)
+    np.testing.assert_allclose([k[0, 0], k[1, 1], k[0, 2], k[1, 2]], [388.191, 388.191, 319.5, 239.5], atol=1e-3)
+    r = observations.resize_intrinsics(k, (480, 640), 384)
+    np.testing.assert_allclose([r[0, 0], r[1, 1], r[0, 2], r[1, 2]], [232.915, 310.553, 191.7, 191.6], atol=1e-3)
+
+
+def test_depth_resize_is_nearest_in_millimetres():
+    depth = np.random.default_rng(0).integers(0, 10000, (48, 64)).astype(np.uint16)
+    out = observations.prepare_depth(depth, 16)
+    # PIL NEAREST picks source pixel floor((i + 0.5) * scale) on each axis.
+    rows = np.floor((np.arange(16) + 0.5) * 48 / 16).astype(int)
+    cols = np.floor((np.arange(16) + 0.5) * 64 / 16).astype(int)
+    np.testing.assert_array_equal(out, depth[rows][:, cols].astype(np.float32) / 1000.0)
