@@ -202,13 +202,15 @@ def write_random_checkpoint(path: str, model_config, seed: int = 0, scale: float
     from streamvln_jax import model as M
     from streamvln_jax.sim.episodes_gen import instruction_corpus
     from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer
+    from streamvln_jax.train.step import host_init_params
 
     tokenizer = build_tiny_tokenizer(instruction_corpus(), vocab_size=model_config.llm.vocab_size, out_dir=path)
-    params = M.init_params(model_config, jax.random.key(seed), scale=scale)
+    params = host_init_params(model_config, seed, model_config.param_dtype, scale=scale)
     if never_stop:
         stop, forward, left, _ = action_token_ids(tokenizer)
-        head = params["llm"]["lm_head"]
-        head = head.at[:, stop].set(0.0).at[:, left].set(-head[:, forward])
+        head = np.array(params["llm"]["lm_head"])
+        head[:, stop] = 0.0
+        head[:, left] = -head[:, forward]
         params = {**params, "llm": {**params["llm"], "lm_head": head}}
     M.save_pretrained(path, model_config, params)
     return path

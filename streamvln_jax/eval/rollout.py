@@ -160,7 +160,10 @@ class Rollout:
         self.policy = policy
         self.policy_params = policy_params
         self.turns = num_turns(env.max_steps if max_steps is None else max_steps)
-        self._program = jax.jit(rollout, static_argnums=(0, 1, 2), donate_argnums=(4,))
+        def program(*args):  # a function of its own, so the jit cache (and `compiles`) is this instance's
+            return rollout(*args)
+
+        self._program = jax.jit(program, static_argnums=(0, 1, 2))
 
     @property
     def compiles(self) -> int:

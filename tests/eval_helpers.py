@@ -1,0 +1,49 @@
+"""Shared fixtures of the eval tests, built once per pytest process: a small GridWorld-CE dataset (2 scenes) and
+tiny random checkpoints (model.yaml + params/ + tokenizer)."""
+
+from __future__ import annotations
+
+import functools
+import os
+import tempfile
+
+from streamvln_jax.config import load_config
+from streamvln_jax.eval.episodes import load_episodes
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = os.path.join(ROOT, "configs", "tiny.yaml")
+
+
+def tiny_config(*overrides: str):
+    return load_config(TINY, list(overrides))
+
+
+@functools.lru_cache(maxsize=None)
+def dataset() -> str:
+    """2 scenes x 4 episodes: train (scene 0) and val_unseen (scene 1)."""
+    from streamvln_jax.sim.episodes_gen import make_dataset
+
+    out = tempfile.mkdtemp(prefix="eval_ds_")
+    make_dataset(out, num_scenes=2, episodes_per_scene=4, seed=11, val_fraction=0.5, progress=False)
+    return out
+
+
+def episodes_path(split: str = "val_unseen") -> str:
+    return os.path.join(dataset(), "episodes", split, f"{split}.json.gz")
+
+
+def scenes_dir() -> str:
+    return os.path.join(dataset(), "scenes")
+
+
+def all_episodes() -> list:
+    """Both splits, so batches mix the two scenes."""
+    return load_episodes(episodes_path("train")) + load_episodes(episodes_path("val_unseen"))
+
+
+@functools.lru_cache(maxsize=None)
+def checkpoint(never_stop: bool = True) -> str:
+    from streamvln_jax.eval.policies import write_random_checkpoint
+
+    path = tempfile.mkdtemp(prefix="eval_ckpt_")
+    return write_random_checkpoint(path, tiny_config().model, seed=0, never_stop=never_stop)
