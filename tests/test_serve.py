@@ -67,13 +67,20 @@ def in_process_actions(agent, instructions, turns):
 
 
 def run_session(url, index, instruction, turns, results, encoding="raw", latencies=None):
+    """Full observations (RGB at IMAGE_SIZE, depth, pose); with `latencies`, cheap model-size frames cycled."""
+    light = latencies is not None
+    size = (S, S) if light else IMAGE_SIZE
+    cycle = [frame(index, t, size) for t in range(4)] if light else None
     try:
         with PolicyClient(url, timeout=120, rgb_encoding=encoding) as client:
-            client.open(instruction, image_size=IMAGE_SIZE, hfov=79.0)
+            client.open(instruction, image_size=size, hfov=79.0)
             got = []
             for turn in range(turns):
                 started = time.perf_counter()
-                reply = client.step(frame(index, turn), depth=depth_m(index, turn), pose=np.eye(4))
+                if light:
+                    reply = client.step(cycle[turn % 4])
+                else:
+                    reply = client.step(frame(index, turn), depth=depth_m(index, turn), pose=np.eye(4))
                 if latencies is not None:
                     latencies.append(time.perf_counter() - started)
                 got.append(reply)

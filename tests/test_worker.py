@@ -1,0 +1,149 @@
+"""The Habitat worker's loop, driven over GridWorld-CE through the policy server, gives the records of the eval
+runner's imperative loop over the same agent in-process; it resumes; it shards like the official eval; it stays
+JAX-free and Python 3.9 compatible."""
+
+import ast
+import json
+import os
+import subprocess
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from streamvln_jax.client import habitat_worker as worker
+from streamvln_jax.config import load_config
+from streamvln_jax.eval.episodes import load_episodes
+from streamvln_jax.eval.policies import play_chunk
+from streamvln_jax.eval.runner import public_record, run_imperative
+from streamvln_jax.serve.cli import load_agent
+from streamvln_jax.serve.server import BackgroundServer, PolicyServer
+from streamvln_jax.sim import GridEnv, core, geometry
+from streamvln_jax.sim.episodes_gen import make_dataset
+from test_serve_helpers import write_tiny_checkpoint
+
+CFG = load_config("configs/tiny.yaml")
+SIM_OVERRIDES = ["sim.max_steps=12"]  # 3 turns an episode: never_stop runs every episode to the limit
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("gridworld"))
+    make_dataset(root, 2, 2, 0, 0.5)
+    return root
+
+
+@pytest.fixture(scope="module")
+def agent(tmp_path_factory):
+    checkpoint = write_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt")), CFG.model, never_stop=True)
+    return load_agent(checkpoint, "configs/tiny.yaml", [], 16)  # B = 16 as in test_serve: one compile
+
+
+def worker_args(dataset, out, *extra):
+    return ["--episodes", os.path.join(dataset, "episodes", "{split}", "{split}.json.gz"), "--split", "val_unseen",
+            "--sim", "gridworld", "--scenes", os.path.join(dataset, "scenes"), "--sim-config",
+            "configs/sim/tiny.yaml", *[a for o in SIM_OVERRIDES for a in ("--set", o)], "--out", out, "--quiet",
+            *extra]
+
+
+class RowZeroPolicy:
+    """The in-process agent for run_imperative: one episode in row 0 of a batch-16 state, its chunk played."""
+
+    def __init__(self, agent):
+        self.agent = agent
+        self.state = None
+
+    def begin(self, env, episode, seed):
+        self.state = self.agent.reset_row(self.agent.initial_state(), 0, episode.instruction)
+
+    def play_turn(self, env, obs, turn):
+        rgb = np.zeros((self.agent.batch_size, *obs["rgb"].shape), np.uint8)
+        rgb[0] = obs["rgb"]
+        self.state, actions = self.agent.act(self.state, rgb, rows=np.arange(self.agent.batch_size) == 0)
+        return play_chunk(env, obs, actions[0])
+
+
+def reference_records(agent, dataset):
+    episodes = load_episodes(os.path.join(dataset, "episodes", "val_unseen", "val_unseen.json.gz"))
+    params = core.EnvParams.from_config(load_config("configs/sim/tiny.yaml", SIM_OVERRIDES).sim)
+    env = GridEnv(episodes, os.path.join(dataset, "scenes"), params)
+    mine = worker.shard_episodes(episodes, 0, 1)
+    return [public_record(r) for r in run_imperative(env, RowZeroPolicy(agent), mine)]
+
+
+def assert_same_records(got, expected):
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected):
+        assert (g["scene_id"], g["episode_id"], g["steps"], g["actions"]) == \
+            (e["scene_id"], e["episode_id"], e["steps"], e["actions"])
+        assert g["metrics"].keys() == e["metrics"].keys()
+        np.testing.assert_allclose([g["metrics"][k] for k in e["metrics"]], [e["metrics"][k] for k in e["metrics"]],
+                                   rtol=0, atol=1e-9)
+
+
+def test_worker_through_the_server_matches_the_in_process_runner_and_resumes(agent, dataset, tmp_path):
+    out = str(tmp_path / "results")
+    with BackgroundServer(PolicyServer(agent, "tiny")) as server:
+        assert worker.main(worker_args(dataset, out, "--server", server.url)) == 0
+        first = worker.read_results(out)
+        expected = reference_records(agent, dataset)
+        assert_same_records(first, expected)
+        assert all(not np.isnan(r["metrics"]["ndtw"]) for r in first)  # the _gt file was found
+        # A rerun has nothing left to do; a kill mid-line is repaired and only the cut episode runs again.
+        assert worker.main(worker_args(dataset, out, "--server", server.url)) == 0
+        assert worker.read_results(out) == first
+        path = os.path.join(out, worker.RESULTS)
+        lines = open(path).read().splitlines(keepends=True)
+        with open(path, "w") as f:
+            f.writelines(lines[:-1] + [lines[-1][:20]])
+        assert worker.main(worker_args(dataset, out, "--server", server.url)) == 0
+        assert_same_records(worker.read_results(out), expected)
+        assert server.server.sessions.in_use == 0
+
+
+def test_ranks_split_the_episodes_and_merge(agent, dataset, tmp_path):
+    out = str(tmp_path / "results")
+    with BackgroundServer(PolicyServer(agent, "tiny")) as server:
+        for rank in range(2):
+            worker.main(worker_args(dataset, out, "--server", server.url, "--rank", str(rank), "--world-size", "2",
+                                    "--max-episodes", "1"))
+    assert sorted(os.listdir(out)) == ["results.rank0.jsonl", "results.rank1.jsonl"]
+    summary = worker.merge_results(out)
+    assert sorted(os.listdir(out)) == ["results.jsonl", "summary.json"]
+    assert summary["episodes"] == 2
+    assert json.load(open(os.path.join(out, "summary.json")))["episodes"] == 2
+
+
+def test_shard_episodes_takes_every_world_size_th_episode_of_each_sorted_scene():
+    episodes = [types.SimpleNamespace(scene_id=s, episode_id=str(i)) for i, s in enumerate("bacbcaabb")]
+    for world in (1, 2, 3):
+        shards = [worker.shard_episodes(episodes, r, world) for r in range(world)]
+        assert sorted(e.episode_id for s in shards for e in s) == sorted(e.episode_id for e in episodes)
+        for rank, shard in enumerate(shards):
+            for scene in "abc":
+                of_scene = [e for e in episodes if e.scene_id == scene]
+                assert [e for e in shard if e.scene_id == scene] == \
+                    [e for i, e in enumerate(of_scene) if i % world == rank]
+            assert [e.scene_id for e in shard] == sorted(e.scene_id for e in shard)
+    with pytest.raises(ValueError):
+        worker.shard_episodes(episodes, 2, 2)
+
+
+def test_camera_pose_matches_the_simulators_camera_to_world():
+    for yaw in np.linspace(-3.0, 3.0, 7):
+        position = np.array([1.5, 0.1, -2.0])
+        expected = np.asarray(geometry.camera_to_world(position, yaw, 1.25))
+        quat = np.asarray(geometry.yaw_to_quaternion(yaw))
+        np.testing.assert_allclose(worker.camera_to_world(position, quat, 1.25), expected, atol=1e-5)
+
+
+def test_worker_imports_no_jax_and_parses_as_python_3_9():
+    code = ("import sys; import streamvln_jax.client.habitat_worker, streamvln_jax.client.policy_client; "
+            "import streamvln_jax.eval.metrics, streamvln_jax.eval.episodes; "
+            "bad = [m for m in ('jax', 'habitat', 'torch', 'transformers') if m in sys.modules]; "
+            "sys.exit(1 if bad else 0)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+    for module in (worker, sys.modules["streamvln_jax.client.policy_client"],
+                   sys.modules["streamvln_jax.client.protocol"]):
+        ast.parse(open(module.__file__).read(), feature_version=(3, 9))
