@@ -1,0 +1,232 @@
+"""The whole job on the embedded simulator, from an empty folder to a trained, evaluated agent.
+
+    streamvln-jax quickstart [--out DIR]
+
+1. GridWorld-CE scenes and R2R-CE episodes (train and val_unseen on disjoint scenes);
+2. oracle trajectories in the StreamVLN trajectory format;
+3. the tiny config trained on them on this CPU (checkpoints, progress bar, loss plot);
+4. jitted evaluation on val_unseen: random, the untrained model, the trained model and the oracle;
+5. a video of one evaluated episode. Every stage resumes from what a previous run left in DIR.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+SIZES = {
+    # scenes, episodes per scene, training steps, max steps per evaluated episode
+    "default": dict(scenes=24, episodes=12, steps=600, max_steps=120),
+    "small": dict(scenes=3, episodes=3, steps=8, max_steps=24),  # the integration test
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
+    parser.add_argument("--size", choices=sorted(SIZES), default="default",
+                        help="default: the README run (~15 min on 2 cores); small: a smoke run")
+    parser.add_argument("--config", default=None, help="model/training config (default: configs/tiny.yaml values)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. train.steps=300")
+
+
+def run(args) -> int:
+    import json
+    import logging
+    import os
+    import time
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    began = time.perf_counter()
+    size = SIZES[args.size]
+    config = _config(args, size)
+    out = os.path.abspath(args.out)
+    os.makedirs(out, exist_ok=True)
+    paths = {k: os.path.join(out, k) for k in ("data", "tokenizer", "trajectories", "untrained", "train", "eval")}
+    stage_times = {}
+
+    def stage(name, fn):
+        t = time.perf_counter()
+        print(f"\n== {name}", flush=True)
+        result = fn()
+        stage_times[name] = round(time.perf_counter() - t, 1)
+        return result
+
+    stage("1/5 scenes and episodes", lambda: _make_data(paths["data"], size, args.seed))
+    tokenizer = stage("tokenizer", lambda: _tokenizer(paths["tokenizer"], config))
+    train_eps, val_eps = _episodes(paths["data"])
+    scenes_dir = os.path.join(paths["data"], "scenes")
+    stage("2/5 oracle trajectories", lambda: _collect(train_eps, scenes_dir, paths["trajectories"], config))
+    stage("untrained checkpoint", lambda: _untrained(paths["untrained"], config, tokenizer))
+    stage("3/5 training", lambda: _train(config, paths["trajectories"], paths["train"], tokenizer))
+    rows = stage("4/5 evaluation on val_unseen", lambda: _evaluate(
+        config, val_eps, scenes_dir, paths, {"random": "random", "untrained model": paths["untrained"],
+                                             "trained model": paths["train"], "oracle": "oracle"}))
+    table = format_table(rows)
+    print("\n" + table)
+    video = _first_video(os.path.join(paths["eval"], "trained_model"))
+    loss_png = os.path.join(paths["train"], "loss.png")
+    elapsed = time.perf_counter() - began
+    peak_rss = _peak_rss_mib()
+    report = {"rows": rows, "stage_seconds": stage_times, "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
+              "video": video, "loss_plot": loss_png, "size": args.size, "train_episodes": len(train_eps),
+              "val_episodes": len(val_eps)}
+    with open(os.path.join(out, "quickstart.json"), "w") as f:
+        json.dump(report, f, indent=1)
+    with open(os.path.join(out, "results.md"), "w") as f:
+        f.write(table + "\n")
+    print(f"\nvideo of an evaluated episode: {video}\ntraining loss plot: {loss_png}\n"
+          f"table: {os.path.join(out, 'results.md')}\n"
+          f"took {elapsed / 60:.1f} min, peak memory {peak_rss:.0f} MiB (this process and its children)")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- stages
+
+
+def _config(args, size):
+    from streamvln_jax.config import load_config
+
+    path = args.config or _default_config_path()
+    overrides = [f"train.steps={size['steps']}", f"sim.max_steps={size['max_steps']}",
+                 f"train.seed={args.seed}", "train.checkpoint_every=200", *args.overrides]
+    return load_config(path, overrides)
+
+
+def _default_config_path() -> str:
+    import os
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    for candidate in (os.path.join(here, "configs", "tiny.yaml"), os.path.join(here, "..", "configs", "tiny.yaml")):
+        if os.path.exists(candidate):
+            return candidate
+    raise FileNotFoundError("configs/tiny.yaml not found next to the package; pass --config")
+
+
+def _make_data(out: str, size: dict, seed: int) -> None:
+    import os
+
+    from streamvln_jax.sim.episodes_gen import make_dataset
+
+    if os.path.exists(os.path.join(out, "episodes", "val_unseen", "val_unseen.json.gz")):
+        print(f"reusing {out}")
+        return
+    # Short goals (3-8 m, about 15-35 oracle steps): a task a tiny model can learn in minutes on a CPU.
+    summary = make_dataset(out, size["scenes"], size["episodes"], seed=seed, val_fraction=0.25,
+                           geodesic_range=(3.0, 8.0))
+    print(f"{summary['train']} train and {summary['val_unseen']} val_unseen episodes on {summary['scenes']} scenes "
+          f"(oracle success {summary['oracle_success']:.2f})")
+
+
+def _tokenizer(out: str, config):
+    import os
+
+    from streamvln_jax.sim.episodes_gen import instruction_corpus
+    from streamvln_jax.text.tokenizer import build_tiny_tokenizer, load_tokenizer
+
+    if os.path.exists(os.path.join(out, "tokenizer.json")):
+        return load_tokenizer(out)
+    return build_tiny_tokenizer(instruction_corpus(), vocab_size=config.model.llm.vocab_size, out_dir=out)
+
+
+def _episodes(data_dir: str):
+    import os
+
+    from streamvln_jax.eval.episodes import load_episodes
+
+    def split(name):
+        return load_episodes(os.path.join(data_dir, "episodes", name, f"{name}.json.gz"))
+
+    return split("train"), split("val_unseen")
+
+
+def _collect(episodes, scenes_dir: str, out: str, config) -> None:
+    import os
+
+    from streamvln_jax.eval.collect import collect
+
+    if os.path.exists(os.path.join(out, "annotations.json")):
+        print(f"reusing {out}")
+        return
+    import dataclasses
+
+    # The evaluation's shorter step limit must not cut the oracle's demonstrations (REFERENCE Part I §4.1: 498).
+    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, max_steps=500))
+    stats = collect(episodes, scenes_dir, out, config, policy="oracle")
+    print(f"wrote {stats.written} trajectories to {out}")
+
+
+def _untrained(out: str, config, tokenizer) -> None:
+    import os
+
+    import jax
+
+    from streamvln_jax.model import init_params, save_pretrained
+
+    if os.path.exists(os.path.join(out, "model.yaml")):
+        return
+    # The same initialisation the trainer starts from (train.seed), so "untrained" is the run's step 0.
+    save_pretrained(out, config.model, init_params(config.model, jax.random.key(config.train.seed)))
+    tokenizer.save_pretrained(out)
+
+
+def _train(config, trajectories: str, out: str, tokenizer) -> None:
+    import dataclasses
+    import os
+
+    from streamvln_jax.data.pipeline import make_train_pipeline
+    from streamvln_jax.train.trainer import RunOptions, local_batch_size, run_training
+
+    if os.path.exists(os.path.join(out, "model.yaml")):
+        print(f"reusing {out}")
+        return
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=(trajectories,)))
+    pipeline = make_train_pipeline(config, tokenizer, [trajectories], batch_size=local_batch_size(config),
+                                   seed=config.data.seed)
+    print(f"{pipeline.num_windows} training windows, {config.train.steps} steps of {config.train.batch_size}")
+    result = run_training(config, lambda: iter(pipeline.dataset), out, RunOptions(total_steps=config.train.steps),
+                          tokenizer)
+    print(f"final loss {result.losses.get(result.last_step, float('nan')):.4f}")
+
+
+def _evaluate(config, episodes, scenes_dir: str, paths: dict, policies: dict) -> list:
+    import os
+
+    from streamvln_jax.eval.runner import EvalOptions, build_policy, run_eval
+
+    rows = []
+    for label, spec in policies.items():
+        out = os.path.join(paths["eval"], label.replace(" ", "_"))
+        os.makedirs(out, exist_ok=True)
+        bundle = build_policy(spec, config, batch_size=8)
+        videos = 1 if label == "trained model" else 0
+        summary = run_eval(bundle, episodes, scenes_dir, EvalOptions(out_dir=out, batch_size=8, videos=videos))
+        rows.append({"policy": label, **{k: summary.get(k) for k in
+                                         ("distance_to_goal", "success", "oracle_success", "spl", "ndtw",
+                                          "episodes")}})
+    return rows
+
+
+def format_table(rows: list) -> str:
+    header = "| policy | NE (m) | SR (%) | OS (%) | SPL (%) | nDTW (%) | episodes |"
+    lines = [header, "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['policy']} | {r['distance_to_goal']:.2f} | {100 * r['success']:.1f} | "
+                     f"{100 * r['oracle_success']:.1f} | {100 * r['spl']:.1f} | {100 * r['ndtw']:.1f} | "
+                     f"{r['episodes']} |")
+    return "\n".join(lines)
+
+
+def _first_video(eval_dir: str) -> str | None:
+    import glob
+    import os
+
+    found = sorted(glob.glob(os.path.join(eval_dir, "videos", "*")))
+    return found[0] if found else None
+
+
+def _peak_rss_mib() -> float:
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return (own + children) / 1024.0
