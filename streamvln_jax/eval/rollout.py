@@ -150,6 +150,21 @@ def rollout(env: core.EnvParams, policy, turns: int, policy_params, policy_state
             "steps": jnp.sum(acted, axis=1).astype(jnp.int32), "stopped": sim.stopped & valid, "metrics": metrics}
 
 
+_PROGRAMS: dict = {}
+
+
+def _program(env, policy, turns):
+    """The jitted rollout of one (env, policy, turns), shared by every Rollout of this process (a resumed or
+    repeated run in the same process does not compile again)."""
+    key = (env, policy, turns)
+    if key not in _PROGRAMS:
+        def program(*args):  # a function of its own, so its jit cache counts only this key's executables
+            return rollout(*args)
+
+        _PROGRAMS[key] = jax.jit(program, static_argnums=(0, 1, 2))
+    return _PROGRAMS[key]
+
+
 class Rollout:
     """One compiled rollout program for a policy: `Rollout(env, policy, params)(batch) -> list of records`.
 
@@ -160,10 +175,7 @@ class Rollout:
         self.policy = policy
         self.policy_params = policy_params
         self.turns = num_turns(env.max_steps if max_steps is None else max_steps)
-        def program(*args):  # a function of its own, so the jit cache (and `compiles`) is this instance's
-            return rollout(*args)
-
-        self._program = jax.jit(program, static_argnums=(0, 1, 2))
+        self._program = _program(env, policy, self.turns)
 
     @property
     def compiles(self) -> int:
