@@ -77,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
     from streamvln_jax.config import load_config
     from streamvln_jax.train.trainer import RunOptions, run_training, schedule_steps
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("streamvln_jax").setLevel(logging.INFO)  # ours at INFO; orbax/absl stay quiet
     overrides = list(args.overrides)
     if args.out:
         overrides.append(f"train.out_dir={args.out}")

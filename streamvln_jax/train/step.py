@@ -49,15 +49,31 @@ def normalize_frames(frames: jax.Array) -> jax.Array:
     return frames.astype(jnp.float32) * (2.0 / 255.0) - 1.0
 
 
-def forward_hidden(cfg: ModelConfig, params: dict, batch: dict) -> jax.Array:
+def _no_constraint(x: jax.Array) -> jax.Array:
+    return x
+
+
+def batch_constraint(mesh: Mesh | None):
+    """Pin activations to batch sharding over (data, fsdp). Without it GSPMD may shard the hidden dim like the
+    FSDP-sharded weights and replicate the batch (8x the activation memory on 8 devices)."""
+    if mesh is None:
+        return _no_constraint
+
+    def constrain(x):
+        return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, P(shd.BATCH_AXES)))
+
+    return constrain
+
+
+def forward_hidden(cfg: ModelConfig, params: dict, batch: dict, constrain=_no_constraint) -> jax.Array:
     """Final-normed hidden [B, T, D] of a training window: every frame slot through the tower (masked slots are
     computed and never gathered), spliced into the token embeddings, one causal forward."""
     frames = batch["frames"]
     b, f, s = frames.shape[:3]
-    visual = encode_frames(cfg, params, normalize_frames(frames.reshape(b * f, s, s, 3)))
-    visual = visual.reshape(b, f * cfg.tokens_per_frame, visual.shape[-1])
-    embeds = splice_visual(embed_tokens(cfg, params, batch["input_ids"]), visual, batch["visual_index"])
-    return decoder_hidden(cfg, params, embeds, batch["attention_mask"], batch["positions"])
+    pixels = constrain(normalize_frames(frames.reshape(b * f, s, s, 3)))
+    visual = constrain(encode_frames(cfg, params, pixels).reshape(b, f * cfg.tokens_per_frame, -1))
+    embeds = constrain(splice_visual(embed_tokens(cfg, params, batch["input_ids"]), visual, batch["visual_index"]))
+    return constrain(decoder_hidden(cfg, params, embeds, batch["attention_mask"], batch["positions"]))
 
 
 def shift_labels(labels: jax.Array) -> jax.Array:
@@ -94,8 +110,9 @@ def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets
     return total
 
 
-def loss_sum(cfg: ModelConfig, params: dict, batch: dict, chunk: int = LOGITS_CHUNK) -> jax.Array:
-    hidden = forward_hidden(cfg, params, batch)
+def loss_sum(cfg: ModelConfig, params: dict, batch: dict, chunk: int = LOGITS_CHUNK,
+             constrain=_no_constraint) -> jax.Array:
+    hidden = forward_hidden(cfg, params, batch, constrain)
     return cross_entropy_sum(cfg, params, hidden, shift_labels(batch["labels"]), chunk)
 
 
@@ -129,10 +146,11 @@ def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: opt
     trainable = opt_lib.trainable_parts(tc)
     frozen = {k: cast_tree(v, cfg.dtype) for k, v in state.params.items() if k not in trainable}
     count = jnp.maximum(supervised_count(batch["labels"]), 1.0)
+    constrain = batch_constraint(mesh)
 
     def micro_loss(train_params, micro):
         params = {**cast_tree(train_params, cfg.dtype), **frozen}  # bf16 compute, float32 grads
-        return loss_sum(cfg, params, micro, chunk) / count
+        return loss_sum(cfg, params, micro, chunk, constrain) / count
 
     grad_fn = jax.value_and_grad(micro_loss)
     train_params = {k: state.params[k] for k in trainable}

@@ -9,6 +9,7 @@ iterator state is one integer, checkpointed like grain's.
 from __future__ import annotations
 
 import hashlib
+import json
 
 import numpy as np
 
@@ -87,10 +88,13 @@ class SyntheticWindows:
         self.next_batch += 1
         return {k: np.stack([self.windows[r][k] for r in mine]) for k in self.windows[0]}
 
-    def get_state(self) -> dict:
-        return {"next_batch": self.next_batch, "seed": self.seed}
+    def get_state(self) -> bytes:
+        # JSON bytes, like grain's DataLoader iterators, so grain's orbax handler saves it per process.
+        return json.dumps({"next_batch": self.next_batch, "seed": self.seed}).encode()
 
-    def set_state(self, state: dict) -> None:
+    def set_state(self, state: bytes | dict) -> None:
+        if isinstance(state, (bytes, str)):
+            state = json.loads(state)
         if state.get("seed") != self.seed:
             raise ValueError(f"iterator state was saved with seed {state.get('seed')}, this run uses {self.seed}")
         self.next_batch = int(state["next_batch"])

@@ -57,9 +57,7 @@ def _restore_or_init(config: Config, mesh, optimizer, shardings, checkpoints, it
     latest = checkpoints.latest_step()
     if latest is not None:
         abstract = step_lib.abstract_state(config, optimizer, shardings)
-        state, iterator_state, _ = checkpoints.restore(latest, abstract)
-        if hasattr(iterator, "set_state"):
-            iterator.set_state(iterator_state)
+        state, _ = checkpoints.restore(latest, abstract, iterator)
         log.info("resumed from %s/%d", checkpoints.directory, latest)
         return state, latest
     if config.train.init_checkpoint:
@@ -108,6 +106,8 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
     checkpoints = ckpt_lib.TrainCheckpoints(out_dir / "checkpoints", config.train.checkpoint_every,
                                             config.train.keep_checkpoints, options.async_checkpoints)
     iterator = make_iterator()
+    if not (hasattr(iterator, "get_state") and hasattr(iterator, "set_state")):
+        raise UserError("the data iterator must be checkpointable (get_state / set_state), like grain's")
     state, resumed = _restore_or_init(config, mesh, optimizer, shardings, checkpoints, iterator)
     start = int(jax.device_get(state.step))
     stop = min(options.total_steps, options.stop_after or options.total_steps)
@@ -127,8 +127,7 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
                 losses.update(_finish_step(config, logger, pending, mesh, peak, vision_trains, options))
             pending = (step + 1, device_metrics, host_batch, began)
             if checkpoints.should_save(step + 1, options.total_steps):
-                checkpoints.save(step + 1, state, iterator.get_state() if hasattr(iterator, "get_state") else None,
-                                 config)
+                checkpoints.save(step + 1, state, iterator, config)
         if pending is not None:
             losses.update(_finish_step(config, logger, pending, mesh, peak, vision_trains, options))
         checkpoints.wait()
