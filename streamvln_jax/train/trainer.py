@@ -61,12 +61,10 @@ def _restore_or_init(config: Config, mesh, optimizer, shardings, checkpoints, it
         log.info("resumed from %s/%d", checkpoints.directory, latest)
         return state, latest
     if config.train.init_checkpoint:
-        from streamvln_jax.model import load_pretrained
+        from streamvln_jax.model import load_model_config, load_pretrained
 
-        model_cfg, params = load_pretrained(config.train.init_checkpoint, config.train.master_dtype,
-                                            shardings.params)
-        if model_cfg != config.model:
-            _check_same_shapes(model_cfg, config)
+        _check_same_shapes(load_model_config(config.train.init_checkpoint), config)  # before reading 15 GB
+        _, params = load_pretrained(config.train.init_checkpoint, config.train.master_dtype, shardings.params)
         return step_lib.init_state(config, mesh, optimizer, params, shardings), None
     return step_lib.init_state(config, mesh, optimizer, None, shardings), None
 
