@@ -7,7 +7,9 @@
   python tools/bench_train.py --gpu-mfu       reduced-depth model at 7B width, bf16, on the local accelerator:
                                               step time, tokens/s, MFU (keep it under ~3 minutes)
 
---memory compiles reduced-depth models (LLM and tower at 1 and 2 layers) at full width and extrapolates linearly
+--memory numbers come from XLA:CPU's buffer assignment (fake CPU devices), which upcasts bf16 matmuls and
+schedules differently from XLA:GPU/TPU: read them as relative (remat vs not), not as GPU HBM. It compiles
+reduced-depth models (LLM and tower at 1 and 2 layers) at full width and extrapolates linearly
 to the full depth (28 LLM / 26 tower layers): a full-depth 7B compile on 2 CPU cores takes too long. The
 state part (params + Adam moments) is exact from the param count; temporaries are the extrapolated part.
 """
@@ -133,13 +135,16 @@ def bench_memory(seq_len: int, frames: int) -> list[dict]:
     rows = []
     gib = 2.0**30
     for remat in ("none", "full"):
+        full = _config_7b(full_llm, full_vis, remat, 8)
         m1 = _memory_of(1, 1, remat, devices, seq_len, frames)
         m2 = _memory_of(2, 2, remat, devices, seq_len, frames)
-        full = _config_7b(full_llm, full_vis, remat, 8)
         n = count_params(abstract_params(full.model))
         state = 3 * 4 * n / len(devices)  # float32 master + Adam mu, nu; FSDP over 8 devices
-        # temporaries grow with depth (saved activations per layer); extrapolate from depth 1 -> 2.
-        per_layer = m2["temp"] - m1["temp"]
+        # temporaries grow with depth (saved activations per layer); extrapolate from depth 1 -> 2. A layer saves
+        # at least its bf16 residual carry [tokens, hidden] (all that remat=full keeps); CPU buffer assignment
+        # can make depth 2 smaller than depth 1 under remat, so the slope is floored at that carry.
+        carry = seq_len * full.model.llm.hidden_size * 2
+        per_layer = max(m2["temp"] - m1["temp"], carry)
         temp = m1["temp"] + per_layer * (full_llm - 1)  # the tower's layers are folded into the same slope
         rows.append({"remat": remat, "state_gib": state / gib, "temp_d1_gib": m1["temp"] / gib,
                      "temp_d2_gib": m2["temp"] / gib, "temp_full_est_gib": temp / gib,
