@@ -122,7 +122,8 @@ class Raw:
     """A bare websocket: sends any frame, returns the decoded reply."""
 
     def __init__(self, url):
-        self.connection = connect(url, max_size=protocol.MAX_MESSAGE_BYTES, compression=None)
+        # __enter__ marks a directly held connection as intended (websockets >= 17), as PolicyClient does.
+        self.connection = connect(url, max_size=protocol.MAX_MESSAGE_BYTES, compression=None).__enter__()
 
     def send(self, message):
         data = message if isinstance(message, (bytes, str)) else msgpack.packb(message, use_bin_type=True)
