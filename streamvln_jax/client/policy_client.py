@@ -27,7 +27,7 @@ class ServerError(RuntimeError):
 
 
 class ServerTimeout(TimeoutError):
-    """No reply within the client's timeout: treat the robot's last action as stale (see docs/robot.md)."""
+    """No reply within the client's timeout: treat the robot's last action as stale (see docs/robot_integration.md)."""
 
 
 class PolicyClient:
