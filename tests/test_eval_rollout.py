@@ -41,7 +41,7 @@ def assert_same(jitted, reference):
 def test_oracle_jitted_equals_imperative_and_compiles_once():
     episodes = all_episodes()[2:7]  # 5 episodes over 2 scenes: batches of 3 mix scenes, the last is short
     assert len({e.scene_id for e in episodes}) == 2
-    jitted, reference, (program, _) = run_both("oracle", ["sim.max_steps=120"], episodes, batch_size=3)
+    jitted, reference, (program, _) = run_both("oracle", ["sim.max_steps=100"], episodes, batch_size=3)
     assert_same(jitted, reference)
     assert program.compiles == 1  # two batches (other scenes, one padded row pair) -> one executable
     assert np.mean([r["metrics"]["success"] for r in jitted]) >= 0.8

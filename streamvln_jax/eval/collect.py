@@ -45,18 +45,31 @@ class CollectStats:
 
 class _Stepper:
     """Jitted reset / step / waypoint oracle (REFERENCE Part II §3 "StreamVLN's DAgger": reference_path[k] at
-    radius 0.5, 0.25 at the last point) for one episode at a time."""
+    radius 0.5, 0.25 at the last point) for one episode at a time. The jitted functions are module-level, so a
+    second collection in the same process does not compile again."""
 
     def __init__(self, env):
+        self.env = env
+        jitted = _jitted()
+        self.reset = jitted["reset"]
+        self.step = jitted["step"]
+        self.expert = lambda s, e, st, o: jitted["expert"](env, s, e, st, o, "waypoint")
+        self.pose = lambda st: jitted["pose"](st.position, st.yaw, env.camera_height)
+
+
+_JITTED: dict = {}
+
+
+def _jitted() -> dict:
+    if not _JITTED:
         import jax
 
         from streamvln_jax.sim import core, geometry, oracle
 
-        self.env = env
-        self.reset = jax.jit(core.reset, static_argnums=0)
-        self.step = jax.jit(core.step, static_argnums=0)
-        self.expert = jax.jit(lambda s, e, st, o: oracle.oracle_action(env, s, e, st, o, "waypoint"))
-        self.pose = jax.jit(lambda st: geometry.camera_to_world(st.position, st.yaw, env.camera_height))
+        _JITTED.update(reset=jax.jit(core.reset, static_argnums=0), step=jax.jit(core.step, static_argnums=0),
+                       expert=jax.jit(oracle.oracle_action, static_argnums=(0, 5)),
+                       pose=jax.jit(geometry.camera_to_world, static_argnums=2))
+    return _JITTED
 
 
 def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1.0, rng=None, stats=None):
