@@ -62,7 +62,7 @@ def time_jitted(bundle, config, episodes, scenes_dir, batch: int, max_steps: int
     seconds = time.perf_counter() - began
     steps = sum(r["steps"] for r in records)
     return {"episodes_per_hour": 3600 * batch / seconds, "seconds": seconds, "compile_s": compile_s,
-            "steps": steps, "compiles": program.compiles}
+            "steps": steps, "batch_episodes": batch, "compiles": program.compiles}
 
 
 def time_imperative(bundle, episodes, scenes_dir, count: int) -> dict:
@@ -72,7 +72,8 @@ def time_imperative(bundle, episodes, scenes_dir, count: int) -> dict:
     began = time.perf_counter()
     records = runner.run_imperative(env, policy, cycle(episodes[1:] or episodes, count))
     seconds = time.perf_counter() - began
-    return {"episodes_per_hour": 3600 * count / seconds, "seconds": seconds, "steps": sum(r["steps"] for r in records)}
+    return {"episodes_per_hour": 3600 * count / seconds, "seconds": seconds, "steps": sum(r["steps"] for r in records),
+            "batch_episodes": count}
 
 
 def cpu_mode(args) -> dict:
@@ -97,14 +98,22 @@ def gpu_7b_mode(args) -> dict:
     from streamvln_jax.agent import StreamingAgent
     from streamvln_jax.model import init_params
     from streamvln_jax.sim.episodes_gen import instruction_corpus
-    from streamvln_jax.text.tokenizer import build_tiny_tokenizer
+    from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer
 
     work = tempfile.mkdtemp(prefix="bench_eval_7b_")
-    episodes, scenes_dir = make_episodes(work, scenes=2, per_scene=8)
-    config = load_config(os.path.join(ROOT, "configs", "streamvln_7b.yaml"), [f"sim.max_steps={args.max_steps}"])
+    episodes, scenes_dir = make_episodes(work, scenes=2, per_scene=4)
+    config = load_config(args.config, [f"sim.max_steps={args.max_steps}"])
     tokenizer = build_tiny_tokenizer(instruction_corpus(), vocab_size=1024)  # ids < the 7B vocab; shapes are 7B
     began = time.perf_counter()
-    params = jax.jit(lambda key: init_params(config.model, key, scale=0.02))(jax.random.key(0))
+    stop, forward, left, _ = action_token_ids(tokenizer)
+
+    def never_stop(key):  # as write_random_checkpoint(never_stop=True): every episode runs to max_steps
+        params = init_params(config.model, key, scale=0.02)
+        head = params["llm"]["lm_head"]
+        head = head.at[:, stop].set(0).at[:, left].set(-head[:, forward])
+        return {**params, "llm": {**params["llm"], "lm_head": head}}
+
+    params = jax.jit(never_stop)(jax.random.key(0))
     jax.block_until_ready(params)
     init_s = time.perf_counter() - began
     rows = []
@@ -123,11 +132,12 @@ def gpu_7b_mode(args) -> dict:
 
 def print_table(result: dict) -> None:
     print(f"device: {jax.devices()[0].device_kind}   max_steps {result['max_steps']}")
-    print(f"{'policy':<14}{'runner':<46}{'batch':>6}{'episodes/h':>13}{'ratio':>9}{'compile s':>11}")
+    print(f"{'policy':<14}{'runner':<46}{'batch':>6}{'episodes/h':>13}{'ratio':>9}{'steps/ep':>10}{'compile s':>11}")
     for r in result["rows"]:
         compile_s = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
+        per_episode = f"{r['steps'] / r['batch_episodes']:.1f}" if "steps" in r else "-"
         print(f"{r['policy']:<14}{r['runner']:<46}{r['batch']:>6}{r['episodes_per_hour']:>13.0f}{r['ratio']:>9.2f}"
-              f"{compile_s:>11}")
+              f"{per_episode:>10}{compile_s:>11}")
 
 
 def main():
@@ -136,6 +146,8 @@ def main():
     parser.add_argument("--max-steps", type=int, default=None, help="step limit (default 40 CPU, 64 GPU)")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32], help="CPU mode batch sizes")
     parser.add_argument("--batch", type=int, default=32, help="--gpu-7b batch size")
+    parser.add_argument("--config", default=os.path.join(ROOT, "configs", "streamvln_7b.yaml"),
+                        help="--gpu-7b: the model config (configs/tiny.yaml for a dry run on CPU)")
     parser.add_argument("--with-batch1", action="store_true", help="--gpu-7b: also time our rollout at batch 1")
     parser.add_argument("--imperative-episodes", type=int, default=2, help="CPU mode: episodes timed in the loop")
     parser.add_argument("--out", default="bench_eval.json")
