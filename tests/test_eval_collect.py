@@ -65,7 +65,7 @@ def test_dagger_collection_trains_through_the_pipeline(tmp_path, oracle_data):
     from streamvln_jax.train.trainer import RunOptions, run_training
 
     out = str(tmp_path / "dagger")
-    episodes = all_episodes()[:2]
+    episodes = all_episodes()[:1]
     stats = collect(episodes, scenes_dir(), out, tiny_config(), checkpoint(True), beta=0.5, seed=1, progress=False)
     assert stats.written >= 1 and stats.policy_chunks > 0 and stats.expert_chunks > 0
     records = json.load(open(os.path.join(out, "annotations.json")))

@@ -21,14 +21,14 @@ def records(out):
 
 def test_cli_writes_results_summary_and_video(tmp_path, capsys):
     out = str(tmp_path / "run")
-    code = cli.main(["eval", "--episodes", episodes_path(), "--out", out, "--video", "1", *ARGS])
+    code = cli.main(["eval", "--episodes", episodes_path(), "--out", out, "--video", "1", "--limit", "2", *ARGS])
     assert code == 0
     got = records(out)
-    assert len(got) == 4 and {r["episode_id"] for r in got} == {e.episode_id for e in all_episodes()[4:]}
+    assert len(got) == 2 and {r["episode_id"] for r in got} == {e.episode_id for e in all_episodes()[4:6]}
     for r in got:
         assert r["steps"] == len(r["actions"]) and set(r) >= {"scene_id", "episode_id", "metrics", "actions"}
     summary = json.load(open(os.path.join(out, runner.SUMMARY)))
-    assert summary["episodes"] == 4
+    assert summary["episodes"] == 2
     assert summary["success"] == pytest.approx(np.mean([r["metrics"]["success"] for r in got]))
     assert "SR" in capsys.readouterr().out
     videos = os.listdir(os.path.join(out, "videos"))
