@@ -145,5 +145,6 @@ def test_worker_imports_no_jax_and_parses_as_python_3_9():
             "sys.exit(1 if bad else 0)")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
     for module in (worker, sys.modules["streamvln_jax.client.policy_client"],
-                   sys.modules["streamvln_jax.client.protocol"]):
+                   sys.modules["streamvln_jax.client.protocol"], sys.modules["streamvln_jax.eval.results"],
+                   sys.modules["streamvln_jax.eval.metrics"], sys.modules["streamvln_jax.eval.episodes"]):
         ast.parse(open(module.__file__).read(), feature_version=(3, 9))

@@ -24,8 +24,9 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-RESULTS = "results.jsonl"  # the names streamvln_jax.eval.runner uses
-SUMMARY = "summary.json"
+from streamvln_jax.eval.results import (RESULTS, SUMMARY, ResultWriter, episode_key, merge_results,  # noqa: F401
+                                        read_results, results_path, shard_episodes)
+
 
 # REFERENCE Part I §5.1, Part II §3: StreamVLN's R2R-CE settings (config/vln_r2r.yaml on habitat-lab 0.2.4).
 HABITAT_SETTINGS = {
@@ -38,76 +39,6 @@ STOP = 0
 
 # ----------------------------------------------------------------------------------------------------------------
 # Episodes and results
-
-
-def shard_episodes(episodes: Sequence, rank: int, world_size: int) -> list:
-    """REFERENCE Part I §5.1: each rank takes episodes[rank::world_size] of every scene, scenes sorted."""
-    if world_size < 1 or not 0 <= rank < world_size:
-        raise ValueError(f"--rank {rank} must be in [0, --world-size {world_size})")
-    by_scene: Dict[str, list] = {}
-    for episode in episodes:
-        by_scene.setdefault(episode.scene_id, []).append(episode)
-    return [e for scene in sorted(by_scene) for e in by_scene[scene][rank::world_size]]
-
-
-def episode_key(scene_id: str, episode_id: str) -> str:
-    return f"{scene_id}#{episode_id}"
-
-
-def results_path(out_dir: str, rank: int, world_size: int) -> str:
-    return os.path.join(out_dir, RESULTS if world_size == 1 else f"results.rank{rank}.jsonl")
-
-
-def read_results(out_dir: str) -> List[dict]:
-    """Every complete record of results.jsonl and results.rank*.jsonl (a line cut by a kill is skipped)."""
-    records: List[dict] = []
-    if not os.path.isdir(out_dir):
-        return records
-    for name in sorted(os.listdir(out_dir)):
-        if name == RESULTS or (name.startswith("results.rank") and name.endswith(".jsonl")):
-            with open(os.path.join(out_dir, name), encoding="utf-8") as handle:
-                for line in handle:
-                    try:
-                        records.append(json.loads(line))
-                    except json.JSONDecodeError:
-                        continue
-    return records
-
-
-def append_record(path: str, record: dict) -> None:
-    """One JSON line, flushed and fsynced; a partial last line from a kill is ended first."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    prefix = ""
-    if os.path.isfile(path) and os.path.getsize(path):
-        with open(path, "rb") as handle:
-            handle.seek(-1, os.SEEK_END)
-            prefix = "" if handle.read(1) == b"\n" else "\n"
-    with open(path, "a", encoding="utf-8") as handle:
-        handle.write(prefix + json.dumps(record) + "\n")
-        handle.flush()
-        os.fsync(handle.fileno())
-
-
-def merge_results(out_dir: str) -> dict:
-    """Deduplicates every rank's records into results.jsonl (first record of an episode wins), removes the rank
-    files and writes summary.json; returns the summary."""
-    from streamvln_jax.eval.metrics import summarize
-
-    merged: Dict[str, dict] = {}
-    for record in read_results(out_dir):
-        merged.setdefault(episode_key(record["scene_id"], record["episode_id"]), record)
-    tmp = os.path.join(out_dir, RESULTS + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as handle:
-        for record in merged.values():
-            handle.write(json.dumps(record) + "\n")
-    os.replace(tmp, os.path.join(out_dir, RESULTS))
-    for name in os.listdir(out_dir):
-        if name.startswith("results.rank") and name.endswith(".jsonl"):
-            os.remove(os.path.join(out_dir, name))
-    summary = summarize(list(merged.values()))
-    with open(os.path.join(out_dir, SUMMARY), "w", encoding="utf-8") as handle:
-        json.dump(summary, handle, indent=1)
-    return summary
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -306,10 +237,11 @@ def evaluate(client, sim, episodes: Sequence, out_dir: str, rank: int = 0, world
     path = results_path(out_dir, rank, world_size)
     written: List[dict] = []
     started = time.time()
-    for index, episode in enumerate(todo):
-        record = run_episode(client, sim, episode, opened=index > 0)
-        append_record(path, record)
-        written.append(record)
+    with ResultWriter(path) as writer:
+        for index, episode in enumerate(todo):
+            record = run_episode(client, sim, episode, opened=index > 0)
+            writer.write(record)
+            written.append(record)
         if progress:
             m = record["metrics"]
             print(f"[rank {rank}] {index + 1}/{len(todo)} {episode.episode_id}: steps {record['steps']} "

@@ -15,9 +15,9 @@ import numpy as np
 
 from streamvln_jax.errors import UserError
 from streamvln_jax.eval.metrics import format_summary, summarize
+from streamvln_jax.eval.results import (RESULTS, SUMMARY, ResultWriter, episode_key, read_results,  # noqa: F401
+                                        results_path, shard_episodes)
 
-RESULTS = "results.jsonl"
-SUMMARY = "summary.json"
 
 
 # ------------------------------------------------------------------------------------------------ policies
@@ -75,68 +75,6 @@ def _checkpoint_policy(path: str, config, batch_size: int) -> PolicyBundle:
 
 
 # ------------------------------------------------------------------------------------------------ episodes
-
-
-def shard_episodes(episodes: Sequence, rank: int, world_size: int) -> list:
-    """REFERENCE Part I §5.1: each rank takes episodes[rank::world_size] of every scene, scenes sorted."""
-    if not 0 <= rank < world_size:
-        raise UserError(f"--rank {rank} must be in [0, --world-size {world_size})")
-    by_scene: dict = {}
-    for e in episodes:
-        by_scene.setdefault(e.scene_id, []).append(e)
-    return [e for scene in sorted(by_scene) for e in by_scene[scene][rank::world_size]]
-
-
-def episode_key(scene_id: str, episode_id: str) -> str:
-    return f"{scene_id}#{episode_id}"
-
-
-def results_path(out_dir: str, rank: int, world_size: int) -> str:
-    return os.path.join(out_dir, RESULTS if world_size == 1 else f"results.rank{rank}.jsonl")
-
-
-def read_results(out_dir: str) -> list:
-    """Every complete record in the run's result files (a truncated last line, from a kill, is ignored)."""
-    records = []
-    if not os.path.isdir(out_dir):
-        return records
-    for name in sorted(os.listdir(out_dir)):
-        if name == RESULTS or (name.startswith("results.rank") and name.endswith(".jsonl")):
-            with open(os.path.join(out_dir, name), encoding="utf-8") as f:
-                for line in f:
-                    try:
-                        records.append(json.loads(line))
-                    except json.JSONDecodeError:
-                        continue
-    return records
-
-
-class ResultWriter:
-    """Appends records as JSON lines, flushed and fsynced one by one."""
-
-    def __init__(self, path: str):
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        self._repair(path)
-        self._file = open(path, "a", encoding="utf-8")
-
-    @staticmethod
-    def _repair(path: str) -> None:
-        """A kill mid-line leaves a partial last line; end it so the next record starts on its own line."""
-        if os.path.isfile(path) and os.path.getsize(path):
-            with open(path, "rb") as f:
-                f.seek(-1, os.SEEK_END)
-                last = f.read(1)
-            if last != b"\n":
-                with open(path, "ab") as f:
-                    f.write(b"\n")
-
-    def write(self, record: dict) -> None:
-        self._file.write(json.dumps(record) + "\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
-
-    def close(self) -> None:
-        self._file.close()
 
 
 def public_record(record: dict) -> dict:
