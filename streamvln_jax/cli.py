@@ -27,6 +27,11 @@ SUBCOMMANDS = {
 }
 
 
+# Top-level modules of the `jax` extra: a missing one means a client-only install.
+FULL_INSTALL_MODULES = {"jax", "jaxlib", "flax", "optax", "orbax", "grain", "transformers", "tokenizers",
+                        "safetensors", "PIL", "yaml", "tqdm", "imageio", "matplotlib", "scipy", "tensorboardX"}
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     parser = argparse.ArgumentParser(
         prog="streamvln-jax",
@@ -61,6 +66,12 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except ModuleNotFoundError as e:
+        if e.name and e.name.split(".")[0] in FULL_INSTALL_MODULES:
+            print(f"error: `streamvln-jax {args.command}` needs the full install ({e.name} is missing): "
+                  "pip install 'streamvln-jax[jax]'", file=sys.stderr)
+            return 2
+        raise
     return int(code or 0)
 
 

@@ -14,8 +14,6 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-import yaml
-
 
 class ConfigError(ValueError):
     """A config file or override is malformed; the message names the file and key."""
@@ -253,6 +251,8 @@ def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"override '{item}': expected key=value, e.g. train.learning_rate=1e-4")
+        import yaml
+
         key, raw = item.split("=", 1)
         value = yaml.safe_load(raw) if raw else ""
         _set_dotted(data, key.strip(), value, f"override '{item}'")
@@ -261,6 +261,8 @@ def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
 
 def load_config(path: str | os.PathLike | None = None, overrides: Sequence[str] = ()) -> Config:
     """Load a YAML config (or the defaults when path is None) and apply `key=value` overrides."""
+    import yaml
+
     data: dict = {}
     where = "config"
     if path is not None:
@@ -279,6 +281,8 @@ def load_config(path: str | os.PathLike | None = None, overrides: Sequence[str] 
 
 
 def save_config(cfg: Config, path: str | os.PathLike) -> None:
+    import yaml
+
     with open(path, "w") as f:
         yaml.safe_dump(to_dict(cfg), f, sort_keys=False, allow_unicode=True)
 
