@@ -12,6 +12,8 @@ import types
 import numpy as np
 import pytest
 
+from streamvln_jax.errors import UserError
+
 from streamvln_jax.client import habitat_worker as worker
 from streamvln_jax.config import load_config
 from streamvln_jax.eval.episodes import load_episodes
@@ -126,7 +128,7 @@ def test_shard_episodes_takes_every_world_size_th_episode_of_each_sorted_scene()
                 assert [e for e in shard if e.scene_id == scene] == \
                     [e for i, e in enumerate(of_scene) if i % world == rank]
             assert [e.scene_id for e in shard] == sorted(e.scene_id for e in shard)
-    with pytest.raises(ValueError):
+    with pytest.raises(UserError, match="--rank 2 must be in"):
         worker.shard_episodes(episodes, 2, 2)
 
 
