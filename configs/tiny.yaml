@@ -30,5 +30,5 @@ train:
   checkpoint_every: 50
   log_every: 5
 data:
-  length_buckets: [512, 1024]
+  length_buckets: [384, 512, 1024]  # windows of the tiny model are 200-600 tokens
 mesh: {data: 1, fsdp: -1, tensor: 1}

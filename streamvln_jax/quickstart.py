@@ -15,8 +15,8 @@ import argparse
 
 SIZES = {
     # scenes, episodes per scene, training steps, max steps per evaluated episode
-    "default": dict(scenes=24, episodes=12, steps=600, max_steps=120),
-    "small": dict(scenes=3, episodes=3, steps=8, max_steps=24),  # the integration test
+    "default": dict(scenes=24, episodes=12, steps=420, max_steps=120),
+    "small": dict(scenes=2, episodes=3, steps=4, max_steps=24),  # the integration test: one train, one val scene
 }
 
 
