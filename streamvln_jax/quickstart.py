@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 
 SIZES = {
-    # scenes, episodes per scene, training steps, max steps per evaluated episode
-    "default": dict(scenes=24, episodes=12, steps=420, max_steps=120),
-    "small": dict(scenes=2, episodes=3, steps=4, max_steps=24),  # the integration test: one train, one val scene
+    # scenes, episodes per scene, training steps and batch, max steps per evaluated episode
+    "default": dict(scenes=24, episodes=12, steps=420, batch=8, max_steps=120),
+    "small": dict(scenes=2, episodes=6, steps=4, batch=8, max_steps=24),  # the integration test: 1 train, 1 val scene
 }
 
 
@@ -87,7 +87,7 @@ def _config(args, size):
     from streamvln_jax.config import load_config
 
     path = args.config or _default_config_path()
-    overrides = [f"train.steps={size['steps']}", f"sim.max_steps={size['max_steps']}",
+    overrides = [f"train.steps={size['steps']}", f"train.batch_size={size['batch']}", f"sim.max_steps={size['max_steps']}",
                  f"train.seed={args.seed}", "train.checkpoint_every=200", *args.overrides]
     return load_config(path, overrides)
 
