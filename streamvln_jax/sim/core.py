@@ -27,21 +27,10 @@ COLLISION_EPS = 1e-5  # REFERENCE Part II §3: collided = |d_actual|^2 + 1e-5 < 
 
 
 @dataclasses.dataclass(frozen=True)
-class EnvParams:
-    """Static simulator parameters (hashable: a static argument of jit). Built from a SimConfig."""
+class EnvParams(SimConfig):
+    """Static simulator parameters (hashable: a static argument of jit): a SimConfig plus the collision
+    resolution, which is an implementation detail rather than an experiment setting."""
 
-    height: int = 384
-    width: int = 384
-    hfov: float = 79.0
-    squash_from: tuple = (480, 640)
-    forward_step: float = 0.25
-    turn_angle: float = 15.0
-    max_steps: int = 500
-    success_distance: float = 3.0
-    allow_sliding: bool = True
-    camera_height: float = 1.25
-    max_depth: float = 10.0
-    render: bool = True
     substeps: int = 10  # forward sub-moves of 2.5 cm for collision and sliding
 
     @classmethod
