@@ -46,11 +46,27 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
     return x * cos + rotated * sin
 
 
+# Path choice by static shape: up to this many scores per (row, head), T * S, the one-shot path runs (decode:
+# T <= 16 over a 4,096-slot cache); above it the blocked path, whose float32 scores are one tile. On CPU the
+# blocked path was faster from T = 16 up (tools/bench_model.py); 256 x 256 tiles were the fastest there.
+ONE_SHOT_MAX_SCORES = 1 << 16
+Q_BLOCK = 256
+KV_BLOCK = 256
+
+
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
     """Grouped-query attention. q [B,T,H,D], k/v [B,S,KV,D], mask bool [B,T,S] (True = attend) or None.
 
-    Scores and softmax in float32 (as the reference's eager/flash kernels accumulate).
+    Scores and softmax in float32 (as the reference's eager/flash kernels accumulate). Small T*S runs the
+    one-shot path; long prefills and training run `blocked_attention` (same math, memory bounded by a block).
     """
+    if q.shape[1] * k.shape[1] <= ONE_SHOT_MAX_SCORES:
+        return one_shot_attention(q, k, v, mask)
+    return blocked_attention(q, k, v, mask)
+
+
+def one_shot_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
+    """Materialises float32 scores [B, KV, G, T, S]; a fully masked query row averages v over all S slots."""
     b, t, h, d = q.shape
     kv = k.shape[2]
     qg = q.reshape(b, t, kv, h // kv, d)
@@ -60,6 +76,81 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) 
     probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
     out = jnp.einsum("bkgts,bskd->btkgd", probs, v)
     return out.reshape(b, t, h, d)
+
+
+def blocked_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None,
+                      q_block: int = Q_BLOCK, kv_block: int = KV_BLOCK) -> jax.Array:
+    """`one_shot_attention`'s result with float32 scores of one [q_block, kv_block] tile at a time.
+
+    Query blocks run in sequence (lax.map); within one, key/value blocks are folded by an online softmax
+    (running max m, running sum l, rescaled float32 accumulator). A tile whose mask is all False is skipped
+    (causal upper triangle, empty cache slots): it adds exactly 0 to every row that attends anywhere. Rows
+    that attend nowhere get the one-shot path's value, the mean of v over all S slots. The tile body is
+    rematerialised, so under grad only the per-tile carries are saved, not the probabilities.
+    """
+    b, t, h, d = q.shape
+    s, kv = k.shape[1], k.shape[2]
+    g = h // kv
+    q_block, kv_block = min(q_block, t), min(kv_block, s)
+    nq, nk = -(-t // q_block), -(-s // kv_block)
+    t_pad, s_pad = nq * q_block, nk * kv_block
+    mask = jnp.ones((b, t, s), bool) if mask is None else jnp.broadcast_to(mask, (b, t, s))
+    qg = _pad_axis(q.reshape(b, t, kv, g, d), 1, t_pad)
+    k_p, v_p = _pad_axis(k, 1, s_pad), _pad_axis(v, 1, s_pad)
+    mask_p = _pad_axis(_pad_axis(mask, 1, t_pad), 2, s_pad)  # padding: False
+    scale = d**-0.5
+
+    def tile(carry, j, q_i, mask_i):
+        m, l, acc = carry  # [B,KV,G,Tq], [B,KV,G,Tq], [B,KV,G,Tq,D]
+        k_j = jax.lax.dynamic_slice_in_dim(k_p, j * kv_block, kv_block, axis=1)
+        v_j = jax.lax.dynamic_slice_in_dim(v_p, j * kv_block, kv_block, axis=1)
+        mask_ij = jax.lax.dynamic_slice_in_dim(mask_i, j * kv_block, kv_block, axis=2)
+        scores = jnp.einsum("btkgd,bskd->bkgts", q_i, k_j, preferred_element_type=F32) * scale
+        scores = jnp.where(mask_ij[:, None, None, :, :], scores, -jnp.inf)
+        # The result does not depend on the shift, so no gradient flows through the running max.
+        m_new = jax.lax.stop_gradient(jnp.maximum(m, scores.max(axis=-1)))
+        probs = jnp.exp(scores - m_new[..., None])
+        rescale = jnp.exp(m - m_new)
+        l = l * rescale + probs.sum(axis=-1)
+        acc = acc * rescale[..., None] + jnp.einsum("bkgts,bskd->bkgtd", probs.astype(v.dtype), v_j,
+                                                    preferred_element_type=F32)
+        return m_new, l, acc
+
+    tile = jax.checkpoint(tile, prevent_cse=False)
+
+    def query_block(i):
+        q_i = jax.lax.dynamic_slice_in_dim(qg, i * q_block, q_block, axis=1)
+        mask_i = jax.lax.dynamic_slice_in_dim(mask_p, i * q_block, q_block, axis=1)
+
+        def step(carry, j):
+            attends = jax.lax.dynamic_slice_in_dim(mask_i, j * kv_block, kv_block, axis=2).any()
+            carry = jax.lax.cond(attends, lambda c: tile(c, j, q_i, mask_i), lambda c: c, carry)
+            return carry, None
+
+        # m starts at NEG_INF (finite): exp(m - m_new) stays 0 or 1 even for tiles with no allowed key.
+        init = (jnp.full((b, kv, g, q_block), NEG_INF, F32), jnp.zeros((b, kv, g, q_block), F32),
+                jnp.zeros((b, kv, g, q_block, d), F32))
+        (_, l, acc), _ = jax.lax.scan(step, init, jnp.arange(nk))
+        out = acc / jnp.where(l > 0, l, 1.0)[..., None]  # l == 0 only for rows that attend nowhere
+        return jnp.moveaxis(out, 3, 1), l.transpose(0, 3, 1, 2) > 0  # [B,Tq,KV,G,D], [B,Tq,KV,G]
+
+    out, attended = jax.lax.map(query_block, jnp.arange(nq))  # [nq, B, Tq, ...]
+    out = jnp.moveaxis(out, 0, 1).reshape(b, t_pad, kv, g, d)[:, :t]
+    attended = jnp.moveaxis(attended, 0, 1).reshape(b, t_pad, kv, g)[:, :t]
+    # One-shot softmax over all-NEG_INF scores is uniform: the mean of v over the S real slots.
+    mean_v = jnp.mean(v.astype(F32), axis=1)[:, None, :, None, :]  # [B,1,KV,1,D]
+    out = jnp.where(attended[..., None], out, mean_v)
+    return out.astype(v.dtype).reshape(b, t, h, d)
+
+
+def _pad_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
+    """Zero/False-pad x along axis up to size (static)."""
+    extra = size - x.shape[axis]
+    if extra == 0:
+        return x
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, extra)
+    return jnp.pad(x, widths)
 
 
 def remat_policy(name: str):

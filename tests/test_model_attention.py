@@ -1,0 +1,142 @@
+"""Blocked (online-softmax) attention against the one-shot path and a float64 NumPy reference.
+
+Tolerances (relative L2, ||x - ref|| / ||ref||): float32 outputs 1e-5, float32 gradients 1e-4, bfloat16
+outputs 1e-2 against the float64 reference of the same bf16-rounded inputs (one bf16 rounding of the
+probabilities and of the output; measured 2.0e-3 blocked, 2.4e-3 one-shot)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from streamvln_jax.model import layers as L
+
+F32_TOL, GRAD_TOL, BF16_TOL = 1e-5, 1e-4, 1e-2
+
+
+def reference_attention(q, k, v, mask):
+    """Plain float64 GQA softmax attention; a query row with no allowed key averages v over all slots
+    (the one-shot path's uniform softmax over all-NEG_INF scores)."""
+    q, k, v = (np.asarray(x, np.float64) for x in (q, k, v))
+    b, t, h, d = q.shape
+    s, kv = k.shape[1], k.shape[2]
+    mask = np.ones((b, t, s), bool) if mask is None else np.asarray(mask)
+    out = np.zeros((b, t, h, d))
+    for head in range(h):
+        kh, vh = k[:, :, head // (h // kv)], v[:, :, head // (h // kv)]  # [B, S, D]
+        scores = np.einsum("btd,bsd->bts", q[:, :, head], kh) / np.sqrt(d)
+        scores = np.where(mask, scores, -np.inf)
+        top = scores.max(-1, keepdims=True)
+        weights = np.where(mask, np.exp(scores - np.where(np.isfinite(top), top, 0.0)), 0.0)
+        weights = np.where(mask.any(-1, keepdims=True), weights, 1.0)  # rows attending nowhere: uniform
+        out[:, :, head] = np.einsum("bts,bsd->btd", weights / weights.sum(-1, keepdims=True), vh)
+    return out
+
+
+def rel(x, ref):
+    x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
+    return float(np.linalg.norm(x - ref) / np.linalg.norm(ref))
+
+
+def random_case(seed, b, t, s, h, kv, d, kind, dtype=jnp.float32):
+    """q/k/v and a mask: 'random' (30% allowed, some rows fully masked), 'cache' (causal over the first
+    filled slots of a larger cache, padding query rows masked), or 'none'."""
+    rng = np.random.default_rng(seed)
+    q, k, v = (jnp.asarray(rng.normal(size=shape), dtype) for shape in ((b, t, h, d), (b, s, kv, d), (b, s, kv, d)))
+    if kind == "none":
+        return q, k, v, None
+    if kind == "random":
+        mask = rng.random((b, t, s)) < 0.3
+        mask[0, [1, t // 2, t - 1]] = False  # padding rows
+    else:
+        filled = min(s, t + 37)
+        slots, qpos = np.arange(s), filled - t + np.arange(t)
+        mask = (slots < filled)[None, None, :] & (slots[None, None, :] <= qpos[None, :, None])
+        mask = np.repeat(mask, b, axis=0)
+        mask[-1, t - 3:] = False  # a right-padded chunk
+    return q, k, v, jnp.asarray(mask)
+
+
+CASES = [  # (b, t, s, h, kv, d, mask kind, q_block, kv_block)
+    (2, 37, 100, 6, 2, 16, "random", 8, 16),    # GQA groups of 3, T and S not multiples of the blocks
+    (1, 19, 300, 4, 1, 8, "cache", 8, 32),      # S >> T, all query heads share one KV head, empty slots skipped
+    (2, 40, 40, 4, 4, 16, "none", 16, 16),      # no mask (SigLIP), MHA
+    (2, 33, 65, 8, 2, 16, "cache", 64, 64),     # one query block larger than T
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: f"T{c[1]}-S{c[2]}-H{c[3]}-KV{c[4]}-{c[6]}")
+def test_blocked_matches_one_shot_and_reference_float32(case):
+    b, t, s, h, kv, d, kind, qb, kb = case
+    q, k, v, mask = random_case(0, b, t, s, h, kv, d, kind)
+    blocked = jax.jit(functools.partial(L.blocked_attention, q_block=qb, kv_block=kb))(q, k, v, mask)
+    one_shot = jax.jit(L.one_shot_attention)(q, k, v, mask)
+    expected = reference_attention(q, k, v, mask)
+    assert blocked.shape == q.shape and blocked.dtype == q.dtype
+    assert rel(blocked, one_shot) < F32_TOL
+    assert rel(blocked, expected) < F32_TOL and rel(one_shot, expected) < F32_TOL
+
+
+def test_fully_masked_rows_average_all_values_like_one_shot():
+    q, k, v, mask = random_case(1, 2, 37, 100, 6, 2, 16, "random")
+    blocked = np.asarray(L.blocked_attention(q, k, v, mask, q_block=8, kv_block=16))
+    one_shot = np.asarray(L.one_shot_attention(q, k, v, mask))
+    mean_v = np.repeat(np.asarray(v).mean(axis=1), 3, axis=1)  # [B, H, D]: KV head of each query head
+    for row in (1, 18, 36):
+        assert np.isfinite(blocked[0, row]).all()
+        np.testing.assert_allclose(blocked[0, row], one_shot[0, row], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(blocked[0, row], mean_v[0], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["random", "cache"])
+def test_blocked_gradients_match_one_shot(kind):
+    q, k, v, mask = random_case(2, 2, 37, 100, 6, 2, 16, kind)
+    probe = jnp.asarray(np.random.default_rng(3).normal(size=q.shape), jnp.float32)
+
+    def loss(fn):
+        return lambda q, k, v: jnp.sum(fn(q, k, v, mask) * probe)
+
+    blocked = functools.partial(L.blocked_attention, q_block=8, kv_block=16)
+    got = jax.jit(jax.grad(loss(blocked), argnums=(0, 1, 2)))(q, k, v)
+    want = jax.grad(loss(L.one_shot_attention), argnums=(0, 1, 2))(q, k, v)
+    for name, g, w in zip("qkv", got, want):
+        assert np.isfinite(np.asarray(g)).all(), name
+        assert rel(g, w) < GRAD_TOL, name
+
+
+def test_bfloat16_within_recorded_tolerance():
+    q, k, v, mask = random_case(4, 2, 37, 100, 6, 2, 16, "cache", dtype=jnp.bfloat16)
+    expected = reference_attention(q.astype(jnp.float32), k.astype(jnp.float32), v.astype(jnp.float32), mask)
+    blocked = L.blocked_attention(q, k, v, mask, q_block=8, kv_block=16)
+    one_shot = L.one_shot_attention(q, k, v, mask)
+    assert blocked.dtype == jnp.bfloat16
+    assert rel(blocked.astype(jnp.float32), expected) < BF16_TOL
+    assert rel(one_shot.astype(jnp.float32), expected) < BF16_TOL
+    assert rel(blocked.astype(jnp.float32), one_shot.astype(jnp.float32)) < BF16_TOL
+
+
+def test_attention_picks_path_by_static_shape():
+    small = random_case(5, 1, 16, 64, 4, 2, 8, "cache")  # T*S = 1,024: one-shot
+    large = random_case(5, 1, 300, 300, 4, 2, 8, "cache")  # T*S = 90,000: blocked
+    assert 16 * 64 <= L.ONE_SHOT_MAX_SCORES < 300 * 300
+    assert "scan" not in str(jax.make_jaxpr(L.attention)(*small))
+    assert "scan" in str(jax.make_jaxpr(L.attention)(*large))
+    np.testing.assert_array_equal(L.attention(*small), L.one_shot_attention(*small))
+    assert rel(L.attention(*large), reference_attention(*large)) < F32_TOL
+
+
+def test_blocked_under_batch_sharding_on_8_devices():
+    devices = np.array(jax.devices()[:8])
+    if devices.size < 8:
+        pytest.skip("needs the 8 fake CPU devices of conftest.py")
+    mesh = Mesh(devices, ("data",))
+    q, k, v, mask = random_case(6, 8, 37, 100, 6, 2, 16, "cache")
+    rows = NamedSharding(mesh, P("data"))
+    q, k, v, mask = (jax.device_put(x, rows) for x in (q, k, v, mask))
+    fn = jax.jit(functools.partial(L.blocked_attention, q_block=8, kv_block=16), out_shardings=rows)
+    out = fn(q, k, v, mask)
+    assert out.sharding.is_equivalent_to(rows, out.ndim)
+    assert rel(out, reference_attention(q, k, v, mask)) < F32_TOL
