@@ -90,19 +90,19 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
     rgb, depth, poses, labels = [], [], [], []
     chunk = None
     for t in range(env.max_steps):
+        rgb.append(np.asarray(obs["rgb"]))
+        depth.append(np.asarray(obs["depth"], np.float32)[..., 0] * np.float32(env.max_depth))
+        poses.append(np.asarray(stepper.pose(state), np.float32))
         if t % 4 == 0:
             expert_drives = agent is None or rng.random() < beta
             if agent is not None:  # the agent sees every turn's frame, so its streaming context stays whole
-                agent_state, chunk = agent.act(agent_state, np.asarray(obs["rgb"])[None])
+                agent_state, chunk = agent.act(agent_state, rgb[-1][None], *agent_geometry(agent, env, depth, poses))
                 chunk = chunk[0]
             if stats is not None:
                 stats.expert_chunks += int(expert_drives)
                 stats.policy_chunks += int(not expert_drives)
         label, ostate = stepper.expert(scene, arrays, state, ostate)
         label = int(label)
-        rgb.append(np.asarray(obs["rgb"]))
-        depth.append(np.asarray(obs["depth"])[..., 0] * env.max_depth)
-        poses.append(np.asarray(stepper.pose(state)))
         if label == 0:
             if len(labels) + 1 > MAX_ACTIONS:
                 return None
@@ -113,6 +113,16 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
             action = label
         state, obs, _ = stepper.step(env, scene, arrays, state, action)
     return None
+
+
+def agent_geometry(agent, env, depth: list, poses: list) -> tuple:
+    """(depth [1, H, W] metres, pose [1, 4, 4], intrinsics [1, 4, 4]) of the latest frame for an agent that prunes
+    by voxels (agent.pruning != "none"), else () (REFERENCE Part I §5.7: float32)."""
+    if agent.static.agent.pruning == "none":
+        return ()
+    from streamvln_jax.sim.geometry import intrinsics_matrix
+
+    return depth[-1][None], poses[-1][None], intrinsics_matrix(env)[None]
 
 
 def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "oracle", beta: float = 0.5,

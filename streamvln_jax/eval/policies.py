@@ -34,6 +34,10 @@ class TurnInputs(NamedTuple):
     scenes: Any  # Scene [B]
     episodes: core.EpisodeArrays  # [B]
     turn: jax.Array  # i32 [] turn index
+    # Geometry for voxel pruning, None unless the policy needs it (needs_depth True); float32 (REFERENCE Part I §5.7)
+    depth: Any = None  # [B, H, W] metres, planar z-depth of the rendered frame
+    pose: Any = None  # [B, 4, 4] camera-to-world, OpenCV camera axes
+    intrinsics: Any = None  # [B, 4, 4] of the rendered frame
 
 
 def episode_seed(seed: int, scene_id: str, episode_id: str) -> int:
@@ -58,6 +62,7 @@ class OraclePolicy:
     env: core.EnvParams
     goal_radius: float = 0.25
     needs_rgb = False
+    needs_depth = False
 
     def initial_state(self, episodes: core.EpisodeArrays, seeds: np.ndarray, instructions: Sequence[str]):
         return jax.vmap(oracle.init_oracle_state)(episodes)
@@ -95,6 +100,7 @@ class RandomPolicy:
     """Uniform random actions, STOP allowed, seeded per episode (`episode_seed`) and turn."""
 
     needs_rgb = False
+    needs_depth = False
 
     def initial_state(self, episodes, seeds: np.ndarray, instructions: Sequence[str]):
         return jnp.asarray(seeds, jnp.uint32)
@@ -108,7 +114,10 @@ class RandomPolicy:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class AgentPolicy:
-    """The streaming agent: one `agent_step` per turn over all rows; finished rows are not stepped."""
+    """The streaming agent: one `agent_step` per turn over all rows; finished rows are not stepped.
+
+    With agent.pruning != "none" it needs depth, pose and intrinsics every turn (`needs_depth`), and its state
+    also counts the visual tokens pruning keeps (`stats`)."""
 
     agent: Any  # StreamingAgent (not part of the hash: `static` carries everything static)
     needs_rgb = True
@@ -119,14 +128,60 @@ class AgentPolicy:
     def __eq__(self, other):
         return isinstance(other, AgentPolicy) and other.agent.static == self.agent.static
 
+    @property
+    def needs_depth(self) -> bool:
+        return self.agent.static.agent.pruning != "none"
+
     def initial_state(self, episodes, seeds, instructions: Sequence[str]):
-        return self.agent.reset(list(instructions))
+        state = self.agent.reset(list(instructions))
+        if not self.needs_depth:
+            return state
+        zeros = jnp.zeros((self.agent.batch_size,), jnp.int32)
+        return state, {key: zeros for key in PRUNING_COUNTS}
 
     def turn(self, params, state, inputs: TurnInputs):
         from streamvln_jax.agent.core import agent_step
 
-        state, actions, _ = agent_step(self.agent.static, params, state, inputs.rgb, ~inputs.sim.done)
-        return state, actions
+        rows = ~inputs.sim.done
+        if not self.needs_depth:
+            state, actions, _ = agent_step(self.agent.static, params, state, inputs.rgb, rows)
+            return state, actions
+        agent_state, counts = state
+        stepped = agent_state.active & rows
+        agent_state, actions, _ = agent_step(self.agent.static, params, agent_state, inputs.rgb, rows,
+                                             inputs.depth, inputs.pose, inputs.intrinsics)
+        counts = {k: counts[k] + v for k, v in pruning_counts(self.agent.static, agent_state, stepped).items()}
+        return (agent_state, counts), actions
+
+    def stats(self, state) -> dict:
+        """Per-row pruning counts (int32 [B], see `pruning_counts`), or {} without pruning."""
+        return dict(state[1]) if self.needs_depth else {}
+
+
+PRUNING_COUNTS = ("memory_tokens", "memory_kept", "visual_tokens", "visual_kept")
+
+
+def pruning_counts(st, agent_state, stepped: jax.Array) -> dict:
+    """What pruning kept of the window's context after this turn, for the rows that took it (int32 [B] each):
+    memory_tokens / memory_kept over the memory frames at window starts with memory (the paper's Prune-Mem
+    share, REFERENCE Part I §6), visual_tokens / visual_kept over the memory and streaming frames the context
+    holds at every turn (Prune-All's share of visual tokens). Recomputes the agent's own keep mask
+    (`context_keep`) from the context's voxel map."""
+    from streamvln_jax.agent.core import context_keep
+
+    m, w, tpf = st.agent.memory_frames, st.agent.window_turns, st.tpf
+    turn = agent_state.turn - 1  # the turn just taken
+    in_window = turn % w
+    has_memory = turn - in_window > 0
+    frame = jnp.arange(m + w)[None, :]
+    present = jnp.where(frame < m, has_memory[:, None], frame - m <= in_window[:, None]) & stepped[:, None]
+    kept = context_keep(st, agent_state.context_voxels).sum(axis=2) * present  # [B, frames]
+    window_start = stepped & has_memory & (in_window == 0)
+    count = lambda x: x.astype(jnp.int32)  # noqa: E731
+    return {"memory_tokens": count(window_start * m * tpf),
+            "memory_kept": count(jnp.where(window_start, kept[:, :m].sum(axis=1), 0)),
+            "visual_tokens": count(present.sum(axis=1) * tpf),
+            "visual_kept": count(kept.sum(axis=1))}
 
 
 # ------------------------------------------------------------------------------------------------ imperative
@@ -174,20 +229,52 @@ class ImperativeRandom:
 
 
 class ImperativeAgent:
-    """A batch-1 StreamingAgent driven one turn at a time from the env's RGB frame."""
+    """A batch-1 StreamingAgent driven one turn at a time from the env's observation: the RGB frame, and with
+    pruning the depth (obs depth x max_depth, metres), the camera pose from `agent_pose` and the intrinsics of the
+    rendered frame, as the jitted rollout computes them."""
 
     def __init__(self, agent):
         if agent.batch_size != 1:
             raise ValueError("ImperativeAgent needs a StreamingAgent with batch_size=1")
         self.agent = agent
         self._state = None
+        self._counts: dict = {}
+        self._count = jax.jit(pruning_counts, static_argnums=0)
+
+    @property
+    def needs_depth(self) -> bool:
+        return self.agent.static.agent.pruning != "none"
 
     def begin(self, env, episode, seed: int) -> None:
         self._state = self.agent.reset([episode.instruction])
+        self._counts = {key: 0 for key in PRUNING_COUNTS} if self.needs_depth else {}
 
     def play_turn(self, env, obs, turn: int):
-        self._state, actions = self.agent.act(self._state, obs["rgb"][None])
+        if not self.needs_depth:
+            self._state, actions = self.agent.act(self._state, obs["rgb"][None])
+            return play_chunk(env, obs, actions[0])
+        stepped = np.asarray(self._state.active)
+        geometry = observation_geometry(env, obs)
+        self._state, actions = self.agent.act(self._state, obs["rgb"][None], *(g[None] for g in geometry))
+        for key, value in self._count(self.agent.static, self._state, stepped).items():
+            self._counts[key] += int(value[0])
         return play_chunk(env, obs, actions[0])
+
+    def stats(self) -> dict:
+        """The episode's pruning counts so far (as `AgentPolicy.stats`), {} without pruning."""
+        return dict(self._counts)
+
+
+def observation_geometry(env, obs) -> tuple:
+    """(depth [H, W] metres, pose [4, 4], intrinsics [4, 4]), float32, from a GridEnv and its observation
+    (obs depth is metres / max_depth, as habitat's normalize_depth, REFERENCE Part I §5.7)."""
+    from streamvln_jax.sim.geometry import camera_to_world, intrinsics_matrix, quaternion_to_yaw
+
+    params = env.params
+    position, rotation = env.agent_pose()
+    depth = np.asarray(obs["depth"], np.float32)[..., 0] * np.float32(params.max_depth)
+    pose = np.asarray(camera_to_world(position, np.float32(quaternion_to_yaw(rotation)), params.camera_height))
+    return depth, pose.astype(np.float32), intrinsics_matrix(params)
 
 
 # ------------------------------------------------------------------------------------------------ tiny checkpoints

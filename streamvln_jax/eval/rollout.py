@@ -1,7 +1,7 @@
 """Jitted batched rollouts: a policy and GridWorld-CE for a whole batch of episodes as one compiled program.
 
-`lax.scan` over turns; each turn renders one frame per row (only if the policy looks), asks the policy for a
-chunk of up to 4 actions, and takes 4 simulator steps (REFERENCE Part I §5.3: one model call, then its actions
+`lax.scan` over turns; each turn renders one frame per row (only if the policy looks; with depth, camera pose
+and intrinsics when the policy prunes by voxels, `needs_depth`), asks the policy for a chunk of up to 4 actions, and takes 4 simulator steps (REFERENCE Part I §5.3: one model call, then its actions
 one by one). Rows are episodes (possibly of different scenes: every row carries its own padded scene), finished
 rows are masked, and the VLN-CE metrics are computed in the graph (`metrics_jax`, REFERENCE Part II §2).
 
@@ -25,6 +25,7 @@ from streamvln_jax.eval.metrics_jax import episode_metrics_jax
 from streamvln_jax.eval.policies import CHUNK, NO_ACTION, TurnInputs, episode_seed
 from streamvln_jax.sim import core
 from streamvln_jax.sim.geodesic import grid_graph
+from streamvln_jax.sim.geometry import camera_to_world, intrinsics_matrix
 from streamvln_jax.sim.scene import Scene, load_scene, pad_scene
 
 GRID_MULTIPLE = 64  # grids are padded up to a multiple of this, so nearby scene sizes share an executable
@@ -118,7 +119,15 @@ def rollout(env: core.EnvParams, policy, turns: int, policy_params, policy_state
     v_reset = jax.vmap(lambda s, e: core.reset(quiet, s, e)[0])
     v_step = jax.vmap(lambda s, e, st, a: core.step(quiet, s, e, st, a)[0])
     v_geo = jax.vmap(core.distance_to_goal)
-    v_render = jax.vmap(lambda s, st: core.render(env, s, st.position, st.yaw)[0])
+    v_render = jax.vmap(lambda s, st: core.render(env, s, st.position, st.yaw))
+    needs_depth = getattr(policy, "needs_depth", False)
+
+    def observe(sim, inputs):
+        if needs_depth:  # one render gives both
+            rgb, depth = v_render(scenes, sim)
+            return inputs._replace(rgb=rgb, depth=observed_depth(env, depth), pose=camera_poses(env, sim),
+                                   intrinsics=jnp.broadcast_to(intrinsics_matrix(env), (len(valid), 4, 4)))
+        return inputs._replace(rgb=v_render(scenes, sim)[0]) if policy.needs_rgb else inputs
 
     sim = v_reset(scenes, episodes)
     sim = sim._replace(done=sim.done | ~valid)  # padding rows never move
@@ -131,12 +140,11 @@ def rollout(env: core.EnvParams, policy, turns: int, policy_params, policy_state
 
     def turn(carry, index):
         sim, state = carry
-        rgb = v_render(scenes, sim) if policy.needs_rgb else None
-        state, chunk = policy.turn(policy_params, state, TurnInputs(rgb, sim, scenes, episodes, index))
+        state, chunk = policy.turn(policy_params, state, observe(sim, TurnInputs(None, sim, scenes, episodes, index)))
         sim, outputs = jax.lax.scan(sub_step, sim, jnp.asarray(chunk, jnp.int32).T)
         return (sim, state), outputs
 
-    (sim, _), (actions, positions, geodesic, acted) = jax.lax.scan(turn, (sim, policy_state), jnp.arange(turns))
+    (sim, state), (actions, positions, geodesic, acted) = jax.lax.scan(turn, (sim, policy_state), jnp.arange(turns))
     # [turns, 4, B, ...] -> [B, T, ...]
     flat = lambda x: jnp.moveaxis(x.reshape((turns * CHUNK,) + x.shape[2:]), 0, 1)  # noqa: E731
     acted, actions, positions, geodesic = _compact(*map(flat, (acted, actions, positions, geodesic)))
@@ -146,8 +154,21 @@ def rollout(env: core.EnvParams, policy, turns: int, policy_params, policy_state
     trajectory_valid = jnp.concatenate([valid[:, None], acted & valid[:, None]], axis=1)
     metrics = jax.vmap(lambda p, g, m, s, gl, gm: episode_metrics_jax(p, g, m, s, gl, gm, env.success_distance))(
         positions, geodesic, trajectory_valid, sim.stopped, episodes.gt_locations, episodes.gt_mask)
+    stats = policy.stats(state) if hasattr(policy, "stats") else {}
     return {"actions": jnp.where(acted, actions, NO_ACTION), "positions": positions, "geodesic": geodesic,
-            "steps": jnp.sum(acted, axis=1).astype(jnp.int32), "stopped": sim.stopped & valid, "metrics": metrics}
+            "steps": jnp.sum(acted, axis=1).astype(jnp.int32), "stopped": sim.stopped & valid, "metrics": metrics,
+            "policy_stats": stats}
+
+
+def observed_depth(env: core.EnvParams, depth: jax.Array) -> jax.Array:
+    """Rendered depth [B, H, W, 1] metres -> [B, H, W] float32 metres (planar z-depth, as GridEnv's observation
+    times max_depth; REFERENCE Part I §5.7: kept float32)."""
+    return depth[..., 0].astype(jnp.float32)
+
+
+def camera_poses(env: core.EnvParams, sim: core.State) -> jax.Array:
+    """[B, 4, 4] float32 camera-to-world of each row's camera (OpenCV axes), from the simulator state."""
+    return jax.vmap(lambda p, y: camera_to_world(p, y, env.camera_height))(sim.position, sim.yaw)
 
 
 _PROGRAMS: dict = {}
@@ -203,7 +224,16 @@ def records_from_arrays(batch: Batch, out: dict) -> list:
             "actions": [int(a) for a in out["actions"][b, :steps]],
             "positions": np.asarray(out["positions"][b, : steps + 1]),
         })
+        if out.get("policy_stats"):
+            records[-1]["pruning"] = pruning_record({k: int(v[b]) for k, v in out["policy_stats"].items()})
     return records
+
+
+def pruning_record(counts: dict) -> dict:
+    """The counts of `policies.pruning_counts` plus the pruned shares (nan when nothing was counted)."""
+    share = lambda kept, total: 1.0 - kept / total if total else math.nan  # noqa: E731
+    return {**counts, "memory_pruned": share(counts["memory_kept"], counts["memory_tokens"]),
+            "visual_pruned": share(counts["visual_kept"], counts["visual_tokens"])}
 
 
 def _py(value):

@@ -135,12 +135,25 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
             bar.close()
     finally:
         writer.close()
-    summary = summarize(read_results(options.out_dir))
+    records = read_results(options.out_dir)
+    summary = summarize(records)
+    summary.update(pruning_summary(records))
     summary.update({"policy": bundle.name, "rank_episodes": len(mine), "evaluated_now": len(written)})
     name = SUMMARY if options.world_size == 1 else f"summary.rank{options.rank}.json"
     with open(os.path.join(options.out_dir, name), "w", encoding="utf-8") as f:
         json.dump(summary, f, indent=1)
     return summary
+
+
+def pruning_summary(records: Sequence[dict]) -> dict:
+    """Shares of memory and visual tokens pruned over all records that carry pruning counts ({} if none)."""
+    counted = [r["pruning"] for r in records if isinstance(r.get("pruning"), dict)]
+    if not counted:
+        return {}
+    total = {k: sum(c[k] for c in counted) for k in ("memory_tokens", "memory_kept", "visual_tokens", "visual_kept")}
+    share = lambda kept, tokens: 1.0 - kept / tokens if tokens else float("nan")  # noqa: E731
+    return {"memory_pruned": share(total["memory_kept"], total["memory_tokens"]),
+            "visual_pruned": share(total["visual_kept"], total["visual_tokens"])}
 
 
 def write_video(out_dir: str, env, store, episode, record: dict) -> str:
@@ -178,6 +191,7 @@ def run_imperative(env, policy, episodes: Sequence, seed: int = 0, max_steps: in
     """The reference loop: one episode at a time over a GridEnv, a policy turn then its actions one by one
     (REFERENCE Part I §5.3). Records have the same keys as the jitted runner's."""
     from streamvln_jax.eval.policies import episode_seed
+    from streamvln_jax.eval.rollout import pruning_record
 
     records = []
     env = _RecordingEnv(env)
@@ -197,6 +211,9 @@ def run_imperative(env, policy, episodes: Sequence, seed: int = 0, max_steps: in
             "metrics": metrics, "steps": len(actions), "actions": actions,
             "positions": np.stack(env.positions),
         })
+        counts = policy.stats() if hasattr(policy, "stats") else {}
+        if counts:
+            records[-1]["pruning"] = pruning_record(counts)
     return records
 
 
@@ -222,4 +239,8 @@ class _RecordingEnv:
 
 
 def print_summary(summary: dict) -> None:
-    print(format_summary(summary))
+    line = format_summary(summary)
+    if "memory_pruned" in summary:
+        line += (f"  pruned: memory {100 * summary['memory_pruned']:.1f}%  "
+                 f"visual {100 * summary['visual_pruned']:.1f}%")
+    print(line)
