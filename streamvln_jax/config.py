@@ -96,6 +96,9 @@ class AgentConfig:
     prune_threshold: float = 0.1
     depth_reduce: str = "center"
     max_depth: float = 10.0
+    # The window-start prefill runs at the shortest of this many fixed chunk lengths that holds its kept tokens
+    # (pruned and absent memory tokens compacted away); 1 = always the full length. docs/pruning.md
+    prefill_buckets: int = 4
 
 
 @dataclass(frozen=True)

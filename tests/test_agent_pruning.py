@@ -87,7 +87,7 @@ def run_agent(params, tokenizer, model_cfg, turns, **options):
         state, actions, aux = agent.act_with_aux(state, frame_for(t), depth[None], pose[None], K[None])
         log.append(dict(phrase=int(aux["phrase"][0]), actions=actions[0].tolist(),
                         hidden=np.asarray(aux["hidden"][0]), slots=np.asarray(state.context_slots[0]),
-                        valid=np.asarray(state.cache.valid[0])))
+                        valid=np.asarray(state.cache.valid[0]), length=int(state.cache.length[0])))
     return agent, log
 
 
@@ -184,11 +184,29 @@ def test_memory_pruning_equals_removing_the_pruned_tokens(tokenizer):
         keep = np.ones_like(ctx, bool)
         keep[:MEM] = algorithm1(ctx[:MEM].reshape(MEM, G, G), stride, PRUNE["prune_threshold"]).reshape(MEM, TPF)
         pruned += int((~keep).sum())
+        # Compacted window start: exactly the kept memory tokens have cache slots.
+        np.testing.assert_array_equal(log[first]["slots"][:MEM] >= 0, keep[:MEM])
         for upto in sorted({first, min(first + 3, turns - 1), min(first + 7, turns - 1)}):
             check_cache_validity(log[upto], keep)
             expected = reference_hidden(params, tokenizer, model_cfg, log, first, upto, keep)
             worst = max(worst, relative_error(log[upto]["hidden"], expected))
     assert pruned > 0 and worst < TOL, (pruned, worst)
+
+
+def test_compacted_window_start_equals_the_full_length_chunk(tokenizer):
+    """prefill_buckets=4 (kept tokens gathered into the shortest fixed chunk) == prefill_buckets=1 (the full
+    chunk, pruned tokens masked in place): same actions and decision states, fewer slots. (Without pruning the
+    short chunks are covered by test_agent.py's comparison with full recomputation.)"""
+    model_cfg = model_with_layers(2)
+    params = never_stop(M.init_params(model_cfg, jax.random.key(3), scale=0.1), tokenizer)
+    options = dict(pruning="memory", prune_stride=4, **PRUNE)
+    _, short = run_agent(params, tokenizer, model_cfg, 10, prefill_buckets=4, **options)
+    _, full = run_agent(params, tokenizer, model_cfg, 10, prefill_buckets=1, **options)
+    for a, b in zip(short, full):
+        assert a["actions"] == b["actions"]
+        assert relative_error(a["hidden"], b["hidden"]) < TOL
+    pruned = int((full[8]["slots"][:MEM] >= 0).sum() - (short[8]["slots"][:MEM] >= 0).sum())
+    assert pruned > 0 and full[8]["length"] - short[8]["length"] == pruned
 
 
 def test_all_pruning_invalidates_superseded_tokens_and_equals_removal(tokenizer):

@@ -289,12 +289,24 @@ def visual_slots(st: AgentStatic, vidx: jax.Array, base: jax.Array, num_visual: 
     return jnp.full((b, num_visual), -1, jnp.int32).at[jnp.arange(b)[:, None], where].set(slot, mode="drop")
 
 
-def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Array, text: jax.Array,
-            text_len: jax.Array, visual: jax.Array, out_len: int, visual_keep: jax.Array | None = None):
-    """Prefill a chunk for the rows with text_len > 0. Returns (cache, next_pos, hidden state at the last slot).
+def chunk_lengths(st: AgentStatic, out_len: int) -> tuple[int, ...]:
+    """The fixed lengths a window-start chunk may run at: the text and current frame, plus 1/n, 2/n, ..., n/n of
+    the memory slots (n = agent.prefill_buckets; 1 = always the full length)."""
+    n, mem = st.agent.prefill_buckets, st.memory_tokens
+    return tuple(out_len - mem + -(-k * mem // n) for k in range(1, n + 1))
 
-    visual_keep [B, M] (optional) masks visual tokens: a pruned token takes its slot and position but is never
-    attended to, exactly as if removed with the positions of the rest kept (DESIGN principle 5)."""
+
+def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Array, text: jax.Array,
+            text_len: jax.Array, visual: jax.Array, out_len: int, visual_keep: jax.Array | None = None,
+            lengths: tuple[int, ...] | None = None):
+    """Prefill a chunk for the rows with text_len > 0. Returns (cache, next_pos, hidden state at the last token,
+    cache slot of each visual token [B, visual] (-1: pruned or absent)).
+
+    visual_keep [B, M] (optional) masks visual tokens: a pruned token is never attended to, exactly as if
+    removed with the positions of the rest kept (DESIGN principle 5). With several `lengths`, the kept tokens are
+    gathered to the front with their own RoPE positions and the chunk runs at the shortest of those static lengths
+    that holds every row (one `lax.switch` branch per length), so pruned and absent tokens cost neither compute
+    nor slots; otherwise a pruned token keeps its slot, masked."""
     ids, vidx, count = expand_placeholders(st, text, text_len, out_len)
     embeds = splice_visual(embed_tokens(st.model, params, ids), visual, vidx)
     positions = next_pos[:, None] + jnp.arange(out_len, dtype=jnp.int32)[None, :]
@@ -302,15 +314,33 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     if visual_keep is not None:
         kept = jnp.take_along_axis(visual_keep, jnp.maximum(vidx, 0), axis=1)
         real = real & jnp.where(vidx >= 0, kept, True)
-    hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, count)
-    last = jnp.take_along_axis(hidden, jnp.maximum(count - 1, 0)[:, None, None], axis=1)[:, 0]
-    return cache, next_pos + count, last
+    lengths = lengths or (out_len,)
+    compact = len(lengths) > 1
+    if compact:
+        order = jnp.argsort(~real, axis=1, stable=True)  # kept tokens first, in sequence order
+        embeds = jnp.take_along_axis(embeds, order[:, :, None], axis=1)
+        positions, real, vidx = (jnp.take_along_axis(x, order, axis=1) for x in (positions, real, vidx))
+        vidx = jnp.where(real, vidx, -1)
+    written = real.sum(axis=1).astype(jnp.int32) if compact else count  # slots each row advances
+
+    def run(n):
+        def go(cache):
+            hidden, cache = cached_forward(st.model, params, cache, embeds[:, :n], positions[:, :n], real[:, :n],
+                                           written)
+            return cache, jnp.take_along_axis(hidden, jnp.maximum(written - 1, 0)[:, None, None], axis=1)[:, 0]
+        return go
+
+    slots = visual_slots(st, vidx, cache.length, visual.shape[1])
+    branch = jnp.searchsorted(jnp.asarray(lengths), written.max())
+    cache, last = jax.lax.switch(jnp.minimum(branch, len(lengths) - 1), [run(n) for n in lengths], cache)
+    return cache, next_pos + count, last, slots
 
 
 def window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array, phrase: jax.Array,
                  frame: jax.Array, frame_vox: jax.Array):
-    """Reset the rows' caches and prefill system + instruction + memory + the current frame. With pruning, the
-    context's voxel map restarts as [memory frames, current frame, nothing yet] and its pruned tokens are masked.
+    """Reset the rows' caches and prefill system + instruction + memory + the current frame, at the shortest
+    fixed chunk length that holds it (`chunk_lengths`). With pruning, the context's voxel map restarts as
+    [memory frames, current frame, nothing yet] and its pruned tokens are left out.
     Returns (cache, next_pos, last hidden, context_voxels, context_slots)."""
     m, w, tpf, b = st.agent.memory_frames, st.agent.window_turns, st.tpf, st.batch_size
     cache = kvc.reset_rows(state.cache, rows)
@@ -320,17 +350,17 @@ def window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Arr
     text = state.start_ids[rb, has_memory, phrase]
     text_len = jnp.where(rows, state.start_len[rb, has_memory, phrase], 0)
     visual = jnp.concatenate([memory_tokens(st, state), frame.astype(state.store_tokens.dtype)], axis=1)
+    lengths = chunk_lengths(st, st.start_chunk)
     if st.agent.pruning == "none":
-        out = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk)
-        return out + (state.context_voxels, state.context_slots)
+        cache, next_pos, last, _ = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk,
+                                           lengths=lengths)
+        return cache, next_pos, last, state.context_voxels, state.context_slots
     empty = jnp.full((b, w - 1, tpf), -1, jnp.int32)
     ctx_vox = jnp.concatenate([memory_voxels(st, state), frame_vox[:, None], empty], axis=1)
     ctx_vox = jnp.where(rows[:, None, None], ctx_vox, state.context_voxels)
     keep = context_keep(st, ctx_vox)
-    _, vidx, _ = expand_placeholders(st, text, text_len, st.start_chunk)
-    vslots = visual_slots(st, vidx, cache.length, st.memory_tokens + tpf)
-    cache, next_pos, last = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk,
-                                    visual_keep=chunk_keep(st, keep, jnp.full((b,), m, jnp.int32)))
+    cache, next_pos, last, vslots = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk,
+                                            chunk_keep(st, keep, jnp.full((b,), m, jnp.int32)), lengths)
     ctx_slots = jnp.concatenate([vslots[:, :st.memory_tokens].reshape(b, m, tpf), vslots[:, None, st.memory_tokens:],
                                  empty], axis=1)
     ctx_slots = jnp.where(rows[:, None, None], ctx_slots, state.context_slots)
@@ -353,13 +383,14 @@ def later_turn(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array
     """Prefill the closing tail of the last reply, the turn prompt and the current frame. With pruning="all", the
     new frame joins the context's voxel map first and the older duplicates it supersedes are invalidated in the
     cache (REFERENCE Part I §6, Prune-All). Returns like `window_start`."""
-    b, tpf = st.batch_size, st.tpf
+    b = st.batch_size
     text = jnp.concatenate([state.tail, state.turn_ids[phrase]], axis=1)
     text_len = jnp.where(rows, st.layout.tail + state.turn_len[phrase], 0)
     visual = jnp.concatenate([jnp.zeros((b, st.memory_tokens, frame.shape[-1]), frame.dtype), frame], axis=1)
     if st.agent.pruning == "none":
-        out = prefill(st, params, state.cache, state.next_pos, text, text_len, visual, st.turn_chunk)
-        return out + (state.context_voxels, state.context_slots)
+        cache, next_pos, last, _ = prefill(st, params, state.cache, state.next_pos, text, text_len, visual,
+                                           st.turn_chunk)
+        return cache, next_pos, last, state.context_voxels, state.context_slots
     rb = jnp.arange(b)
     index = st.agent.memory_frames + state.turn % st.agent.window_turns
     ctx_vox = state.context_voxels.at[rb, index].set(
@@ -368,10 +399,8 @@ def later_turn(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array
     cache = state.cache
     if st.agent.pruning == "all":
         cache = invalidate_pruned(st, cache, rows, keep, state.context_slots)
-    _, vidx, _ = expand_placeholders(st, text, text_len, st.turn_chunk)
-    vslots = visual_slots(st, vidx, cache.length, st.memory_tokens + tpf)
-    cache, next_pos, last = prefill(st, params, cache, state.next_pos, text, text_len, visual, st.turn_chunk,
-                                    visual_keep=chunk_keep(st, keep, index))
+    cache, next_pos, last, vslots = prefill(st, params, cache, state.next_pos, text, text_len, visual,
+                                            st.turn_chunk, chunk_keep(st, keep, index))
     ctx_slots = state.context_slots.at[rb, index].set(
         jnp.where(rows[:, None], vslots[:, st.memory_tokens:], state.context_slots[rb, index]))
     return cache, next_pos, last, ctx_vox, ctx_slots
