@@ -5,8 +5,12 @@ batch 1, the same weights in both frameworks. Prefill = a full causal forward ov
 the last token's logits (T = 200 and 1,900); decode = a prefill, then N single-token steps (ours: the jitted
 `cached_forward` on our fixed-shape KV cache, greedy next token on device; transformers: its DynamicCache).
 One frame through SigLIP + projector + pooling is timed too. Warm-up (compilation) is excluded.
+Attention alone (one layer's call, Qwen2-0.5B heads, float32, batch 1): the one-shot path against the blocked
+online-softmax path at the agent's window-start prefill (T = 1,864 queries over an S = 4,096-slot cache), time
+and compiled temp bytes (XLA memory_analysis), forward and forward+grad.
 
     python tools/bench_model.py                      # CPU table, JSON to runs/bench/bench_model_cpu.json
+    python tools/bench_model.py --attention-only     # just the attention table (~1 min)
     python tools/bench_model.py --gpu-7b             # 7B shapes, bf16, batch 1 and 32 (< 4 min on an H100)
 
 --gpu-7b: random bf16 weights made on the device leaf by leaf (no host copy), prefill ms for each batch and
@@ -179,10 +183,77 @@ def bench_cpu(args) -> dict:
         print(f"{name:<34}{a:>12.1f}{b:>14.1f}{a / b:>13.2f}", flush=True)
     print(f"(ms; decode: prompt {prompt.shape[1]} tokens, then {args.decode_steps} timed greedy steps; "
           "ratio < 1: ours is faster)")
+    attention = bench_attention(args)
     ours, theirs = {k: a for k, a, _ in rows}, {k: b for k, _, b in rows}
-    return {"mode": "cpu", "config": "mid (Qwen2-0.5B dims, SigLIP 384/6 layers)", "dtype": "float32",
+    return {"mode": "cpu", "attention": attention, "config": "mid (Qwen2-0.5B dims, SigLIP 384/6 layers)", "dtype": "float32",
             "batch": 1, "logits_rel_err": err, "ours": ours, "transformers": theirs,
             "ratio_ours_over_transformers": {k: a / b for k, a, b in rows}}
+
+
+# ------------------------------------------------------------------------------------------------------
+# CPU: one-shot vs blocked attention
+
+
+def _attention_inputs(t: int, s: int, heads: int, kv_heads: int, head_dim: int, filled: int, seed: int = 0):
+    """Random float32 q/k/v and a cache mask: slots 0..filled-1 hold positions 0..filled-1, the T queries are
+    the last T of them (causal); slots from `filled` on are empty."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    q = jnp.asarray(rng.normal(size=(1, t, heads, head_dim)), jnp.float32)
+    k, v = (jnp.asarray(rng.normal(size=(1, s, kv_heads, head_dim)), jnp.float32) for _ in range(2))
+    slots, qpos = np.arange(s), filled - t + np.arange(t)
+    mask = (slots < filled)[None, None, :] & (slots[None, None, :] <= qpos[None, :, None])
+    return q, k, v, jnp.asarray(mask)
+
+
+def _compiled_ms_and_temp(fn, inputs, reps: int) -> tuple[float, int]:
+    import jax
+
+    compiled = jax.jit(fn).lower(*inputs).compile()
+    temp = compiled.memory_analysis().temp_size_in_bytes
+    jax.block_until_ready(compiled(*inputs))
+    return 1e3 * _timed(lambda: jax.block_until_ready(compiled(*inputs)), reps), int(temp)
+
+
+def bench_attention(args) -> dict:
+    """One-shot vs blocked attention rows: time (ms) and temp bytes, ratio blocked / one-shot."""
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax
+    import jax.numpy as jnp
+
+    from streamvln_jax.convert.tiny_writer import MID
+    from streamvln_jax.model import layers as L
+
+    c = MID.llm
+    t, s = args.attn_queries, args.attn_slots
+    cases = [("window start, fwd", t, "fwd"), ("window start, full cache, fwd", s, "fwd"),
+             ("window start, fwd+grad", t, "grad")]
+
+    def grad_of(fn):
+        def loss(q, k, v, mask):
+            return jnp.sum(fn(q, k, v, mask) * q)
+        return jax.grad(loss, argnums=(0, 1, 2))
+
+    print(f"\nattention, {c.num_heads} heads / {c.num_kv_heads} KV x {c.head_dim}, float32, batch 1, T={t}, S={s}, "
+          f"blocked tiles {L.Q_BLOCK}x{L.KV_BLOCK} ({jax.devices()[0].platform})")
+    print(f"{'':<32}{'one-shot ms':>12}{'blocked ms':>12}{'ratio':>7}{'one-shot MB':>13}{'blocked MB':>12}{'ratio':>7}")
+    rows = {}
+    for name, filled, mode in cases:
+        inputs = _attention_inputs(t, s, c.num_heads, c.num_kv_heads, c.head_dim, filled)
+        fns = (L.one_shot_attention, L.blocked_attention)
+        if mode == "grad":
+            fns = tuple(grad_of(f) for f in fns)
+        (ms_a, temp_a), (ms_b, temp_b) = (_compiled_ms_and_temp(f, inputs, args.attn_reps) for f in fns)
+        rows[name] = {"filled_slots": filled, "one_shot_ms": ms_a, "blocked_ms": ms_b, "one_shot_temp_bytes": temp_a,
+                      "blocked_temp_bytes": temp_b, "time_ratio": ms_b / ms_a, "temp_ratio": temp_b / temp_a}
+        print(f"{name:<32}{ms_a:>12.1f}{ms_b:>12.1f}{ms_b / ms_a:>7.2f}{temp_a / 1e6:>13.1f}{temp_b / 1e6:>12.1f}"
+              f"{temp_b / temp_a:>7.3f}", flush=True)
+    print("(ratio = blocked / one-shot; MB = XLA temp bytes of the compiled call; window start: the cache holds "
+          f"the T prefilled tokens, the other {s - t} slots empty; full cache: all {s} slots valid)")
+    return {"shape": {"T": t, "S": s, "heads": c.num_heads, "kv_heads": c.num_kv_heads, "head_dim": c.head_dim},
+            "tiles": [L.Q_BLOCK, L.KV_BLOCK], "rows": rows}
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -342,13 +413,19 @@ def main(argv=None) -> int:
     parser.add_argument("--capacity", type=int, default=2048, help="--gpu-7b: cache capacity (slots)")
     parser.add_argument("--reps", type=int, default=3, help="--gpu-7b: timed prefill repetitions")
     parser.add_argument("--peak-bw", type=float, default=3.35e12, help="peak HBM bandwidth, B/s (H100 SXM)")
+    parser.add_argument("--attention-only", action="store_true", help="CPU: only the one-shot vs blocked table")
+    parser.add_argument("--attn-queries", type=int, default=1864, help="attention rows: queries T (window start)")
+    parser.add_argument("--attn-slots", type=int, default=4096, help="attention rows: cache slots S")
+    parser.add_argument("--attn-reps", type=int, default=3, help="attention rows: timed repetitions (median)")
     parser.add_argument("--json", default=None, help="output JSON (default runs/bench/bench_model_<mode>.json)")
     args = parser.parse_args(argv)
     if args.decode_steps is None:
         args.decode_steps = 64 if args.gpu_7b else 8
     sys.path.insert(0, str(ROOT))
-    result = bench_gpu_7b(args) if args.gpu_7b else bench_cpu(args)
-    out = Path(args.json or ROOT / "runs" / "bench" / f"bench_model_{'gpu_7b' if args.gpu_7b else 'cpu'}.json")
+    mode = "gpu_7b" if args.gpu_7b else "attention_cpu" if args.attention_only else "cpu"
+    run = {"gpu_7b": bench_gpu_7b, "attention_cpu": bench_attention, "cpu": bench_cpu}[mode]
+    result = run(args)
+    out = Path(args.json or ROOT / "runs" / "bench" / f"bench_model_{mode}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(f"wrote {out}")

@@ -116,8 +116,6 @@ def blocked_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array 
                                                     preferred_element_type=F32)
         return m_new, l, acc
 
-    tile = jax.checkpoint(tile, prevent_cse=False)
-
     def query_block(i):
         q_i = jax.lax.dynamic_slice_in_dim(qg, i * q_block, q_block, axis=1)
         mask_i = jax.lax.dynamic_slice_in_dim(mask_p, i * q_block, q_block, axis=1)
@@ -126,6 +124,9 @@ def blocked_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array 
             attends = jax.lax.dynamic_slice_in_dim(mask_i, j * kv_block, kv_block, axis=2).any()
             carry = jax.lax.cond(attends, lambda c: tile(c, j, q_i, mask_i), lambda c: c, carry)
             return carry, None
+
+        # Rematerialised: under grad only the carries are saved per tile, not the tile's probabilities.
+        step = jax.checkpoint(step, prevent_cse=False)
 
         # m starts at NEG_INF (finite): exp(m - m_new) stays 0 or 1 even for tiles with no allowed key.
         init = (jnp.full((b, kv, g, q_block), NEG_INF, F32), jnp.zeros((b, kv, g, q_block), F32),
