@@ -121,6 +121,7 @@ def check_geometry(genv, env, episode):
 
 
 
-@pytest.mark.parametrize("turns,memory,window,tpf,want", [(9, 8, 8, 4, (32, 4 * (36 + 9))), (3, 2, 2, 1, (2, 1 + 2 + 3))])
+@pytest.mark.parametrize("turns,memory,window,tpf,want",
+                         [(9, 8, 8, 4, (32, 4 * (36 + 9))), (3, 2, 2, 1, (2, 1 + 2 + 3))])
 def test_expected_context_tokens(turns, memory, window, tpf, want):
     assert expected_context_tokens(turns, memory, window, tpf) == want
