@@ -84,9 +84,9 @@ def blocked_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array 
 
     Query blocks run in sequence (lax.map); within one, key/value blocks are folded by an online softmax
     (running max m, running sum l, rescaled float32 accumulator). A tile whose mask is all False is skipped
-    (causal upper triangle, empty cache slots): it adds exactly 0 to every row that attends anywhere. Rows
-    that attend nowhere get the one-shot path's value, the mean of v over all S slots. The tile body is
-    rematerialised, so under grad only the per-tile carries are saved, not the probabilities.
+    (all batch rows; causal upper triangle, empty cache slots): it adds exactly 0 to every row that attends
+    anywhere. Rows that attend nowhere get the one-shot path's value, the mean of v over all S slots. Each step
+    is rematerialised, so under grad only the per-tile carries are saved, not the probabilities.
     """
     b, t, h, d = q.shape
     s, kv = k.shape[1], k.shape[2]
@@ -128,7 +128,7 @@ def blocked_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array 
         # Rematerialised: under grad only the carries are saved per tile, not the tile's probabilities.
         step = jax.checkpoint(step, prevent_cse=False)
 
-        # m starts at NEG_INF (finite): exp(m - m_new) stays 0 or 1 even for tiles with no allowed key.
+        # m starts at NEG_INF (finite), so m - m_new is never inf - inf (NaN) while a row has no allowed key.
         init = (jnp.full((b, kv, g, q_block), NEG_INF, F32), jnp.zeros((b, kv, g, q_block), F32),
                 jnp.zeros((b, kv, g, q_block, d), F32))
         (_, l, acc), _ = jax.lax.scan(step, init, jnp.arange(nk))
