@@ -110,15 +110,13 @@ def check_geometry(genv, env, episode):
     assert depth.dtype == pose.dtype == k.dtype == np.float32
     state = genv._state  # the simulator state GridEnv is at
     _, metres = jax.jit(core.render, static_argnums=0)(env, core.to_device(genv._scene_np), state.position, state.yaw)
-    np.testing.assert_allclose(np.asarray(rollout.observed_depth(env, metres[None]))[0], depth, rtol=DEPTH_TOL)
+    np.testing.assert_allclose(np.asarray(metres)[..., 0], depth, rtol=DEPTH_TOL)
     sim = jax.tree.map(lambda x: jnp.asarray(x)[None], state)
     np.testing.assert_allclose(np.asarray(rollout.camera_poses(env, sim))[0], pose, atol=1e-6)
     yaw = float(state.yaw)
     np.testing.assert_allclose(pose[:3, 3], np.asarray(state.position) + [0, env.camera_height, 0], atol=1e-6)
     np.testing.assert_allclose(pose[:3, 2], [-np.sin(yaw), 0, -np.cos(yaw)], atol=1e-6)
     np.testing.assert_array_equal(k, np.asarray(rollout.intrinsics_matrix(env)))
-
-
 
 
 @pytest.mark.parametrize("turns,memory,window,tpf,want",

@@ -1,14 +1,15 @@
 """Voxel pruning on GridWorld-CE RGB-D episodes: fraction of memory tokens and of all visual tokens pruned against
 voxel size, stride and threshold (paper: 28% memory, 32% all on R2R), the time pruning adds per window, and the
-prefill time compaction would save.
+agent's window-start time with the memory prefill compacted into fewer slots against masked in place.
 
-    python tools/bench_pruning.py [--scenes 3] [--episodes 2] [--out bench_pruning.json]
+    python tools/bench_pruning.py [--scenes 3] [--episodes 2] [--layers 4] [--out bench_pruning.json]
 
 Episodes come from `sim.make_dataset` (oracle gt actions), replayed at 384x384 with StreamVLN's squashed
 intrinsics; one frame per turn (every 4 steps), windows of 8 turns and 8 memory frames as the agent builds them
 (REFERENCE Part I §5.3-§5.6). Prints tables and writes JSON."""
 
 import argparse
+import functools
 import glob
 import json
 import os
@@ -97,29 +98,62 @@ def timed(fn, *args, repeats=20):
     return float(np.median(times))
 
 
-def prefill_times(pruned: float, layers: int = 4):
-    """Prefill of a window start (system + instruction ~ 100 text + 8 x 196 memory + 196 tokens) vs the same with
-    the pruned memory tokens compacted away, on a Qwen2-0.5B-wide decoder of `layers` layers (float32, CPU)."""
-    import dataclasses
+def window_start_times(episode, layers: int, repeats: int = 5):
+    """ms of the agent's window-start turn with memory (turn 8) and of its first window start (turn 0, no memory),
+    with the prefill at one full-length chunk (prefill_buckets=1, pruned tokens masked in place) against the
+    shortest of 4 fixed lengths (kept tokens compacted), for pruning none and memory. tools/bench_agent.py's model
+    (Qwen2-0.5B width x `layers`, small SigLIP) at 384 px (196 tokens/frame), float32, batch 1, real GridWorld-CE
+    depth and poses; the LM head never picks STOP. Each turn is timed by re-running the jitted step on a copy of
+    the state before it, all cases interleaved `repeats` times (min and median reported)."""
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from bench_agent import INSTRUCTION, make_frames, mid_config
 
     from streamvln_jax import model as M
-    from streamvln_jax.config import ModelConfig
+    from streamvln_jax.agent import StreamingAgent
+    from streamvln_jax.agent.core import agent_step, chunk_lengths
+    from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer
 
-    cfg = ModelConfig()
-    llm = dataclasses.replace(cfg.llm, hidden_size=896, intermediate_size=4864, num_layers=layers, num_heads=14,
-                              num_kv_heads=2, head_dim=64, vocab_size=1024)
-    cfg = dataclasses.replace(cfg, llm=llm, dtype="float32", param_dtype="float32")
-    params = M.init_params(cfg, jax.random.key(0), scale=0.02)
-    full = 100 + MEMORY * 196 + 196
-    short = full - int(round(pruned * MEMORY * 196))
-    fwd = jax.jit(lambda p, e: M.decoder_hidden(cfg, p, e))
-    return {n: timed(fwd, params, jnp.zeros((1, n, 896), jnp.float32), repeats=3) for n in (full, short)}, full, short
+    depth, pose, k = episode
+    cfg = mid_config(layers, 384)
+    tokenizer = build_tiny_tokenizer([INSTRUCTION], vocab_size=cfg.model.llm.vocab_size)
+    params = M.init_params(cfg.model, jax.random.key(0), scale=0.02)
+    stop, fwd, left, _ = action_token_ids(tokenizer)
+    head = params["llm"]["lm_head"].at[:, stop].set(0.0).at[:, left].set(-params["llm"]["lm_head"][:, fwd])
+    params = {**params, "llm": {**params["llm"], "lm_head": head}}
+    frames = make_frames(384, WINDOW + 1)
+    step = jax.jit(agent_step, static_argnums=0)
+    cases = []
+    for pruning in ("none", "memory"):
+        for buckets in (1, 4):
+            agent = StreamingAgent(cfg, params, tokenizer, 1, pruning=pruning, prefill_buckets=buckets)
+            state = agent.reset([INSTRUCTION])
+            for turn in range(WINDOW + 1):
+                inputs = (frames[turn][None], jnp.asarray(depth[turn][None]), jnp.asarray(pose[turn][None]),
+                          jnp.asarray(k[None]))
+                if turn in (0, WINDOW):
+                    before = jax.tree.map(jnp.copy, state)
+                    run = functools.partial(lambda st, s, x: step(st, params, jax.tree.map(jnp.copy, s), x[0], None,
+                                                                  *x[1:]), agent.static, before, inputs)
+                    written = int(run()[0].cache.length[0]) - (ACTIONS - 1)  # the window's slots before decoding
+                    chunk = min(n for n in chunk_lengths(agent.static, agent.static.start_chunk) if n >= written)
+                    cases.append((dict(pruning=pruning, buckets=buckets, turn=turn, tokens=written, chunk=chunk), run))
+                state, _ = agent.act(state, *[np.asarray(x) for x in inputs])
+    times = [[] for _ in cases]
+    for _ in tqdm(range(repeats), desc="window starts", unit="round"):  # interleaved: load spikes hit every case
+        for (_, run), ms in zip(cases, times):
+            start = time.perf_counter()
+            jax.block_until_ready(run())
+            ms.append(1e3 * (time.perf_counter() - start))
+    return [dict(row, ms_min=min(ms), ms_median=float(np.median(ms))) for (row, _), ms in zip(cases, times)]
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=2, help="episodes per scene")
+    parser.add_argument("--layers", type=int, default=4, help="decoder layers of the timed agent")
     parser.add_argument("--out", default="bench_pruning.json")
     args = parser.parse_args()
     episodes = turn_frames(args.scenes, args.episodes)
@@ -155,16 +189,26 @@ def main():
     per_window = WINDOW * (t_ids + t_mask)
     print(f"\ntime per turn: voxel ids of one 384x384 frame {1e3 * t_ids:.2f} ms, Algorithm 1 over 16 frames "
           f"{1e3 * t_mask:.2f} ms; per window of 8 turns (all mode) {1e3 * per_window:.1f} ms")
-    times, full, short = prefill_times(best["memory_pruned"])
-    print(f"prefill of a window start, Qwen2-0.5B width x 4 layers fp32: {full} tokens {1e3 * times[full]:.0f} ms, "
-          f"compacted {short} tokens {1e3 * times[short]:.0f} ms (ratio {times[short] / times[full]:.2f}); "
-          "the agent masks only (static shapes)")
+    long_episode = max(episodes, key=lambda e: len(e[0]))
+    if len(long_episode[0]) <= WINDOW:
+        raise SystemExit("no episode reaches a window start with memory; use more --scenes/--episodes")
+    starts = window_start_times(long_episode, args.layers)
+    print(f"\nagent window-start turn, Qwen2-0.5B width x {args.layers} layers + small SigLIP, 384 px, fp32, batch 1 "
+          "(voxel 0.15 m, stride 8, threshold 0.1); ratio against prefill_buckets=1 of the same row")
+    print(f"{'pruning':>8}{'turn':>6}{'buckets':>8}{'tokens':>8}{'chunk':>7}{'min ms':>9}{'ratio':>7}"
+          f"{'median ms':>11}{'ratio':>7}")
+    starts.sort(key=lambda r: (r["pruning"], r["turn"], r["buckets"]))
+    for r in starts:
+        base = next(b for b in starts if (b["pruning"], b["turn"], b["buckets"]) == (r["pruning"], r["turn"], 1))
+        r["ratio_min"], r["ratio_median"] = r["ms_min"] / base["ms_min"], r["ms_median"] / base["ms_median"]
+        print(f"{r['pruning']:>8}{r['turn']:>6}{r['buckets']:>8}{r['tokens']:>8}{r['chunk']:>7}{r['ms_min']:>9.0f}"
+              f"{r['ratio_min']:>7.2f}{r['ms_median']:>11.0f}{r['ratio_median']:>7.2f}")
     with open(args.out, "w") as f:
         json.dump({"device": jax.devices()[0].device_kind, "episodes": len(episodes), "turns": turns,
                    "paper": PAPER, "rows": rows, "closest": best,
                    "ms_voxel_ids_per_frame": 1e3 * t_ids, "ms_prune_mask_16_frames": 1e3 * t_mask,
                    "ms_added_per_window": 1e3 * per_window,
-                   "prefill_ms": {str(n): 1e3 * t for n, t in times.items()}}, f, indent=1)
+                   "window_starts": starts}, f, indent=1)
 
 
 if __name__ == "__main__":

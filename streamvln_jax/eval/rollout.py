@@ -126,7 +126,7 @@ def rollout(env: core.EnvParams, policy, turns: int, policy_params, policy_state
     def observe(sim, inputs):
         if needs_depth:  # one render gives both
             rgb, depth = v_render(scenes, sim)
-            return inputs._replace(rgb=rgb, depth=observed_depth(env, depth), pose=camera_poses(env, sim),
+            return inputs._replace(rgb=rgb, depth=depth[..., 0].astype(jnp.float32), pose=camera_poses(env, sim),
                                    intrinsics=jnp.broadcast_to(intrinsics_matrix(env), (len(valid), 4, 4)))
         return inputs._replace(rgb=v_render(scenes, sim)[0]) if policy.needs_rgb else inputs
 
@@ -159,12 +159,6 @@ def rollout(env: core.EnvParams, policy, turns: int, policy_params, policy_state
     return {"actions": jnp.where(acted, actions, NO_ACTION), "positions": positions, "geodesic": geodesic,
             "steps": jnp.sum(acted, axis=1).astype(jnp.int32), "stopped": sim.stopped & valid, "metrics": metrics,
             "policy_stats": stats}
-
-
-def observed_depth(env: core.EnvParams, depth: jax.Array) -> jax.Array:
-    """Rendered depth [B, H, W, 1] metres -> [B, H, W] float32 metres (planar z-depth, as GridEnv's observation
-    times max_depth; REFERENCE Part I §5.7: kept float32)."""
-    return depth[..., 0].astype(jnp.float32)
 
 
 def camera_poses(env: core.EnvParams, sim: core.State) -> jax.Array:
