@@ -91,8 +91,10 @@ class AgentConfig:
     turn_text_tokens: int = 32  # static budget for a turn's text tokens
     seed: int = 0
     pruning: str = "none"  # none | memory | all (Part I §6)
-    voxel_size: float = 0.15  # 0.15 m prunes 33% of memory tokens on GridWorld-CE (paper: 28%); docs/pruning.md
-    prune_stride: int = 8
+    # 0.15 m, stride 16: 26.5% of memory / 30.3% of visual tokens pruned on GridWorld-CE (paper: 28% / 32%),
+    # tools/bench_pruning.py; docs/pruning.md
+    voxel_size: float = 0.15
+    prune_stride: int = 16
     prune_threshold: float = 0.1
     depth_reduce: str = "center"
     max_depth: float = 10.0

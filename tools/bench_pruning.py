@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from streamvln_jax.agent.pruning import token_voxel_ids, voxel_prune_mask
+from streamvln_jax.config import AgentConfig
 
 GRID = (14, 14)
 MEMORY, WINDOW, ACTIONS = 8, 8, 4
@@ -193,8 +194,10 @@ def main():
     if len(long_episode[0]) <= WINDOW:
         raise SystemExit("no episode reaches a window start with memory; use more --scenes/--episodes")
     starts = window_start_times(long_episode, args.layers)
+    a = AgentConfig()
     print(f"\nagent window-start turn, Qwen2-0.5B width x {args.layers} layers + small SigLIP, 384 px, fp32, batch 1 "
-          "(voxel 0.15 m, stride 8, threshold 0.1); ratio against prefill_buckets=1 of the same row")
+          f"(voxel {a.voxel_size} m, stride {a.prune_stride}, threshold {a.prune_threshold}); ratio against "
+          "prefill_buckets=1 of the same row")
     print(f"{'pruning':>8}{'turn':>6}{'buckets':>8}{'tokens':>8}{'chunk':>7}{'min ms':>9}{'ratio':>7}"
           f"{'median ms':>11}{'ratio':>7}")
     starts.sort(key=lambda r: (r["pruning"], r["turn"], r["buckets"]))

@@ -7,7 +7,8 @@ frame. Every turn prefills the current frame and its text, then decodes up to 4 
 four action ids. Everything has static shapes; rows start windows and episodes independently.
 
 `agent_step` is one turn for all B rows. The window-start prefill runs under `lax.cond` only when some row
-needs it, so one executable serves every turn, on the host or inside a jitted `lax.scan` over an episode.
+needs it, at the shortest of a few fixed chunk lengths that holds its tokens (`lax.switch`; pruned tokens are
+compacted away), so one executable serves every turn, on the host or inside a jitted `lax.scan` over an episode.
 """
 
 from __future__ import annotations
