@@ -121,7 +121,9 @@ def test_bfloat16_within_recorded_tolerance():
 def test_attention_picks_path_by_static_shape():
     small = random_case(5, 1, 16, 64, 4, 2, 8, "cache")  # T*S = 1,024: one-shot
     large = random_case(5, 1, 300, 300, 4, 2, 8, "cache")  # T*S = 90,000: blocked
-    assert 16 * 64 <= L.ONE_SHOT_MAX_SCORES < 300 * 300
+    assert 16 * 64 <= L.ONE_SHOT_MAX_SCORES < 300 * 300 and jax.default_backend() == "cpu"
+    # Accelerators keep one-shot until the scores of the call pass the byte budget (7B window start: blocked).
+    assert L.one_shot_fits(1, 300, 300, 28, "gpu") and not L.one_shot_fits(1, 1923, 4096, 28, "gpu")
     assert "scan" not in str(jax.make_jaxpr(L.attention)(*small))
     assert "scan" in str(jax.make_jaxpr(L.attention)(*large))
     np.testing.assert_array_equal(L.attention(*small), L.one_shot_attention(*small))

@@ -46,21 +46,31 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
     return x * cos + rotated * sin
 
 
-# Path choice by static shape: up to this many scores per (row, head), T * S, the one-shot path runs (decode:
-# T <= 16 over a 4,096-slot cache); above it the blocked path, whose float32 scores are one tile. On CPU the
-# blocked path was faster from T = 16 up (tools/bench_model.py); 256 x 256 tiles were the fastest there.
+# Path choice by static shape. CPU (measured, tools/bench_model.py): the blocked path was faster from T = 16 up,
+# so one-shot only up to T * S = 2^16 scores per (row, head) (decode over a 4,096-slot cache). GPU/TPU (not yet
+# measured): XLA's fused one-shot path is kept unless its float32 scores for the whole call would pass
+# ACCELERATOR_SCORE_BYTES (a 7B window start, 28 heads x 1,923 x 4,096, is 0.88 GB per row); then blocked.
 ONE_SHOT_MAX_SCORES = 1 << 16
+ACCELERATOR_SCORE_BYTES = 1 << 29
 Q_BLOCK = 256
 KV_BLOCK = 256
+
+
+def one_shot_fits(b: int, t: int, s: int, h: int, backend: str | None = None) -> bool:
+    """Whether `attention` takes the one-shot path for q [b, t, h, .] over s slots on this backend."""
+    if (backend or jax.default_backend()) == "cpu":
+        return t * s <= ONE_SHOT_MAX_SCORES
+    return b * h * t * s * 4 <= ACCELERATOR_SCORE_BYTES
 
 
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
     """Grouped-query attention. q [B,T,H,D], k/v [B,S,KV,D], mask bool [B,T,S] (True = attend) or None.
 
-    Scores and softmax in float32 (as the reference's eager/flash kernels accumulate). Small T*S runs the
-    one-shot path; long prefills and training run `blocked_attention` (same math, memory bounded by a block).
+    Scores and softmax in float32 (as the reference's eager/flash kernels accumulate). `one_shot_fits` picks
+    the one-shot path or `blocked_attention` (same math, memory bounded by a tile).
     """
-    if q.shape[1] * k.shape[1] <= ONE_SHOT_MAX_SCORES:
+    b, t, h, _ = q.shape
+    if one_shot_fits(b, t, k.shape[1], h):
         return one_shot_attention(q, k, v, mask)
     return blocked_attention(q, k, v, mask)
 
