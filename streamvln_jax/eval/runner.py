@@ -147,13 +147,14 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
 
 def pruning_summary(records: Sequence[dict]) -> dict:
     """Shares of memory and visual tokens pruned over all records that carry pruning counts ({} if none)."""
+    from streamvln_jax.eval.policies import PRUNING_COUNTS
+    from streamvln_jax.eval.rollout import pruning_record
+
     counted = [r["pruning"] for r in records if isinstance(r.get("pruning"), dict)]
     if not counted:
         return {}
-    total = {k: sum(c[k] for c in counted) for k in ("memory_tokens", "memory_kept", "visual_tokens", "visual_kept")}
-    share = lambda kept, tokens: 1.0 - kept / tokens if tokens else float("nan")  # noqa: E731
-    return {"memory_pruned": share(total["memory_kept"], total["memory_tokens"]),
-            "visual_pruned": share(total["visual_kept"], total["visual_tokens"])}
+    shares = pruning_record({k: sum(c[k] for c in counted) for k in PRUNING_COUNTS})
+    return {k: shares[k] for k in ("memory_pruned", "visual_pruned")}
 
 
 def write_video(out_dir: str, env, store, episode, record: dict) -> str:
