@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from streamvln_jax.sim import core, geometry, render as render_lib
+from streamvln_jax.sim import core, geometry
 from streamvln_jax.sim.geodesic import UNREACHABLE, distance_field
-from streamvln_jax.sim.scene import RESOLUTION, Scene, cell_to_world, generate_scene, load_scene, save_scene, stack_scenes
+from streamvln_jax.sim.scene import RESOLUTION, cell_to_world, generate_scene, load_scene, save_scene, stack_scenes
 
 SMALL = core.EnvParams(height=48, width=64, squash_from=(480, 640), render=True)
 

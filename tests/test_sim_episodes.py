@@ -1,9 +1,7 @@
 """GridWorld-CE episodes: generated files load back, the oracle succeeds, batched rollouts equal single ones."""
 
-import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -2,7 +2,6 @@
 the outputs exist and load; a run killed after the step-6 checkpoint, during the step-12 save, resumes through the
 CLI from step 6 and reproduces the losses and batches of the uninterrupted run."""
 
-import json
 import os
 import shutil
 import subprocess

@@ -2,7 +2,6 @@
 accumulation equals the single-device step."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -325,7 +325,6 @@ def synthetic_cache(cfg, batch: int, capacity: int, filled: int, seed: int = 1):
 def bench_gpu_7b(args) -> dict:
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from streamvln_jax import model as M
     from streamvln_jax.config import load_config

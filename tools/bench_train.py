@@ -38,7 +38,6 @@ def _table(title: str, rows: list[dict], cols: list[str]) -> None:
 
 
 def _synthetic_batch(config, rows: int, seq_len: int, frames: int):
-    import numpy as np
 
     from streamvln_jax.train.synthetic import SyntheticWindows
 
@@ -107,7 +106,6 @@ def _abstract_batch(config, mesh, rows: int, seq_len: int, frames: int):
 
 
 def _memory_of(llm_layers, vision_layers, remat, devices, seq_len, frames):
-    import jax
 
     from streamvln_jax.train import optimizer as opt_lib, sharding as shd, step as step_lib
 

@@ -15,12 +15,10 @@ results JSONL has the records and file names of `streamvln-jax eval`, and a reru
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import sys
 import time
-from typing import Dict, List, Optional, Sequence
+from typing import List, Optional, Sequence
 
 import numpy as np
 

@@ -12,7 +12,7 @@ import re
 import numpy as np
 
 from streamvln_jax.sim import scene as scene_lib
-from streamvln_jax.sim.geodesic import UNREACHABLE, distance_field, grid_graph
+from streamvln_jax.sim.geodesic import distance_field, grid_graph
 
 MIN_GEODESIC, MAX_GEODESIC = 5.0, 20.0
 MAX_STRAIGHTNESS = 0.9  # Euclidean / geodesic below this, so paths bend
@@ -275,7 +275,7 @@ def attach_oracle_gt(params, scene, episodes: list, goal_radius: float = 0.25) -
     and gt_forward_steps. Returns the per-episode (success, spl) of the oracle."""
     import jax
 
-    from streamvln_jax.sim import core, oracle
+    from streamvln_jax.sim import core
 
     arrays = [core.episode_arrays(scene, e) for e in episodes]
     batch = core.to_device(jax.tree.map(lambda *xs: np.stack(xs), *arrays))
