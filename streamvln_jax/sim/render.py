@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -163,7 +164,17 @@ def render(params, scene, position, yaw):
     a batched render there is memory-bound and was slower per frame than one frame at a time."""
     if jax.default_backend() != "cpu":
         return _render_frame(params, scene, position, yaw)
-    return _frame_by_frame(params)(scene, position, yaw)
+    # only the fields the renderer reads, so a batched map does not slice the rest of the scene every frame
+    needed = _RenderScene(scene.height, scene.material, scene.ceiling, scene.origin, scene.res)
+    return _frame_by_frame(params)(needed, position, yaw)
+
+
+class _RenderScene(NamedTuple):
+    height: jax.Array
+    material: jax.Array
+    ceiling: jax.Array
+    origin: jax.Array
+    res: jax.Array
 
 
 @functools.lru_cache(maxsize=None)
