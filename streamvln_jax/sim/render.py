@@ -127,6 +127,13 @@ def _rows_unblocked(G, m, fy, cy):
     return jnp.where((c < H) & (slope(c) >= G), c + 1, c)
 
 
+def _running(op, x):
+    """Inclusive running `op` (max or add: exact, so order-free) down axis 0. A scan over rows is ~4x faster on
+    XLA CPU than lax.cummax / jnp.cumsum, which lower to log-depth window reductions."""
+    step = lambda acc, row: (op(acc, row),) * 2  # noqa: E731
+    return jnp.concatenate([x[:1], jax.lax.scan(step, x[0], x[1:])[1]])
+
+
 def _first_hits(params, scene, rays, planar, n, cam_h):
     """Per pixel [H, W]: how many cells precede the hit in ray order in total and among x crossings."""
     H, W = params.height, params.width
@@ -139,7 +146,7 @@ def _first_hits(params, scene, rays, planar, n, cam_h):
     h0 = _column_height(scene, rays.base[:, :1], rays.base[:, 1:], jnp.zeros_like(s_first), n)
     g0 = _clearing_slope(h0, jnp.zeros_like(s_first) * res * planar, s_first * res * planar, cam_h)
     # running max in ray order: crossing k of one axis follows `before_k` crossings of the other
-    Gx, Gz = jax.lax.cummax(gx, axis=1), jax.lax.cummax(gz, axis=1)
+    Gx, Gz = _running(jnp.maximum, gx.T).T, _running(jnp.maximum, gz.T).T
     pad = jnp.full((W, 1), -jnp.inf, jnp.float32)
     Gx_merged = jnp.maximum(jnp.maximum(Gx, jnp.take_along_axis(jnp.concatenate([pad, Gz], 1), bx, 1)), g0)
     Gz_merged = jnp.maximum(jnp.maximum(Gz, jnp.take_along_axis(jnp.concatenate([pad, Gx], 1), bz, 1)), g0)
@@ -150,7 +157,7 @@ def _first_hits(params, scene, rays, planar, n, cam_h):
     weight = jnp.concatenate([jnp.ones((W, 1), jnp.int32), jnp.full((W, n), 1 + _X_COUNT, jnp.int32), jnp.ones((W, n), jnp.int32)], 1)
     cols = jnp.broadcast_to(jnp.arange(W, dtype=jnp.int32)[:, None], rows.shape)
     hist = jnp.zeros((H, W), jnp.int32).at[rows, cols].add(weight, mode="drop")  # rows == H: blocks no row
-    blocking = jnp.cumsum(hist, axis=0)  # cells with G <= m_v... complement: cells at or after the hit
+    blocking = _running(jnp.add, hist)  # per row v: the cells with m_v < G, i.e. the hit and all after it
     before_all = (2 * n + 1) - (blocking & (_X_COUNT - 1))
     before_x = n - (blocking >> 16)
     return before_all, before_x, m
