@@ -28,7 +28,7 @@ def _range_cells(params, res: float) -> int:
     """Horizontal ray length in cells that covers max_depth at the widest column."""
     fx, _, cx, _ = intrinsics_values(params.height, params.width, params.hfov, params.squash_from)
     a_max = max(abs(0 - cx), abs(params.width - 1 - cx)) / fx
-    return int(math.ceil(params.max_depth * math.sqrt(1 + a_max**2) / res)) + 2
+    return math.ceil(params.max_depth * math.sqrt(1 + a_max**2) / res) + 2
 
 
 def _column_rays(params, yaw):
@@ -123,7 +123,7 @@ def render(params, scene, position, yaw):
     K = G.shape[1]
     hit = idx < K
     idx_c = jnp.minimum(idx, K - 1)
-    take = lambda a: jnp.take_along_axis(a.T, idx_c, axis=0)  # noqa: E731  [W, K] -> [H, W]
+    take = lambda a: jnp.take_along_axis(a.T, idx_c, axis=0)
     h_hit, t_hit, kind_hit = take(h), take(t_in), take(kind)
     ci_hit, cj_hit = take(ci), take(cj)
     mm = m[:, None]

@@ -34,7 +34,7 @@ def _range_cells(params, res: float) -> int:
     """Horizontal ray length in cells that covers max_depth at the widest column."""
     fx, _, cx, _ = intrinsics_values(params.height, params.width, params.hfov, params.squash_from)
     a_max = max(abs(0 - cx), abs(params.width - 1 - cx)) / fx
-    return int(math.ceil(params.max_depth * math.sqrt(1 + a_max**2) / res)) + 2
+    return math.ceil(params.max_depth * math.sqrt(1 + a_max**2) / res) + 2
 
 
 def _column_rays(params, yaw):
@@ -120,7 +120,7 @@ def _rows_unblocked(G, m, fy, cy):
     """#{v : m_v >= G} for each running-max slope G: the closed form v <= cy - G*fy, corrected by one row either
     way so that it agrees exactly with comparisons against the float32 slopes m."""
     H = m.shape[0]
-    slope = lambda v: -(v.astype(jnp.float32) - cy) / fy  # noqa: E731  m_v, the same float ops as _row_slopes
+    slope = lambda v: -(v.astype(jnp.float32) - cy) / fy
     c = jnp.floor(jnp.clip(cy - G * fy, -1.0, H)).astype(jnp.int32) + 1
     c = jnp.clip(c, 0, H)
     c = jnp.where((c > 0) & (slope(c - 1) < G), c - 1, c)
@@ -130,7 +130,7 @@ def _rows_unblocked(G, m, fy, cy):
 def _running(op, x):
     """Inclusive running `op` (max or add: exact, so order-free) down axis 0. A scan over rows is ~4x faster on
     XLA CPU than lax.cummax / jnp.cumsum, which lower to log-depth window reductions."""
-    step = lambda acc, row: (op(acc, row),) * 2  # noqa: E731
+    step = lambda acc, row: (op(acc, row),) * 2
     return jnp.concatenate([x[:1], jax.lax.scan(step, x[0], x[1:])[1]])
 
 
@@ -184,7 +184,7 @@ class _RenderScene(NamedTuple):
     res: jax.Array
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _frame_by_frame(params):
     @jax.custom_batching.custom_vmap
     def render_one(scene, position, yaw):
@@ -285,7 +285,7 @@ def _texture(material_kind, wx, wy, wz, face):
     u = jnp.where(face == FACE_X, wz, wx)
     tile = ((jnp.floor(wx / 0.5) + jnp.floor(wz / 0.5)) % 2) * 0.12 + 0.88
     grout = jnp.where((jnp.abs(wx / 0.5 - jnp.round(wx / 0.5)) < 0.03) | (jnp.abs(wz / 0.5 - jnp.round(wz / 0.5)) < 0.03), 0.7, 1.0)
-    pick = lambda *by_kind: _select(material_kind, by_kind)  # noqa: E731  (kind 0 unused)
+    pick = lambda *by_kind: _select(material_kind, by_kind)
     on_wall = material_kind >= 3
     a = jnp.floor(jnp.where(on_wall, u, wx) / pick(1.0, 0.18, 0.05, 0.1, 0.2)).astype(jnp.int32)
     b_arg = jnp.where(on_wall, wy, wz) / pick(1.0, 1.2, 0.05, 0.1, 0.2)
