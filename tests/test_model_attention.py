@@ -132,8 +132,7 @@ def test_attention_picks_path_by_static_shape():
 
 def test_blocked_under_batch_sharding_on_8_devices():
     devices = np.array(jax.devices()[:8])
-    if devices.size < 8:
-        pytest.skip("needs the 8 fake CPU devices of conftest.py")
+    assert devices.size == 8, "conftest.py provides 8 fake CPU devices"
     mesh = Mesh(devices, ("data",))
     q, k, v, mask = random_case(6, 8, 37, 100, 6, 2, 16, "cache")
     rows = NamedSharding(mesh, P("data"))
