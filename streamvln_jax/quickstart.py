@@ -131,7 +131,7 @@ def _tokenizer(out: str, config):
 def _episodes(data_dir: str):
     import os
 
-    from streamvln_jax.eval.episodes import load_episodes
+    from streamvln_jax.vlnce.episodes import load_episodes
 
     def split(name):
         return load_episodes(os.path.join(data_dir, "episodes", name, f"{name}.json.gz"))

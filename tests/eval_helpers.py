@@ -8,7 +8,7 @@ import os
 import tempfile
 
 from streamvln_jax.config import load_config
-from streamvln_jax.eval.episodes import load_episodes
+from streamvln_jax.vlnce.episodes import load_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = os.path.join(ROOT, "configs", "tiny.yaml")

@@ -13,7 +13,7 @@ from streamvln_jax import model as M
 from streamvln_jax.agent import StreamingAgent, token_voxel_ids
 from streamvln_jax.config import load_config
 from streamvln_jax.sim import camera_to_world
-from streamvln_jax.sim.geometry import intrinsics_values
+from streamvln_jax.vlnce.camera import intrinsics_values
 from streamvln_jax.text import dialogue
 from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer, special_ids
 from test_pruning import algorithm1

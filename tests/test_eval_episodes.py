@@ -7,7 +7,7 @@ import os
 import pytest
 
 from streamvln_jax.errors import UserError
-from streamvln_jax.eval.episodes import Episode, load_episodes, write_r2r, write_rxr
+from streamvln_jax.vlnce.episodes import Episode, load_episodes, write_r2r, write_rxr
 
 
 def make_episode(i, **overrides):

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from streamvln_jax.eval.metrics import dedup_positions, dtw_distance, episode_metrics, format_summary, summarize
+from streamvln_jax.vlnce.metrics import dedup_positions, dtw_distance, episode_metrics, format_summary, summarize
 
 
 def line_x(xs):

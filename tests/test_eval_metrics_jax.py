@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from streamvln_jax.eval.metrics import METRIC_KEYS, episode_metrics
+from streamvln_jax.vlnce.metrics import METRIC_KEYS, episode_metrics
 from streamvln_jax.eval.metrics_jax import dtw_distance_masked, episode_metrics_jax
 
 T_PAD, R_PAD = 40, 24
@@ -69,7 +69,7 @@ def test_masked_dtw_skips_rows_exactly():
     keep[0] = True
     reference = rng.normal(size=(7, 3)).astype(np.float32)
     got = float(dtw_distance_masked(jnp.asarray(query), jnp.asarray(keep), jnp.asarray(reference), jnp.ones(7, bool)))
-    from streamvln_jax.eval.metrics import dtw_distance
+    from streamvln_jax.vlnce.metrics import dtw_distance
 
     assert got == pytest.approx(dtw_distance(query[keep], reference), rel=1e-5)
 

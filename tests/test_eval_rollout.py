@@ -6,7 +6,7 @@ import pytest
 
 from eval_helpers import all_episodes, checkpoint, scenes_dir, tiny_config
 from streamvln_jax.eval import policies, rollout, runner
-from streamvln_jax.eval.metrics import METRIC_KEYS
+from streamvln_jax.vlnce.metrics import METRIC_KEYS
 from streamvln_jax.sim.gridenv import GridEnv
 
 POSITION_TOL = 1e-5  # the same jitted float32 step, vmapped or not

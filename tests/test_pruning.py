@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from streamvln_jax.agent import token_voxel_ids, voxel_prune_mask
 from streamvln_jax.sim import camera_to_world
-from streamvln_jax.sim.geometry import intrinsics_values
+from streamvln_jax.vlnce.camera import intrinsics_values
 
 GEOMETRY_TOL = 1e-4  # metres, float32 back-projection of points within ~10 m
 

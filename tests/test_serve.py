@@ -283,7 +283,7 @@ def test_load_16_sessions_100_steps(server):
 
 def test_intrinsics_from_hfov_and_resize_match_the_reference_numbers():
     # REFERENCE Part I §5.7: 640x480 at 79 deg -> fx = fy = 388.191, c = (319.5, 239.5); at 384: 232.915, 310.553.
-    k = observations.intrinsics_from_hfov((480, 640), 79.0)
+    k = observations.pinhole(480, 640, 79.0)
     np.testing.assert_allclose([k[0, 0], k[1, 1], k[0, 2], k[1, 2]], [388.191, 388.191, 319.5, 239.5], atol=1e-3)
     r = observations.resize_intrinsics(k, (480, 640), 384)
     np.testing.assert_allclose([r[0, 0], r[1, 1], r[0, 2], r[1, 2]], [232.915, 310.553, 191.7, 191.6], atol=1e-3)

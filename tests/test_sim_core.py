@@ -11,6 +11,7 @@ import pytest
 from streamvln_jax.sim import core, geometry
 from streamvln_jax.sim.geodesic import UNREACHABLE, distance_field
 from streamvln_jax.sim.scene import RESOLUTION, cell_to_world, generate_scene, load_scene, save_scene, stack_scenes
+from streamvln_jax.vlnce.camera import intrinsics_values
 
 SMALL = core.EnvParams(height=48, width=64, squash_from=(480, 640), render=True)
 
@@ -43,7 +44,7 @@ def _pose(scene, k):
 def _brute_depth(params, scene, position, yaw, step=0.002):
     """Marches each pixel's 3-D ray in 2 mm steps; the first sample inside a column or above the ceiling is the
     hit; returns planar depth (m), clipped to max_depth."""
-    fx, fy, cx, cy = geometry.intrinsics_values(params.height, params.width, params.hfov, params.squash_from)
+    fx, fy, cx, cy = intrinsics_values(params.height, params.width, params.hfov, params.squash_from)
     height, res, origin = np.asarray(scene.height), float(scene.res), np.asarray(scene.origin)
     fwd = np.array([-math.sin(yaw), -math.cos(yaw)])
     right = np.array([math.cos(yaw), -math.sin(yaw)])

@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from streamvln_jax.eval.episodes import load_episodes
+from streamvln_jax.vlnce.episodes import load_episodes
 from streamvln_jax.sim import core, oracle
 from streamvln_jax.sim.episodes_gen import instruction_corpus, make_dataset, word_list
 from streamvln_jax.sim.gridenv import GridEnv

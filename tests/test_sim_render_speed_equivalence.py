@@ -15,7 +15,8 @@ import pytest
 from streamvln_jax.sim import core
 from streamvln_jax.sim import render as fast
 from streamvln_jax.sim import scene as scene_lib
-from streamvln_jax.sim.geometry import forward_xz, intrinsics_values, right_xz
+from streamvln_jax.sim.geometry import forward_xz, right_xz
+from streamvln_jax.vlnce.camera import intrinsics_values
 from streamvln_jax.sim.scene import generate_scene
 
 TOP, FACE_X, FACE_Z, CEILING, MISS = range(5)

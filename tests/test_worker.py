@@ -16,7 +16,7 @@ from streamvln_jax.errors import UserError
 
 from streamvln_jax.client import habitat_worker as worker
 from streamvln_jax.config import load_config
-from streamvln_jax.eval.episodes import load_episodes
+from streamvln_jax.vlnce.episodes import load_episodes
 from streamvln_jax.eval.policies import play_chunk
 from streamvln_jax.eval.runner import public_record, run_imperative
 from streamvln_jax.serve.cli import load_agent
@@ -142,11 +142,11 @@ def test_camera_pose_matches_the_simulators_camera_to_world():
 
 def test_worker_imports_no_jax_and_parses_as_python_3_9():
     code = ("import sys; import streamvln_jax.client.habitat_worker, streamvln_jax.client.policy_client; "
-            "import streamvln_jax.eval.metrics, streamvln_jax.eval.episodes; "
+            "import streamvln_jax.vlnce.metrics, streamvln_jax.vlnce.episodes; "
             "bad = [m for m in ('jax', 'habitat', 'torch', 'transformers') if m in sys.modules]; "
             "sys.exit(1 if bad else 0)")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
     for module in (worker, sys.modules["streamvln_jax.client.policy_client"],
-                   sys.modules["streamvln_jax.client.protocol"], sys.modules["streamvln_jax.eval.results"],
-                   sys.modules["streamvln_jax.eval.metrics"], sys.modules["streamvln_jax.eval.episodes"]):
+                   sys.modules["streamvln_jax.client.protocol"], sys.modules["streamvln_jax.vlnce.results"],
+                   sys.modules["streamvln_jax.vlnce.metrics"], sys.modules["streamvln_jax.vlnce.episodes"]):
         ast.parse(open(module.__file__).read(), feature_version=(3, 9))

@@ -30,7 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from streamvln_jax.config import load_config  # noqa: E402
 from streamvln_jax.eval import policies, rollout, runner  # noqa: E402
-from streamvln_jax.eval.episodes import load_episodes  # noqa: E402
+from streamvln_jax.vlnce.episodes import load_episodes  # noqa: E402
 from streamvln_jax.sim.episodes_gen import make_dataset  # noqa: E402
 from streamvln_jax.sim.gridenv import GridEnv  # noqa: E402
 

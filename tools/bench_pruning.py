@@ -34,7 +34,7 @@ PAPER = {"memory": 0.28, "all": 0.32}
 
 def turn_frames(scenes: int, episodes: int):
     """[(depth [T, 384, 384] metres, pose [T, 4, 4], intrinsics [4, 4])] per episode, one frame per turn."""
-    from streamvln_jax.eval.episodes import load_episodes
+    from streamvln_jax.vlnce.episodes import load_episodes
     from streamvln_jax.sim import camera_to_world, core, intrinsics_matrix, make_dataset
     from streamvln_jax.sim.scene import load_scene
 

@@ -7,7 +7,7 @@
 Runs under habitat's Python (3.9, conda) with NumPy, msgpack and websockets; habitat is imported only inside the
 Habitat env factory. Each episode streams as the official loop does (REFERENCE Part I §5.3): the instruction at
 open/reset, then RGB + depth + pose each time the action queue is empty, the returned actions executed one by
-one until STOP or the step limit. Metrics come from streamvln_jax.eval.metrics (nDTW from the `_gt` files); the
+one until STOP or the step limit. Metrics come from streamvln_jax.vlnce.metrics (nDTW from the `_gt` files); the
 results JSONL has the records and file names of `streamvln-jax eval`, and a rerun skips the episodes done.
 `--sim gridworld --scenes DIR` drives GridWorld-CE instead (that path imports JAX), which is how it is tested.
 """
@@ -22,7 +22,11 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
-from streamvln_jax.eval.results import (RESULTS, SUMMARY, ResultWriter, episode_key, merge_results,  # noqa: F401
+from streamvln_jax.vlnce.actions import STOP
+from streamvln_jax.vlnce.camera import camera_to_world, intrinsics_values, pinhole
+from streamvln_jax.vlnce.episodes import load_episodes
+from streamvln_jax.vlnce.metrics import episode_metrics, format_summary, summarize
+from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, episode_key, merge_results,  # noqa: F401
                                         read_results, results_path, shard_episodes)
 
 
@@ -32,39 +36,6 @@ HABITAT_SETTINGS = {
     "max_episode_steps": 500, "success_distance": 3.0, "allow_sliding": True, "camera_height": 1.25,
     "min_depth": 0.0, "max_depth": 10.0,
 }
-STOP = 0
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Episodes and results
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Geometry shared by both simulators
-
-
-def quaternion_matrix(quat_xyzw) -> np.ndarray:
-    x, y, z, w = (float(v) for v in quat_xyzw)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def camera_to_world(position, quat_xyzw, camera_height: float) -> np.ndarray:
-    """4x4 camera-to-world in habitat's world (y up): the OpenCV camera (x right, y down, z forward) is the
-    agent's (+x, -y, -z), at camera_height above the agent (docs/protocol.md `pose`)."""
-    pose = np.eye(4)
-    pose[:3, :3] = quaternion_matrix(quat_xyzw) @ np.diag([1.0, -1.0, -1.0])
-    pose[:3, 3] = np.asarray(position, np.float64) + np.array([0.0, camera_height, 0.0])
-    return pose
-
-
-def pinhole(height: int, width: int, hfov_deg: float) -> np.ndarray:
-    """REFERENCE Part I §5.7: fx = fy = (W/2)/tan(hfov/2), cx = (W-1)/2, cy = (H-1)/2."""
-    focal = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
-    return np.array([[focal, 0, (width - 1) / 2.0], [0, focal, (height - 1) / 2.0], [0, 0, 1.0]])
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -76,14 +47,14 @@ class GridWorldAdapter:
 
     def __init__(self, episodes, scenes_dir: str, sim_config: Optional[str], overrides: Sequence[str]):
         from streamvln_jax.config import load_config
-        from streamvln_jax.sim import GridEnv, core, geometry
+        from streamvln_jax.sim import GridEnv, core
 
         config = load_config(sim_config, list(overrides))
         self.params = core.EnvParams.from_config(config.sim)
         self.env = GridEnv(episodes, scenes_dir, self.params)
         self.image_size = (self.params.height, self.params.width)
-        fx, fy, cx, cy = geometry.intrinsics_values(self.params.height, self.params.width, self.params.hfov,
-                                                    self.params.squash_from)
+        fx, fy, cx, cy = intrinsics_values(self.params.height, self.params.width, self.params.hfov,
+                                           self.params.squash_from)
         self.intrinsics = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
     def reset(self, episode) -> dict:
@@ -103,7 +74,7 @@ class GridWorldAdapter:
         return np.asarray(obs["rgb"]), depth, camera_to_world(position, rotation, self.params.camera_height)
 
     def finish(self, actions: List[int], episode) -> dict:
-        return self.env.get_metrics()  # streamvln_jax.eval.metrics.episode_metrics over the logged path
+        return self.env.get_metrics()  # streamvln_jax.vlnce.metrics.episode_metrics over the logged path
 
     def close(self) -> None:
         self.env.close()
@@ -111,7 +82,7 @@ class GridWorldAdapter:
 
 class HabitatAdapter:
     """habitat.Env with StreamVLN's settings; positions and distance_to_goal are logged after reset and every
-    step and scored with streamvln_jax.eval.metrics (the same code as the JAX runner)."""
+    step and scored with streamvln_jax.vlnce.metrics (the same code as the JAX runner)."""
 
     def __init__(self, episodes_path: str, split: str, scenes_dir: Optional[str], config_path: Optional[str],
                  dataset_type: str):
@@ -185,7 +156,6 @@ class HabitatAdapter:
                                                                        s["camera_height"])
 
     def finish(self, actions: List[int], episode) -> dict:
-        from streamvln_jax.eval.metrics import episode_metrics
 
         stopped = bool(actions) and actions[-1] == STOP
         return episode_metrics(np.stack(self._positions), np.asarray(self._distances), stopped,
@@ -277,7 +247,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load_episodes(args) -> list:
-    from streamvln_jax.eval.episodes import load_episodes
 
     path = args.episodes.replace("{split}", args.split)
     roles = args.roles.split(",") if args.roles else None
@@ -300,7 +269,6 @@ def make_sim(args, episodes):
 def main(argv: Optional[Sequence[str]] = None) -> int:
     from streamvln_jax.client.policy_client import PolicyClient
     from streamvln_jax.errors import UserError
-    from streamvln_jax.eval.metrics import format_summary, summarize
 
     args = build_parser().parse_args(argv)
     if args.merge:

@@ -17,9 +17,10 @@ from typing import Any, Callable, Dict, Optional, Sequence, Tuple
 import msgpack
 import numpy as np
 
+from streamvln_jax.vlnce.actions import NUM_ACTIONS
+
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # a 640x480 raw RGB + depth frame is ~1.5 MB; websockets' default is 1 MiB
-NUM_ACTIONS = 4  # 0 STOP, 1 FORWARD, 2 LEFT, 3 RIGHT (habitat ids)
 
 # Error codes carried by `error` replies.
 BAD_MESSAGE = "bad_message"  # not msgpack, not a map, unknown type

@@ -52,7 +52,7 @@ def run(args) -> int:
     from streamvln_jax.config import load_config
     from streamvln_jax.errors import UserError
     from streamvln_jax.eval import runner
-    from streamvln_jax.eval.episodes import load_episodes
+    from streamvln_jax.vlnce.episodes import load_episodes
 
     if args.batch < 1:
         raise UserError(f"--batch must be >= 1, got {args.batch}")

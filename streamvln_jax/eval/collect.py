@@ -171,7 +171,7 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
 def run(args) -> int:
     from streamvln_jax.config import load_config
     from streamvln_jax.errors import UserError
-    from streamvln_jax.eval.episodes import load_episodes
+    from streamvln_jax.vlnce.episodes import load_episodes
 
     config = load_config(args.config or DEFAULT_CONFIG, args.overrides)
     episodes = load_episodes(args.episodes)[: args.limit]

@@ -12,7 +12,7 @@ from typing import Dict
 import jax
 import jax.numpy as jnp
 
-from streamvln_jax.eval.metrics import NDTW_DISTANCE, ORACLE_SUCCESS_DISTANCE
+from streamvln_jax.vlnce.metrics import NDTW_DISTANCE, ORACLE_SUCCESS_DISTANCE
 
 
 def _min_plus_combine(left, right):

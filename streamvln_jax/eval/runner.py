@@ -14,8 +14,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from streamvln_jax.errors import UserError
-from streamvln_jax.eval.metrics import format_summary, summarize
-from streamvln_jax.eval.results import (RESULTS, SUMMARY, ResultWriter, episode_key, read_results,  # noqa: F401
+from streamvln_jax.vlnce.metrics import format_summary, summarize
+from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, episode_key, read_results,  # noqa: F401
                                         results_path, shard_episodes)
 
 

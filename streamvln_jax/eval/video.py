@@ -14,8 +14,8 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from streamvln_jax.errors import UserError
+from streamvln_jax.vlnce.actions import ACTION_NAMES
 
-ACTION_NAMES = {0: "STOP", 1: "FORWARD", 2: "TURN LEFT", 3: "TURN RIGHT"}  # habitat ids, REFERENCE Part II §1.1
 
 FREE_SHADE, WALL_SHADE = 235, 70
 REFERENCE_COLOR = (40, 110, 230)
@@ -167,7 +167,7 @@ def _fit_height(image: np.ndarray, height: int) -> np.ndarray:
 def _action_text(step: int, action: Any) -> str:
     if action is None or int(action) < 0:
         return f"t={step}"
-    return f"t={step}  {ACTION_NAMES.get(int(action), str(action))}"
+    return f"t={step}  {(ACTION_NAMES[action] if 0 <= int(action) < len(ACTION_NAMES) else str(action))}"
 
 
 def compose_frames(frames, actions=None, top_down=None) -> list:

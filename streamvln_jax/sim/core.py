@@ -19,8 +19,8 @@ from streamvln_jax.sim import geometry
 from streamvln_jax.sim.geodesic import UNREACHABLE, distance_field, grid_graph
 from streamvln_jax.sim.render import render as render_frame
 from streamvln_jax.sim.scene import Scene
+from streamvln_jax.vlnce.actions import FORWARD, LEFT, RIGHT, STOP  # noqa: F401  (core.STOP etc. are used by callers)
 
-STOP, FORWARD, LEFT, RIGHT = 0, 1, 2, 3
 MAX_REFERENCE = 16  # padded reference-path length (R2R paths have 4-7 viewpoints; ours <= 11)
 MAX_GT = 512  # padded gt locations (<= 501: one per step plus the start)
 COLLISION_EPS = 1e-5  # REFERENCE Part II §3: collided = |d_actual|^2 + 1e-5 < |d_req|^2

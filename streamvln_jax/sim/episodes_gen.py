@@ -1,7 +1,7 @@
 """Episode generation for GridWorld-CE (REFERENCE Part II §6.1 "Episode generator"): start/goal pairs at 5-20 m
 geodesic whose paths bend, reference paths resampled every 2-2.5 m along the string-pulled shortest path,
 templated English instructions, and the greedy oracle's gt locations/actions, written in the R2R-CE and RxR-CE
-schemas through `streamvln_jax.eval.episodes`."""
+schemas through `streamvln_jax.vlnce.episodes`."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import numpy as np
 
 from streamvln_jax.sim import scene as scene_lib
 from streamvln_jax.sim.geodesic import distance_field, grid_graph
+from streamvln_jax.vlnce.episodes import Episode, write_r2r, write_rxr
 
 MIN_GEODESIC, MAX_GEODESIC = 5.0, 20.0
 MAX_STRAIGHTNESS = 0.9  # Euclidean / geodesic below this, so paths bend
@@ -240,7 +241,6 @@ def scene_id(name: str) -> str:
 def generate_scene_episodes(rng, scene, name: str, count: int, first_id: int, words: list,
                             geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC)) -> list:
     """`count` Episodes (without gt) in `scene`, ids from `first_id`."""
-    from streamvln_jax.eval.episodes import Episode
 
     graph = grid_graph(np.asarray(scene.navigable), float(scene.res))
     component = main_component(scene)
@@ -321,7 +321,6 @@ def make_dataset(out_dir: str, num_scenes: int = 10, episodes_per_scene: int = 1
     train and val_unseen never share a scene. Returns a summary dict."""
     from tqdm import tqdm
 
-    from streamvln_jax.eval.episodes import write_r2r, write_rxr
     from streamvln_jax.sim import core
 
     params = core.EnvParams.from_config(params, render=False)

@@ -8,6 +8,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from streamvln_jax.vlnce.camera import intrinsics_values
+
 
 def forward_xz(yaw):
     """Unit forward direction (x, z) for a yaw about +y: R_y(yaw) applied to (0, 0, -1)."""
@@ -51,16 +53,6 @@ def gps(position, start_position, start_yaw):
 def compass(yaw, start_yaw):
     """EpisodicCompassSensor: heading relative to the start, positive for a left turn, in [-pi, pi)."""
     return wrap_angle(jnp.asarray(yaw - start_yaw, jnp.float32))[None]
-
-
-def intrinsics_values(height: int, width: int, hfov_deg: float, squash_from=(480, 640)) -> tuple:
-    """(fx, fy, cx, cy) for an image of (height, width). StreamVLN's pinhole of a sensor of size `squash_from`
-    (fx = fy = (W/2)/tan(hfov/2), c = (size-1)/2) rescaled per axis to the image (REFERENCE Part I §5.7);
-    `squash_from` None or (0, 0) means the image is the sensor."""
-    sensor_h, sensor_w = (height, width) if not squash_from or not all(squash_from) else squash_from
-    f = (sensor_w / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
-    sx, sy = width / sensor_w, height / sensor_h
-    return f * sx, f * sy, (sensor_w - 1) / 2.0 * sx, (sensor_h - 1) / 2.0 * sy
 
 
 def intrinsics_matrix(params) -> np.ndarray:

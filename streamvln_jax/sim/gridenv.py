@@ -13,6 +13,7 @@ from streamvln_jax.errors import UserError
 from streamvln_jax.sim import core, geometry, oracle
 from streamvln_jax.sim.geodesic import UNREACHABLE, distance_field, geodesic_lookup_np, grid_graph
 from streamvln_jax.sim.scene import Scene, load_scene, pad_scene
+from streamvln_jax.vlnce.metrics import episode_metrics
 
 
 class GridEnv:
@@ -92,7 +93,6 @@ class GridEnv:
         return bool(self._state.collided)
 
     def get_metrics(self) -> dict:
-        from streamvln_jax.eval.metrics import episode_metrics
 
         episode = self.current_episode
         return episode_metrics(

@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from streamvln_jax.sim import scene as scene_lib
-from streamvln_jax.sim.geometry import forward_xz, intrinsics_values, right_xz
+from streamvln_jax.sim.geometry import forward_xz, right_xz
+from streamvln_jax.vlnce.camera import intrinsics_values
 
 # Face kinds of a hit: 0 top (floor or furniture top), 1 x-facing wall, 2 z-facing wall, 3 ceiling, 4 miss.
 TOP, FACE_X, FACE_Z, CEILING, MISS = range(5)

@@ -11,6 +11,7 @@ import os
 from typing import Dict, List, Sequence
 
 from streamvln_jax.errors import UserError
+from streamvln_jax.vlnce.metrics import summarize
 
 RESULTS = "results.jsonl"
 SUMMARY = "summary.json"
@@ -90,7 +91,6 @@ def _end_partial_line(path: str) -> None:
 def merge_results(out_dir: str) -> dict:
     """Deduplicates every rank's records into results.jsonl (first record of an episode wins), removes the rank
     files and writes summary.json; returns the summary."""
-    from streamvln_jax.eval.metrics import summarize
 
     merged: Dict[str, dict] = {}
     for record in read_results(out_dir):
