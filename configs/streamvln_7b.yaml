@@ -1,4 +1,5 @@
-# StreamVLN on LLaVA-Video-7B-Qwen2: the paper's shapes and hyper-parameters (REFERENCE Part I §1, §4.8).
+# StreamVLN on LLaVA-Video-7B-Qwen2: the paper's shapes and hyper-parameters
+# (docs/streamvln_facts.md, "Model data path", "Training hyper-parameters").
 model:
   vision: {hidden_size: 1152, intermediate_size: 4304, num_layers: 26, num_heads: 16, patch_size: 14, image_size: 384}
   llm:
@@ -13,7 +14,7 @@ model:
     rms_norm_eps: 1.0e-6
   dtype: bfloat16
   param_dtype: bfloat16
-  remat: full  # gradient checkpointing on, as the official run (§4.8)
+  remat: full  # gradient checkpointing on, as the official run (docs/streamvln_facts.md, "Training hyper-parameters")
 agent:
   window_turns: 8
   actions_per_turn: 4

@@ -1,4 +1,4 @@
-# Habitat-shaped observations (REFERENCE Part I §5.1): 640x480, hfov 79, no squash.
+# Habitat-shaped observations (docs/streamvln_facts.md, "Habitat settings"): 640x480, hfov 79, no squash.
 sim:
   height: 480
   width: 640
