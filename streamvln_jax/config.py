@@ -21,7 +21,8 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class VisionConfig:
-    # SigLIP so400m as LLaVA-Video builds it (REFERENCE Part I §1.1): 27 layers, the last deleted -> 26.
+    # SigLIP so400m as LLaVA-Video builds it
+    # (docs/streamvln_facts.md, "Vision tower"): 27 layers, the last deleted -> 26.
     hidden_size: int = 1152
     intermediate_size: int = 4304
     num_layers: int = 26
@@ -45,7 +46,7 @@ class VisionConfig:
 
 @dataclass(frozen=True)
 class LLMConfig:
-    # Qwen2-7B (REFERENCE Part I §1.6).
+    # Qwen2-7B (docs/streamvln_facts.md, "Qwen2 language model").
     hidden_size: int = 3584
     intermediate_size: int = 18944
     num_layers: int = 28
@@ -62,7 +63,8 @@ class LLMConfig:
 class ModelConfig:
     vision: VisionConfig = field(default_factory=VisionConfig)
     llm: LLMConfig = field(default_factory=LLMConfig)
-    # 2x2 bilinear pooling after the projector; the stride is hard-coded to 2 upstream (Part I §1.4).
+    # 2x2 bilinear pooling after the projector; the stride is hard-coded to 2 upstream
+    # (docs/streamvln_facts.md, "Projector and pooling").
     pool_stride: int = 2
     dtype: str = "bfloat16"  # activations
     param_dtype: str = "bfloat16"  # weights as stored and used at inference
@@ -79,18 +81,20 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class AgentConfig:
-    # StreamVLN streaming (REFERENCE Part I §0, §5): 8 turns x 4 actions a window, 8 memory frames.
+    # StreamVLN streaming (docs/streamvln_facts.md, "The paper in brief", "Streaming inference"):
+    # 8 turns x 4 actions a window, 8 memory frames.
     window_turns: int = 8
     actions_per_turn: int = 4
     memory_frames: int = 8
     cache_capacity: int = 4096
     frame_store_capacity: int = 128  # stored frames per row; halved uniformly when full
-    prompt_style: str = "train"  # train | official_eval (Part I §8.2-8.3)
-    repetition_penalty: float = 1.0  # 1.05 reproduces the released generation_config (§5.5)
+    prompt_style: str = "train"  # train | official_eval (docs/streamvln_facts.md, "Quirks of the official code")
+    # 1.05 reproduces the released generation_config (docs/streamvln_facts.md, "Decoding")
+    repetition_penalty: float = 1.0
     max_instruction_tokens: int = 256
     turn_text_tokens: int = 32  # static budget for a turn's text tokens
     seed: int = 0
-    pruning: str = "none"  # none | memory | all (Part I §6)
+    pruning: str = "none"  # none | memory | all (docs/streamvln_facts.md, "Voxel pruning")
     # 0.15 m, stride 16: 26.5% of memory / 30.3% of visual tokens pruned on GridWorld-CE (paper: 28% / 32%),
     # tools/bench_pruning.py; docs/pruning.md
     voxel_size: float = 0.15
@@ -106,9 +110,10 @@ class AgentConfig:
 @dataclass(frozen=True)
 class DataConfig:
     folders: tuple[str, ...] = ()
-    num_frames: int = 32  # window length in steps (Part I §4.2)
+    num_frames: int = 32  # window length in steps (docs/streamvln_facts.md, "Training windows")
     augment: bool = False
-    unmask_special_in_user: bool = True  # Part I §3.5 / §8.10
+    # docs/streamvln_facts.md, "Dialogue template and labels", "Quirks of the official code"
+    unmask_special_in_user: bool = True
     length_buckets: tuple[int, ...] = (1024, 2048, 4096)
     num_workers: int = 0
     seed: int = 42

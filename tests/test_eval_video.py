@@ -31,7 +31,7 @@ def test_map_places_goal_and_paths_at_world_coordinates():
         return image[int((z - origin[1]) / res * scale), int((x - origin[0]) / res * scale)]
 
     assert tuple(pixel(1.5, 3.0)) == video.GOAL_COLOR
-    assert tuple(pixel(0.0, 2.5)) == video.REFERENCE_COLOR
+    assert tuple(pixel(0.0, 2.5)) == video.REF_PATH_COLOR
     assert tuple(pixel(0.25, 3.5)) == video.AGENT_COLOR  # the path segment between the two agent points
     assert tuple(image[1, 1]) == (video.WALL_SHADE,) * 3
     assert tuple(pixel(1.5, 2.2)) == (video.FREE_SHADE,) * 3

@@ -22,8 +22,8 @@ def measure(params, batch, steps, scene_np):
     episode = core.EpisodeArrays(
         start_position=np.stack([xz[:, 0], np.full(batch, float(scene_np.floor_y)), xz[:, 1]], 1).astype(np.float32),
         start_yaw=np.linspace(0, 6, batch).astype(np.float32), goal=np.zeros((batch, 3), np.float32),
-        reference_path=np.zeros((batch, core.MAX_REFERENCE, 3), np.float32),
-        reference_mask=np.zeros((batch, core.MAX_REFERENCE), bool), gt_locations=np.zeros((batch, core.MAX_GT, 3), np.float32),
+        reference_path=np.zeros((batch, core.MAX_REF_POINTS, 3), np.float32),
+        reference_mask=np.zeros((batch, core.MAX_REF_POINTS), bool), gt_locations=np.zeros((batch, core.MAX_GT, 3), np.float32),
         gt_mask=np.zeros((batch, core.MAX_GT), bool), distance_field=field, waypoint_fields=np.zeros((batch, 0) + scene_np.height.shape, np.float32),
     )
     episode = core.to_device(episode)

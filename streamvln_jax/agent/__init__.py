@@ -1,5 +1,6 @@
-"""The streaming agent: slow-fast context on a fixed-shape KV cache (REFERENCE Part I §0, §5), with optional
-voxel-based spatial pruning (§6)."""
+"""The streaming agent: slow-fast context on a fixed-shape KV cache
+(docs/streamvln_facts.md, "The paper in brief", "Streaming inference"), with optional voxel-based spatial pruning
+(docs/streamvln_facts.md, "Voxel pruning")."""
 
 from streamvln_jax.agent.core import AgentState, AgentStatic, agent_step, init_state, reset_rows
 from streamvln_jax.agent.pruning import token_voxel_ids, voxel_prune_mask

@@ -2,7 +2,8 @@
 
 The device picks among them (observation phrase drawn on device, memory or not), so a whole episode can run
 inside one jitted `lax.scan`. Text comes from `streamvln_jax.text.dialogue`, the same code that builds the
-training samples, so the cache holds exactly the training token stream (REFERENCE Part I §3).
+training samples, so the cache holds exactly the training token stream
+(docs/streamvln_facts.md, "Dialogue template and labels").
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ class PromptLayout:
 
 def _forced_header(tokenizer, style: str) -> list[int]:
     # official_eval: the prompt ends with an empty closed assistant turn; the model then writes a second
-    # `<|im_start|>assistant\n` before the actions (REFERENCE Part I §8.2). We force that header.
+    # `<|im_start|>assistant\n` before the actions
+    # (docs/streamvln_facts.md, "Quirks of the official code"). We force that header.
     return dialogue.encode_text(tokenizer, f"{IM_START}assistant\n") if style == "official_eval" else []
 
 

@@ -1,8 +1,10 @@
-"""Voxel-based 3D spatial pruning (the paper's Algorithm 1, REFERENCE Part I §6), with static shapes.
+"""Voxel-based 3D spatial pruning (the paper's Algorithm 1,
+docs/streamvln_facts.md, "Voxel pruning"), with static shapes.
 
 `token_voxel_ids` back-projects one depth sample per visual token through the intrinsics and the camera-to-world
 pose and hashes its voxel into one int32; `voxel_prune_mask` is Algorithm 1 as a sort (no loops over tokens).
-Depth, intrinsics and poses stay float32 end to end (the official eval casts them to bf16, §5.7).
+Depth, intrinsics and poses stay float32 end to end (the official eval casts them to bf16,
+docs/streamvln_facts.md, "Camera, pose and intrinsics").
 """
 
 from __future__ import annotations
@@ -71,8 +73,9 @@ def token_pixel_centres(h: int, w: int, grid: tuple[int, int]) -> tuple[np.ndarr
 
 
 def back_project(d: jax.Array, u, v, intrinsics: jax.Array, pose: jax.Array) -> jax.Array:
-    """Planar z-depth d [T, gh, gw] at pixels (u, v) -> world points [T, gh, gw, 3] (REFERENCE Part II §6.1: the
-    sensor reports z-depth, so the camera point is ((u-cx)/fx d, (v-cy)/fy d, d) in OpenCV axes)."""
+    """Planar z-depth d [T, gh, gw] at pixels (u, v) -> world points [T, gh, gw, 3]
+    (docs/streamvln_facts.md, "Camera, pose and intrinsics": the sensor reports z-depth, so the camera point is
+    ((u-cx)/fx d, (v-cy)/fy d, d) in OpenCV axes)."""
     k = intrinsics.astype(jnp.float32)
     fx, fy, cx, cy = (k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2])
     x = (u[None] - cx[:, None, None]) / fx[:, None, None] * d
@@ -97,9 +100,9 @@ def hash_voxels(points: jax.Array, voxel_size: float) -> jax.Array:
 def token_voxel_ids(depth: jax.Array, intrinsics: jax.Array, pose: jax.Array, voxel_size: float,
                     grid: tuple[int, int] = (14, 14), reduce: str = "center", max_depth: float = 10.0) -> jax.Array:
     """One voxel id per visual token: depth [T, H, W] float32 metres (planar z-depth), intrinsics [T, 4, 4] of the
-    image as given (fx' != fy' after the squash, REFERENCE Part I §5.7), pose [T, 4, 4] camera-to-world with OpenCV
-    camera axes (x right, y down, z forward). Returns int32 [T, gh, gw], -1 where the depth is invalid (0, NaN,
-    >= max_depth) or the voxel is outside [-2^9, 2^9) cells on an axis (±102 m at 0.2 m voxels)."""
+    image as given (fx' != fy' after the squash, docs/streamvln_facts.md, "Camera, pose and intrinsics"), pose [T, 4, 4]
+    camera-to-world with OpenCV camera axes (x right, y down, z forward). Returns int32 [T, gh, gw], -1 where the depth
+    is invalid (0, NaN, >= max_depth) or the voxel is outside [-2^9, 2^9) cells on an axis (±102 m at 0.2 m voxels)."""
     t, h, w = depth.shape
     if intrinsics.shape != (t, 4, 4) or pose.shape != (t, 4, 4):
         raise ValueError(f"intrinsics and pose must be [{t}, 4, 4], got {intrinsics.shape} and {pose.shape}")
@@ -110,7 +113,8 @@ def token_voxel_ids(depth: jax.Array, intrinsics: jax.Array, pose: jax.Array, vo
 
 
 def voxel_prune_mask(voxel_ids: jax.Array, stride: int, threshold: float) -> jax.Array:
-    """Algorithm 1 (REFERENCE Part I §6), exactly: voxel_ids int [T, gh, gw] (negative = invalid) -> keep mask bool.
+    """Algorithm 1 (docs/streamvln_facts.md, "Voxel pruning"), exactly:
+    voxel_ids int [T, gh, gw] (negative = invalid) -> keep mask bool.
 
     Tokens are visited in (t, x, y) order; a token replaces the stored one of its (t // stride, voxel) only when
     its frame is strictly newer, so the newest frame wins and, inside that frame, the first token in raster order.

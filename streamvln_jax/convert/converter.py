@@ -25,7 +25,8 @@ from streamvln_jax.errors import UserError
 
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "merges.txt", "special_tokens_map.json",
                    "added_tokens.json", "chat_template.jinja", "chat_template.json", "generation_config.json")
-VOCAB_PATHS = (("llm", "embed"), ("llm", "lm_head"))  # rows beyond the config vocab are sliced off (§2.2)
+# rows beyond the config vocab are sliced off (docs/streamvln_facts.md, "Checkpoint layouts")
+VOCAB_PATHS = (("llm", "embed"), ("llm", "lm_head"))
 DTYPES = ("bfloat16", "float32")
 
 

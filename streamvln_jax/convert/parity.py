@@ -50,7 +50,8 @@ def source_state_dict(src_dir, cfg) -> dict:
             for llava_name, info in items:
                 array = f.get_tensor(info.name)
                 if llava_name in ("model.embed_tokens.weight", "lm_head.weight"):
-                    array = array[: cfg.llm.vocab_size]  # padded vocabulary rows (REFERENCE Part I §2.2)
+                    # padded vocabulary rows (docs/streamvln_facts.md, "Checkpoint layouts")
+                    array = array[: cfg.llm.vocab_size]
                 out[llava_name] = np.asarray(array, np.float32)
     return out
 

@@ -2,7 +2,7 @@
 
 Used by `streamvln-jax parity` and by the tests. Needs torch (the `[test]` extra); import this module lazily.
 `Reference(cfg, seed)` builds random modules; `Reference.from_state_dict(cfg, tensors)` loads weights given in the
-LLaVA / StreamVLN layout (REFERENCE Part I §2.1); `state_dict()` returns them in that layout.
+LLaVA / StreamVLN layout (docs/streamvln_facts.md, "Checkpoint layouts"); `state_dict()` returns them in that layout.
 """
 
 from __future__ import annotations
@@ -66,7 +66,8 @@ class Reference:
 
         vision = {k: pick(_vision_llava_name(k)) for k in self.vision.state_dict()
                   if not (_UNUSED_VISION in k and _vision_llava_name(k) not in tensors)}
-        self.vision.load_state_dict(vision, strict=False)  # strict but for post_layernorm, never used (§1.1)
+        # strict but for post_layernorm, never used (docs/streamvln_facts.md, "Vision tower")
+        self.vision.load_state_dict(vision, strict=False)
         missing = set(self.vision.state_dict()) - set(vision)
         assert all(_UNUSED_VISION in k for k in missing), missing
         self.projector.load_state_dict(
@@ -89,7 +90,8 @@ class Reference:
     def vision_hidden(self, pixels_nhwc: np.ndarray) -> np.ndarray:
         x = torch.from_numpy(pixels_nhwc).permute(0, 3, 1, 2).float()
         out = self.vision(pixel_values=x, output_hidden_states=True)
-        return out.hidden_states[-1].numpy()  # last layer, before post_layernorm (Part I §1.1)
+        # last layer, before post_layernorm (docs/streamvln_facts.md, "Vision tower")
+        return out.hidden_states[-1].numpy()
 
     @torch.no_grad()
     def encode_frames(self, pixels_nhwc: np.ndarray) -> np.ndarray:
@@ -99,7 +101,8 @@ class Reference:
         g = int(math.isqrt(p))
         x = proj.view(n, g, g, c).permute(0, 3, 1, 2)
         out = math.ceil(g / 2)
-        x = F.interpolate(x, size=[out, out], mode="bilinear")  # align_corners False, no antialias (§1.4)
+        # align_corners False, no antialias (docs/streamvln_facts.md, "Projector and pooling")
+        x = F.interpolate(x, size=[out, out], mode="bilinear")
         return x.permute(0, 2, 3, 1).reshape(n, out * out, c).numpy()
 
     @torch.no_grad()

@@ -1,7 +1,8 @@
-"""StreamVLN trajectory folders: reading (with bad-data checks) and writing. Layout: docs/data_format.md.
+"""StreamVLN trajectory folders: reading (with bad-data checks) and writing. Layout: docs/data_format.md; the
+release format: docs/streamvln_facts.md, "Trajectory data".
 
     <folder>/annotations.json                 [{"id", "video": "images/<name>", "instructions", "actions": [-1, a1, ...]}]
-    <folder>/<video>/rgb/001.jpg ...          frame k+1 is the observation at step k (REFERENCE Part I §4.1)
+    <folder>/<video>/rgb/001.jpg ...          frame k+1 is the observation at step k
     <folder>/<video>/depth/001.png ...        optional, uint16 millimetres, one per rgb frame
     <folder>/<video>/poses.npy                optional, float32 [L,4,4] camera-to-world (habitat world frame)
 
@@ -27,7 +28,7 @@ from streamvln_jax.errors import UserError
 log = logging.getLogger(__name__)
 
 ANNOTATIONS = "annotations.json"
-DUMMY_ACTION = -1  # actions[0] of every record (REFERENCE Part I §4.1)
+DUMMY_ACTION = -1  # actions[0] of every record (docs/streamvln_facts.md, "Trajectory data")
 NUM_ACTIONS = 4
 _PLACEHOLDER_STRINGS = ("<image>", "<memory>", "<video>")
 
@@ -100,7 +101,7 @@ def read_annotations(folder: str) -> list:
 def _instructions(record: dict) -> tuple[str, ...]:
     value = record.get("instructions")
     if isinstance(value, str):
-        value = [value]  # REFERENCE Part I §4.1: a string gets wrapped
+        value = [value]  # docs/streamvln_facts.md, "Trajectory data": a string gets wrapped
     if not isinstance(value, list) or not value or not all(isinstance(s, str) and s.strip() for s in value):
         raise BadEpisode("malformed record", "'instructions' must be a non-empty string or list of strings")
     for s in value:

@@ -1,8 +1,9 @@
-"""Window samples (REFERENCE Part I §4.2-§4.3), placeholder expansion and fixed-shape collation (§4.6).
+"""Window samples (docs/streamvln_facts.md, "Training windows"), placeholder expansion and fixed-shape collation.
 
-A window sample is (episode, instruction, start). Its frames are, in this order (§8.1: the fixed upstream
-order, history first): the memory frames {0, s/M, ..., (M-1)s/M} (only when start s > 0), then the turn frames
-s, s+A, s+2A, ... (A = actions per turn). Turn k is answered with the shifted actions [s+kA, s+kA+A).
+A window sample is (episode, instruction, start). Its frames are, in this order
+(docs/streamvln_facts.md, "Quirks of the official code": the fixed upstream order, history first): the memory frames {0,
+s/M, ..., (M-1)s/M} (only when start s > 0), then the turn frames s, s+A, s+2A, ... (A = actions per turn). Turn k is
+answered with the shifted actions [s+kA, s+kA+A).
 
 Host-side expansion: every IMAGE_PLACEHOLDER becomes tokens_per_frame slots and the MEMORY_PLACEHOLDER
 memory_frames * tokens_per_frame slots; `visual_index` maps each slot to a row of the sample's flattened visual
@@ -20,7 +21,7 @@ import numpy as np
 from streamvln_jax.errors import UserError
 from streamvln_jax.text.dialogue import IGNORE_INDEX, IMAGE_PLACEHOLDER, MEMORY_PLACEHOLDER
 
-MIN_RAW_ACTIONS = 4  # §4.2: episodes with fewer raw actions are skipped
+MIN_RAW_ACTIONS = 4  # docs/streamvln_facts.md, "Training windows": episodes with fewer raw actions are skipped
 
 
 @dataclass(frozen=True)
@@ -64,11 +65,13 @@ class WindowPlan(NamedTuple):
 
     @property
     def frames(self) -> tuple[int, ...]:
-        return self.memory_frames + self.turn_frames  # §8.1: history first
+        # docs/streamvln_facts.md, "Quirks of the official code": history first
+        return self.memory_frames + self.turn_frames
 
 
 def window_starts(num_raw_actions: int, num_frames: int) -> list[int]:
-    """§4.2: starts 0, W, ..., (L // W) W, without the empty window at L = kW; none below 4 raw actions."""
+    """Starts 0, W, ..., (L // W) W, without the empty window at L = kW; none below 4 raw actions
+    (docs/streamvln_facts.md, "Training windows")."""
     if num_raw_actions < MIN_RAW_ACTIONS:
         return []
     return [n * num_frames for n in range(num_raw_actions // num_frames + 1) if n * num_frames != num_raw_actions]
@@ -84,7 +87,8 @@ def window_specs(episode_actions: Sequence[Sequence[int]], episode_instructions:
 
 
 def shifted_actions(raw_actions: Sequence[int]) -> list[int]:
-    """§4.3: drop the dummy, append STOP; actions[t] is the action taken after observing frame t."""
+    """Drop the dummy, append STOP: actions[t] is the action taken after observing frame t
+    (docs/streamvln_facts.md, "Training windows")."""
     return [int(a) for a in raw_actions[1:]] + [0]
 
 
@@ -139,7 +143,8 @@ def expand_placeholders(
             out_visual.append(np.array([-1], np.int32))
             continue
         out_ids.append(np.full(len(rows), pad_id, np.int32))
-        out_labels.append(np.full(len(rows), IGNORE_INDEX, np.int32))  # §3.6: inserted positions are unsupervised
+        # docs/streamvln_facts.md, "Dialogue template and labels": inserted positions are unsupervised
+        out_labels.append(np.full(len(rows), IGNORE_INDEX, np.int32))
         out_visual.append(rows.astype(np.int32))
     return ExpandedTokens(np.concatenate(out_ids), np.concatenate(out_labels), np.concatenate(out_visual))
 
@@ -173,7 +178,8 @@ def collate(samples: Sequence[dict], buckets: Sequence[int], max_frames: int, im
         batch["input_ids"][row, :n] = s["input_ids"]
         batch["labels"][row, :n] = s["labels"]
         batch["attention_mask"][row, :n] = True
-        batch["positions"][row, :n] = np.arange(n)  # §3.6: arange over real tokens, 0 on padding
+        # docs/streamvln_facts.md, "Dialogue template and labels": arange over real tokens, 0 on padding
+        batch["positions"][row, :n] = np.arange(n)
         batch["visual_index"][row, :n] = s["visual_index"]
         batch["frames"][row, :f] = s["frames"]
         batch["frame_mask"][row, :f] = True

@@ -16,7 +16,7 @@ import os
 
 from streamvln_jax.eval.cli import DEFAULT_CONFIG, default_scenes_dir
 
-MAX_ACTIONS = 498  # REFERENCE Part I §4.1: the generator skips episodes with more actions
+MAX_ACTIONS = 498  # docs/streamvln_facts.md, "Trajectory data": the generator skips episodes with more actions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +44,7 @@ class CollectStats:
 
 
 class _Stepper:
-    """Jitted reset / step / waypoint oracle (REFERENCE Part II §3 "StreamVLN's DAgger": reference_path[k] at
+    """Jitted reset / step / waypoint oracle (docs/streamvln_facts.md, "Oracle follower": reference_path[k] at
     radius 0.5, 0.25 at the last point) for one episode at a time. The jitted functions are module-level, so a
     second collection in the same process does not compile again."""
 
@@ -78,7 +78,7 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
 
     Every step is labelled with the expert's action; a chunk is driven by the policy with probability 1-beta,
     except that the policy's STOP (or no action) is replaced by the expert's action, and the episode ends when
-    the expert says STOP, so the final (unstored) STOP is the expert's (REFERENCE Part I §4.1)."""
+    the expert says STOP, so the final (unstored) STOP is the expert's (docs/streamvln_facts.md, "Trajectory data")."""
     import numpy as np
 
     from streamvln_jax.sim import oracle
@@ -117,7 +117,7 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
 
 def agent_geometry(agent, env, depth: list, poses: list) -> tuple:
     """(depth [1, H, W] metres, pose [1, 4, 4], intrinsics [1, 4, 4]) of the latest frame for an agent that prunes
-    by voxels (agent.pruning != "none"), else () (REFERENCE Part I §5.7: float32)."""
+    by voxels (agent.pruning != "none"), else () (docs/streamvln_facts.md, "Camera, pose and intrinsics": float32)."""
     if agent.static.agent.pruning == "none":
         return ()
     from streamvln_jax.sim.geometry import intrinsics_matrix

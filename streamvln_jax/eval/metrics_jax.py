@@ -2,7 +2,7 @@
 
 Static shapes throughout: trajectories are padded to T+1 rows with a `valid` mask, gt locations to R rows with
 `gt_mask`. Everything vmaps over episodes. The DTW row update is public so a rollout can also carry the row in its
-state and update it once per step (REFERENCE Part II §6.2: "the DTW row buffer").
+state and update it once per step (docs/streamvln_facts.md, "GridWorld-CE design": "the DTW row buffer").
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def episode_metrics_jax(
     oracle_success_distance: float = ORACLE_SUCCESS_DISTANCE,
     ndtw_distance: float = NDTW_DISTANCE,
 ) -> Dict[str, jnp.ndarray]:
-    """Same definitions as `metrics.episode_metrics` (REFERENCE Part II §2) on padded inputs.
+    """Same definitions as `metrics.episode_metrics` (docs/streamvln_facts.md, "Metrics") on padded inputs.
 
     positions [T+1,3], geodesic [T+1], valid [T+1] (True for the reset row and each step taken, a prefix),
     stopped scalar bool, gt_locations [R,3], gt_mask [R] (all False: no gt, nDTW/SDTW are NaN).

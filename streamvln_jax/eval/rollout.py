@@ -2,9 +2,9 @@
 
 `lax.scan` over turns; each turn renders one frame per row (only if the policy looks; with depth, camera pose
 and intrinsics when the policy prunes by voxels, `needs_depth`), asks the policy for a chunk of up to 4 actions,
-and takes 4 simulator steps (REFERENCE Part I §5.3: one model call, then its actions one by one). Rows are
-episodes (possibly of different scenes: every row carries its own padded scene), finished rows are masked, and
-the VLN-CE metrics are computed in the graph (`metrics_jax`, REFERENCE Part II §2).
+and takes 4 simulator steps (docs/streamvln_facts.md, "Streaming inference": one model call, then its actions one by
+one). Rows are episodes (possibly of different scenes: every row carries its own padded scene), finished rows are
+masked, and the VLN-CE metrics are computed in the graph (`metrics_jax`, docs/streamvln_facts.md, "Metrics").
 
 Static shapes: turns = ceil(max_steps / 4), the grid is fixed per run (`SceneStore`), a short last batch is
 padded with finished rows, so one executable serves every batch.

@@ -37,7 +37,8 @@ class PolicyBundle:
 
 def env_params_for(config, policy_name: str, needs_rgb: bool):
     """The simulator parameters of a run: SimConfig, rendering at the model's image size for the agent
-    (the frames go straight to the model, REFERENCE Part II §6.1), no rendering for oracle/random."""
+    (the frames go straight to the model,
+    docs/streamvln_facts.md, "GridWorld-CE design"), no rendering for oracle/random."""
     from streamvln_jax.sim import core
 
     if needs_rgb:
@@ -190,7 +191,7 @@ def write_video(out_dir: str, env, store, episode, record: dict) -> str:
 
 def run_imperative(env, policy, episodes: Sequence, seed: int = 0, max_steps: int | None = None) -> list:
     """The reference loop: one episode at a time over a GridEnv, a policy turn then its actions one by one
-    (REFERENCE Part I §5.3). Records have the same keys as the jitted runner's."""
+    (docs/streamvln_facts.md, "Streaming inference"). Records have the same keys as the jitted runner's."""
     from streamvln_jax.eval.policies import episode_seed
     from streamvln_jax.eval.rollout import pruning_record
 

@@ -1,8 +1,8 @@
 """Episode videos and top-down maps: RGB frames beside a map with the reference path, the agent's path so far and
 the goal, with the action written on each frame. NumPy + Pillow; MP4 needs imageio-ffmpeg, GIF does not.
 
-Map convention (REFERENCE Part II §6.1): grid cell (ix, iz) covers x = origin_x + ix * res, z = origin_z + iz * res.
-The image shows x to the right and z downwards, so the habitat forward direction -z points up.
+Map convention (docs/streamvln_facts.md, "GridWorld-CE design"): grid cell (ix, iz) covers x = origin_x + ix * res, z =
+origin_z + iz * res. The image shows x to the right and z downwards, so the habitat forward direction -z points up.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from streamvln_jax.vlnce.actions import ACTION_NAMES
 
 
 FREE_SHADE, WALL_SHADE = 235, 70
-REFERENCE_COLOR = (40, 110, 230)
+REF_PATH_COLOR = (40, 110, 230)
 AGENT_COLOR = (230, 60, 30)
 GOAL_COLOR = (20, 170, 60)
 START_COLOR = (250, 190, 0)
@@ -92,9 +92,9 @@ class _MapLayers:
         if reference_path is not None and len(reference_path):
             points = self.painter.pixels(reference_path)
             if len(points) > 1:
-                draw.line(points, fill=REFERENCE_COLOR, width=width, joint="curve")
+                draw.line(points, fill=REF_PATH_COLOR, width=width, joint="curve")
             for u, v in points:
-                draw.ellipse([u - dot, v - dot, u + dot, v + dot], fill=REFERENCE_COLOR)
+                draw.ellipse([u - dot, v - dot, u + dot, v + dot], fill=REF_PATH_COLOR)
 
     def render(self, agent_path=None, heading: Optional[float] = None) -> np.ndarray:
         image = self.base.copy()

@@ -1,7 +1,7 @@
 """An explicit, fixed-shape KV cache.
 
-Every slot stores its RoPE position and a validity bit, so attention masks come from positions and validity only
-(DESIGN principle 5): invalidating a slot is exactly like removing that token while the others keep their
+Every slot stores its RoPE position and a validity bit, so attention masks come from positions and validity only:
+invalidating a slot is exactly like removing that token while the others keep their
 positions. Rows fill independently: `length[b]` is the next free slot of row b. Writes past the capacity are
 dropped (never clamped onto other slots) and flagged in `overflow`.
 """

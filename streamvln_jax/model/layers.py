@@ -10,7 +10,7 @@ NEG_INF = -1e30  # finite, so fully masked rows (padding queries) stay NaN-free
 
 
 def rms_norm(x: jax.Array, weight: jax.Array, eps: float) -> jax.Array:
-    # Qwen2RMSNorm: normalise in float32, cast back, then scale (REFERENCE Part I §1.6).
+    # Qwen2RMSNorm: normalise in float32, cast back, then scale (docs/streamvln_facts.md, "Qwen2 language model").
     x32 = x.astype(F32)
     y = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + eps)
     return weight.astype(x.dtype) * y.astype(x.dtype)

@@ -50,7 +50,7 @@ def vision_specs(cfg: ModelConfig) -> dict:
         "fc2_bias": ParamSpec((d,), ("embed",), "zeros"),
     }
     return {
-        # HWIO, as the converter writes it from torch's OIHW (REFERENCE Part I §2.1).
+        # HWIO, as the converter writes it from torch's OIHW (docs/streamvln_facts.md, "Checkpoint layouts").
         "patch_kernel": ParamSpec((p, p, 3, d), (None, None, None, "embed")),
         "patch_bias": ParamSpec((d,), ("embed",), "zeros"),
         "pos_embed": ParamSpec((v.num_patches, d), (None, "embed")),
@@ -89,7 +89,8 @@ def llm_specs(cfg: ModelConfig) -> dict:
         "embed": ParamSpec((c.vocab_size, d), ("vocab", "embed")),
         "layers": {k: _layer(c.num_layers, s) for k, s in per_layer.items()},
         "final_norm": ParamSpec((d,), ("embed",), "ones"),
-        "lm_head": ParamSpec((d, c.vocab_size), ("embed", "vocab")),  # untied (Part I §1.6)
+        # untied (docs/streamvln_facts.md, "Qwen2 language model")
+        "lm_head": ParamSpec((d, c.vocab_size), ("embed", "vocab")),
     }
 
 

@@ -1,4 +1,4 @@
-"""mlp2x_gelu projector and the 2x2 bilinear pooling (REFERENCE Part I §1.3-§1.4).
+"""mlp2x_gelu projector and the 2x2 bilinear pooling (docs/streamvln_facts.md, "Projector and pooling").
 
 Order matters: projector on all patches first, then pooling (GELU does not commute with pooling).
 """
@@ -20,7 +20,8 @@ from streamvln_jax.model.layers import dense
 def bilinear_matrix(size_in: int, size_out: int) -> np.ndarray:
     """[size_out, size_in] weights of F.interpolate(mode="bilinear", align_corners=False, antialias=False).
 
-    src = max(0, (dst + 0.5) * in/out - 0.5), linear between floor(src) and floor(src)+1 (REFERENCE §1.4).
+    src = max(0, (dst + 0.5) * in/out - 0.5), linear between floor(src) and floor(src)+1
+    (docs/streamvln_facts.md, "Projector and pooling").
     """
     w = np.zeros((size_out, size_in), np.float64)
     scale = size_in / size_out

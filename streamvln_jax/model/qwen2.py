@@ -1,5 +1,5 @@
-"""Qwen2 decoder (REFERENCE Part I §1.6): GQA with q/k/v bias, rotate-half RoPE, float32 RMSNorm, SwiGLU,
-untied lm_head. Layers are stacked and scanned. Two entry points share one layer body:
+"""Qwen2 decoder (docs/streamvln_facts.md, "Qwen2 language model"): GQA with q/k/v bias, rotate-half RoPE, float32
+RMSNorm, SwiGLU, untied lm_head. Layers are stacked and scanned. Two entry points share one layer body:
 `decoder_hidden` (full causal forward, no cache) and `cached_forward` (a chunk written into a KVCache).
 """
 

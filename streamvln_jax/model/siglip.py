@@ -1,4 +1,4 @@
-"""SigLIP vision tower as LLaVA-Video uses it (REFERENCE Part I §1.1): patch conv, learned positions,
+"""SigLIP vision tower as LLaVA-Video uses it (docs/streamvln_facts.md, "Vision tower"): patch conv, learned positions,
 pre-LN encoder with tanh GELU, output of the last kept layer (no post-layernorm, no head)."""
 
 from __future__ import annotations

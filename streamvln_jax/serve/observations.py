@@ -1,4 +1,5 @@
-"""Host-side preparation of one session's frame for the batched agent (REFERENCE Part I §5.7).
+"""Host-side preparation of one session's frame for the batched agent
+(docs/streamvln_facts.md, "Camera, pose and intrinsics").
 
 Every session's frame is brought to the model's square size S before batching, so sessions with different
 camera sizes share one batched call: RGB by PIL bicubic squash (the agent's own `preprocess_rgb`, so the
@@ -16,7 +17,7 @@ from PIL import Image
 from streamvln_jax.data.image import preprocess_rgb
 from streamvln_jax.vlnce.camera import pinhole, resize_intrinsics
 
-DEFAULT_HFOV = 79.0  # REFERENCE Part I §5.1: habitat's RGB sensor
+DEFAULT_HFOV = 79.0  # docs/streamvln_facts.md, "Habitat settings": habitat's RGB sensor
 
 
 def prepare_rgb(rgb: np.ndarray, size: int) -> np.ndarray:
@@ -27,8 +28,8 @@ def prepare_rgb(rgb: np.ndarray, size: int) -> np.ndarray:
 
 
 def prepare_depth(depth_mm: np.ndarray, size: int) -> np.ndarray:
-    """uint16 millimetres [H, W] -> float32 metres [S, S] by NEAREST resize (REFERENCE Part I §5.7); 0 = no
-    reading stays 0."""
+    """uint16 millimetres [H, W] -> float32 metres [S, S] by NEAREST resize
+    (docs/streamvln_facts.md, "Camera, pose and intrinsics"); 0 = no reading stays 0."""
     if depth_mm.shape != (size, size):
         image = Image.fromarray(np.ascontiguousarray(depth_mm.astype("<u2")))  # mode I;16
         depth_mm = np.asarray(image.resize((size, size), Image.NEAREST)).astype(np.uint16)

@@ -1,4 +1,4 @@
-"""Sessions of the policy server: each holds one row of the shared batched agent state (REFERENCE-free
+"""Sessions of the policy server: each holds one row of the shared batched agent state (plain
 bookkeeping: ids, rows, per-session camera, step counters, idle times)."""
 
 from __future__ import annotations

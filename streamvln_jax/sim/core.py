@@ -1,7 +1,8 @@
-"""The functional core of GridWorld-CE: `reset` / `step` as pure JAX functions of fixed shapes (REFERENCE Part II
-§6.2), so a batch of episodes steps under `vmap` and a rollout runs under `lax.scan`.
+"""The functional core of GridWorld-CE: `reset` / `step` as pure JAX functions of fixed shapes
+(docs/streamvln_facts.md, "GridWorld-CE design"), so a batch of
+episodes steps under `vmap` and a rollout runs under `lax.scan`.
 
-Action ids (REFERENCE Part I §3.4): 0 STOP, 1 MOVE_FORWARD, 2 TURN_LEFT, 3 TURN_RIGHT.
+Action ids (docs/streamvln_facts.md, "Actions"): 0 STOP, 1 MOVE_FORWARD, 2 TURN_LEFT, 3 TURN_RIGHT.
 """
 
 from __future__ import annotations
@@ -21,9 +22,9 @@ from streamvln_jax.sim.render import render as render_frame
 from streamvln_jax.sim.scene import Scene
 from streamvln_jax.vlnce.actions import FORWARD, LEFT, RIGHT, STOP  # noqa: F401  (core.STOP etc. are used by callers)
 
-MAX_REFERENCE = 16  # padded reference-path length (R2R paths have 4-7 viewpoints; ours <= 11)
+MAX_REF_POINTS = 16  # padded reference-path length (R2R paths have 4-7 viewpoints; ours <= 11)
 MAX_GT = 512  # padded gt locations (<= 501: one per step plus the start)
-COLLISION_EPS = 1e-5  # REFERENCE Part II §3: collided = |d_actual|^2 + 1e-5 < |d_req|^2
+COLLISION_EPS = 1e-5  # docs/streamvln_facts.md, "Habitat settings": collided = |d_actual|^2 + 1e-5 < |d_req|^2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,12 +59,12 @@ class EpisodeArrays(NamedTuple):
     start_position: jax.Array  # f32 [3]
     start_yaw: jax.Array  # f32 []
     goal: jax.Array  # f32 [3]
-    reference_path: jax.Array  # f32 [MAX_REFERENCE, 3]
-    reference_mask: jax.Array  # bool [MAX_REFERENCE]
+    reference_path: jax.Array  # f32 [MAX_REF_POINTS, 3]
+    reference_mask: jax.Array  # bool [MAX_REF_POINTS]
     gt_locations: jax.Array  # f32 [MAX_GT, 3]
     gt_mask: jax.Array  # bool [MAX_GT]
     distance_field: jax.Array  # f32 [nx, nz] geodesic to the goal (m), UNREACHABLE off its component
-    waypoint_fields: jax.Array  # f32 [MAX_REFERENCE or 0, nx, nz] geodesic to each reference point
+    waypoint_fields: jax.Array  # f32 [MAX_REF_POINTS or 0, nx, nz] geodesic to each reference point
 
 
 class State(NamedTuple):
@@ -98,10 +99,10 @@ def episode_arrays(scene: Scene, episode, waypoint_fields: bool = False, graph=N
     navigable = np.asarray(scene.navigable)
     graph = grid_graph(navigable, float(scene.res)) if graph is None else graph
     field = lambda p: distance_field(navigable, scene.origin, scene.res, (p[0], p[2]), graph=graph)  # noqa: E731
-    reference, reference_mask = _pad_points(episode.reference_path, MAX_REFERENCE, "reference_path")
+    reference, reference_mask = _pad_points(episode.reference_path, MAX_REF_POINTS, "reference_path")
     gt, gt_mask = _pad_points(episode.gt_locations, MAX_GT, "gt_locations")
     if waypoint_fields:
-        fields = np.full((MAX_REFERENCE,) + navigable.shape, UNREACHABLE, np.float32)
+        fields = np.full((MAX_REF_POINTS,) + navigable.shape, UNREACHABLE, np.float32)
         for k, point in enumerate(episode.reference_path):
             fields[k] = field(point)
     else:
@@ -170,10 +171,10 @@ def obstacle_distance(scene, xz):
 
 
 def try_step(params: EnvParams, scene, start_xz, end_xz):
-    """Habitat's step filter on the grid (REFERENCE Part II §3, §6.1): the move is cut into `substeps`; a blocked
-    sub-move slides along its x-only or z-only component (the longer one that is free; exact for axis-aligned
-    walls, like Detour's moveAlongSurface), or with allow_sliding=False the agent stops at the first blocked
-    sub-move (try_step_no_sliding)."""
+    """Habitat's step filter on the grid (docs/streamvln_facts.md, "Habitat settings", "GridWorld-CE design"): the move
+    is cut into `substeps`; a blocked sub-move slides along its x-only or z-only component (the longer one that is free;
+    exact for axis-aligned walls, like Detour's moveAlongSurface), or with allow_sliding=False the agent stops at the
+    first blocked sub-move (try_step_no_sliding)."""
     delta = (end_xz - start_xz) / params.substeps
 
     def sub_move(carry, _):

@@ -1,4 +1,4 @@
-"""Episode generation for GridWorld-CE (REFERENCE Part II §6.1 "Episode generator"): start/goal pairs at 5-20 m
+"""Episode generation for GridWorld-CE (docs/streamvln_facts.md, "GridWorld-CE design"): start/goal pairs at 5-20 m
 geodesic whose paths bend, reference paths resampled every 2-2.5 m along the string-pulled shortest path,
 templated English instructions, and the greedy oracle's gt locations/actions, written in the R2R-CE and RxR-CE
 schemas through `streamvln_jax.vlnce.episodes`."""

@@ -1,5 +1,6 @@
-"""Goal distance fields on the navigable grid (REFERENCE Part II §6.1): 16-neighbour Dijkstra (8-neighbour
-overestimates by up to 8%), seeded at the exact goal point, with a large sentinel where the goal is unreachable."""
+"""Goal distance fields on the navigable grid (docs/streamvln_facts.md, "GridWorld-CE design"): 16-neighbour Dijkstra
+(8-neighbour overestimates by up to 8%), seeded at the exact goal
+point, with a large sentinel where the goal is unreachable."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""Habitat's coordinate conventions (REFERENCE Part II §1.1, §3; Part I §5.7): y up, the identity faces -z,
-quaternions [x, y, z, w], yaw positive for a left (counter-clockwise seen from above) turn."""
+"""Habitat's coordinate conventions (docs/streamvln_facts.md, "Camera, pose and intrinsics", "Habitat settings"): y up,
+the identity faces -z, quaternions [x, y, z, w], yaw positive for a left (counter-clockwise seen from above) turn."""
 
 from __future__ import annotations
 
@@ -27,7 +27,8 @@ def wrap_angle(angle):
 
 
 def yaw_to_quaternion(yaw):
-    """[x, y, z, w] of a rotation about +y (REFERENCE Part II §1.1: [0, sin(t/2), 0, cos(t/2)])."""
+    """[x, y, z, w] of a rotation about +y
+    (docs/streamvln_facts.md, "Camera, pose and intrinsics": [0, sin(t/2), 0, cos(t/2)])."""
     half = jnp.asarray(yaw, jnp.float32) / 2
     zero = jnp.zeros_like(half)
     return jnp.stack([zero, jnp.sin(half), zero, jnp.cos(half)], axis=-1)
@@ -42,7 +43,8 @@ def quaternion_to_yaw(quaternion) -> float:
 
 
 def gps(position, start_position, start_yaw):
-    """EpisodicGPSSensor (REFERENCE Part II §3): p = R_start^-1 (pos - start); gps = [-p_z, p_x]."""
+    """EpisodicGPSSensor (docs/streamvln_facts.md, "Camera, pose and intrinsics"):
+    p = R_start^-1 (pos - start); gps = [-p_z, p_x]."""
     d = jnp.asarray(position, jnp.float32) - jnp.asarray(start_position, jnp.float32)
     c, s = jnp.cos(start_yaw), jnp.sin(start_yaw)
     local_x = c * d[0] - s * d[2]  # R_y(-start_yaw)

@@ -1,4 +1,4 @@
-"""An imperative, Habitat-Env-like wrapper of the functional core (REFERENCE Part II §6.2 "Imperative protocol"):
+"""An imperative, Habitat-Env-like wrapper of the functional core (docs/streamvln_facts.md, "GridWorld-CE design"):
 reset / step / episode_over / get_metrics, with the trajectory recorded for the metrics."""
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Expert policies over distance fields, jit- and vmap-compatible (REFERENCE Part II §3 "Oracle", §6.1).
+"""Expert policies over distance fields, jit- and vmap-compatible
+(docs/streamvln_facts.md, "Oracle follower", "GridWorld-CE design").
 
 `greedy`: a port of habitat-sim's GreedyGeodesicFollower. Primitives [LEFT]*n + [FORWARD] and [RIGHT]*n + [FORWARD]
 (turns below 180 degrees) are scored by simulating the forward move:
@@ -8,7 +9,7 @@ the goal is unreachable: habitat's error -> STOP). After 16 alternating LEFT/RIG
 best primitive (the thrashing fix).
 
 `waypoint`: the same follower aimed at reference_path[k] with radius 0.5, advancing k when inside it, and radius
-0.25 at the last point (StreamVLN's DAgger, REFERENCE Part II §3).
+0.25 at the last point (StreamVLN's DAgger, docs/streamvln_facts.md, "Oracle follower").
 """
 
 from __future__ import annotations

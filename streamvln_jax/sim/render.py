@@ -1,4 +1,4 @@
-"""First-person RGB-D of a heightfield scene, pure JAX (REFERENCE Part II §6.1 "Renderer").
+"""First-person RGB-D of a heightfield scene, pure JAX (docs/streamvln_facts.md, "GridWorld-CE design").
 
 Per image column the 2-D ray is traversed exactly through the grid. Its cells are the start cell plus one cell
 entered at each crossing of an x or a z grid line; crossing k of one axis is preceded by a closed-form number b_k

@@ -1,4 +1,5 @@
-"""GridWorld-CE scenes: a 2.5D heightfield world and its seeded procedural generator (REFERENCE Part II §6.1).
+"""GridWorld-CE scenes: a 2.5D heightfield world and its seeded procedural generator
+(docs/streamvln_facts.md, "GridWorld-CE design").
 
 A scene is a grid of 5 cm columns indexed [i, j] = [x, z] (Habitat's world frame, y up). Each column is occupied
 from the floor up to `height`: 0 is free floor, `ceiling` is a wall, anything between is furniture. Arrays are
@@ -16,8 +17,8 @@ from scipy import ndimage
 from streamvln_jax.errors import UserError
 
 RESOLUTION = 0.05
-MAX_CLIMB = 0.2  # REFERENCE Part II §3: agentMaxClimb
-AGENT_RADIUS = 0.1  # REFERENCE Part II §3: agentRadius
+MAX_CLIMB = 0.2  # docs/streamvln_facts.md, "Habitat settings": agentMaxClimb
+AGENT_RADIUS = 0.1  # docs/streamvln_facts.md, "Habitat settings": agentRadius
 MAX_ROOMS = 12
 MAX_OBJECTS = 40
 WALL_CELLS = 1  # each room rect paints a one-cell ring, so a wall between two rooms is 2 cells (10 cm)
@@ -89,7 +90,8 @@ class Scene(NamedTuple):
 
 
 def navigable_from_height(height: np.ndarray, res: float = RESOLUTION) -> np.ndarray:
-    """free = height <= max climb, eroded by a disk of the agent radius (REFERENCE Part II §6.1)."""
+    """free = height <= max climb, eroded by a disk of the agent radius
+    (docs/streamvln_facts.md, "GridWorld-CE design")."""
     free = height <= MAX_CLIMB
     r = int(round(AGENT_RADIUS / res))
     yy, xx = np.mgrid[-r : r + 1, -r : r + 1]

@@ -1,9 +1,9 @@
 """The StreamVLN dialogue: prompts, the chat template, label masking, and the token pieces the agent uses.
 
-Every message is encoded on its own as `<|im_start|>{role}\\n{content}<|im_end|>\\n` (REFERENCE Part I §3.1).
-The string is split at the special strings (<|im_start|>, <|im_end|>, <|endoftext|>, <image>, <memory>) and the
-text between them is tokenised independently, as a transformers tokenizer does with its added tokens; <image>
-and <memory> become IMAGE_PLACEHOLDER / MEMORY_PLACEHOLDER.
+Every message is encoded on its own as `<|im_start|>{role}\\n{content}<|im_end|>\\n`
+(docs/streamvln_facts.md, "Dialogue template and labels"). The string is split at the special strings (<|im_start|>,
+<|im_end|>, <|endoftext|>, <image>, <memory>) and the text between them is tokenised independently, as a transformers
+tokenizer does with its added tokens; <image> and <memory> become IMAGE_PLACEHOLDER / MEMORY_PLACEHOLDER.
 
 How a window's pieces concatenate ("train" style, the training token stream; checked by a test):
 
@@ -15,10 +15,11 @@ How a window's pieces concatenate ("train" style, the training token stream; che
 During inference the model generates the action text and <|im_end|>; the agent then appends "\\n"
 (`newline` of `special_ids`) and the next turn prompt, so the cache holds exactly the training stream.
 
-"official_eval" style (REFERENCE Part I §8.2, to reproduce the released numbers): the window start and each
-turn prompt end with an empty, closed assistant turn `<|im_start|>assistant\\n<|im_end|>\\n`; the model then
-generates a second header `<|im_start|>assistant\\n`, the actions and <|im_end|>, and the next turn prompt
-follows the generated <|im_end|> directly, with no "\\n". The memory phrase has no colon (§3.3).
+"official_eval" style (docs/streamvln_facts.md, "Quirks of the official code", to reproduce the released numbers): the
+window start and each turn prompt end with an empty, closed assistant turn `<|im_start|>assistant\\n<|im_end|>\\n`; the
+model then generates a second header `<|im_start|>assistant\\n`, the actions and <|im_end|>, and the next turn prompt
+follows the generated <|im_end|> directly, with no "\\n". The memory phrase has no colon
+(docs/streamvln_facts.md, "Dialogue template and labels").
 """
 
 from __future__ import annotations
@@ -36,21 +37,23 @@ from streamvln_jax.text.tokenizer import (
     special_ids,
 )
 
-# REFERENCE Part I §1.7
+# docs/streamvln_facts.md, "Special tokens"
 IGNORE_INDEX = -100
 IMAGE_PLACEHOLDER = -200
 MEMORY_PLACEHOLDER = -300
 
-# REFERENCE Part I §3.1
+# docs/streamvln_facts.md, "Dialogue template and labels"
 SYSTEM_MESSAGE = "You are a helpful assistant."
-# REFERENCE Part I §3.2: "<instruction>." (with its period) is replaced by the raw instruction.
+# docs/streamvln_facts.md, "Dialogue template and labels":
+# "<instruction>." (with its period) is replaced by the raw instruction.
 INSTRUCTION_SLOT = "<instruction>."
 INSTRUCTION_PROMPT = (
     "You are an autonomous navigation assistant. Your task is to <instruction>. Devise an action sequence to "
     "follow the instruction using the four actions: TURN LEFT (←) or TURN RIGHT (→) by 15 degrees, MOVE FORWARD "
     "(↑) by 25 centimeters, or STOP."
 )
-# REFERENCE Part I §3.3 / §8.3: training has a colon, the official eval has none.
+# docs/streamvln_facts.md, "Dialogue template and labels", "Quirks of the official code":
+# training has a colon, the official eval has none.
 MEMORY_PHRASES = {
     "train": " These are your historical observations: <memory>.",
     "official_eval": " These are your historical observations <memory>.",
@@ -108,7 +111,8 @@ def observation_phrase(phrase_index: int) -> str:
 
 
 def first_user_content(instruction: str, has_memory: bool, phrase_index: int, style: str = "train") -> str:
-    """The first user message of a window: instruction prompt [+ memory phrase] + " {phrase}." (§3.2-§3.3)."""
+    """The first user message of a window: instruction prompt [+ memory phrase] + " {phrase}."
+    (docs/streamvln_facts.md, "Dialogue template and labels")."""
     _check_style(style)
     content = INSTRUCTION_PROMPT
     if has_memory:
@@ -118,12 +122,13 @@ def first_user_content(instruction: str, has_memory: bool, phrase_index: int, st
 
 
 def turn_user_content(phrase_index: int) -> str:
-    """A later turn's whole user message: "{phrase}." (§3.3)."""
+    """A later turn's whole user message: "{phrase}." (docs/streamvln_facts.md, "Dialogue template and labels")."""
     return f"{observation_phrase(phrase_index)}."
 
 
 def actions_to_text(actions: Sequence[int]) -> str:
-    """Action ids rendered with no separators: [1, 1, 2, 2] -> "↑↑←←", [1, 0] -> "↑STOP" (§3.4)."""
+    """Action ids rendered with no separators: [1, 1, 2, 2] -> "↑↑←←", [1, 0] -> "↑STOP"
+    (docs/streamvln_facts.md, "Actions")."""
     for a in actions:
         if not 0 <= int(a) < len(ACTION_STRINGS):
             raise ValueError(f"action id {a} is outside 0..3")
@@ -141,7 +146,8 @@ def _assistant_header(tokenizer) -> list[int]:
 
 def _generation_prompt(tokenizer, style: str) -> list[int]:
     if style == "official_eval":
-        return encode_message(tokenizer, "assistant", "")  # §8.2: empty, closed assistant turn
+        # docs/streamvln_facts.md, "Quirks of the official code": empty, closed assistant turn
+        return encode_message(tokenizer, "assistant", "")
     return _assistant_header(tokenizer)
 
 
@@ -165,8 +171,9 @@ def encode_reply(tokenizer, actions: Sequence[int]) -> list[int]:
 
 
 def mask_labels(tokenizer, input_ids: Sequence[int], supervised: Sequence[bool], unmask_special_in_user: bool = True) -> list[int]:
-    """Labels per REFERENCE Part I §3.5: supervised positions keep their id; with `unmask_special_in_user`
-    (the official behaviour, §8.10) every "\\n", <|im_start|> and <|im_end|> is unmasked everywhere."""
+    """Labels per docs/streamvln_facts.md, "Dialogue template and labels": supervised positions keep their id; with
+    `unmask_special_in_user` (the official behaviour, docs/streamvln_facts.md, "Quirks of the official code") every
+    "\\n", <|im_start|> and <|im_end|> is unmasked everywhere."""
     ids = special_ids(tokenizer)
     unmasked = {ids.newline, ids.im_start, ids.im_end} if unmask_special_in_user else set()
     labels = []

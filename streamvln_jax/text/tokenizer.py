@@ -2,14 +2,14 @@
 
 How action text is tokenised (read this before building prompts in the agent):
   An assistant turn's content is `actions_to_text(actions)`, the symbols concatenated with no separator
-  ("↑↑←←", "↑STOP"; REFERENCE Part I §3.4), and it is encoded as ordinary text by the tokenizer, exactly as the
-  official `preprocess_qwen` does. The real Qwen2 BPE may merge neighbouring symbols ("↑↑" as one token, "↑STOP"
+  ("↑↑←←", "↑STOP"; docs/streamvln_facts.md, "Actions"), and it is encoded as ordinary text by the tokenizer, exactly as
+  the official `preprocess_qwen` does. The real Qwen2 BPE may merge neighbouring symbols ("↑↑" as one token, "↑STOP"
   even shares one pre-token under Qwen2's split regex), so the number of tokens per turn is NOT the number of
   actions. The agent must therefore (a) build teacher-forced/replayed turns with `dialogue.encode_actions`, never
   by concatenating per-action ids, and (b) parse generated text with the regex `STOP|↑|←|→` after decoding
-  (REFERENCE Part I §5.3). `action_token_ids` gives one id per action for the tiny tokenizer and for checks;
-  in the tiny tokenizer every action string is an added token, so each action is exactly one token and "↑↑"
-  is always two.
+  (docs/streamvln_facts.md, "Actions"). `action_token_ids` gives one id per action for the tiny tokenizer and for
+  checks; in the tiny tokenizer every action string is an added token, so each action is exactly one token and
+  "↑↑" is always two.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ IM_START = "<|im_start|>"
 IM_END = "<|im_end|>"
 IMAGE_TOKEN = "<image>"
 MEMORY_TOKEN = "<memory>"
-# REFERENCE Part I §3.4: ids 0 STOP, 1 ↑ forward, 2 ← left, 3 → right.
+# docs/streamvln_facts.md, "Actions": ids 0 STOP, 1 ↑ forward, 2 ← left, 3 → right.
 ACTION_STRINGS = ("STOP", "↑", "←", "→")
 
 # Qwen2's pre-tokenizer split (the pattern in its tokenizer.json), so the tiny BPE splits text as Qwen2 does.
@@ -75,8 +75,8 @@ def action_token_ids(tokenizer) -> tuple[int, int, int, int]:
 def special_ids(tokenizer) -> SpecialIds:
     im_start = single_token_id(tokenizer, IM_START)
     im_end = single_token_id(tokenizer, IM_END)
-    newline = single_token_id(tokenizer, "\n")  # 198 in Qwen2 (REFERENCE Part I §1.7)
-    # REFERENCE Part I §1.7: pad is <|endoftext|>, eos <|im_end|> in LLaVA-Video-7B-Qwen2.
+    newline = single_token_id(tokenizer, "\n")  # 198 in Qwen2 (docs/streamvln_facts.md, "Special tokens")
+    # docs/streamvln_facts.md, "Special tokens": pad is <|endoftext|>, eos <|im_end|> in LLaVA-Video-7B-Qwen2.
     pad = tokenizer.pad_token_id
     if pad is None:
         pad = single_token_id(tokenizer, ENDOFTEXT)

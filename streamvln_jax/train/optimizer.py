@@ -1,12 +1,12 @@
 """AdamW with per-part learning rates, the official warm-up + cosine-with-min-lr schedule, clipping, freezing.
 
 Parts are the top-level names of the params tree: vision, projector, llm (model/params.py). The official
-`mm_tunable_parts` names select which parts train (REFERENCE Part I §4.8); a frozen part goes through
-`optax.set_to_zero` inside `optax.multi_transform`, so it holds no optimizer state.
+`mm_tunable_parts` names select which parts train (docs/streamvln_facts.md, "Training hyper-parameters"); a frozen part
+goes through `optax.set_to_zero` inside `optax.multi_transform`, so it holds no optimizer state.
 
-Vision-tower LR (REFERENCE §4.8 caveat): the release script asks for 5e-6, but DeepSpeed's single param group
-means the tower very likely trained at 2e-5. `train.vision_learning_rate` gives either: 5e-6 (the script's
-intent, our default) or 2e-5 (what probably ran).
+Vision-tower LR (docs/streamvln_facts.md, "Training hyper-parameters" caveat): the release script asks for 5e-6, but
+DeepSpeed's single param group means the tower very likely trained at 2e-5. `train.vision_learning_rate` gives either:
+5e-6 (the script's intent, our default) or 2e-5 (what probably ran).
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ import optax
 from streamvln_jax.config import ModelConfig, TrainConfig
 from streamvln_jax.errors import UserError
 
-# The official mm_tunable_parts names -> our top-level params keys (REFERENCE Part I §4.8).
+# The official mm_tunable_parts names -> our top-level params keys
+# (docs/streamvln_facts.md, "Training hyper-parameters").
 TUNABLE_PARTS = {"mm_vision_tower": "vision", "mm_mlp_adapter": "projector", "mm_language_model": "llm"}
 PARTS = ("vision", "projector", "llm")
 FROZEN = "frozen"
@@ -42,14 +43,14 @@ def part_learning_rates(train_cfg: TrainConfig) -> dict[str, float]:
 
 
 def warmup_steps(train_cfg: TrainConfig, total_steps: int) -> int:
-    # REFERENCE §4.8: warm-up steps = ceil(warmup_ratio * total).
+    # docs/streamvln_facts.md, "Training hyper-parameters": warm-up steps = ceil(warmup_ratio * total).
     return math.ceil(train_cfg.warmup_ratio * total_steps)
 
 
 def lr_lambda(train_cfg: TrainConfig, total_steps: int):
-    """The multiplier of HF's `cosine_with_min_lr` (REFERENCE §4.8), a function of the update count (0-based):
-    linear from 0 over the warm-up, then min_rate + (1 - min_rate) * 0.5 * (1 + cos(pi * progress)),
-    min_rate = min_learning_rate / learning_rate, shared by every part."""
+    """The multiplier of HF's `cosine_with_min_lr` (docs/streamvln_facts.md, "Training hyper-parameters"), a function of
+    the update count (0-based): linear from 0 over the warm-up, then min_rate + (1 - min_rate) * 0.5 * (1 + cos(pi *
+    progress)), min_rate = min_learning_rate / learning_rate, shared by every part."""
     warm = warmup_steps(train_cfg, total_steps)
     min_rate = train_cfg.min_learning_rate / train_cfg.learning_rate
 
