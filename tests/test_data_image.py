@@ -1,4 +1,5 @@
-"""Image preprocessing (REFERENCE Part I §1.2) and augmentation (§4.5)."""
+"""Image preprocessing (docs/streamvln_facts.md, "Image preprocessing") and augmentation
+(docs/streamvln_facts.md, "Augmentation")."""
 
 import jax.numpy as jnp
 import numpy as np

@@ -1,4 +1,5 @@
-"""Window indexing and per-sample construction (REFERENCE Part I §4.2-§4.3), expansion and collation."""
+"""Window indexing and per-sample construction
+(docs/streamvln_facts.md, "Training windows"), expansion and collation."""
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ PAPER = windows.WindowGeometry()  # 32 steps, 4 actions a turn, 8 memory frames
 
 
 def _reference_window(raw, start, num_frames=32, num_future=4, num_history=8):
-    """§4.3 restated with the official formulas (numpy aranges)."""
+    """docs/streamvln_facts.md, "Training windows" restated with the official formulas (numpy aranges)."""
     L = len(raw)
     actions = np.array(list(raw[1:]) + [0])
     time_ids = np.arange(start, min(start + num_frames, L))
@@ -58,7 +59,7 @@ def test_memory_indices_are_uniform_over_the_whole_past(w):
     plan = windows.plan_window(raw, 32 * w, PAPER)
     assert plan.memory_frames == tuple(range(0, 32 * w, 4 * w))  # {0, 4w, ..., 28w}
     assert len(plan.memory_frames) == 8
-    assert plan.frames[:8] == plan.memory_frames  # §8.1: memory first
+    assert plan.frames[:8] == plan.memory_frames  # docs/streamvln_facts.md, "Quirks of the official code": memory first
 
 
 def test_plan_matches_official_formulas():

@@ -26,7 +26,7 @@ def oracle_data(tmp_path_factory):
 
 
 def test_oracle_trajectories_replay_to_the_goal(oracle_data):
-    """Stored actions = [-1, a_0 .. a_{L-2}], the final STOP not stored (REFERENCE Part I §4.1)."""
+    """Stored actions = [-1, a_0 .. a_{L-2}], the final STOP not stored (docs/streamvln_facts.md, "Trajectory data")."""
     out, episodes, stats = oracle_data
     assert stats.written == 2 and stats.policy_chunks == 0
     data = trajectories.load_trajectories([out])

@@ -1,4 +1,5 @@
-"""Episode files: R2R-CE / RxR-CE round trips, gt discovery, filters and error messages (REFERENCE Part II §1)."""
+"""Episode files: R2R-CE / RxR-CE round trips, gt discovery, filters and error messages
+(docs/streamvln_facts.md, "Episode files")."""
 
 import gzip
 import json

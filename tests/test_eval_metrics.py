@@ -1,4 +1,5 @@
-"""NumPy VLN-CE metrics on hand-computed cases and DTW against dtw-python / fastdtw (REFERENCE Part II §2)."""
+"""NumPy VLN-CE metrics on hand-computed cases and DTW against dtw-python / fastdtw
+(docs/streamvln_facts.md, "Metrics")."""
 
 import math
 
@@ -116,7 +117,8 @@ def test_dtw_matches_plain_loop_dtw_python_and_bounds_fastdtw():
         assert approx >= ours - 1e-9  # fastdtw is an upper bound of the exact DTW
         nd_ours, nd_fast = math.exp(-ours / (len(b) * 3.0)), math.exp(-approx / (len(b) * 3.0))
         worst_fast_gap = max(worst_fast_gap, nd_ours - nd_fast)
-    # recorded tolerance: fastdtw(radius=1) nDTW stays within 1e-2 of exact on these paths (REFERENCE: ~2e-4)
+    # recorded tolerance: fastdtw(radius=1) nDTW stays within 1e-2 of exact on these paths
+    # (docs/streamvln_facts.md, "Metrics", measured at most 2e-4 there)
     assert worst_fast_gap < 1e-2
 
 

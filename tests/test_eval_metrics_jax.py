@@ -1,4 +1,4 @@
-"""JAX metrics on padded, vmapped inputs equal the NumPy metrics (REFERENCE Part II §2)."""
+"""JAX metrics on padded, vmapped inputs equal the NumPy metrics (docs/streamvln_facts.md, "Metrics")."""
 
 import math
 

@@ -65,7 +65,7 @@ def test_shards_cover_every_episode_once():
     shards = [runner.shard_episodes(episodes, rank, 3) for rank in range(3)]
     ids = [(e.scene_id, e.episode_id) for shard in shards for e in shard]
     assert sorted(ids) == sorted((e.scene_id, e.episode_id) for e in episodes)
-    # REFERENCE Part I §5.1: episodes[rank::world_size] within every scene (scenes sorted)
+    # docs/streamvln_facts.md, "Streaming inference": episodes[rank::world_size] within every scene (scenes sorted)
     scene = sorted({e.scene_id for e in episodes})[0]
     of_scene = [e for e in episodes if e.scene_id == scene]
     assert [e for e in shards[1] if e.scene_id == scene] == of_scene[1::3]

@@ -52,7 +52,7 @@ def test_bilinear_matrix_matches_torch_interpolate():
 
 
 def test_bilinear_weights_27_to_14_match_reference_table():
-    # REFERENCE Part I §1.4: (index, fractional weight) for output 0, 7 and 13.
+    # docs/streamvln_facts.md, "Projector and pooling": (index, fractional weight) for output 0, 7 and 13.
     w = M.bilinear_matrix(27, 14)
     assert w[0, 0] == pytest.approx(1 - 0.4643, abs=1e-4) and w[0, 1] == pytest.approx(0.4643, abs=1e-4)
     assert w[7, 13] == pytest.approx(1 - 0.9643, abs=1e-4) and w[7, 14] == pytest.approx(0.9643, abs=1e-4)

@@ -17,7 +17,7 @@ GEOMETRY_TOL = 1e-4  # metres, float32 back-projection of points within ~10 m
 
 
 def algorithm1(voxels: np.ndarray, stride: int, threshold: float) -> np.ndarray:
-    """REFERENCE Part I §6, Algorithm 1, line by line."""
+    """docs/streamvln_facts.md, "Voxel pruning", Algorithm 1, line by line."""
     t_len, h, w = voxels.shape
     mask = np.zeros(voxels.shape, bool)
     latest = {}
@@ -85,7 +85,8 @@ def test_prune_mask_edge_cases_and_vmap():
 # ---------------------------------------------------------------------------------------------- geometry
 
 H = W = 384
-FX, FY, CX, CY = intrinsics_values(H, W, 79.0)  # StreamVLN's squashed intrinsics (REFERENCE Part I §5.7)
+# StreamVLN's squashed intrinsics (docs/streamvln_facts.md, "Camera, pose and intrinsics")
+FX, FY, CX, CY = intrinsics_values(H, W, 79.0)
 K = np.array([[FX, 0, CX, 0], [0, FY, CY, 0], [0, 0, 1, 0], [0, 0, 0, 1]], np.float32)
 
 

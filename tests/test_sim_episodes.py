@@ -42,7 +42,7 @@ def test_generated_files_load_back(dataset):
 
 
 def test_oracle_success_and_spl(dataset):
-    """REFERENCE Part II §2: success = STOP within 3 m (strict), SPL = S * L* / max(L*, P)."""
+    """docs/streamvln_facts.md, "Metrics": success = STOP within 3 m (strict), SPL = S * L* / max(L*, P)."""
     _, summary = dataset
     assert summary["oracle_success"] >= 0.98
     assert summary["oracle_spl"] >= 0.9

@@ -1,4 +1,5 @@
-"""Optimizer: the official schedule (REFERENCE Part I §4.8), per-part learning rates, freezing, clipping."""
+"""Optimizer: the official schedule (docs/streamvln_facts.md, "Training hyper-parameters"),
+per-part learning rates, freezing, clipping."""
 
 import dataclasses
 import math
@@ -18,7 +19,8 @@ MODEL = load_config(TINY).model
 
 
 def reference_lr(step, total, peak, min_lr, ratio):
-    """HF get_cosine_with_min_lr_schedule_with_warmup, written out (REFERENCE §4.8)."""
+    """HF get_cosine_with_min_lr_schedule_with_warmup, written out
+    (docs/streamvln_facts.md, "Training hyper-parameters")."""
     warm = math.ceil(ratio * total)
     if step < warm:
         return peak * step / max(1, warm)

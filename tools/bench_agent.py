@@ -9,7 +9,8 @@ head_dim 64, intermediate 4864, `--layers` deep, 24 by default), vocab 1024 (the
 SigLIP (hidden 384, 6 layers, 6 heads, 14 px patches, `--image-size` px), float32, batch 1. The LM head is edited
 so greedy decoding never picks STOP (as tests/test_agent.py's `never_stop`), so every window has 8 full turns.
   (a) ours: `StreamingAgent.act` (one jitted executable per turn, fixed-shape KV cache).
-  (b) official: REFERENCE Part I §5.3-§5.4 in transformers: per turn SigLIP + projector + pool on the current frame
+  (b) official: docs/streamvln_facts.md, "Streaming inference" in
+  transformers: per turn SigLIP + projector + pool on the current frame
       (plus the 8 memory frames, re-encoded, at a window start); the chunk's embeddings (last turn's generated ids,
       <|im_end|>\\n, the user turn with the frame spliced) appended to the cumulative inputs_embeds; Qwen2ForCausalLM
       over the unprocessed tail with the growing DynamicCache; then 3 cached one-token steps: 4 actions, as HF
@@ -103,7 +104,8 @@ def make_frames(size: int, turns: int, seed: int = 0) -> np.ndarray:
 
 
 def memory_turns(window_first: int, actions_per_turn: int, memory_frames: int) -> list[int]:
-    # Steps 0, t0/8, ..., 7 t0/8 with t0 the window's first step (REFERENCE Part I §5.3, §5.6); one frame per turn.
+    # Steps 0, t0/8, ..., 7 t0/8 with t0 the window's first step
+    # (docs/streamvln_facts.md, "Streaming inference"); one frame per turn.
     t0 = window_first * actions_per_turn
     return [s // actions_per_turn for s in range(0, t0, t0 // memory_frames)] if t0 else []
 
@@ -114,8 +116,9 @@ def percentiles(ms: list[float]) -> dict:
 
 
 class Dialogue:
-    """The official dialogue's ids per chunk (REFERENCE Part I §3, §5.3): a window start, or for a later turn
-    the last reply's tail (<|im_end|>\\n) and the user turn. Placeholders stay in; visual tokens replace them."""
+    """The official dialogue's ids per chunk
+    (docs/streamvln_facts.md, "Dialogue template and labels", "Streaming inference"): a window start, or for a later
+    turn the last reply's tail (<|im_end|>\\n) and the user turn. Placeholders stay in; visual tokens replace them."""
 
     def __init__(self, tokenizer, cfg):
         from streamvln_jax.text import dialogue
@@ -162,7 +165,7 @@ def run_ours(cfg, params, tokenizer, frames, batch: int, turns: int) -> tuple[li
 # ---------------------------------------------------------------------------------------------- (b) official
 
 class OfficialTorch:
-    """REFERENCE Part I §5.3-§5.4 in transformers, float32, torch.no_grad."""
+    """docs/streamvln_facts.md, "Streaming inference" in transformers, float32, torch.no_grad."""
 
     def __init__(self, ref, cfg, tokenizer):
         import torch
@@ -177,7 +180,7 @@ class OfficialTorch:
 
         x = torch.from_numpy(pixels_u8).permute(0, 3, 1, 2).float() / 255.0
         feats = self.ref.vision(pixel_values=(x - 0.5) / 0.5, output_hidden_states=True).hidden_states[-1]
-        proj = self.ref.projector(feats)  # projector before pooling (§1.3)
+        proj = self.ref.projector(feats)  # projector before pooling (docs/streamvln_facts.md, "Projector and pooling")
         n, p, c = proj.shape
         g = int(round(p ** 0.5))
         out = (g + 1) // 2
@@ -225,7 +228,9 @@ class OfficialTorch:
                     mem_turns = memory_turns(window_first, a.actions_per_turn, a.memory_frames)
                     memory = self.encode(frames[mem_turns]) if mem_turns else None
                     new = self.chunk_embeds(ids, memory, frame)
-                else:  # the last reply's ids are re-embedded at the head of the chunk (§5.4)
+                # the last reply's ids are re-embedded at the head of the chunk
+                # (docs/streamvln_facts.md, "Streaming inference")
+                else:
                     new = torch.cat([self.ref.llm.model.embed_tokens(torch.tensor([generated])),
                                      self.chunk_embeds(ids, None, frame)], dim=1)
                 cum = new if cum is None else torch.cat([cum, new], dim=1)

@@ -6,7 +6,7 @@ agent's window-start time with the memory prefill compacted into fewer slots aga
 
 Episodes come from `sim.make_dataset` (oracle gt actions), replayed at 384x384 with StreamVLN's squashed
 intrinsics; one frame per turn (every 4 steps), windows of 8 turns and 8 memory frames as the agent builds them
-(REFERENCE Part I §5.3-§5.6). Prints tables and writes JSON."""
+(docs/streamvln_facts.md, "Streaming inference"). Prints tables and writes JSON."""
 
 import argparse
 import functools
@@ -63,7 +63,8 @@ def turn_frames(scenes: int, episodes: int):
 
 
 def windows(num_turns: int):
-    """(memory turns, window turns) of every window: memory at steps 0, t0/8, ... (REFERENCE Part I §5.6)."""
+    """(memory turns, window turns) of every window: memory at steps 0, t0/8, ...
+    (docs/streamvln_facts.md, "Streaming inference")."""
     for first in range(0, num_turns, WINDOW):
         t0 = first * ACTIONS
         memory = [s // ACTIONS for s in range(0, t0, max(t0 // MEMORY, 1))] if t0 else []
