@@ -1,4 +1,5 @@
-"""The converter end to end on tiny checkpoints written by the real make-tiny writer, in all three layouts.
+"""The converter end to end on tiny checkpoints written by make-tiny's numpy writer (llava, hf_legacy, hf4_state_dict;
+tests/test_convert_layouts.py has the layouts transformers itself writes).
 
 Parity is against transformers' modules holding the weights read straight from the written safetensors
 (safetensors.numpy.load_file + the layout renames), float32; recorded tolerance: relative error <= 1e-4."""
@@ -24,7 +25,7 @@ from streamvln_jax.errors import UserError
 from torch_reference import Reference, rel_err
 
 TOL = 1e-4
-LAYOUTS = {"llava": 1, "onevision_legacy": 2, "onevision": 3}  # layout -> number of safetensors shards
+LAYOUTS = {"llava": 1, "hf_legacy": 2, "hf4_state_dict": 3}  # layout -> number of safetensors shards
 TINY = load_config(Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml").model
 
 encode = jax.jit(M.encode_frames, static_argnums=0)
@@ -104,17 +105,17 @@ def test_unused_keys_are_listed(converted):
     assert set(reports["llava"].unused) == {"model.image_newline", f"model.vision_tower.vision_tower.{vision}weight",
                                             f"model.vision_tower.vision_tower.{vision}bias"}
     rows = f"rows {TINY.llm.vocab_size}..{padded_vocab(TINY.llm.vocab_size) - 1} (padded vocabulary)"
-    assert f"language_model.lm_head.weight {rows}" in reports["onevision_legacy"].unused
-    assert f"model.language_model.embed_tokens.weight {rows}" in reports["onevision"].unused
-    assert "image_newline" in reports["onevision_legacy"].unused
+    assert f"language_model.lm_head.weight {rows}" in reports["hf_legacy"].unused
+    assert f"model.language_model.embed_tokens.weight {rows}" in reports["hf4_state_dict"].unused
+    assert "image_newline" in reports["hf_legacy"].unused
 
 
 def test_cli_convert_prints_unused_and_copies_tokenizer(sources, tmp_path, capsys):
     from streamvln_jax.text.tokenizer import load_tokenizer
 
-    assert cli_main(["convert", str(sources / "onevision"), str(tmp_path / "out"), "--quiet"]) == 0
+    assert cli_main(["convert", str(sources / "hf4_state_dict"), str(tmp_path / "out"), "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "onevision layout" in out and "model.image_newline" in out and "padded vocabulary" in out
+    assert "hf4_state_dict layout" in out and "model.image_newline" in out and "padded vocabulary" in out
     tok = load_tokenizer(tmp_path / "out")
     assert len(tok) <= TINY.llm.vocab_size
     assert (tmp_path / "out" / "generation_config.json").is_file()
@@ -134,13 +135,13 @@ def test_make_tiny_layout_styles(sources):
     llava = json.loads((sources / "llava" / "config.json").read_text())
     assert llava["hidden_size"] == TINY.llm.hidden_size and "text_config" not in llava
     assert llava["vision_config"] == {"num_attention_heads": TINY.vision.num_heads}  # no other vision dims
-    onevision = json.loads((sources / "onevision" / "config.json").read_text())
-    assert onevision["text_config"]["rope_parameters"]["rope_theta"] == TINY.llm.rope_theta
-    index = json.loads((sources / "onevision" / "model.safetensors.index.json").read_text())
-    tensors = torch_layout_tensors(sources / "onevision")
+    onevision = json.loads((sources / "hf4_state_dict" / "config.json").read_text())
+    assert onevision["text_config"]["rope_theta"] == TINY.llm.rope_theta  # transformers 4 style
+    index = json.loads((sources / "hf4_state_dict" / "model.safetensors.index.json").read_text())
+    tensors = torch_layout_tensors(sources / "hf4_state_dict")
     assert set(index["weight_map"]) == set(tensors) and len(set(index["weight_map"].values())) == 3
     # Same seed, other layout: the same weights under other names.
-    legacy = torch_layout_tensors(sources / "onevision_legacy")
+    legacy = torch_layout_tensors(sources / "hf_legacy")
     assert np.array_equal(legacy["language_model.lm_head.weight"], tensors["lm_head.weight"])
 
 
@@ -192,7 +193,7 @@ def test_error_missing_tensor(tmp_path, capsys):
 
 
 def test_error_missing_tensor_named_in_source_layout(tmp_path, capsys):
-    src = _fresh_source(tmp_path, layout="onevision_legacy")
+    src = _fresh_source(tmp_path, layout="hf_legacy")
     name = "vision_tower.vision_model.encoder.layers.1.mlp.fc2.bias"
     _rewrite(src / "model.safetensors", lambda t: t.pop(name))
     (tmp_path / "out").mkdir()
@@ -216,7 +217,7 @@ def test_error_unknown_layout(tmp_path, capsys):
 
 
 def test_error_unreadable_file(tmp_path, capsys):
-    src = _fresh_source(tmp_path, layout="onevision", shards=2)
+    src = _fresh_source(tmp_path, layout="hf4_state_dict", shards=2)
     shard = src / "model-00002-of-00002.safetensors"
     shard.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00not a header....")
     (tmp_path / "out").mkdir()
@@ -264,7 +265,7 @@ def test_failure_while_writing_removes_temp_dir(tmp_path, monkeypatch):
 
 def test_bfloat16_source_tensors(tmp_path):
     src = tmp_path / "src"
-    write_tiny_checkpoint(src, layout="onevision", dtype="bfloat16", tokenizer=False)
+    write_tiny_checkpoint(src, layout="hf5_state_dict", dtype="bfloat16", tokenizer=False)
     assert load_file(str(src / "model.safetensors"))["lm_head.weight"].dtype == ml_dtypes.bfloat16
     convert(src, tmp_path / "dst", dtype="float32", progress=False)
     cfg, params = M.load_pretrained(tmp_path / "dst")
@@ -279,7 +280,7 @@ def test_bfloat16_source_tensors(tmp_path):
 def test_cli_make_tiny_then_parity_passes(tmp_path, capsys):
     pytest.importorskip("torch")
     src, dst = tmp_path / "t", tmp_path / "t-jax"
-    assert cli_main(["make-tiny", str(src), "--layout", "onevision", "--shards", "2"]) == 0
+    assert cli_main(["make-tiny", str(src), "--layout", "hf5", "--shards", "2"]) == 0
     assert (src / "model.safetensors.index.json").is_file()
     assert cli_main(["convert", str(src), str(dst), "--dtype", "float32", "--quiet"]) == 0
     capsys.readouterr()

@@ -1,14 +1,14 @@
-"""The mapping from PyTorch checkpoint names to our params tree (REFERENCE Part I §2).
+"""The mapping from PyTorch checkpoint names to our params tree (docs/convert.md lists the layouts).
 
-The canonical source names are the LLaVA / StreamVLN layout; the transformers LlavaOnevision layouts (legacy
-and current) are renamed to it first. Each `Target` lists the source tensor of every stacked layer and the
-transform from torch's layout ([out, in] Linear, OIHW conv) to ours.
+The canonical source names are the LLaVA / StreamVLN layout; every transformers LlavaOnevision layout is
+renamed to it first, by plain prefix replacement. Each `Target` lists the source tensor of every stacked layer
+and the transform from torch's layout ([out, in] Linear, OIHW conv) to ours.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import re
+import difflib
 from typing import Callable
 
 import numpy as np
@@ -16,47 +16,93 @@ import numpy as np
 from streamvln_jax.config import ModelConfig
 
 VISION_PREFIX = "model.vision_tower.vision_tower.vision_model."
+_SIGLIP_PARTS = ("embeddings.", "encoder.", "post_layernorm.")  # SiglipVisionModel's children in transformers 5
 
-LAYOUTS = ("llava", "onevision_legacy", "onevision")
 
-# LlavaOnevision -> LLaVA names (REFERENCE Part I §2.2).
-_RENAMES = {
-    "onevision_legacy": [
-        (r"^vision_tower\.vision_model\.", VISION_PREFIX),
-        (r"^multi_modal_projector\.linear_1\.", "model.mm_projector.0."),
-        (r"^multi_modal_projector\.linear_2\.", "model.mm_projector.2."),
-        (r"^language_model\.model\.", "model."),
-        (r"^language_model\.lm_head\.", "lm_head."),
-        (r"^image_newline$", "model.image_newline"),
-    ],
-    "onevision": [
-        (r"^model\.vision_tower\.vision_model\.", VISION_PREFIX),
-        (r"^model\.multi_modal_projector\.linear_1\.", "model.mm_projector.0."),
-        (r"^model\.multi_modal_projector\.linear_2\.", "model.mm_projector.2."),
-        (r"^model\.language_model\.", "model."),
-        (r"^lm_head\.", "lm_head."),
-        (r"^model\.image_newline$", "model.image_newline"),
-    ],
+def _hf_prefixes(vision: str, projector: str, llm: str, lm_head: str, newline: str) -> list[tuple[str, str]]:
+    """(their prefix, LLaVA prefix) pairs of a LlavaOnevision layout. `vision` ends where SigLIP's own module
+    names begin (`vision_model.` in transformers 4, nothing in 5)."""
+    pairs = [(vision + part, VISION_PREFIX + part) for part in _SIGLIP_PARTS]
+    pairs += [(projector + "linear_1.", "model.mm_projector.0."), (projector + "linear_2.", "model.mm_projector.2.")]
+    return pairs + [(llm, "model."), (lm_head, "lm_head."), (newline, "model.image_newline")]
+
+
+# layout -> (their prefix, LLaVA prefix); a name matching none of its layout's prefixes is kept as it is.
+PREFIXES: dict[str, list[tuple[str, str]]] = {
+    # StreamVLN / LLaVA-Video release (LlavaQwenForCausalLM.save_pretrained)
+    "llava": [(p, p) for p in (VISION_PREFIX, "model.mm_projector.", "model.embed_tokens.", "model.layers.",
+                                "model.norm.", "lm_head.", "model.image_newline")],
+    # llava-hf hub files and transformers 4.x save_pretrained (4.52+ reverts its in-memory names on save)
+    "hf_legacy": _hf_prefixes("vision_tower.vision_model.", "multi_modal_projector.", "language_model.model.",
+                              "language_model.lm_head.", "image_newline"),
+    # transformers 5 save_pretrained: legacy names, but SigLIP without its `vision_model.` level
+    "hf5": _hf_prefixes("vision_tower.", "multi_modal_projector.", "language_model.model.",
+                        "language_model.lm_head.", "image_newline"),
+    # model.state_dict() of transformers 4.52-4.57, saved with safetensors directly
+    "hf4_state_dict": _hf_prefixes("model.vision_tower.vision_model.", "model.multi_modal_projector.",
+                                   "model.language_model.", "lm_head.", "model.image_newline"),
+    # model.state_dict() of transformers 5
+    "hf5_state_dict": _hf_prefixes("model.vision_tower.", "model.multi_modal_projector.", "model.language_model.",
+                                   "lm_head.", "model.image_newline"),
 }
+LAYOUTS = tuple(PREFIXES)
+
+
+def _match(name: str, layout: str) -> tuple[str, str] | None:
+    """The longest of the layout's prefixes that `name` starts with."""
+    found = [pair for pair in PREFIXES[layout] if name.startswith(pair[0])]
+    return max(found, key=lambda pair: len(pair[0])) if found else None
+
+
+def layout_scores(keys) -> dict[str, int]:
+    """How many tensor names each layout's prefixes account for."""
+    keys = list(keys)
+    return {layout: sum(_match(k, layout) is not None for k in keys) for layout in LAYOUTS}
 
 
 def detect_layout(keys) -> str | None:
-    keys = set(keys)
-    if any(k.startswith(VISION_PREFIX) or k.startswith("model.mm_projector.") for k in keys):
-        return "llava"
-    if any(k.startswith("language_model.model.") or k.startswith("multi_modal_projector.") for k in keys):
-        return "onevision_legacy"
-    if any(k.startswith("model.language_model.") or k.startswith("model.multi_modal_projector.") for k in keys):
-        return "onevision"
-    return None
+    """The layout that accounts for the most names (at least half of them); None when none does. The layouts'
+    vision prefixes exclude each other, so the full layout of a checkpoint always outscores the others."""
+    keys = list(keys)
+    scores = layout_scores(keys)
+    best = max(LAYOUTS, key=lambda layout: scores[layout])  # first of equals: a tie means the vision tower is absent
+    return best if keys and 2 * scores[best] >= len(keys) else None
+
+
+def _components(prefix: str, count: int) -> str:
+    return ".".join(prefix.split(".")[:count])
+
+
+def _module_root(prefix: str) -> str:
+    """A known prefix without its last level when that level names a submodule (SigLIP parts, projector linears)."""
+    for part in (*_SIGLIP_PARTS, "linear_1.", "linear_2."):
+        if prefix.endswith("." + part):
+            return prefix[: -len(part)]
+    return prefix
+
+
+def closest_prefixes(keys, count: int = 3) -> list[str]:
+    """The `count` known prefixes (each with the layouts using it) most like the names no layout accounts for,
+    compared component for component (`net.language_model.` is close to `model.language_model.`)."""
+    unknown = [k for k in keys if not any(_match(k, layout) for layout in LAYOUTS)] or list(keys)
+    known: dict[str, list[str]] = {}
+    for layout in LAYOUTS:
+        for theirs, _ in PREFIXES[layout]:
+            root = _module_root(theirs)
+            if layout not in known.setdefault(root, []):
+                known[root].append(layout)
+
+    def similarity(prefix: str) -> float:
+        n = prefix.rstrip(".").count(".") + 1
+        return max(difflib.SequenceMatcher(None, prefix.rstrip("."), _components(k, n)).ratio() for k in unknown)
+
+    best = sorted(known, key=lambda prefix: (-similarity(prefix), prefix))[:count]
+    return [f"{prefix} ({', '.join(known[prefix])})" for prefix in best]
 
 
 def to_llava_name(name: str, layout: str) -> str:
-    for pattern, repl in _RENAMES.get(layout, []):
-        new, n = re.subn(pattern, repl, name)
-        if n:
-            return new
-    return name
+    pair = _match(name, layout)
+    return pair[1] + name[len(pair[0]):] if pair else name
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,9 +213,9 @@ def params_from_state_dict(cfg: ModelConfig, tensors: dict[str, np.ndarray], lay
 
 
 def from_llava_name(name: str, layout: str) -> str:
-    """Inverse of `to_llava_name`: the name a LLaVA-layout tensor has in `layout` (for error messages)."""
-    pairs = [(repl, pattern.lstrip("^").rstrip("$").replace("\\.", ".")) for pattern, repl in _RENAMES.get(layout, [])]
-    for llava_prefix, theirs in sorted(pairs, key=lambda p: -len(p[0])):  # longest prefix first
-        if name.startswith(llava_prefix):
-            return theirs + name[len(llava_prefix):]
-    return name
+    """Inverse of `to_llava_name`: the name a LLaVA-layout tensor has in `layout` (writers, error messages)."""
+    found = [pair for pair in PREFIXES[layout] if name.startswith(pair[1])]
+    if not found:
+        return name
+    theirs, ours = max(found, key=lambda pair: len(pair[1]))
+    return theirs + name[len(ours):]

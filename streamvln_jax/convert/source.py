@@ -1,7 +1,7 @@
 """A PyTorch checkpoint folder: config.json + safetensors (one file, or shards with an index), read lazily.
 
 `open_source(folder)` reads only the JSON files and the safetensors headers (names, shapes, dtypes);
-`infer_model_config(source)` derives our ModelConfig from config.json and the tensor shapes (REFERENCE Part I §2).
+`infer_model_config(source)` derives our ModelConfig from config.json and the tensor shapes.
 """
 
 from __future__ import annotations
@@ -13,13 +13,19 @@ import re
 from pathlib import Path
 
 from streamvln_jax.config import LLMConfig, ModelConfig, VisionConfig
-from streamvln_jax.convert.mapping import LAYOUTS, VISION_PREFIX, detect_layout, from_llava_name, to_llava_name
+from streamvln_jax.convert.mapping import (
+    VISION_PREFIX,
+    closest_prefixes,
+    detect_layout,
+    from_llava_name,
+    to_llava_name,
+)
 from streamvln_jax.errors import UserError
 
 CONFIG_FILE = "config.json"
 INDEX_FILE = "model.safetensors.index.json"
 SINGLE_FILE = "model.safetensors"
-SO400M_HEADS = 16  # SigLIP so400m; LLaVA configs carry no vision dims (REFERENCE Part I §1.1)
+SO400M_HEADS = 16  # SigLIP so400m; LLaVA configs carry no vision dims (docs/streamvln_facts.md, "Vision tower")
 QWEN2_DEFAULT_ROPE_THETA = 10000.0  # transformers' Qwen2Config default, used when config.json has none
 
 
@@ -111,8 +117,9 @@ def open_source(folder: str | Path) -> Source:
     layout = detect_layout(raw)
     if layout is None:
         sample = ", ".join(sorted(raw)[:3])
-        raise UserError(f"{folder}: unknown checkpoint layout (tensor names like {sample}); expected one of "
-                        f"{', '.join(LAYOUTS)} (REFERENCE Part I §2)")
+        closest = ", ".join(closest_prefixes(raw))
+        raise UserError(f"{folder}: unknown checkpoint layout (tensor names like {sample}); the closest known "
+                        f"prefixes are {closest} (docs/convert.md lists the layouts)")
     tensors = {to_llava_name(name, layout): info for name, info in raw.items()}
     return Source(folder=folder, config=config, files=files, layout=layout, tensors=tensors)
 
@@ -157,13 +164,14 @@ def _rope_theta(text: dict, where: str, notes: list[str]) -> float:
         theta = QWEN2_DEFAULT_ROPE_THETA
     scaling = text.get("rope_scaling")
     if scaling:
-        # StreamVLN forces rope_scaling=None at init (REFERENCE Part I §1).
+        # StreamVLN forces rope_scaling=None at init (docs/streamvln_facts.md, "Model data path").
         notes.append(f"rope_scaling {scaling} ignored (StreamVLN sets rope_scaling=None)")
     return theta
 
 
 def _llm_config(src: Source, where: str) -> LLMConfig:
-    # REFERENCE §2.3: read the flat Qwen2 fields (LLaVA) or text_config (LlavaOnevision); never key on model_type.
+    # docs/streamvln_facts.md, "Checkpoint config fields": read the flat Qwen2 fields (LLaVA) or text_config
+    # (LlavaOnevision); never key on model_type.
     text = _section(src.config, "text_config", where) or src.config
     if text.get("use_sliding_window"):
         raise UserError(f"{where}: use_sliding_window=true is not supported (Qwen2 sliding-window attention)")
@@ -193,7 +201,8 @@ def _llm_config(src: Source, where: str) -> LLMConfig:
 def _vision_layers(src: Source, vision: dict, where: str) -> int:
     in_files = _count_layers(src.tensors, "^" + re.escape(VISION_PREFIX) + r"encoder\.layers\.(\d+)\.")
     if src.layout == "llava":
-        # LLaVA deleted the last SigLIP layer before saving: every saved layer is used (REFERENCE §1.1).
+        # LLaVA deleted the last SigLIP layer before saving: every saved layer is used
+        # (docs/streamvln_facts.md, "Vision tower").
         return in_files
     n = _field(vision, "num_hidden_layers", int, where, in_files)
     feature_layer = src.config.get("vision_feature_layer", -1)
@@ -210,6 +219,23 @@ def _vision_layers(src: Source, vision: dict, where: str) -> int:
     return used
 
 
+def _image_size(src: Source, vision: dict, grid: int, patch: int, where: str) -> int:
+    """The frame size the tower was trained at. SigLIP so400m is 384 px with 27 patches of 14 px (the last 6 px
+    are never seen), so grid * patch (378) is not it: read vision_config.image_size, or the `-384` that ends
+    a LLaVA config's mm_vision_tower name, and keep it when it gives the position embedding's grid."""
+    size = _field(vision, "image_size", int, where)
+    origin = "vision_config.image_size"
+    tower = src.config.get("mm_vision_tower")
+    if size is None and isinstance(tower, str) and (m := re.search(r"patch(\d+)-(\d+)$", tower)):
+        size, origin = int(m.group(2)), f"mm_vision_tower {tower!r}"
+    if size is not None and size // patch == grid:
+        return size
+    if size is not None:
+        src.notes.append(f"{origin} says {size} px, but the position embedding has {grid}x{grid} patches of "
+                         f"{patch} px: using {grid * patch} px")
+    return grid * patch
+
+
 def _vision_config(src: Source, where: str) -> VisionConfig:
     vision = _section(src.config, "vision_config", where)
     width, channels, patch, patch_w = src.shape(VISION_PREFIX + "embeddings.patch_embedding.weight")
@@ -224,7 +250,7 @@ def _vision_config(src: Source, where: str) -> VisionConfig:
         num_layers=_vision_layers(src, vision, where),
         num_heads=_field(vision, "num_attention_heads", int, where, SO400M_HEADS),
         patch_size=patch,
-        image_size=grid * patch,
+        image_size=_image_size(src, vision, grid, patch, where),
         layer_norm_eps=_field(vision, "layer_norm_eps", float, where, 1e-6),
     )
 

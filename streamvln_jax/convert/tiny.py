@@ -1,22 +1,27 @@
 """Write a random checkpoint folder in a PyTorch layout (config.json + safetensors + a tiny tokenizer).
 
-`streamvln-jax make-tiny DST [--layout llava|onevision_legacy|onevision] [--size tiny|mid] [--seed S]`.
+`streamvln-jax make-tiny DST [--layout LAYOUT] [--size tiny|mid] [--seed S]`.
 Sizes: `tiny` is configs/tiny.yaml's model (112 px frames); `mid` has Qwen2-0.5B's LLM dims and a small SigLIP.
-Written with numpy + safetensors (no torch), optionally sharded with model.safetensors.index.json.
+Layouts (docs/convert.md): llava, hf_legacy and hf4_state_dict are written with numpy + safetensors under those
+names; hf5 and hf5_state_dict by the installed transformers (save_pretrained / save_file of its state_dict).
+Optionally sharded with model.safetensors.index.json.
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-LAYOUT_CHOICES = ("llava", "onevision_legacy", "onevision")
 SIZE_CHOICES = ("tiny", "mid")
 DEFAULT_SHARDS = {"tiny": 1, "mid": 4}
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dst", metavar="DST", help="folder to write (must not exist unless --overwrite)")
-    parser.add_argument("--layout", choices=LAYOUT_CHOICES, default="llava",
-                        help="tensor names: LLaVA/StreamVLN, or transformers LlavaOnevision (legacy or current)")
+    from streamvln_jax.convert.mapping import LAYOUTS
+
+    parser.add_argument("--layout", choices=LAYOUTS, default="llava",
+                        help="tensor names: LLaVA/StreamVLN, or a transformers LlavaOnevision layout")
     parser.add_argument("--size", choices=SIZE_CHOICES, default="tiny",
                         help="tiny: configs/tiny.yaml; mid: Qwen2-0.5B dims + small SigLIP (about 0.65 B params)")
     parser.add_argument("--seed", type=int, default=0)
@@ -33,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = write_tiny_checkpoint(args.dst, layout=args.layout, size=args.size, seed=args.seed, dtype=args.dtype,
                                 shards=shards, overwrite=args.overwrite)
     v, c = cfg.vision, cfg.llm
-    print(f"wrote {args.dst}: {args.layout} layout, {args.size} size, {shards} file(s), {args.dtype}; "
+    files = len(list(Path(args.dst).glob("*.safetensors")))
+    print(f"wrote {args.dst}: {args.layout} layout, {args.size} size, {files} file(s), {args.dtype}; "
           f"vision {v.num_layers}x{v.hidden_size} @ {v.image_size}px, llm {c.num_layers}x{c.hidden_size}, "
           f"vocab {c.vocab_size}")
     return 0

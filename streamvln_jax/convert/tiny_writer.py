@@ -1,8 +1,12 @@
-"""Random PyTorch-layout checkpoints (the `make-tiny` command's implementation; numpy + safetensors, no torch).
+"""Random PyTorch-layout checkpoints (the `make-tiny` command's implementation).
 
-The tensor list is derived from `mapping.targets` (every tensor the converter needs, torch shapes), plus the
-tensors real checkpoints carry and the converter ignores: SigLIP's post_layernorm and image_newline
-(REFERENCE Part I §1.5, §2.1). The LlavaOnevision layouts also pad the vocabulary like the HF converter (§2.2).
+The tensors are those `mapping.targets` needs (torch shapes) plus the ones real checkpoints carry and the
+converter ignores: SigLIP's post_layernorm and image_newline. Each tensor's values depend only on the seed and
+its LLaVA-layout name. The layouts the installed transformers writes (`hf5`: save_pretrained, `hf5_state_dict`:
+safetensors.torch.save_file of model.state_dict()) are written by transformers itself from a
+LlavaOnevisionForConditionalGeneration holding those values; the others (`llava`, and `hf_legacy` /
+`hf4_state_dict`, which only transformers 4 writes) with numpy + safetensors under the layout's names, the
+LlavaOnevision ones with the HF converter's padded vocabulary.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from streamvln_jax.config import LLMConfig, ModelConfig, VisionConfig, load_config
-from streamvln_jax.convert.mapping import VISION_PREFIX, from_llava_name, targets
+from streamvln_jax.convert.mapping import LAYOUTS, VISION_PREFIX, from_llava_name, targets
 from streamvln_jax.convert.source import CONFIG_FILE, INDEX_FILE, SINGLE_FILE, SO400M_HEADS
 from streamvln_jax.errors import UserError
 
@@ -28,6 +32,8 @@ MID = ModelConfig(
                   vocab_size=151936, rope_theta=1_000_000.0, rms_norm_eps=1e-6, max_position_embeddings=32768),
     dtype="float32", param_dtype="float32")
 VOCAB_TOKENS_PADDED = ("model.embed_tokens.weight", "lm_head.weight")
+TRANSFORMERS_LAYOUTS = ("hf5", "hf5_state_dict")  # written by the installed transformers (5.x)
+PADDED_LAYOUTS = ("hf_legacy", "hf4_state_dict")  # written here under transformers 4's names, vocab padded
 SAMPLE_TEXTS = (  # the tiny tokenizer's training text (plus the dialogue's fixed strings)
     "Walk forward past the sofa, turn left at the kitchen and stop next to the fridge.",
     "Go up the stairs, then turn right and wait by the open door of the bedroom.",
@@ -46,7 +52,8 @@ def model_config_for(size: str) -> ModelConfig:
 
 
 def padded_vocab(vocab: int) -> int:
-    """The HF LlavaOnevision converter's vocabulary: vocab + 2 rounded up to a multiple of 64 (§2.2)."""
+    """The HF LlavaOnevision converter's vocabulary: vocab + 2 rounded up to a multiple of 64
+    (docs/streamvln_facts.md, "Checkpoint layouts")."""
     return -(-(vocab + 2) // 64) * 64
 
 
@@ -60,7 +67,7 @@ def llava_tensor_shapes(cfg: ModelConfig, layout: str) -> dict[str, tuple[int, .
     shapes[VISION_PREFIX + "post_layernorm.weight"] = (dv,)
     shapes[VISION_PREFIX + "post_layernorm.bias"] = (dv,)
     shapes["model.image_newline"] = (cfg.llm.hidden_size,)
-    if layout != "llava":
+    if layout in PADDED_LAYOUTS:
         for name in VOCAB_TOKENS_PADDED:
             shapes[name] = (padded_vocab(cfg.llm.vocab_size), cfg.llm.hidden_size)
     return shapes
@@ -83,7 +90,7 @@ def _qwen2_fields(c: LLMConfig, layout: str) -> dict:
         "max_position_embeddings": c.max_position_embeddings, "tie_word_embeddings": False,
         "use_sliding_window": False,
     }
-    if layout == "onevision":  # transformers 5 style
+    if layout in TRANSFORMERS_LAYOUTS:  # transformers 5 style
         fields["rope_parameters"] = {"rope_type": "default", "rope_theta": c.rope_theta}
     else:
         fields["rope_theta"] = c.rope_theta
@@ -91,11 +98,12 @@ def _qwen2_fields(c: LLMConfig, layout: str) -> dict:
 
 
 def config_json(cfg: ModelConfig, layout: str, dtype: str, token_ids: dict) -> dict:
-    """config.json as each layout's writer saves it (REFERENCE Part I §2.3; LLaVA has no vision dims)."""
+    """config.json as each layout's writer saves it
+    (docs/streamvln_facts.md, "Checkpoint config fields"; LLaVA has no vision dims)."""
     v = cfg.vision
     if layout == "llava":
         out = {"architectures": ["StreamVLNForCausalLM"], "model_type": "qwen2", **_qwen2_fields(cfg.llm, layout),
-               "mm_vision_tower": "google/siglip-so400m-patch14-384", "mm_hidden_size": v.hidden_size,
+               "mm_vision_tower": f"random/siglip-patch{v.patch_size}-{v.image_size}", "mm_hidden_size": v.hidden_size,
                "mm_projector_type": "mlp2x_gelu", "mm_vision_select_layer": -2, "mm_vision_select_feature": "patch",
                "mm_patch_merge_type": "flat", "mm_spatial_pool_mode": "bilinear", "mm_spatial_pool_stride": None,
                "mm_newline_position": "grid", "mm_use_im_start_end": False, "mm_use_im_patch_token": False,
@@ -174,13 +182,71 @@ def write_weights(dst: Path, shapes: dict[str, tuple[int, ...]], layout: str, se
     return files
 
 
+def onevision_config(cfg: ModelConfig, token_ids: dict):
+    """transformers' LlavaOnevisionConfig of `cfg`: all SigLIP layers used, every patch kept (StreamVLN's tower)."""
+    from transformers import LlavaOnevisionConfig
+
+    v = cfg.vision
+    vision = {"model_type": "siglip_vision_model", "hidden_size": v.hidden_size,
+              "intermediate_size": v.intermediate_size, "num_hidden_layers": v.num_layers,
+              "num_attention_heads": v.num_heads, "patch_size": v.patch_size, "image_size": v.image_size,
+              "layer_norm_eps": v.layer_norm_eps, "vision_use_head": False}
+    text = {"model_type": "qwen2", **_qwen2_fields(cfg.llm, "hf5"), **token_ids}
+    text.pop("image_token_id", None)
+    return LlavaOnevisionConfig(vision_config=vision, text_config=text, vision_feature_layer=-1,
+                                vision_feature_select_strategy="full", tie_word_embeddings=False,
+                                image_token_index=token_ids.get("image_token_id", 0))
+
+
+def transformers_model(cfg: ModelConfig, tensors: dict, token_ids: dict, dtype: str):
+    """A LlavaOnevisionForConditionalGeneration holding `tensors` (LLaVA-layout names, every one needed)."""
+    import torch
+    from transformers import LlavaOnevisionForConditionalGeneration
+
+    with torch.device("meta"):  # no random init: every weight is assigned below
+        model = LlavaOnevisionForConditionalGeneration(onevision_config(cfg, token_ids))
+    torch_dtype = getattr(torch, dtype)
+    state = {from_llava_name(k, "hf5_state_dict"): torch.from_numpy(np.asarray(t, np.float32)).to(torch_dtype)
+             for k, t in tensors.items()}
+    model.load_state_dict(state, strict=True, assign=True)
+    return model.eval()
+
+
+def write_with_transformers(dst: Path, cfg: ModelConfig, layout: str, seed: int, dtype: str, shards: int,
+                            token_ids: dict) -> None:
+    """`hf5`: model.save_pretrained(dst); `hf5_state_dict`: safetensors.torch.save_file(model.state_dict()) in
+    `shards` files (+ index) and model.config.save_pretrained(dst)."""
+    from safetensors.torch import save_file
+
+    shapes = llava_tensor_shapes(cfg, layout)
+    tensors = {name: random_tensor(name, shape, np.random.default_rng([seed, i]))
+               for i, (name, shape) in enumerate(shapes.items())}
+    model = transformers_model(cfg, tensors, token_ids, dtype)
+    del tensors
+    if layout == "hf5":
+        total = sum(t.numel() * t.element_size() for t in model.state_dict().values())
+        model.save_pretrained(dst, max_shard_size=total // shards + 1 if shards > 1 else total + 1)
+        return
+    state = model.state_dict()
+    groups = _assign_shards({k: tuple(t.shape) for k, t in state.items()}, shards)
+    files = _shard_names(len(groups))
+    for file, names in zip(files, groups):
+        save_file({k: state[k].contiguous() for k in names}, str(dst / file), metadata={"format": "pt"})
+    if len(files) > 1:
+        weight_map = {k: file for file, names in zip(files, groups) for k in names}
+        total = sum(t.numel() * t.element_size() for t in state.values())
+        (dst / INDEX_FILE).write_text(json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map},
+                                                 indent=2))
+    model.config.save_pretrained(dst)
+
+
 def write_tiny_checkpoint(dst, layout: str = "llava", size: str = "tiny", seed: int = 0, dtype: str = "float32",
                           shards: int = 1, overwrite: bool = False, tokenizer: bool = True) -> ModelConfig:
     """Write a random checkpoint folder at dst (atomically); returns its model config."""
     from streamvln_jax.convert.converter import make_temp_dir, replace_dir
 
-    if layout not in ("llava", "onevision_legacy", "onevision"):
-        raise UserError(f"--layout {layout!r}: expected llava, onevision_legacy or onevision")
+    if layout not in LAYOUTS:
+        raise UserError(f"--layout {layout!r}: expected one of {', '.join(LAYOUTS)}")
     if shards < 1:
         raise UserError(f"--shards {shards}: must be >= 1")
     dst = Path(dst)
@@ -192,8 +258,11 @@ def write_tiny_checkpoint(dst, layout: str = "llava", size: str = "tiny", seed: 
     tmp = make_temp_dir(dst)
     try:
         token_ids = write_tokenizer(tmp, cfg.llm.vocab_size) if tokenizer else {}
-        write_weights(tmp, llava_tensor_shapes(cfg, layout), layout, seed, dtype, shards)
-        (tmp / CONFIG_FILE).write_text(json.dumps(config_json(cfg, layout, dtype, token_ids), indent=2))
+        if layout in TRANSFORMERS_LAYOUTS:
+            write_with_transformers(tmp, cfg, layout, seed, dtype, shards, token_ids)
+        else:
+            write_weights(tmp, llava_tensor_shapes(cfg, layout), layout, seed, dtype, shards)
+            (tmp / CONFIG_FILE).write_text(json.dumps(config_json(cfg, layout, dtype, token_ids), indent=2))
         replace_dir(tmp, dst)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
