@@ -21,6 +21,7 @@ from streamvln_jax.vlnce.actions import NUM_ACTIONS
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # a 640x480 raw RGB + depth frame is ~1.5 MB; websockets' default is 1 MiB
+MAX_IMAGE_PIXELS = MAX_MESSAGE_BYTES // 5  # H * W of the largest raw RGB (3 B) + depth (2 B) frame one message holds
 
 # Error codes carried by `error` replies.
 BAD_MESSAGE = "bad_message"  # not msgpack, not a map, unknown type
@@ -30,9 +31,11 @@ SESSION_CLOSED = "session_closed"
 NO_FREE_SESSION = "no_free_session"
 WRONG_IMAGE_SIZE = "wrong_image_size"
 OUT_OF_ORDER = "out_of_order"
+TOO_LARGE = "too_large"  # a message over MAX_MESSAGE_BYTES, an image over MAX_IMAGE_PIXELS (checked before decoding)
 INTERNAL = "internal"
 ERROR_CODES = (
-    BAD_MESSAGE, BAD_FIELD, UNKNOWN_SESSION, SESSION_CLOSED, NO_FREE_SESSION, WRONG_IMAGE_SIZE, OUT_OF_ORDER, INTERNAL,
+    BAD_MESSAGE, BAD_FIELD, UNKNOWN_SESSION, SESSION_CLOSED, NO_FREE_SESSION, WRONG_IMAGE_SIZE, OUT_OF_ORDER,
+    TOO_LARGE, INTERNAL,
 )
 
 IMAGE_ENCODINGS = ("raw", "jpeg", "png")
@@ -82,6 +85,11 @@ def _check_number(value: Any, field: str) -> None:
         raise ProtocolError(f"must be a finite number, got {value!r}", field)
 
 
+def _check_bool(value: Any, field: str) -> None:
+    if not isinstance(value, bool):
+        raise ProtocolError(f"must be true or false, got {value!r}", field)
+
+
 def _check_map(value: Any, field: str) -> None:
     if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
         raise ProtocolError("must be a map with string keys", field)
@@ -90,6 +98,9 @@ def _check_map(value: Any, field: str) -> None:
 def _check_image_size(value: Any, field: str) -> None:
     if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(_is_int(v) and v > 0 for v in value)):
         raise ProtocolError(f"must be [height, width] positive integers, got {value!r}", field)
+    if value[0] * value[1] > MAX_IMAGE_PIXELS:
+        raise ProtocolError(f"{value[0]} x {value[1]} exceeds the limit of {MAX_IMAGE_PIXELS} pixels (a raw RGB-D "
+                            f"frame must fit one {MAX_MESSAGE_BYTES}-byte message)", field)
 
 
 def _check_actions(value: Any, field: str) -> None:
@@ -160,6 +171,7 @@ SCHEMA: Dict[str, Dict[str, Tuple[bool, Callable[[Any, str], None]]]] = {
         "image_size": (True, _check_image_size),
         "options": (False, _optional(_check_map)),
         "protocol_version": (False, _optional(_check_int)),
+        "instruction_truncated": (False, _optional(_check_bool)),
     },
     "step_reply": {
         "session": (True, _check_str),
@@ -167,7 +179,8 @@ SCHEMA: Dict[str, Dict[str, Tuple[bool, Callable[[Any, str], None]]]] = {
         "timings": (True, _check_timings),
         "step": (False, _optional(_check_int)),
     },
-    "reset_reply": {"session": (True, _check_str), "episode": (False, _optional(_check_int))},
+    "reset_reply": {"session": (True, _check_str), "episode": (False, _optional(_check_int)),
+                    "instruction_truncated": (False, _optional(_check_bool))},
     "close_reply": {"session": (True, _check_str)},
     "info_reply": {
         "model": (True, _check_str),
@@ -240,7 +253,7 @@ def decode_message(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Dict[str,
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError("messages must be binary frames (msgpack), not text", "message", BAD_MESSAGE)
     if len(data) > max_bytes:
-        raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {max_bytes}", "message", BAD_MESSAGE)
+        raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {max_bytes}", "message", TOO_LARGE)
     try:
         message = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False)
     except Exception as err:  # msgpack raises several unrelated types (ExtraData, ValueError, FormatError, ...)
@@ -347,16 +360,36 @@ def decode_image(obj: Any, field: str = "rgb", image_size: Optional[Sequence[int
     if encoding == "raw":
         rgb = unpack_array(obj, field, dtypes=("uint8",))
     else:
-        Image = _pillow(f"{field}.encoding")
-        try:
-            with Image.open(io.BytesIO(obj["data"])) as image:
-                rgb = np.asarray(image.convert("RGB"))
-        except Exception as err:  # Pillow raises UnidentifiedImageError, OSError, SyntaxError, ...
-            raise ProtocolError(f"cannot decode {encoding} data ({err})", f"{field}.data") from None
+        rgb = _decode_file(obj["data"], encoding, field, image_size, lambda image: np.asarray(image.convert("RGB")))
     if rgb.ndim != 3 or rgb.shape[-1] != 3:
         raise ProtocolError(f"must be [H, W, 3], got {list(rgb.shape)}", f"{field}.shape")
     _check_size(rgb.shape[:2], image_size, field)
     return rgb
+
+
+def _decode_file(data: bytes, encoding: str, field: str, image_size: Optional[Sequence[int]],
+                 convert: Callable[[Any], np.ndarray]) -> np.ndarray:
+    """A JPEG / PNG file -> array by `convert(PIL image)`. Its size is read from the header and checked (limit:
+    too_large, session size: wrong_image_size) before any pixel is decoded, so a small file that would inflate
+    to gigabytes (a decompression bomb) costs nothing."""
+    Image = _pillow(f"{field}.encoding")
+    try:
+        image = Image.open(io.BytesIO(data))
+    except Image.DecompressionBombError as err:  # Pillow's own, far larger limit
+        raise ProtocolError(f"the {encoding} image is too large to decode ({err})", f"{field}.data",
+                            TOO_LARGE) from None
+    except Exception as err:  # Pillow raises UnidentifiedImageError, OSError, SyntaxError, ...
+        raise ProtocolError(f"cannot decode {encoding} data ({err})", f"{field}.data") from None
+    with image:
+        width, height = image.size
+        if width * height > MAX_IMAGE_PIXELS:
+            raise ProtocolError(f"the {encoding} header says {height} x {width}, over the limit of {MAX_IMAGE_PIXELS} "
+                                "pixels; not decoded", f"{field}.data", TOO_LARGE)
+        _check_size((height, width), image_size, field)
+        try:
+            return convert(image)
+        except Exception as err:  # truncated or corrupt pixel data
+            raise ProtocolError(f"cannot decode {encoding} data ({err})", f"{field}.data") from None
 
 
 def _check_size(got: Sequence[int], image_size: Optional[Sequence[int]], field: str) -> None:
@@ -395,12 +428,7 @@ def decode_depth(obj: Any, field: str = "depth", image_size: Optional[Sequence[i
     if encoding == "raw":
         depth = unpack_array(obj, field, dtypes=("uint16",))
     elif encoding == "png":
-        Image = _pillow(f"{field}.encoding")
-        try:
-            with Image.open(io.BytesIO(obj["data"])) as image:
-                depth = np.asarray(image).astype(np.uint16)
-        except Exception as err:  # see decode_image
-            raise ProtocolError(f"cannot decode png data ({err})", f"{field}.data") from None
+        depth = _decode_file(obj["data"], "png", field, image_size, lambda image: np.asarray(image).astype(np.uint16))
     else:
         raise ProtocolError("depth encoding must be 'raw' or 'png' (JPEG is lossy)", f"{field}.encoding")
     if depth.ndim != 2:

@@ -50,17 +50,6 @@ def load_agent(checkpoint: str, config_path, overrides, max_sessions: int):
         raise UserError(f"{config_path or 'config'}: {err}") from None
 
 
-def warm_up(agent) -> None:
-    """Compiles reset and one turn before the port opens, so the first client does not wait for XLA."""
-    import numpy as np
-
-    b, size = agent.batch_size, agent.config.model.vision.image_size
-    state = agent.reset(["warm up"] * b)
-    eye = np.tile(np.eye(4), (b, 1, 1))  # geometry as the server passes it (needed when pruning is on)
-    agent.act(state, np.zeros((b, size, size, 3), np.uint8), depth=np.ones((b, size, size), np.float32),
-              pose=eye, intrinsics=eye)
-
-
 def run(args) -> int:
     import asyncio
     import logging
@@ -73,10 +62,10 @@ def run(args) -> int:
     if args.batch_window_ms < 0 or args.idle_timeout_s <= 0:
         raise UserError("--batch-window-ms must be >= 0 and --idle-timeout-s > 0")
     agent = load_agent(args.checkpoint, args.config, args.overrides, args.max_sessions)
-    print("compiling the agent ...", flush=True)
-    warm_up(agent)
     server = PolicyServer(agent, model_name=os.path.basename(os.path.normpath(args.checkpoint)),
                           batch_window_ms=args.batch_window_ms, idle_timeout_s=args.idle_timeout_s)
+    print("compiling the agent ...", flush=True)
+    server.warm_up()
 
     def started(port: int) -> None:
         print(f"serving {args.checkpoint} on ws://{args.host}:{port} ({args.max_sessions} sessions, "

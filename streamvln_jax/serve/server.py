@@ -1,55 +1,36 @@
-"""The websocket policy server (issue 8): many sessions share one batched `StreamingAgent` state.
+"""The websocket policy server: many sessions share one batched `StreamingAgent` state.
 
-Each connection's requests are checked and queued in arrival order on the event loop; frames are decoded and
-resized in a small thread pool; ONE batcher task owns the agent state and runs every agent call in a single
-model thread, so the event loop keeps answering while the model runs. Steps of different sessions that arrive
-within the batching window become one `act` call with a rows mask (window 0: one call per message). Replies go
-back in request order per connection. docs/protocol.md is the wire format.
+This module is the connection side: each connection's requests are checked and answered in request order;
+frames are decoded and resized in a small thread pool; then the `Batcher` (serve/batcher.py) runs them with
+every other session's on the agent in its model thread, so the event loop keeps answering while the model
+runs. Every bad request gets an `error` reply naming the field; the connection and the other sessions go on.
+docs/protocol.md is the wire format.
 """
 
 from __future__ import annotations
 
 import asyncio
-import collections
-import dataclasses
 import itertools
 import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable, Deque, Dict, List, Optional
+from typing import Any, Callable, Dict, Optional
 
 import msgpack
-import numpy as np
 
 from streamvln_jax.client import protocol
 from streamvln_jax.client.protocol import ProtocolError
 from streamvln_jax.serve import observations
+from streamvln_jax.serve.batcher import Batcher
 from streamvln_jax.serve.sessions import Session, SessionTable
 
 log = logging.getLogger("streamvln_jax.serve")
 
 
-@dataclasses.dataclass
-class _Step:
-    session: Session
-    request_id: Optional[int]
-    step: int
-    rgb: np.ndarray  # uint8 [S, S, 3]
-    depth: Optional[np.ndarray]  # float32 metres [S, S]
-    pose: Optional[np.ndarray]  # float64 [4, 4]
-    received: float
-    queued: float
-    reply: asyncio.Future
-
-
-@dataclasses.dataclass
-class _Control:
-    """An agent-state change (open / reset) run in order with the steps."""
-
-    run: Callable[[], Dict[str, Any]]  # runs in the model thread; returns the reply
-    reply: asyncio.Future
-    session: Optional[Session] = None
+# Frames up to this size are read and answered (too_large above the protocol's limit); a larger one closes the
+# connection (websocket code 1009), since the transport must buffer a whole message before it can be answered.
+TRANSPORT_MAX_BYTES = 2 * protocol.MAX_MESSAGE_BYTES
 
 
 class PolicyServer:
@@ -66,29 +47,39 @@ class PolicyServer:
         self.batch_window_s = batch_window_ms / 1000.0
         self.idle_timeout_s = idle_timeout_s
         self.sessions = SessionTable(agent.batch_size)
-        self.state = agent.initial_state()
-        self.stats = {"batches": 0, "steps": 0, "rows_per_batch_max": 0}
-        self._model_pool = ThreadPoolExecutor(1, thread_name_prefix="streamvln-model")
+        self.batcher = Batcher(agent, self.sessions, self.batch_window_s)
         self._prep_pool = ThreadPoolExecutor(max(1, prep_threads), thread_name_prefix="streamvln-prep")
-        self._pending: Deque[Any] = collections.deque()
         self._connections = itertools.count(1)
-        self._arrived: Optional[asyncio.Event] = None
         self._stopped: Optional[asyncio.Event] = None
         self._loop: Optional[asyncio.AbstractEventLoop] = None
         self.port: Optional[int] = None
 
+    @property
+    def state(self):
+        """The batched agent state (owned by the batcher's model thread)."""
+        return self.batcher.state
+
+    @property
+    def stats(self) -> Dict[str, int]:
+        return self.batcher.stats
+
     # ------------------------------------------------------------------------------------------ lifecycle
+
+    def warm_up(self) -> None:
+        """Compiles what serving runs before the port opens, so no client waits for XLA (Batcher.warm_up)."""
+        self.batcher.warm_up()
 
     async def serve(self, host: str = "127.0.0.1", port: int = 8000,
                     started: Optional[Callable[[int], None]] = None) -> None:
         from websockets.asyncio.server import serve
 
         self._loop = asyncio.get_running_loop()
-        self._arrived, self._stopped = asyncio.Event(), asyncio.Event()
-        workers = [asyncio.create_task(self._batcher()), asyncio.create_task(self._reaper())]
+        self._stopped = asyncio.Event()
+        workers = [self.batcher.start(), asyncio.create_task(self._reaper())]
         try:
-            # REFERENCE-free: the protocol's frame limit (a raw 640x480 RGB-D frame is > websockets' 1 MiB).
-            async with serve(self._handle, host, port, max_size=protocol.MAX_MESSAGE_BYTES,
+            # Above the protocol's limit (a raw 640x480 RGB-D frame is > websockets' 1 MiB), so an over-size
+            # message is answered too_large instead of closing the connection.
+            async with serve(self._handle, host, port, max_size=TRANSPORT_MAX_BYTES,
                              compression=None) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 if started is not None:
@@ -98,7 +89,7 @@ class PolicyServer:
             for task in workers:
                 task.cancel()
             await asyncio.gather(*workers, return_exceptions=True)
-            self._model_pool.shutdown(wait=True)
+            self.batcher.shutdown()
             self._prep_pool.shutdown(wait=True)
 
     def stop(self) -> None:
@@ -188,16 +179,15 @@ class PolicyServer:
         session = self.sessions.open(conn, image_size, intrinsics, instruction)
         reply = {"type": "open_reply", "session": session.id, "image_size": list(image_size), "options": options,
                  "protocol_version": protocol.PROTOCOL_VERSION}
-        return self._control(session, lambda: self._reset_row(session, instruction, "open", reply), message)
+        return self.batcher.reset(session, instruction, "open", _with_id(reply, message))
 
     async def _on_reset(self, conn: int, message: dict, received: float) -> asyncio.Future:
         session = self.sessions.get(message["session"], conn, "reset.session")
         session.touch()
         session.next_step = 0
         session.episode += 1
-        reply = {"type": "reset_reply", "session": session.id, "episode": session.episode}
-        return self._control(session, lambda: self._reset_row(session, message["instruction"], "reset", reply),
-                             message)
+        reply = _with_id({"type": "reset_reply", "session": session.id, "episode": session.episode}, message)
+        return self.batcher.reset(session, message["instruction"], "reset", reply)
 
     async def _on_close(self, conn: int, message: dict, received: float) -> asyncio.Future:
         session = self.sessions.get(message["session"], conn, "close.session")
@@ -219,12 +209,7 @@ class PolicyServer:
         if session.closed:
             raise ProtocolError(f"session {session.id} was closed while its frame was decoded", "step.session",
                                 protocol.SESSION_CLOSED)
-        item = _Step(session, message.get("id"), session.next_step, rgb, depth, pose, received,
-                     time.perf_counter(), self._loop.create_future())
-        session.next_step += 1
-        session.pending += 1
-        self._queue(item)
-        return item.reply
+        return self.batcher.step(session, message.get("id"), rgb, depth, pose, received)
 
     def _prepare(self, session: Session, message: dict):
         """Decodes and resizes one frame (prep thread); wrong sizes raise wrong_image_size."""
@@ -256,147 +241,6 @@ class PolicyServer:
                                     f"with --config agent.{name}={value} for that", f"open.options.{name}")
         return current
 
-    # ------------------------------------------------------------------------------------------ the agent
-
-    def _control(self, session: Session, run: Callable[[], Dict[str, Any]], message: dict) -> asyncio.Future:
-        item = _Control(lambda: _with_id(run(), message), self._loop.create_future(), session)
-        session.pending += 1
-        self._queue(item)
-        return item.reply
-
-    def _reset_row(self, session: Session, instruction: str, request: str, reply: dict) -> Dict[str, Any]:
-        """Model thread: a new episode in the session's row (seeded from the instruction, as in-process)."""
-        try:
-            self.state = self.agent.reset_row(self.state, session.row, instruction)
-        except ValueError as err:
-            if request == "open":
-                self._loop.call_soon_threadsafe(self.sessions.close, session, "closed")
-            return protocol.error_message(protocol.BAD_FIELD, str(err), f"{request}.instruction", request,
-                                          session=session.id)
-        session.stopped_at = None
-        session.instruction = instruction
-        return reply
-
-    def _queue(self, item) -> None:
-        self._pending.append(item)
-        self._arrived.set()
-
-    async def _next_item(self, deadline: Optional[float]):
-        """The oldest queued item, waiting until `deadline` (loop time; None: forever). None on timeout."""
-        while not self._pending:
-            self._arrived.clear()
-            timeout = None if deadline is None else deadline - self._loop.time()
-            if timeout is not None and timeout <= 0:
-                return None
-            try:
-                await asyncio.wait_for(self._arrived.wait(), timeout)
-            except asyncio.TimeoutError:
-                return None
-        return self._pending.popleft()
-
-    async def _batcher(self) -> None:
-        while True:
-            item = await self._next_item(None)
-            if isinstance(item, _Control):
-                await self._run_control(item)
-                continue
-            batch = [item]
-            if self.batch_window_s > 0:
-                await self._gather(batch)
-            await self._run_batch(batch)
-
-    async def _gather(self, batch: List[_Step]) -> None:
-        """Adds steps of other sessions until the window closes or every open session has a step in. The
-        first item that cannot join (a control, a second step of a row) stays first in the queue."""
-        deadline = self._loop.time() + self.batch_window_s
-        rows = {batch[0].session.row}
-        while len(batch) < self.sessions.in_use:
-            item = await self._next_item(deadline)
-            if item is None:
-                return
-            if not isinstance(item, _Step) or item.session.row in rows:
-                self._pending.appendleft(item)
-                return
-            batch.append(item)
-            rows.add(item.session.row)
-
-    async def _run_control(self, item: _Control) -> None:
-        try:
-            reply = await self._loop.run_in_executor(self._model_pool, item.run)
-        except Exception as err:
-            log.exception("agent reset failed")
-            reply = protocol.error_message(protocol.INTERNAL, f"{type(err).__name__}: {err}")
-        finally:
-            if item.session is not None:
-                item.session.pending -= 1
-        item.reply.set_result(reply)
-
-    async def _run_batch(self, batch: List[_Step]) -> None:
-        for item in batch:
-            item.session.pending -= 1
-        live = []
-        for item in batch:
-            error = self._stale(item)
-            if error is not None:
-                item.reply.set_result(error)
-            else:
-                live.append(item)
-        if not live:
-            return
-        started = time.perf_counter()
-        try:
-            actions, model_s = await self._loop.run_in_executor(self._model_pool, self._act, live)
-        except Exception as err:
-            log.exception("agent step failed")
-            for item in live:
-                item.reply.set_result(_step_error(item, protocol.INTERNAL, f"{type(err).__name__}: {err}", None))
-            return
-        self.stats["batches"] += 1
-        self.stats["steps"] += len(live)
-        self.stats["rows_per_batch_max"] = max(self.stats["rows_per_batch_max"], len(live))
-        for item in live:
-            chosen = [int(a) for a in actions[item.session.row] if a >= 0]
-            if 0 in chosen:
-                item.session.stopped_at = item.step
-            item.session.touch()
-            timings = {"queue_ms": (started - item.queued) * 1e3, "model_ms": model_s * 1e3,
-                       "prep_ms": (item.queued - item.received) * 1e3,
-                       "server_ms": (time.perf_counter() - item.received) * 1e3, "batch_size": float(len(live))}
-            item.reply.set_result(_with_id({"type": "step_reply", "session": item.session.id, "actions": chosen,
-                                            "step": item.step, "timings": timings}, {"id": item.request_id}))
-
-    def _stale(self, item: _Step) -> Optional[Dict[str, Any]]:
-        session = item.session
-        if session.closed:
-            return _step_error(item, protocol.SESSION_CLOSED, f"session {session.id} was closed", "step.session")
-        if session.stopped_at is not None:
-            return _step_error(item, protocol.OUT_OF_ORDER, f"the episode ended with STOP at step "
-                               f"{session.stopped_at}; send reset (a new instruction) or close", "step")
-        return None
-
-    def _act(self, live: List[_Step]):
-        """Model thread: one batched turn for the rows in `live`; the other rows keep their state."""
-        b, s = self.agent.batch_size, self.size
-        rgb = np.zeros((b, s, s, 3), np.uint8)
-        rows = np.zeros((b,), bool)
-        intrinsics = np.tile(observations.session_intrinsics((s, s), None, None, s), (b, 1, 1))
-        geometry = self.pruning != "none"  # then every row needs all three (idle rows: zeros / identity)
-        depth = np.zeros((b, s, s), np.float32) if geometry or any(i.depth is not None for i in live) else None
-        pose = np.tile(np.eye(4), (b, 1, 1)) if geometry or any(i.pose is not None for i in live) else None
-        for item in live:
-            row = item.session.row
-            rows[row] = True
-            rgb[row] = item.rgb
-            intrinsics[row] = item.session.intrinsics
-            if item.depth is not None:
-                depth[row] = item.depth
-            if item.pose is not None:
-                pose[row] = item.pose
-        started = time.perf_counter()
-        self.state, actions = self.agent.act(self.state, rgb, depth=depth, pose=pose, intrinsics=intrinsics,
-                                             rows=rows)
-        return np.asarray(actions), time.perf_counter() - started
-
     async def _reaper(self) -> None:
         """Closes sessions idle for longer than the timeout (their later requests get unknown_session)."""
         period = min(1.0, self.idle_timeout_s / 4)
@@ -417,17 +261,24 @@ def _with_id(reply: Dict[str, Any], request: Optional[dict]) -> Dict[str, Any]:
     return reply
 
 
-def _step_error(item: _Step, code: str, message: str, field: Optional[str]) -> Dict[str, Any]:
-    return protocol.error_message(code, message, field, "step", item.request_id, item.session.id)
-
-
 def _peek(data) -> Optional[dict]:
-    """Best-effort read of a rejected frame, so its error still echoes the id, type and session."""
-    try:
-        message = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False)
-    except Exception:  # any undecodable frame: nothing to echo
+    """Best-effort read of a rejected frame's id, type and session, so its error still echoes them. The other
+    values are skipped, not built, so peeking at an over-size message stays cheap."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
         return None
-    return message if isinstance(message, dict) else None
+    found: Dict[str, Any] = {}
+    try:
+        unpacker = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=max(1, len(data)))
+        unpacker.feed(data)
+        for _ in range(unpacker.read_map_header()):
+            key = unpacker.unpack()
+            if key in ("id", "type", "session"):
+                found[key] = unpacker.unpack()
+            else:
+                unpacker.skip()
+    except Exception:  # an undecodable frame, not a map, or cut short: echo what was read
+        pass
+    return found or None
 
 
 class BackgroundServer:
