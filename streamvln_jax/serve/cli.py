@@ -50,6 +50,16 @@ def load_agent(checkpoint: str, config_path, overrides, max_sessions: int):
         raise UserError(f"{config_path or 'config'}: {err}") from None
 
 
+def warm_up(agent) -> None:
+    """Compiles what a PolicyServer on `agent` will run (Batcher.warm_up), for callers that build it later."""
+    from streamvln_jax.serve.batcher import Batcher
+    from streamvln_jax.serve.sessions import SessionTable
+
+    batcher = Batcher(agent, SessionTable(agent.batch_size), 0.0)
+    batcher.warm_up()
+    batcher.shutdown()
+
+
 def run(args) -> int:
     import asyncio
     import logging
