@@ -224,8 +224,9 @@ def test_bad_inputs_give_clear_errors(params, tokenizer):
         agent.reset_row(state, 2, "go.")
     with pytest.raises(ValueError, match="list of 2 instructions"):
         agent.reset(["only one"])
-    with pytest.raises(ValueError, match="instruction too long"):
-        agent.reset(["walk " * 500, "go."])
+    cut, truncated = agent.fit_instruction("walk " * 500)  # too long: cut to the budget, never refused
+    assert truncated and ("walk " * 500).startswith(cut) and agent.fit_instruction(cut) == (cut, False)
+    assert agent.fit_instruction("go.") == ("go.", False)
     with pytest.raises(TypeError, match="unknown agent option"):
         StreamingAgent(CFG, params, tokenizer, batch_size=1, windows=3)
     with pytest.raises(ValueError, match="agent.cache_capacity=256 is too small"):

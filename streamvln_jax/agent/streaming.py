@@ -80,6 +80,7 @@ class StreamingAgent:
         for i, (row, text) in enumerate(zip(rows, instructions)):
             if not isinstance(text, str) or not text.strip():
                 raise ValueError(f"row {row}: the instruction must be a non-empty string")
+            text, _ = self.fit_instruction(text)
             variants = [v for per_memory in start_variants(self.tokenizer, text, lay.style) for v in per_memory]
             ids, lengths = pad_ids(variants, lay.start_text, lay.pad,
                                    f"row {row}: instruction too long for agent.max_instruction_tokens")
@@ -89,6 +90,26 @@ class StreamingAgent:
         mask = np.zeros((b,), bool)
         mask[rows] = True
         return self._reset(self.static, state, mask, start_ids, start_len, seed_arr)
+
+    def fit_instruction(self, instruction: str) -> tuple[str, bool]:
+        """(instruction, False) if every window start with it fits agent.max_instruction_tokens, else its longest
+        token prefix that fits and True: a long instruction (RxR runs to hundreds of tokens) is cut, never an
+        error. Callers that report per episode (the server) record the flag; reset_row applies the same cut."""
+        lay = self.static.layout
+
+        def fits(text: str) -> bool:
+            return max(len(v) for row in start_variants(self.tokenizer, text, lay.style) for v in row) <= lay.start_text
+
+        if fits(instruction):
+            return instruction, False
+        ids = self.tokenizer.encode(instruction, add_special_tokens=False)
+        keep = min(len(ids), self.static.agent.max_instruction_tokens)
+        while keep > 0:  # decoding a prefix can re-encode a token or two longer: shrink until it fits
+            cut = self.tokenizer.decode(ids[:keep]).strip()
+            if cut and fits(cut):
+                return cut, True
+            keep -= 1
+        raise ValueError("agent.max_instruction_tokens leaves no room for any instruction text")
 
     def _default_seed(self, instruction: str) -> int:
         return (zlib.crc32(instruction.encode()) ^ self.config.agent.seed) & 0xFFFFFFFF

@@ -1,4 +1,4 @@
-"""Synchronous, JAX-free client of the StreamVLN policy server (issue 8).
+"""Synchronous, JAX-free client of the StreamVLN policy server.
 
 Imports only NumPy, msgpack and websockets (Pillow only if you ask for JPEG/PNG), and runs on Python >= 3.9, so
 it works inside habitat's conda environment or on a robot. One client holds one websocket connection and at most
@@ -53,6 +53,7 @@ class PolicyClient:
         self.session: Optional[str] = None
         self.image_size: Optional[Sequence[int]] = None
         self.steps = 0
+        self.instruction_truncated = False  # the server cut the last open/reset instruction to its token budget
         self._ids = itertools.count(1)
         connection = connect(url, open_timeout=timeout, close_timeout=min(timeout, 5.0),
                              max_size=max_message_bytes, compression=None)
@@ -81,6 +82,7 @@ class PolicyClient:
             request["options"] = dict(options)
         reply = self._request(request)
         self.session, self.image_size, self.steps = reply["session"], reply["image_size"], 0
+        self.instruction_truncated = bool(reply.get("instruction_truncated", False))
         return self.session
 
     def step(self, rgb, depth=None, pose=None) -> Dict[str, Any]:
@@ -100,9 +102,11 @@ class PolicyClient:
         return {"actions": list(reply["actions"]), "timings": dict(reply["timings"]), "step": reply.get("step")}
 
     def reset(self, instruction: str) -> None:
-        """Starts a new episode in the same session with a new instruction (memory and cache cleared)."""
-        self._request({"type": "reset", "session": self._require_session(), "instruction": instruction})
+        """Starts a new episode in the same session with a new instruction (memory and cache cleared).
+        `instruction_truncated` then says whether the server had to cut it to agent.max_instruction_tokens."""
+        reply = self._request({"type": "reset", "session": self._require_session(), "instruction": instruction})
         self.steps = 0
+        self.instruction_truncated = bool(reply.get("instruction_truncated", False))
 
     def close(self) -> None:
         """Closes the session (its row is freed on the server); the connection stays open for another `open`."""

@@ -1,4 +1,4 @@
-"""R2R-CE and RxR-CE episode files: loading, validation and writing (REFERENCE Part II §1).
+"""R2R-CE and RxR-CE episode files: loading, validation and writing (docs/streamvln_facts.md, "Episode files").
 
 Stdlib + NumPy only and Python 3.9 compatible: the simulator, the JAX runner and the Habitat worker (which runs
 under habitat's own Python) all read episodes through this module.
@@ -26,7 +26,8 @@ class Episode:
     trajectory_id: str
     scene_id: str
     start_position: List[float]
-    start_rotation: List[float]  # [x, y, z, w]; identity faces -z (REFERENCE Part II §1.1)
+    # [x, y, z, w]; identity faces -z (docs/streamvln_facts.md, "Camera, pose and intrinsics")
+    start_rotation: List[float]
     goal_position: List[float]
     goal_radius: float
     reference_path: List[List[float]]
@@ -43,6 +44,9 @@ class Episode:
     # RxR instruction keys we do not interpret (annotator_id, edit_distance, timed_instruction, ...), kept so
     # that a written file round-trips.
     instruction_extra: Dict[str, Any] = field(default_factory=dict)
+    # False for a split published without `goals` and `reference_path` (the R2R-CE test split): goal_position
+    # and reference_path are then empty, goal_radius NaN, and nothing can be scored (require_goals).
+    has_goal: bool = True
 
     @property
     def scene_name(self) -> str:
@@ -108,6 +112,8 @@ class _EpisodeReader:
         return [self.vector(f"{key}[{i}]", p, 3) for i, p in enumerate(value)]
 
     def goal(self) -> tuple:
+        if self.raw.get("goals") is None and self.raw.get("reference_path") is None:
+            return [], math.nan  # a test split: the goals are held back by the benchmark
         goals = self.get("goals")
         if not isinstance(goals, list) or not goals or not isinstance(goals[0], dict):
             raise self.fail("goals", f"must be a non-empty list of {{position, radius}}, got {goals!r}")
@@ -152,7 +158,7 @@ class _EpisodeReader:
             start_rotation=self.vector("start_rotation", self.get("start_rotation"), 4),
             goal_position=goal_position,
             goal_radius=goal_radius,
-            reference_path=self.points("reference_path", self.get("reference_path")),
+            reference_path=self.points("reference_path", self.get("reference_path")) if goal_position else [],
             instruction=text,
             instruction_tokens=list(tokens),
             geodesic_distance=None if geodesic is None else float(geodesic),
@@ -161,6 +167,7 @@ class _EpisodeReader:
             instruction_id=None if instruction_id is None else str(instruction_id),
             info=dict(info),
             instruction_extra={k: v for k, v in instruction.items() if k not in known},
+            has_goal=bool(goal_position),
         )
 
 
@@ -180,6 +187,37 @@ def _episodes_from_file(path: str) -> List[Episode]:
     return episodes
 
 
+def require_goals(episodes: Sequence[Episode], what: str = "metrics") -> None:
+    """Raises UserError naming the first episode without goals: `what` needs them (a test split has none)."""
+    missing = [e for e in episodes if not e.has_goal]
+    if missing:
+        raise UserError(f"episode {missing[0].episode_id!r} (and {len(missing) - 1} more) has no 'goals' / "
+                        f"'reference_path' (a test split): {what} cannot be computed without them; the Habitat "
+                        "worker writes the leaderboard submission file for such a split instead")
+
+
+def filter_episodes(episodes: Sequence[Episode], episode_ids: Optional[Sequence[str]] = None,
+                    scenes: Optional[Sequence[str]] = None) -> List[Episode]:
+    """Keeps the listed episode ids and/or scenes (a scan name `<scan>` or the full scene_id), in file order.
+    A listed id or scene that matches nothing is an error naming it (a typo would otherwise run nothing)."""
+    kept = list(episodes)
+    if episode_ids is not None:
+        wanted = [str(i) for i in episode_ids]
+        unknown = sorted(set(wanted) - {e.episode_id for e in kept})
+        if unknown:
+            raise UserError(f"episode id(s) {', '.join(unknown[:5])} not in the episode file")
+        kept = [e for e in kept if e.episode_id in set(wanted)]
+    if scenes is not None:
+        wanted_scenes = set(scenes)
+        known = {e.scene_name for e in episodes} | {e.scene_id for e in episodes}
+        unknown = sorted(wanted_scenes - known)
+        if unknown:
+            raise UserError(f"scene(s) {', '.join(unknown[:5])} not in the episode file (use the scan name, "
+                            f"e.g. {sorted(known)[0]!r}, or the scene_id)")
+        kept = [e for e in kept if e.scene_name in wanted_scenes or e.scene_id in wanted_scenes]
+    return kept
+
+
 def _stem(path: str) -> str:
     for suffix in (".json.gz", ".json"):
         if path.endswith(suffix):
@@ -197,7 +235,8 @@ def gt_path_candidates(path: str, roles: Iterable[str] = ()) -> List[str]:
 
 
 def load_gt(path: str) -> Dict[str, dict]:
-    """Reads a `_gt` file: `{episode_id: {"locations", "actions", "forward_steps"}}` (REFERENCE Part II §1.1)."""
+    """Reads a `_gt` file: `{episode_id: {"locations", "actions", "forward_steps"}}`
+    (docs/streamvln_facts.md, "Episode files")."""
     data = _read_json(path)
     if not isinstance(data, dict):
         raise UserError(f"{path}: expected an object keyed by episode id")
@@ -237,7 +276,7 @@ def load_episodes(
     languages: Optional[Sequence[str]] = None,
     roles: Optional[Sequence[str]] = None,
 ) -> List[Episode]:
-    """Loads R2R-CE or RxR-CE episodes (REFERENCE Part II §1).
+    """Loads R2R-CE or RxR-CE episodes (docs/streamvln_facts.md, "Episode files").
 
     `path` may contain a literal `{role}` (RxR), expanded over `roles` (default guide). The gt file is found
     beside each file when `gt_path` is None; its absence is fine (gt fields stay None, nDTW is NaN).
@@ -270,7 +309,7 @@ def load_episodes(
 
 
 def _file_id(value: str) -> Any:
-    """R2R-CE stores numeric ids as ints (REFERENCE Part II §1.1)."""
+    """R2R-CE stores numeric ids as ints (docs/streamvln_facts.md, "Episode files")."""
     return int(value) if value.isdigit() and str(int(value)) == value else value
 
 
@@ -290,15 +329,18 @@ def vocab_dict(word_list: Sequence[str]) -> dict:
 
 
 def _common_fields(episode: Episode, ids: Any) -> dict:
-    return {
+    record = {
         "episode_id": ids(episode.episode_id),
         "trajectory_id": ids(episode.trajectory_id),
         "scene_id": episode.scene_id,
         "start_position": [float(v) for v in episode.start_position],
         "start_rotation": [float(v) for v in episode.start_rotation],
-        "goals": [{"position": [float(v) for v in episode.goal_position], "radius": float(episode.goal_radius)}],
-        "reference_path": [[float(v) for v in p] for p in episode.reference_path],
     }
+    if episode.has_goal:  # a test split's file has neither key
+        record["goals"] = [{"position": [float(v) for v in episode.goal_position],
+                            "radius": float(episode.goal_radius)}]
+        record["reference_path"] = [[float(v) for v in p] for p in episode.reference_path]
+    return record
 
 
 def _r2r_record(episode: Episode) -> dict:

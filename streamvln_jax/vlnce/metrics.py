@@ -1,4 +1,4 @@
-"""VLN-CE episode metrics from a logged trajectory, in NumPy (REFERENCE Part I §7, Part II §2).
+"""VLN-CE episode metrics from a logged trajectory, in NumPy (docs/streamvln_facts.md, "Metrics").
 
 No JAX here: the Habitat worker runs under another Python and scores episodes with this same code.
 `metrics_jax.py` is the in-graph twin, tested equal to this module.
@@ -11,7 +11,8 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
-# REFERENCE Part I §7: StreamVLN hard-codes 3.0 for oracle success; VLN-CE's NDTW.SUCCESS_DISTANCE is 3.0.
+# docs/streamvln_facts.md, "Metrics": StreamVLN hard-codes 3.0
+# for oracle success; VLN-CE's NDTW.SUCCESS_DISTANCE is 3.0.
 ORACLE_SUCCESS_DISTANCE = 3.0
 NDTW_DISTANCE = 3.0
 
@@ -55,7 +56,8 @@ def dedup_positions(positions) -> np.ndarray:
 
 
 def ndtw(positions, gt_locations, distance: float = NDTW_DISTANCE) -> float:
-    """nDTW = exp(-DTW(Q, R) / (|R| * d_th)); |R| is the number of reference points (REFERENCE Part II §2)."""
+    """nDTW = exp(-DTW(Q, R) / (|R| * d_th)); |R| is the number of reference points
+    (docs/streamvln_facts.md, "Metrics")."""
     reference = np.asarray(gt_locations, dtype=np.float64).reshape(-1, 3)
     return float(np.exp(-dtw_distance(dedup_positions(positions), reference) / (len(reference) * distance)))
 
@@ -98,7 +100,7 @@ def episode_metrics(
             "non-zero length T+1"
         )
     final = float(geodesic[-1])
-    success = float(bool(stopped) and final < success_distance)  # strict <, REFERENCE Part II §2
+    success = float(bool(stopped) and final < success_distance)  # strict <, docs/streamvln_facts.md, "Metrics"
     length = path_length(positions)
     if gt_locations is None or len(gt_locations) == 0:
         ndtw_value = math.nan
@@ -120,10 +122,19 @@ def episode_metrics(
 def summarize(results: Sequence[dict]) -> Dict[str, float]:
     """Means over episodes. Accepts metric dicts or result records with a `metrics` dict.
 
-    `episodes` counts them all; ndtw / sdtw average the episodes where they are defined (`ndtw_episodes`).
+    `episodes` counts the scored ones; ndtw / sdtw average the episodes where they are defined (`ndtw_episodes`).
+    Records of failed episodes (an `error` field) and unscored ones (`metrics` None: a split without goals) are
+    left out of the means and counted in `failed_episodes` / `unscored_episodes` when there are any.
     """
-    rows: List[dict] = [r.get("metrics", r) if isinstance(r.get("metrics"), dict) else r for r in results]
+    failed = sum(1 for r in results if r.get("error"))
+    unscored = sum(1 for r in results if not r.get("error") and "metrics" in r and r["metrics"] is None)
+    rows: List[dict] = [r["metrics"] if isinstance(r.get("metrics"), dict) else r for r in results
+                        if not r.get("error") and not ("metrics" in r and r["metrics"] is None)]
     summary: Dict[str, float] = {"episodes": len(rows)}
+    if failed:
+        summary["failed_episodes"] = failed
+    if unscored:
+        summary["unscored_episodes"] = unscored
     for key in METRIC_KEYS:
         values = np.array([float(r[key]) for r in rows if key in r], dtype=np.float64)
         if key in _NAN_IGNORED:
@@ -143,5 +154,6 @@ def format_summary(summary: Dict[str, float]) -> str:
     return (
         f"episodes {summary.get('episodes', 0)}  NE {ne:.2f}  OS {pct('oracle_success')}  SR {pct('success')}  "
         f"SPL {pct('spl')}  nDTW {pct('ndtw')}  SDTW {pct('sdtw')}"
-    )
+    ) + (f"  FAILED {summary['failed_episodes']} (not in the means)" if summary.get("failed_episodes") else "") + (
+        f"  unscored {summary['unscored_episodes']}" if summary.get("unscored_episodes") else "")
 

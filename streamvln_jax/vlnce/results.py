@@ -2,13 +2,18 @@
 
 One JSON line per episode in `results.jsonl` (or `results.rank<R>.jsonl` with several workers), flushed and
 fsynced per record so a kill loses nothing already written; a rerun skips the episodes already there.
+A writer holds an exclusive lock (`<results file>.lock`, POSIX `flock`, released by the kernel when the process
+dies) for as long as it writes, so a second writer of the same rank and `merge_results` both refuse to run
+beside it. A record with an `error` field is an episode that failed (its reason); it counts as done on a rerun
+unless failures are retried, and the summary counts it apart.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
-from typing import Dict, List, Sequence
+from typing import Dict, Iterable, List, Sequence, Set
 
 from streamvln_jax.errors import UserError
 from streamvln_jax.vlnce.metrics import summarize
@@ -18,7 +23,8 @@ SUMMARY = "summary.json"
 
 
 def shard_episodes(episodes: Sequence, rank: int, world_size: int) -> list:
-    """REFERENCE Part I §5.1: each rank takes episodes[rank::world_size] of every scene, scenes sorted."""
+    """docs/streamvln_facts.md, "Streaming inference": each rank
+    takes episodes[rank::world_size] of every scene, scenes sorted."""
     if world_size < 1 or not 0 <= rank < world_size:
         raise UserError(f"--rank {rank} must be in [0, --world-size {world_size})")
     by_scene: Dict[str, list] = {}
@@ -54,13 +60,60 @@ def read_results(out_dir: str) -> List[dict]:
     return records
 
 
+def is_failed(record: dict) -> bool:
+    return bool(record.get("error"))
+
+
+def done_keys(records: Iterable[dict], retry_failed: bool = False) -> Set[str]:
+    """Keys of the episodes a rerun skips: every recorded one, or only the scored ones with `retry_failed`."""
+    return {episode_key(r["scene_id"], r["episode_id"]) for r in records if not (retry_failed and is_failed(r))}
+
+
+def _lock_path(path: str) -> str:
+    return path + ".lock"
+
+
+def _try_lock(path: str):
+    """An open lock file held with an exclusive flock, or None if another process holds it."""
+    while True:
+        handle = open(path, "a+")
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            return None
+        try:
+            same = os.path.samestat(os.fstat(handle.fileno()), os.stat(path))
+        except FileNotFoundError:
+            same = False
+        if same:
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"{os.getpid()}\n")
+            handle.flush()
+            return handle
+        handle.close()  # the holder removed the file between our open and flock: lock the new one
+
+
+def _unlock(path: str, handle) -> None:
+    try:
+        os.remove(path)
+    finally:
+        handle.close()
+
+
 class ResultWriter:
-    """Appends records as JSON lines, flushed and fsynced one by one."""
+    """Appends records as JSON lines, flushed and fsynced one by one, under the file's exclusive lock."""
 
     def __init__(self, path: str):
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        self._lock = _try_lock(_lock_path(path))
+        if self._lock is None:
+            raise UserError(f"{path} is being written by another process (it holds {_lock_path(path)}): "
+                            "two workers with the same --rank and --out?")
         _end_partial_line(path)
         self._file = open(path, "a", encoding="utf-8")
+        self.path = path
 
     def write(self, record: dict) -> None:
         self._file.write(json.dumps(record) + "\n")
@@ -68,7 +121,10 @@ class ResultWriter:
         os.fsync(self._file.fileno())
 
     def close(self) -> None:
+        if self._file.closed:
+            return
         self._file.close()
+        _unlock(_lock_path(self.path), self._lock)
 
     def __enter__(self) -> "ResultWriter":
         return self
@@ -88,22 +144,66 @@ def _end_partial_line(path: str) -> None:
                 handle.write(b"\n")
 
 
-def merge_results(out_dir: str) -> dict:
-    """Deduplicates every rank's records into results.jsonl (first record of an episode wins), removes the rank
-    files and writes summary.json; returns the summary."""
-
-    merged: Dict[str, dict] = {}
-    for record in read_results(out_dir):
-        merged.setdefault(episode_key(record["scene_id"], record["episode_id"]), record)
-    tmp = os.path.join(out_dir, RESULTS + ".tmp")
+def write_json_atomic(path: str, payload, indent=None) -> None:
+    """Writes `path` through a temporary file that is fsynced before it replaces `path` (and the folder after),
+    so a crash leaves either the old file or the new one, never a part."""
+    tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w", encoding="utf-8") as handle:
-        for record in merged.values():
-            handle.write(json.dumps(record) + "\n")
-    os.replace(tmp, os.path.join(out_dir, RESULTS))
-    for name in os.listdir(out_dir):
-        if name != RESULTS and _is_results_file(name):
-            os.remove(os.path.join(out_dir, name))
-    summary = summarize(list(merged.values()))
-    with open(os.path.join(out_dir, SUMMARY), "w", encoding="utf-8") as handle:
-        json.dump(summary, handle, indent=1)
+        json.dump(payload, handle, indent=indent)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(os.path.dirname(path) or ".")
+
+
+def _fsync_dir(folder: str) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def merge_records(records: Iterable[dict]) -> Dict[str, dict]:
+    """One record per episode: the first scored one, else the first failed one."""
+    merged: Dict[str, dict] = {}
+    for record in records:
+        key = episode_key(record["scene_id"], record["episode_id"])
+        if key not in merged or (is_failed(merged[key]) and not is_failed(record)):
+            merged[key] = record
+    return merged
+
+
+def merge_results(out_dir: str) -> dict:
+    """Deduplicates every rank's records into results.jsonl (merge_records), removes the rank files and writes
+    summary.json; returns the summary. Refuses while any results file of `out_dir` is still being written."""
+    if not os.path.isdir(out_dir):
+        raise UserError(f"{out_dir}: no such results folder")
+    names = sorted(filter(_is_results_file, os.listdir(out_dir)))
+    locks = []
+    try:
+        for name in names:
+            lock_path = _lock_path(os.path.join(out_dir, name))
+            handle = _try_lock(lock_path)
+            if handle is None:
+                raise UserError(f"{os.path.join(out_dir, name)} is still being written (its worker holds "
+                                f"{lock_path}); merge once every rank has finished")
+            locks.append((lock_path, handle))
+        merged = merge_records(read_results(out_dir))
+        tmp = os.path.join(out_dir, f"{RESULTS}.tmp{os.getpid()}")
+        with open(tmp, "w", encoding="utf-8") as handle:
+            for record in merged.values():
+                handle.write(json.dumps(record) + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, os.path.join(out_dir, RESULTS))
+        _fsync_dir(out_dir)
+        for name in names:
+            if name != RESULTS:
+                os.remove(os.path.join(out_dir, name))
+        summary = summarize(list(merged.values()))
+        write_json_atomic(os.path.join(out_dir, SUMMARY), summary, indent=1)
+    finally:
+        for lock_path, handle in locks:
+            _unlock(lock_path, handle)
     return summary
