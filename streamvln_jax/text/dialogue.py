@@ -27,6 +27,14 @@ from __future__ import annotations
 import re
 from typing import NamedTuple, Sequence
 
+from streamvln_jax.text.strings import (
+    CONJUNCTIONS,
+    INSTRUCTION_PROMPT,
+    INSTRUCTION_SLOT,
+    MEMORY_PHRASES,
+    PROMPT_STYLES,
+    SYSTEM_MESSAGE,
+)
 from streamvln_jax.text.tokenizer import (
     ACTION_STRINGS,
     ENDOFTEXT,
@@ -41,33 +49,6 @@ from streamvln_jax.text.tokenizer import (
 IGNORE_INDEX = -100
 IMAGE_PLACEHOLDER = -200
 MEMORY_PLACEHOLDER = -300
-
-# docs/streamvln_facts.md, "Dialogue template and labels"
-SYSTEM_MESSAGE = "You are a helpful assistant."
-# docs/streamvln_facts.md, "Dialogue template and labels":
-# "<instruction>." (with its period) is replaced by the raw instruction.
-INSTRUCTION_SLOT = "<instruction>."
-INSTRUCTION_PROMPT = (
-    "You are an autonomous navigation assistant. Your task is to <instruction>. Devise an action sequence to "
-    "follow the instruction using the four actions: TURN LEFT (←) or TURN RIGHT (→) by 15 degrees, MOVE FORWARD "
-    "(↑) by 25 centimeters, or STOP."
-)
-# docs/streamvln_facts.md, "Dialogue template and labels", "Quirks of the official code":
-# training has a colon, the official eval has none.
-MEMORY_PHRASES = {
-    "train": " These are your historical observations: <memory>.",
-    "official_eval": " These are your historical observations <memory>.",
-}
-PROMPT_STYLES = tuple(MEMORY_PHRASES)
-CONJUNCTIONS = (
-    "you can see ",
-    "in front of you is ",
-    "there is ",
-    "you can spot ",
-    "you are toward the ",
-    "ahead of you is ",
-    "in your sight is ",
-)
 
 _SPECIAL_SPLIT = re.compile("(" + "|".join(re.escape(s) for s in (IM_START, IM_END, ENDOFTEXT, IMAGE_TOKEN, MEMORY_TOKEN)) + ")")
 

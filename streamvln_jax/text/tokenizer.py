@@ -1,15 +1,16 @@
-"""Tokenizers: the real Qwen2 tokenizer from a checkpoint folder, or a tiny byte-level BPE built in code.
+"""Tokenizers: the real Qwen2 tokenizer (from a checkpoint folder, or built from Qwen2's vocab.json + merges.txt),
+or a tiny byte-level BPE built in code.
 
 How action text is tokenised (read this before building prompts in the agent):
   An assistant turn's content is `actions_to_text(actions)`, the symbols concatenated with no separator
-  ("↑↑←←", "↑STOP"; docs/streamvln_facts.md, "Actions"), and it is encoded as ordinary text by the tokenizer, exactly as
-  the official `preprocess_qwen` does. The real Qwen2 BPE may merge neighbouring symbols ("↑↑" as one token, "↑STOP"
-  even shares one pre-token under Qwen2's split regex), so the number of tokens per turn is NOT the number of
-  actions. The agent must therefore (a) build teacher-forced/replayed turns with `dialogue.encode_actions`, never
-  by concatenating per-action ids, and (b) parse generated text with the regex `STOP|↑|←|→` after decoding
-  (docs/streamvln_facts.md, "Actions"). `action_token_ids` gives one id per action for the tiny tokenizer and for
-  checks; in the tiny tokenizer every action string is an added token, so each action is exactly one token and
-  "↑↑" is always two.
+  ("↑↑←←", "↑STOP"; docs/streamvln_facts.md, "Actions"), encoded as ordinary text, exactly as the official
+  `preprocess_qwen` does. With the real Qwen2 vocabulary every action is one token (STOP 50669, ↑ 76286,
+  ← 71858, → 51018) and no merge joins two actions: "↑↑↑↑" is four tokens, "↑STOP" two
+  (tests/test_text_qwen2.py checks it on the real files). The tiny tokenizer has the same property by
+  construction (every action string is an added token). Still, build teacher-forced turns with
+  `dialogue.encode_actions` rather than by concatenating per-action ids, and parse generated text with the
+  regex `STOP|↑|←|→` after decoding, as the official evaluation does (docs/streamvln_facts.md, "Actions"), so a
+  tokenizer with other merges stays correct.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 from typing import Iterable, NamedTuple
 
 from streamvln_jax.errors import UserError
+from streamvln_jax.text import strings
 
 ENDOFTEXT = "<|endoftext|>"
 IM_START = "<|im_start|>"
@@ -84,10 +86,60 @@ def special_ids(tokenizer) -> SpecialIds:
     return SpecialIds(im_start=im_start, im_end=im_end, newline=newline, pad=int(pad), eos=int(eos))
 
 
-def _tiny_training_corpus(texts: Iterable[str]) -> list[str]:
-    from streamvln_jax.text import dialogue
+# The tokens a StreamVLN / LLaVA-Video-7B-Qwen2 tokenizer adds after Qwen2's 151,643 BPE tokens, in id order
+# (151643..151647); <memory> is added by StreamVLN's preprocessing (docs/streamvln_facts.md, "Special tokens").
+QWEN2_ADDED_TOKENS = (ENDOFTEXT, IM_START, IM_END, IMAGE_TOKEN, MEMORY_TOKEN)
 
-    fixed = [dialogue.SYSTEM_MESSAGE, dialogue.INSTRUCTION_PROMPT, *dialogue.MEMORY_PHRASES.values(), *dialogue.CONJUNCTIONS]
+
+def build_qwen2_tokenizer(vocab_file: str | os.PathLike, merges_file: str | os.PathLike,
+                          out_dir: str | os.PathLike | None = None):
+    """The tokenizer of a StreamVLN checkpoint from Qwen2's byte-level BPE files: NFC, Qwen2's split regex,
+    byte-level BPE, then <|endoftext|> (pad), <|im_start|>, <|im_end|> (eos), <image>, <memory> as special
+    tokens with the next ids. Saved with save_pretrained (plus vocab.json and merges.txt) when out_dir is given."""
+    import shutil
+
+    from tokenizers import (
+        AddedToken,
+        Regex,
+        Tokenizer,
+        decoders,
+        models,
+        normalizers,
+        pre_tokenizers,
+    )
+    from transformers import PreTrainedTokenizerFast
+
+    for path in (vocab_file, merges_file):
+        if not os.path.isfile(path):
+            raise UserError(f"{path}: not found (Qwen2 vocab.json and merges.txt are needed)")
+    try:
+        bpe = Tokenizer(models.BPE.from_file(os.fspath(vocab_file), os.fspath(merges_file)))
+    except Exception as e:  # tokenizers raises plain Exceptions for malformed files
+        raise UserError(f"{vocab_file}, {merges_file}: not a byte-level BPE vocabulary ({e})") from None
+    first_added = bpe.get_vocab_size()
+    bpe.normalizer = normalizers.NFC()
+    bpe.pre_tokenizer = pre_tokenizers.Sequence([
+        pre_tokenizers.Split(Regex(QWEN2_SPLIT_PATTERN), behavior="isolated", invert=False),
+        pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+    ])
+    bpe.decoder = decoders.ByteLevel()
+    bpe.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in QWEN2_ADDED_TOKENS])
+    ids = [bpe.token_to_id(t) for t in QWEN2_ADDED_TOKENS]
+    if ids != list(range(first_added, first_added + len(ids))):
+        raise UserError(f"{vocab_file}: already holds some of {QWEN2_ADDED_TOKENS} (ids {ids})")
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=bpe, eos_token=IM_END, pad_token=ENDOFTEXT,
+                                        additional_special_tokens=[IM_START, IM_END], model_max_length=32768,
+                                        padding_side="right")
+    if out_dir is not None:
+        os.makedirs(out_dir, exist_ok=True)
+        tokenizer.save_pretrained(os.fspath(out_dir))
+        shutil.copyfile(vocab_file, os.path.join(out_dir, "vocab.json"))
+        shutil.copyfile(merges_file, os.path.join(out_dir, "merges.txt"))
+    return tokenizer
+
+
+def _tiny_training_corpus(texts: Iterable[str]) -> list[str]:
+    fixed = [strings.SYSTEM_MESSAGE, strings.INSTRUCTION_PROMPT, *strings.MEMORY_PHRASES.values(), *strings.CONJUNCTIONS]
     fixed += ["system\n", "user\n", "assistant\n"]
     return fixed + [t for t in texts]
 
@@ -101,7 +153,15 @@ def build_tiny_tokenizer(texts: Iterable[str], vocab_size: int = 1024, out_dir: 
     merges. "\\n" is a byte of the alphabet and Qwen2's regex isolates newlines, so it is one token.
     Saved with save_pretrained when out_dir is given (read back with load_tokenizer).
     """
-    from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, pre_tokenizers, trainers
+    from tokenizers import (
+        AddedToken,
+        Regex,
+        Tokenizer,
+        decoders,
+        models,
+        pre_tokenizers,
+        trainers,
+    )
     from transformers import PreTrainedTokenizerFast
 
     num_added = len(TINY_SPECIAL_TOKENS) + len(ACTION_STRINGS)
