@@ -91,8 +91,8 @@ class AgentConfig:
     prompt_style: str = "train"  # train | official_eval (docs/streamvln_facts.md, "Quirks of the official code")
     # 1.05 reproduces the released generation_config (docs/streamvln_facts.md, "Decoding")
     repetition_penalty: float = 1.0
+    # the instruction's share of a window start; real R2R val_seen needs at most 112 (tests/test_text_qwen2.py)
     max_instruction_tokens: int = 256
-    turn_text_tokens: int = 32  # static budget for a turn's text tokens
     seed: int = 0
     pruning: str = "none"  # none | memory | all (docs/streamvln_facts.md, "Voxel pruning")
     # 0.15 m, stride 16: 26.5% of memory / 30.3% of visual tokens pruned on GridWorld-CE (paper: 28% / 32%),
