@@ -15,13 +15,14 @@ from streamvln_jax.config import load_config
 from streamvln_jax.serve import observations
 from streamvln_jax.serve.cli import load_agent
 from streamvln_jax.serve.server import BackgroundServer, PolicyServer
-from test_serve_helpers import CORPUS, write_tiny_checkpoint
+from streamvln_jax.testing import write_tiny_checkpoint
 
 CFG = load_config("configs/tiny.yaml")
 S = CFG.model.vision.image_size
 MAX_SESSIONS = 16
 IMAGE_SIZE = (96, 128)  # not the model's 112 x 112, so the server's resize is exercised
-INSTRUCTIONS = CORPUS
+INSTRUCTIONS = ["walk past the red sofa and stop at the door.", "turn left into the kitchen and stop.",
+                "go up to the table then turn right.", "exit the bedroom and wait by the plant."]
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +283,8 @@ def test_load_16_sessions_100_steps(server):
 
 
 def test_intrinsics_from_hfov_and_resize_match_the_reference_numbers():
-    # REFERENCE Part I §5.7: 640x480 at 79 deg -> fx = fy = 388.191, c = (319.5, 239.5); at 384: 232.915, 310.553.
+    # docs/streamvln_facts.md, "Camera, pose and intrinsics": 640x480 at 79 deg -> fx = fy = 388.191, c = (319.5,
+    # 239.5); at 384: 232.915, 310.553.
     k = observations.pinhole(480, 640, 79.0)
     np.testing.assert_allclose([k[0, 0], k[1, 1], k[0, 2], k[1, 2]], [388.191, 388.191, 319.5, 239.5], atol=1e-3)
     r = observations.resize_intrinsics(k, (480, 640), 384)
@@ -296,3 +298,64 @@ def test_depth_resize_is_nearest_in_millimetres():
     rows = np.floor((np.arange(16) + 0.5) * 48 / 16).astype(int)
     cols = np.floor((np.arange(16) + 0.5) * 64 / 16).astype(int)
     np.testing.assert_array_equal(out, depth[rows][:, cols].astype(np.float32) / 1000.0)
+
+
+def test_hostile_inputs_are_answered_and_the_server_keeps_serving(server):
+    """An over-size message, an absurd image_size and decompression bombs each get an error reply naming the
+    field, on a connection that stays open, while another session keeps stepping."""
+    from test_serve_limits import jpeg_claiming, png_claiming
+
+    with PolicyClient(server.url, timeout=120) as bystander:
+        bystander.open(INSTRUCTIONS[1], image_size=IMAGE_SIZE)
+        raw = Raw(server.url)
+        huge = msgpack.packb({"type": "info", "id": 11, "pad": b"\0" * protocol.MAX_MESSAGE_BYTES})
+        reply = raw.send(huge)
+        expect_error(reply, protocol.TOO_LARGE, "message")
+        assert reply["id"] == 11 and reply["request"] == "info"  # peeked without unpacking the padding
+        assert raw.send({"type": "info", "id": 12})["type"] == "info_reply"  # the same connection goes on
+        assert len(bystander.step(frame(9, 0))["actions"]) == 4
+
+        expect_error(raw.send(open_message(image_size=[100000, 100000])), protocol.BAD_FIELD, "open.image_size")
+        session = raw.send(open_message())["session"]
+        bombs = [("rgb", {"encoding": "png", "data": png_claiming(4000, 4000)}),
+                 ("rgb", {"encoding": "jpeg", "data": jpeg_claiming(60000, 60000)}),
+                 ("depth", {"encoding": "png", "data": png_claiming(4000, 4000, depth=True)})]
+        for name, bomb in bombs:
+            message = step_message(session, 0)
+            message[name] = bomb
+            expect_error(raw.send(message), protocol.TOO_LARGE, f"step.{name}.data")
+        assert raw.send(step_message(session, 0))["step"] == 0  # refused frames did not advance the counter
+        assert len(bystander.step(frame(9, 1))["actions"]) == 4
+        raw.close()
+
+
+def test_warm_up_leaves_zero_compilations(checkpoint):
+    """After PolicyServer.warm_up, serving compiles nothing: sessions opening, stepping through a window start,
+    resetting, closing and reopening a row, with and without depth and pose, and a full in-process reset."""
+    from jax import monitoring
+
+    agent = load_agent(checkpoint, "configs/tiny.yaml", [], 3)  # a batch size no other test compiles
+    policy_server = PolicyServer(agent, "tiny", batch_window_ms=5.0)
+    policy_server.warm_up()
+    compiled = []
+
+    def listen(event, duration, **kwargs):
+        if event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/backend_compile_duration"):
+            compiled.append((event.rsplit("/", 1)[-1], kwargs.get("fun_name")))
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        with BackgroundServer(policy_server) as background:
+            results = run_concurrently(background.url, 2, 10)  # two rows batched, past the window start at turn 8
+            assert all(len(r) == 10 for r in results)
+            with PolicyClient(background.url, timeout=120) as client:
+                client.open(INSTRUCTIONS[2], image_size=IMAGE_SIZE)
+                for turn in range(3):
+                    client.step(frame(5, turn))
+                client.reset(INSTRUCTIONS[3])
+                client.step(frame(5, 0), pose=np.eye(4))
+        state = agent.reset(INSTRUCTIONS[:3])
+        agent.act(state, np.zeros((3, S, S, 3), np.uint8))
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    assert compiled == [], compiled
