@@ -29,6 +29,7 @@ from streamvln_jax.convert.mapping import LAYOUTS, PREFIXES, detect_layout
 from streamvln_jax.convert.reference import rel_err
 from streamvln_jax.convert.source import infer_model_config, open_source
 from streamvln_jax.errors import UserError
+from streamvln_jax.text.tokenizer import build_qwen2_tokenizer
 
 TOL = 1e-4
 REPO = Path(__file__).resolve().parents[1]
@@ -220,6 +221,10 @@ def test_7b_shapes_padded_vocabulary_initialise_training(tmp_path):
     plan, _, unused = plan_reads(src, cfg)  # every tensor present with its expected shape
     assert src.layout == "hf5_state_dict" and cfg.llm.vocab_size == 152064 and (cfg.vision.grid, v.grid) == (27, 27)
     assert not any("padded vocabulary" in u for u in unused)  # rows == vocab_size: all kept, none sliced
+    # more rows than the real tokenizer has tokens: fine, the tokenizer never produces the extra ids
+    tok = build_qwen2_tokenizer(REPO / "tests/data/qwen2_tokenizer/vocab.json",
+                                REPO / "tests/data/qwen2_tokenizer/merges.txt")
+    assert len(tok) == 151648 < cfg.llm.vocab_size
     trainer._check_same_shapes(cfg, config)  # the gate before loading train.init_checkpoint
     # The buffers the converter fills (one per target, shapes from the inferred config) form the params of the
     # 7B training state the config expects: same tree, same shapes, optimizer state included.
