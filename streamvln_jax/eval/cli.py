@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--video", type=int, default=0, metavar="N", help="write GIFs of this rank's first N episodes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N episodes of the file")
+    parser.add_argument("--episode-ids", default=None, help="evaluate only these episode ids, comma-separated")
+    parser.add_argument("--scene-names", default=None,
+                        help="evaluate only these scenes (scan names or scene_ids), comma-separated")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -48,18 +51,30 @@ def resolve_rank(rank, world_size) -> tuple[int, int]:
     return rank, world_size
 
 
+def select_episodes(args) -> list:
+    """The episodes `args` ask for: the file, then --episode-ids / --scene-names, then --limit; they must have
+    goals (a test split cannot be scored)."""
+    from streamvln_jax.vlnce.episodes import filter_episodes, load_episodes, require_goals
+
+    def csv(value):
+        return [v for v in value.split(",") if v] if value else None
+
+    episodes = filter_episodes(load_episodes(args.episodes), csv(args.episode_ids), csv(args.scene_names))
+    if args.limit is not None:
+        episodes = episodes[: args.limit]
+    require_goals(episodes, "streamvln-jax eval")
+    return episodes
+
+
 def run(args) -> int:
     from streamvln_jax.config import load_config
     from streamvln_jax.errors import UserError
     from streamvln_jax.eval import runner
-    from streamvln_jax.vlnce.episodes import load_episodes
 
     if args.batch < 1:
         raise UserError(f"--batch must be >= 1, got {args.batch}")
     config = load_config(args.config or DEFAULT_CONFIG, args.overrides)
-    episodes = load_episodes(args.episodes)
-    if args.limit is not None:
-        episodes = episodes[: args.limit]
+    episodes = select_episodes(args)
     scenes_dir = args.scenes or default_scenes_dir(args.episodes)
     if not os.path.isdir(scenes_dir):
         raise UserError(f"--scenes {scenes_dir}: scene folder not found")
