@@ -7,15 +7,9 @@ import functools
 import os
 import tempfile
 
-from streamvln_jax.config import load_config
+from streamvln_jax.testing import tiny_config, write_tiny_checkpoint
 from streamvln_jax.vlnce.episodes import load_episodes
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = os.path.join(ROOT, "configs", "tiny.yaml")
-
-
-def tiny_config(*overrides: str):
-    return load_config(TINY, list(overrides))
 
 
 @functools.lru_cache(maxsize=None)
@@ -43,7 +37,4 @@ def all_episodes() -> list:
 
 @functools.lru_cache(maxsize=None)
 def checkpoint(never_stop: bool = True) -> str:
-    from streamvln_jax.eval.policies import write_random_checkpoint
-
-    path = tempfile.mkdtemp(prefix="eval_ckpt_")
-    return write_random_checkpoint(path, tiny_config().model, seed=0, never_stop=never_stop)
+    return write_tiny_checkpoint(tempfile.mkdtemp(prefix="eval_ckpt_"), tiny_config().model, never_stop=never_stop)

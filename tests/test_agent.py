@@ -10,6 +10,7 @@ import pytest
 from streamvln_jax import model as M
 from streamvln_jax.agent import StreamingAgent
 from streamvln_jax.config import load_config
+from streamvln_jax.testing import never_stop_head as never_stop
 from streamvln_jax.text import dialogue
 from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer, special_ids
 
@@ -22,15 +23,6 @@ TOL = 1e-4
 @pytest.fixture(scope="module")
 def tokenizer():
     return build_tiny_tokenizer(INSTRUCTIONS, vocab_size=CFG.model.llm.vocab_size)
-
-
-def never_stop(params, tokenizer):
-    """A random model whose greedy choice is never STOP: STOP's logit is 0 and LEFT's is minus FORWARD's, so
-    max(FORWARD, LEFT) >= 0 always. Every part of the network stays random."""
-    stop, fwd, left, _ = action_token_ids(tokenizer)
-    head = params["llm"]["lm_head"]
-    head = head.at[:, stop].set(0.0).at[:, left].set(-head[:, fwd])
-    return {**params, "llm": {**params["llm"], "lm_head": head}}
 
 
 @pytest.fixture(scope="module")

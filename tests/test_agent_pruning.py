@@ -12,6 +12,7 @@ import pytest
 from streamvln_jax import model as M
 from streamvln_jax.agent import StreamingAgent, token_voxel_ids
 from streamvln_jax.config import load_config
+from streamvln_jax.testing import never_stop_head as never_stop
 from streamvln_jax.sim import camera_to_world
 from streamvln_jax.vlnce.camera import intrinsics_values
 from streamvln_jax.text import dialogue
@@ -32,14 +33,6 @@ PRUNE = dict(voxel_size=0.5, prune_threshold=0.25)
 @pytest.fixture(scope="module")
 def tokenizer():
     return build_tiny_tokenizer([INSTRUCTION], vocab_size=CFG.model.llm.vocab_size)
-
-
-def never_stop(params, tokenizer):
-    """STOP's logit 0 and LEFT's = -FORWARD's: greedy never stops, the rest of the network stays random."""
-    stop, fwd, left, _ = action_token_ids(tokenizer)
-    head = params["llm"]["lm_head"]
-    head = head.at[:, stop].set(0.0).at[:, left].set(-head[:, fwd])
-    return {**params, "llm": {**params["llm"], "lm_head": head}}
 
 
 def model_with_layers(n):

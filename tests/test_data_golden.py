@@ -14,7 +14,7 @@ Visual slots: <memory> -> rows 0..15 (4 frames x 4 tokens); 1st <image> -> frame
 
 import numpy as np
 from PIL import Image
-from test_data_helpers import solid_frames, tiny_config, tiny_tokenizer
+from data_helpers import solid_frames, tiny_config, tiny_tokenizer
 
 from streamvln_jax.data import pipeline, trajectories, windows
 from streamvln_jax.data.image import preprocess_rgb

@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 import pytest
-from test_data_helpers import tiny_config, tiny_tokenizer, write_dataset
+from data_helpers import tiny_config, tiny_tokenizer, write_dataset
 
 from streamvln_jax.data import pipeline, windows
 from streamvln_jax.errors import UserError

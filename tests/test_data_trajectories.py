@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 import pytest
-from test_data_helpers import solid_frames, write_dataset
+from data_helpers import solid_frames, write_dataset
 
 from streamvln_jax.data import trajectories as tr
 from streamvln_jax.errors import UserError

@@ -11,7 +11,7 @@ from streamvln_jax.serve import observations
 from streamvln_jax.serve.cli import load_agent
 from streamvln_jax.serve.server import BackgroundServer, PolicyServer
 from test_agent_pruning import CFG, INSTRUCTION, K, MEM, S, frame_for, geometry_for
-from test_serve_helpers import write_tiny_checkpoint
+from streamvln_jax.testing import write_tiny_checkpoint
 
 TURNS = 10  # the window start at turn 8 prunes its memory frames
 OVERRIDES = ["agent.pruning=memory", "agent.voxel_size=0.5", "agent.prune_threshold=0.25"]

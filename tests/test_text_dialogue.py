@@ -3,7 +3,7 @@
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_data_helpers import tiny_tokenizer
+from data_helpers import tiny_tokenizer
 
 from streamvln_jax.text import dialogue as D
 from streamvln_jax.text.tokenizer import action_token_ids, special_ids

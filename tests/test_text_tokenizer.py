@@ -1,7 +1,7 @@
 """The tiny byte-level BPE and the tokenizer helpers (action ids, special ids, save/load)."""
 
 import pytest
-from test_data_helpers import INSTRUCTIONS, tiny_tokenizer
+from data_helpers import INSTRUCTIONS, tiny_tokenizer
 
 from streamvln_jax.errors import UserError
 from streamvln_jax.text.tokenizer import (

@@ -23,7 +23,7 @@ from streamvln_jax.serve.cli import load_agent
 from streamvln_jax.serve.server import BackgroundServer, PolicyServer
 from streamvln_jax.sim import GridEnv, core, geometry
 from streamvln_jax.sim.episodes_gen import make_dataset
-from test_serve_helpers import write_tiny_checkpoint
+from streamvln_jax.testing import write_tiny_checkpoint
 
 CFG = load_config("configs/tiny.yaml")
 SIM_OVERRIDES = ["sim.max_steps=12"]  # 3 turns an episode: never_stop runs every episode to the limit

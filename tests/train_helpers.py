@@ -7,12 +7,12 @@ import os
 
 import numpy as np
 
-from streamvln_jax.config import load_config
+from streamvln_jax import testing
 from streamvln_jax.data import trajectories
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = os.path.join(ROOT, "configs", "tiny.yaml")
+TINY = str(testing.TINY_CONFIG)
 INSTRUCTIONS = ["walk to the red door and stop", "turn left at the green wall", "go forward past the blue box"]
 
 # Short windows keep the batches small: 8 steps (2 turns), 2 memory frames, 4 frame slots, 256 tokens.
@@ -21,7 +21,7 @@ SMALL_WINDOWS = ["data.num_frames=8", "agent.memory_frames=2", "data.max_frames_
 
 
 def tiny_config(*overrides: str):
-    return load_config(TINY, [*SMALL_WINDOWS, *overrides])
+    return testing.tiny_config(*SMALL_WINDOWS, *overrides)
 
 
 def write_dataset(root, episodes: int = 4, length: int = 12, seed: int = 0) -> str:

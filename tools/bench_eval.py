@@ -33,6 +33,7 @@ from streamvln_jax.eval import policies, rollout, runner  # noqa: E402
 from streamvln_jax.vlnce.episodes import load_episodes  # noqa: E402
 from streamvln_jax.sim.episodes_gen import make_dataset  # noqa: E402
 from streamvln_jax.sim.gridenv import GridEnv  # noqa: E402
+from streamvln_jax.testing import never_stop_head, write_tiny_checkpoint  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER_SECONDS_PER_CALL = 0.27  # REFERENCE Part II §5: StreamVLN on an RTX 4090, one call = 4 actions
@@ -79,7 +80,7 @@ def cpu_mode(args) -> dict:
     work = tempfile.mkdtemp(prefix="bench_eval_")
     episodes, scenes_dir = make_episodes(work, scenes=2, per_scene=4)
     config = load_config(os.path.join(ROOT, "configs", "tiny.yaml"), [f"sim.max_steps={args.max_steps}"])
-    ckpt = policies.write_random_checkpoint(os.path.join(work, "tiny_ckpt"), config.model, never_stop=True)
+    ckpt = write_tiny_checkpoint(os.path.join(work, "tiny_ckpt"), config.model, never_stop=True)
     rows = []
     for name, spec in (("oracle", "oracle"), ("tiny model", ckpt)):
         base = time_imperative(runner.build_policy(spec, config, 1), episodes, scenes_dir, args.imperative_episodes)
@@ -97,26 +98,22 @@ def gpu_7b_mode(args) -> dict:
     from streamvln_jax.agent import StreamingAgent
     from streamvln_jax.model import init_params
     from streamvln_jax.sim.episodes_gen import instruction_corpus
-    from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer
+    from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 
     work = tempfile.mkdtemp(prefix="bench_eval_7b_")
     episodes, scenes_dir = make_episodes(work, scenes=2, per_scene=4)
     config = load_config(args.config, [f"sim.max_steps={args.max_steps}"])
     tokenizer = build_tiny_tokenizer(instruction_corpus(), vocab_size=1024)  # ids < the 7B vocab; shapes are 7B
     began = time.perf_counter()
-    stop, forward, left, _ = action_token_ids(tokenizer)
 
-    def never_stop(key):  # as write_random_checkpoint(never_stop=True): every episode runs to max_steps
-        params = init_params(config.model, key, scale=0.02)
-        head = params["llm"]["lm_head"]
-        head = head.at[:, stop].set(0).at[:, left].set(-head[:, forward])
-        return {**params, "llm": {**params["llm"], "lm_head": head}}
+    def init(key):  # drawn on the device; never_stop_head: every episode runs to max_steps
+        return never_stop_head(init_params(config.model, key, scale=0.02), tokenizer)
 
-    params = jax.jit(never_stop)(jax.random.key(0))
+    params = jax.jit(init)(jax.random.key(0))
     jax.block_until_ready(params)
     init_s = time.perf_counter() - began
     rows = []
-    turns = rollout.num_turns(args.max_steps)
+    turns = rollout.num_turns(args.max_steps, config.agent.actions_per_turn)
     paper = 3600 / (turns * PAPER_SECONDS_PER_CALL)
     rows.append({"policy": "StreamVLN 7B", "runner": "official (paper 0.27 s/call, 1 episode/GPU)", "batch": 1,
                  "episodes_per_hour": paper, "ratio": 1.0})

@@ -74,7 +74,7 @@ def main() -> int:
 
     from streamvln_jax.config import load_config
     from streamvln_jax.serve.cli import load_agent, warm_up
-    from test_serve_helpers import write_tiny_checkpoint
+    from streamvln_jax.testing import write_tiny_checkpoint
 
     config = load_config("configs/tiny.yaml")
     checkpoint = write_tiny_checkpoint(tempfile.mkdtemp(), config.model, never_stop=True)
