@@ -2,8 +2,9 @@
 
 * transformers 5 (installed): a tiny LlavaOnevisionForConditionalGeneration with odd dims, written with
   save_pretrained (layout hf5) and with safetensors.torch.save_file(model.state_dict()) (hf5_state_dict).
-* transformers 4.57.1: tests/data/transformers_4.57.1/, written by tools/make_layout_fixtures.py running that
-  version (save_pretrained: hf_legacy; state_dict: hf4_state_dict); transformers 5 loads them as the reference.
+* transformers 4.57.1 and 4.45.2 (the version StreamVLN used): tests/data/transformers_<version>/, written by
+  tools/make_layout_fixtures.py running that version (save_pretrained: hf_legacy; 4.57.1's state_dict:
+  hf4_state_dict; 4.45.2's state_dict has the save_pretrained names); transformers 5 loads them as the reference.
 
 Our encode_frames and lm_logits are compared with the transformers model's own vision tower + projector +
 pooling (get_video_features) and its own forward (logits), float32; tolerance: relative error <= 1e-4.
@@ -18,6 +19,7 @@ import jax
 import numpy as np
 import pytest
 import torch
+import transformers
 from safetensors.torch import save_file
 from transformers import LlavaOnevisionConfig, LlavaOnevisionForConditionalGeneration
 
@@ -33,7 +35,7 @@ from streamvln_jax.text.tokenizer import build_qwen2_tokenizer
 
 TOL = 1e-4
 REPO = Path(__file__).resolve().parents[1]
-V457 = REPO / "tests" / "data" / "transformers_4.57.1"
+DATA = REPO / "tests" / "data"
 
 encode = jax.jit(M.encode_frames, static_argnums=0)
 logits_fn = jax.jit(M.lm_logits, static_argnums=0)
@@ -59,40 +61,56 @@ def tiny_v5_model(seed: int = 0) -> LlavaOnevisionForConditionalGeneration:
     return model
 
 
+# case -> layout it must be detected as; "<transformers version>/<how it was written>"
+CASES = {"5.27.1/save_pretrained": "hf5", "5.27.1/state_dict": "hf5_state_dict",
+         "4.57.1/save_pretrained": "hf_legacy", "4.57.1/state_dict": "hf4_state_dict",
+         "4.45.2/save_pretrained": "hf_legacy"}
+
+
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
-    """{layout: (source folder, the transformers model holding its weights, float32)}."""
+    """{case: (source folder, the transformers model holding its weights, float32)}."""
     root = tmp_path_factory.mktemp("layouts")
     model = tiny_v5_model()
-    model.save_pretrained(root / "hf5")
-    (root / "hf5_state_dict").mkdir()
-    save_file(model.state_dict(), str(root / "hf5_state_dict" / "model.safetensors"))
-    model.config.save_pretrained(root / "hf5_state_dict")
-    out = {"hf5": (root / "hf5", model), "hf5_state_dict": (root / "hf5_state_dict", model)}
-    if V457.is_dir():
-        v4 = LlavaOnevisionForConditionalGeneration.from_pretrained(V457 / "save_pretrained", dtype=torch.float32)
-        out["hf_legacy"] = (V457 / "save_pretrained", v4.eval())
-        out["hf4_state_dict"] = (V457 / "state_dict", v4.eval())
+    model.save_pretrained(root / "save_pretrained")
+    (root / "state_dict").mkdir()
+    save_file(model.state_dict(), str(root / "state_dict" / "model.safetensors"))
+    model.config.save_pretrained(root / "state_dict")
+    assert transformers.__version__ == "5.27.1"  # the case names say which version wrote them
+    out = {f"5.27.1/{sub}": (root / sub, model) for sub in ("save_pretrained", "state_dict")}
+    for version in ("4.57.1", "4.45.2"):
+        folder = DATA / f"transformers_{version}"
+        ref = LlavaOnevisionForConditionalGeneration.from_pretrained(folder / "save_pretrained", dtype=torch.float32)
+        for sub in ("save_pretrained", "state_dict"):
+            if (folder / sub).is_dir():
+                out[f"{version}/{sub}"] = (folder / sub, ref.eval())
+    assert set(out) == set(CASES)
     return out
 
 
 @pytest.fixture(scope="module")
 def converted(written, tmp_path_factory):
     root = tmp_path_factory.mktemp("converted")
-    return {layout: convert(src, root / layout, dtype="float32", progress=False) and root / layout
-            for layout, (src, _) in written.items()}
+    out = {}
+    for case, (src, _) in written.items():
+        out[case] = root / case.replace("/", "_")
+        convert(src, out[case], dtype="float32", progress=False)
+    return out
 
 
-def test_fixtures_were_written_by_transformers_4_57():
-    for sub in ("save_pretrained", "state_dict"):
-        assert json.loads((V457 / sub / "config.json").read_text())["transformers_version"] == "4.57.1"
+def test_fixtures_were_written_by_those_transformers_versions():
+    for case in CASES:
+        version, sub = case.split("/")
+        if version != "5.27.1":
+            config = json.loads((DATA / f"transformers_{version}" / sub / "config.json").read_text())
+            assert config["transformers_version"] == version
 
 
-@pytest.mark.parametrize("layout", ["hf5", "hf5_state_dict", "hf_legacy", "hf4_state_dict"])
-def test_layout_converts_and_matches_the_transformers_model(layout, written, converted):
-    src, ref = written[layout]
-    assert open_source(src).layout == layout
-    cfg, params = M.load_pretrained(converted[layout])
+@pytest.mark.parametrize("case", list(CASES))
+def test_layout_converts_and_matches_the_transformers_model(case, written, converted):
+    src, ref = written[case]
+    assert open_source(src).layout == CASES[case]
+    cfg, params = M.load_pretrained(converted[case])
     hf = ref.config
     used = hf.vision_config.num_hidden_layers + 1 + hf.vision_feature_layer
     assert (cfg.vision.num_layers, cfg.vision.hidden_size, cfg.vision.grid) == (used, 20, 5)
@@ -121,19 +139,17 @@ def test_layout_converts_and_matches_the_transformers_model(layout, written, con
 
 
 def test_save_pretrained_and_state_dict_of_one_model_convert_to_the_same_params(converted):
-    for a, b in (("hf5", "hf5_state_dict"), ("hf_legacy", "hf4_state_dict")):
-        if a not in converted:
-            continue
+    for a, b in (("5.27.1/save_pretrained", "5.27.1/state_dict"), ("4.57.1/save_pretrained", "4.57.1/state_dict")):
         pa, pb = M.load_pretrained(converted[a])[1], M.load_pretrained(converted[b])[1]
         assert jax.tree.all(jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), np.asarray(y)), pa, pb))
 
 
 def test_detection_uses_every_layouts_own_keys(written):
     # The key sets transformers itself produces, in memory and saved, each detected as its own layout.
-    model = written["hf5"][1]
+    model = written["5.27.1/save_pretrained"][1]
     assert detect_layout(model.state_dict()) == "hf5_state_dict"
-    for layout, (src, _) in written.items():
-        assert open_source(src).layout == layout
+    for case, (src, _) in written.items():
+        assert open_source(src).layout == CASES[case]
     # Each layout's prefixes are distinct, and a LLaVA release name is only accounted for by the llava layout.
     assert len({tuple(p for p, _ in PREFIXES[layout]) for layout in LAYOUTS}) == len(LAYOUTS)
     assert detect_layout(["model.vision_tower.vision_tower.vision_model.embeddings.patch_embedding.weight",
@@ -143,9 +159,9 @@ def test_detection_uses_every_layouts_own_keys(written):
 def test_unknown_layout_lists_the_three_closest_known_prefixes(written, tmp_path):
     src = tmp_path / "renamed"
     src.mkdir()
-    state = {re.sub(r"^model\.", "net.", k): v for k, v in written["hf5"][1].state_dict().items()}
+    state = {re.sub(r"^model\.", "net.", k): v for k, v in written["5.27.1/save_pretrained"][1].state_dict().items()}
     save_file(state, str(src / "model.safetensors"))
-    written["hf5"][1].config.save_pretrained(src)
+    written["5.27.1/save_pretrained"][1].config.save_pretrained(src)
     with pytest.raises(UserError, match="unknown checkpoint layout") as info:
         open_source(src)
     listed = re.findall(r"(\S+) \(([\w, ]+)\)", str(info.value).split("closest known prefixes are ")[1])
@@ -244,7 +260,7 @@ def test_7b_shapes_padded_vocabulary_initialise_training(tmp_path):
 
 
 def test_tie_word_embeddings_config_without_lm_head(written, tmp_path):
-    model = written["hf5"][1]
+    model = written["5.27.1/save_pretrained"][1]
     state = {k: v for k, v in model.state_dict().items() if k != "lm_head.weight"}
     save_file(state, str(tmp_path / "model.safetensors"))
     config = model.config.to_dict()

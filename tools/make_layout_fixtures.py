@@ -5,10 +5,13 @@ an older transformers on the path, for example:
 
     pip install --target /tmp/tf457 --no-deps transformers==4.57.1 huggingface_hub==0.36.0 tokenizers==0.22.1
     PYTHONPATH=/tmp/tf457 python tools/make_layout_fixtures.py
+    pip install --target /tmp/tf445 --no-deps transformers==4.45.2 huggingface_hub==0.25.2 tokenizers==0.20.3
 
 It writes, for one tiny LlavaOnevisionForConditionalGeneration with odd dims and random weights (bfloat16):
-`save_pretrained/` (model.save_pretrained) and `state_dict/` (safetensors.torch.save_file(model.state_dict())
-plus model.config.save_pretrained). Imports nothing from streamvln_jax.
+`save_pretrained/` (model.save_pretrained) and, where its names differ from those, `state_dict/`
+(safetensors.torch.save_file(model.state_dict()) plus model.config.save_pretrained). Imports nothing from
+streamvln_jax. Written so far: 4.57.1 (both folders) and 4.45.2 (the version StreamVLN used; only
+save_pretrained/, its state_dict has the same names).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from pathlib import Path
 
 import torch
 import transformers
+from safetensors import safe_open
 from safetensors.torch import save_file
 from transformers import LlavaOnevisionConfig, LlavaOnevisionForConditionalGeneration
 
@@ -50,10 +54,13 @@ def main() -> None:
     args = parser.parse_args()
     model = tiny_model()
     model.save_pretrained(args.out / "save_pretrained")
-    (args.out / "state_dict").mkdir(parents=True, exist_ok=True)
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(args.out / "state_dict" / "model.safetensors"),
-              metadata={"format": "pt"})
-    model.config.save_pretrained(args.out / "state_dict")
+    with safe_open(str(args.out / "save_pretrained" / "model.safetensors"), "pt") as f:
+        saved_names = set(f.keys())
+    state = {k: v.contiguous() for k, v in model.state_dict().items()}
+    if set(state) != saved_names:  # transformers >= 4.52 renames on save; before, both are the same layout
+        (args.out / "state_dict").mkdir(parents=True, exist_ok=True)
+        save_file(state, str(args.out / "state_dict" / "model.safetensors"), metadata={"format": "pt"})
+        model.config.save_pretrained(args.out / "state_dict")
     print(f"wrote {args.out} with transformers {transformers.__version__}")
 
 
