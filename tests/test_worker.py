@@ -150,3 +150,42 @@ def test_worker_imports_no_jax_and_parses_as_python_3_9():
                    sys.modules["streamvln_jax.client.protocol"], sys.modules["streamvln_jax.vlnce.results"],
                    sys.modules["streamvln_jax.vlnce.metrics"], sys.modules["streamvln_jax.vlnce.episodes"]):
         ast.parse(open(module.__file__).read(), feature_version=(3, 9))
+
+
+REAL_VAL_SEEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "real",
+                             "r2r_vlnce_v1-3", "val_seen")
+
+
+def test_habitat_adapter_through_the_real_server_on_real_r2r_episodes(agent, monkeypatch):
+    """The real HabitatAdapter (over tests/fake_habitat) and the real server: actions applied as habitat
+    applies them, our metrics equal habitat's measures; an instruction over agent.max_instruction_tokens is
+    cut and flagged, never refused."""
+    if not os.path.isdir(REAL_VAL_SEEN):
+        pytest.skip(f"the real R2R-CE val_seen split is not at {REAL_VAL_SEEN} (see shared/real/README.md)")
+    monkeypatch.syspath_prepend(os.path.join(os.path.dirname(os.path.abspath(__file__)), "fake_habitat"))
+    path = os.path.join(REAL_VAL_SEEN, "val_seen.json.gz")
+    episodes = worker.shard_episodes(load_episodes(path), 0, 1)[:2]
+    sim = worker.HabitatAdapter(episodes, path, "val_seen", None, None, "R2RVLN-v1", True, max_steps=24)
+    from streamvln_jax.client.policy_client import PolicyClient
+
+    with BackgroundServer(PolicyServer(agent, "tiny")) as server, PolicyClient(server.url, timeout=300) as client:
+        for episode in episodes:
+            record = worker.run_episode(client, sim, episode)
+            assert record["steps"] == 24 and set(record["actions"]) <= {1, 2, 3}  # never_stop: the step limit
+            start = np.asarray(episode.start_position)
+            end = np.asarray(sim.env.sim.get_agent_state().position, np.float64)
+            forwards = record["actions"].count(1)
+            assert record["metrics"]["path_length"] == pytest.approx(0.25 * forwards, abs=1e-4)
+            assert np.linalg.norm(end - start) <= 0.25 * forwards + 1e-4
+            measures = sim.env.get_metrics()
+            for key in ("distance_to_goal", "success", "spl"):
+                assert record["metrics"][key] == pytest.approx(measures[key], abs=1e-5), key
+            assert record["metrics"]["success"] == 0.0  # no STOP, no success
+        long_text = " ".join(["walk past the red sofa and stop at the door."] * 60)  # ~600 words
+        client.reset(long_text)
+        assert client.instruction_truncated
+        assert len(client.step(np.zeros((480, 640, 3), np.uint8))["actions"]) >= 1
+        client.reset(episodes[0].instruction)
+        cut, truncated = agent.fit_instruction(episodes[0].instruction)
+        assert client.instruction_truncated == truncated
+    sim.close()
