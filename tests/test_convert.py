@@ -155,6 +155,22 @@ def test_llava_config_without_vision_heads_defaults_to_so400m(sources, tmp_path)
     assert report.config.vision.num_heads == 16
 
 
+def test_frame_size_from_the_vision_tower_name(tmp_path):
+    """SigLIP so400m sees 384 px frames as 27 patches of 14 px: the size comes from the config when it gives the
+    position embedding's grid (here 8 patches: 112..125 px), else grid x patch with a note."""
+    src = tmp_path / "src"
+    write_tiny_checkpoint(src, layout="llava", tokenizer=False)
+    config = json.loads((src / "config.json").read_text())
+    sizes = {}
+    for tower in ("google/siglip-so400m-patch14-120", "google/siglip-so400m-patch14-384"):
+        config["mm_vision_tower"] = tower
+        (src / "config.json").write_text(json.dumps(config))
+        report = convert(src, tmp_path / "dst", progress=False, overwrite=True)
+        sizes[tower[-3:]] = report.config.vision.image_size, report.notes
+    assert sizes["120"] == (120, [])
+    assert sizes["384"][0] == 112 and "says 384 px" in sizes["384"][1][0]
+
+
 # ------------------------------------------------------------------------------------------------------
 # bad inputs: a clear message, nothing left behind
 
