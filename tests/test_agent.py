@@ -46,7 +46,8 @@ def reference_hidden(params, tokenizer, agent, instruction, turn_frames, turn_lo
         x = (np.asarray(frames, np.float32) / 255.0 - 0.5) / 0.5
         return np.asarray(_encode(params, x))
 
-    # Memory: frames at steps 0, t0/8, ..., 7 t0/8, t0 the window's first step (REFERENCE Part I §4.3, §5.6).
+    # Memory: frames at steps 0, t0/8, ..., 7 t0/8, t0 the window's first step
+    # (docs/streamvln_facts.md, "Training windows", "Streaming inference").
     t0 = window_first * CFG.agent.actions_per_turn
     memory_turns = [s // CFG.agent.actions_per_turn for s in range(0, t0, max(t0 // mem, 1))] if t0 else []
     memory = encode([turn_frames[t] for t in memory_turns]).reshape(-1, CFG.model.llm.hidden_size) if t0 else None

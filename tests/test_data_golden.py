@@ -1,13 +1,15 @@
-"""GOLDEN test of one window, checked by hand against REFERENCE Part I §3-§4.
+"""GOLDEN test of one window, checked by hand against
+docs/streamvln_facts.md, "Dialogue template and labels", "Training windows".
 
 Episode (raw, as stored): actions = [-1, 1,1,2,2, 3,1,1,1, 2,3,1,1, 1], L = 14 frames 001..014.jpg.
 Geometry: 8-step windows, 4 actions a turn (2 turns), 4 memory frames, 4 tokens per frame.
-Shifted actions (§4.3, drop the dummy, append STOP): [1,1,2,2, 3,1,1,1, 2,3,1,1, 1,0].
-Windows (§4.2): L // 8 = 1 -> starts 0 and 8 (8 != 14). The window at start 8 covers steps 8..13:
+Shifted actions (drop the dummy, append STOP): [1,1,2,2, 3,1,1,1, 2,3,1,1, 1,0].
+Windows: L // 8 = 1 -> starts 0 and 8 (8 != 14). The window at start 8 covers steps 8..13:
   turn 0: frame 8,  actions [8:12]  = 2,3,1,1 -> "←→↑↑"
   turn 1: frame 12, actions [12:14] = 1,0     -> "↑STOP"   (final partial turn, STOP kept)
   memory (start > 0): arange(0, 8, 8 // 4) = frames 0, 2, 4, 6
-Frame slots (§8.1, history first): [0, 2, 4, 6, 8, 12] -> files 001, 003, 005, 007, 009, 013.jpg.
+Frame slots (history first; docs/streamvln_facts.md, "Quirks of the official code"):
+[0, 2, 4, 6, 8, 12] -> files 001, 003, 005, 007, 009, 013.jpg.
 Visual slots: <memory> -> rows 0..15 (4 frames x 4 tokens); 1st <image> -> frame slot 4, rows 16..19;
 2nd <image> -> frame slot 5, rows 20..23.
 """
@@ -40,7 +42,8 @@ def _expected_pieces(tok):
     enc = lambda s: tok.encode(s, add_special_tokens=False)  # noqa: E731
     start, end, nl = [sp.im_start], [sp.im_end], [sp.newline]
     return [
-        # system turn: ignored except <|im_start|>, "\n", <|im_end|> (§3.5, unmasked everywhere)
+        # system turn: ignored except <|im_start|>, "\n", <|im_end|>
+        # (docs/streamvln_facts.md, "Dialogue template and labels", unmasked everywhere)
         (start, T), (enc("system"), I), (nl, T), (enc("You are a helpful assistant."), I), (end, T), (nl, T),
         # first user turn: instruction prompt + memory phrase (with colon) + observation phrase
         (start, T), (enc("user"), I), (nl, T), (enc(FIRST_USER_TEXT), I), ([MEMORY_PLACEHOLDER], I),

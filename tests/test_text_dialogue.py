@@ -1,4 +1,5 @@
-"""Dialogue strings, message encoding, the agent's token pieces and label masking (REFERENCE Part I §3)."""
+"""Dialogue strings, message encoding, the agent's token pieces and label masking
+(docs/streamvln_facts.md, "Dialogue template and labels")."""
 
 import pytest
 from hypothesis import given, settings
@@ -73,7 +74,8 @@ def test_official_eval_pieces_end_with_an_empty_assistant_turn():
 
 
 def _reference_labels(tok, turns, phrases, unmask):
-    """Plain restatement of §3.5: per message, IGNORE unless assistant; then unmask \\n/<|im_start|>/<|im_end|>."""
+    """Plain restatement of docs/streamvln_facts.md, "Dialogue template and labels": per message, IGNORE unless
+    assistant; then unmask \\n/<|im_start|>/<|im_end|>."""
     ids = special_ids(tok)
     msgs = [("system", D.SYSTEM_MESSAGE)]
     for k, (a, p) in enumerate(zip(turns, phrases)):

@@ -28,7 +28,8 @@ def test_special_ids_and_newline():
     tok = tiny_tokenizer()
     ids = special_ids(tok)
     assert tok.convert_ids_to_tokens([ids.im_start, ids.im_end, ids.pad]) == ["<|im_start|>", "<|im_end|>", "<|endoftext|>"]
-    assert ids.eos == ids.im_end  # LLaVA-Video-7B-Qwen2: eos <|im_end|>, pad <|endoftext|> (REFERENCE §1.7)
+    # LLaVA-Video-7B-Qwen2: eos <|im_end|>, pad <|endoftext|> (docs/streamvln_facts.md, "Special tokens")
+    assert ids.eos == ids.im_end
     assert tok.encode("\n", add_special_tokens=False) == [ids.newline]
     assert tok.encode("<image>", add_special_tokens=False) == [tok.convert_tokens_to_ids("<image>")]
     # Special ids follow the BPE vocabulary, as in Qwen2.

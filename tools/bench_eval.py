@@ -11,8 +11,8 @@ step (as a habitat env does); the jitted rollout renders once per turn (the agen
 
 --gpu-7b: Qwen2-7B + SigLIP shapes (configs/streamvln_7b.yaml model section) with random bf16 weights, 384x384
 frames, batch 32 episodes on one device, against the official setup's one episode at a time per GPU: the paper's
-0.27 s per model call (REFERENCE Part II §5), and with --with-batch1 our own jitted rollout at batch 1.
-Prints a table and writes JSON."""
+0.27 s per model call (docs/streamvln_facts.md, "Throughput anchors"), and with --with-batch1 our own jitted rollout at
+batch 1. Prints a table and writes JSON."""
 
 from __future__ import annotations
 
@@ -36,7 +36,8 @@ from streamvln_jax.sim.gridenv import GridEnv  # noqa: E402
 from streamvln_jax.testing import never_stop_head, write_tiny_checkpoint  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PAPER_SECONDS_PER_CALL = 0.27  # REFERENCE Part II §5: StreamVLN on an RTX 4090, one call = 4 actions
+# docs/streamvln_facts.md, "Throughput anchors": StreamVLN on an RTX 4090, one call = 4 actions
+PAPER_SECONDS_PER_CALL = 0.27
 
 
 def make_episodes(folder: str, scenes: int, per_scene: int) -> tuple[list, str]:
