@@ -1,14 +1,19 @@
 """Collection: oracle trajectories replay to the goal; a DAgger collection with a tiny random checkpoint is in the
-StreamVLN format (frames, depth, poses) and trains for a few steps through the data pipeline and the trainer."""
+StreamVLN format (frames, depth, poses) and trains for a few steps through the data pipeline and the trainer.
+Collection loses nothing: a run killed (SIGKILL) while writing a trajectory resumes to exactly the folder an
+uninterrupted run writes, a rerun extends a folder without rewriting it, and what cannot be resumed safely is
+a UserError."""
 
 import json
 import math
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
-from eval_helpers import all_episodes, checkpoint, scenes_dir, tiny_config
+from eval_helpers import all_episodes, checkpoint, dataset, scenes_dir, tiny_config
 from streamvln_jax.data import trajectories
 from streamvln_jax.eval.collect import collect
 from streamvln_jax.sim.gridenv import GridEnv
@@ -88,3 +93,148 @@ def test_bad_beta_is_a_user_error(tmp_path):
 
     with pytest.raises(UserError, match="--beta"):
         collect(all_episodes()[:1], scenes_dir(), str(tmp_path), tiny_config(), "oracle", beta=1.5)
+
+
+# ---------------------------------------------------------------------------------------------- resumable
+
+# Collects the first 2 episodes into argv[2] and SIGKILLs itself at the 5th frame file of the 2nd trajectory.
+KILLED_RUN = """
+import os, signal, sys
+sys.path.insert(0, {tests!r})
+import conftest  # the tests' JAX setup, so the frames equal the in-process run's
+from PIL import Image
+from streamvln_jax.data import trajectories
+from streamvln_jax.eval.collect import collect
+from streamvln_jax.testing import tiny_config
+from streamvln_jax.vlnce.episodes import load_episodes
+
+dataset, out = sys.argv[1], sys.argv[2]
+episodes = [e for split in ("train", "val_unseen")
+            for e in load_episodes(os.path.join(dataset, "episodes", split, split + ".json.gz"))][:2]
+write_episode, save, calls = trajectories.write_episode, Image.Image.save, []
+
+def save_or_die(image, *args, **kwargs):
+    calls.append(1)
+    if len(calls) == 5:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return save(image, *args, **kwargs)
+
+def write_then_die(*args, **kwargs):
+    if write_episode.__dict__.setdefault("calls", 0) == 1:
+        Image.Image.save = save_or_die
+    write_episode.calls += 1
+    return write_episode(*args, **kwargs)
+
+trajectories.write_episode = write_then_die
+collect(episodes, os.path.join(dataset, "scenes"), out, tiny_config(), "oracle", beta=1.0, progress=False)
+"""
+
+
+def tree(folder):
+    """{relative path: bytes} of every file under folder (the collection log aside)."""
+    files = {}
+    for root, _, names in os.walk(folder):
+        for name in names:
+            path = os.path.join(root, name)
+            if name != "collect_log.jsonl":
+                with open(path, "rb") as f:
+                    files[os.path.relpath(path, folder)] = f.read()
+    return files
+
+
+@pytest.fixture(scope="module")
+def killed(tmp_path_factory):
+    """A folder whose collection was SIGKILLed in the middle of the 2nd trajectory's frames."""
+    out = str(tmp_path_factory.mktemp("collect_killed") / "out")
+    tests = os.path.dirname(os.path.abspath(__file__))
+    run = subprocess.run([sys.executable, "-c", KILLED_RUN.format(tests=tests), dataset(), out],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == -9, run.stderr[-3000:]
+    return out
+
+
+def test_a_killed_collection_resumes_to_the_uninterrupted_folder(killed, oracle_data):
+    reference, episodes, _ = oracle_data
+    with open(os.path.join(killed, "annotations.json")) as f:
+        indexed = json.load(f)
+    with open(os.path.join(reference, "annotations.json")) as f:
+        whole = json.load(f)
+    assert indexed == whole[:1]  # the finished trajectory was indexed at once
+    partial = os.path.join(killed, ".collect_partial", whole[1]["video"], "rgb")
+    assert len(os.listdir(partial)) == 4  # the kill left a half-written trajectory, unindexed
+    assert not os.path.exists(os.path.join(killed, whole[1]["video"]))
+
+    stats = collect(episodes, scenes_dir(), killed, tiny_config(), "oracle", beta=1.0, progress=False)
+    assert (stats.written, stats.already_done) == (1, 1)
+    assert tree(killed) == tree(reference)  # same index, same frames, depth and poses, no leftovers
+    assert sorted(os.listdir(killed)) == ["annotations.json", "collect_log.jsonl", "images"]
+    assert trajectories.load_trajectories([killed]).num_skipped == 0
+
+    again = collect(episodes, scenes_dir(), killed, tiny_config(), "oracle", beta=1.0, progress=False)
+    assert (again.written, again.already_done) == (0, 2)  # a finished folder: nothing redone
+    assert tree(killed) == tree(reference)
+
+
+def test_a_rerun_extends_the_folder_and_never_rewrites_it(tmp_path, oracle_data):
+    import shutil
+
+    reference, episodes, _ = oracle_data
+    out = str(tmp_path / "grow")
+    shutil.copytree(reference, out)
+    before = {p: os.stat(os.path.join(out, p)).st_mtime_ns for p in tree(out)}
+    more = all_episodes()[:3]
+    stats = collect(more, scenes_dir(), out, tiny_config(), "oracle", beta=1.0, progress=False)
+    assert (stats.written, stats.already_done, stats.kept) == (1, 2, 0)
+    with open(os.path.join(out, "annotations.json")) as f:
+        records = json.load(f)
+    with open(os.path.join(reference, "annotations.json")) as f:
+        assert records[:2] == json.load(f)
+    assert len(records) == 3 and records[2]["video"] not in {r["video"] for r in records[:2]}
+    assert all(os.stat(os.path.join(out, p)).st_mtime_ns == t for p, t in before.items() if p != "annotations.json")
+
+    from streamvln_jax.errors import UserError
+
+    with pytest.raises(UserError, match=r"collected with sim\.max_steps=.*now 7"):  # other settings, same videos
+        collect(more, scenes_dir(), out, tiny_config("sim.max_steps=7"), "oracle", beta=1.0, progress=False)
+    assert tree(out)["annotations.json"] == json.dumps(records, ensure_ascii=False).encode()
+
+
+def test_a_folder_without_a_log_is_extended_and_unknown_videos_are_refused(tmp_path, oracle_data):
+    import shutil
+
+    from streamvln_jax.errors import UserError
+
+    reference, episodes, _ = oracle_data
+    with open(os.path.join(reference, "annotations.json")) as f:
+        records = json.load(f)
+    out = str(tmp_path / "old")  # as an older collector left it: annotations.json, no log
+    shutil.copytree(reference, out, ignore=shutil.ignore_patterns("collect_log.jsonl"))
+    stats = collect(episodes, scenes_dir(), out, tiny_config(), "oracle", beta=1.0, progress=False)
+    assert (stats.written, stats.kept) == (0, 2)
+    assert tree(out) == tree(reference)
+
+    foreign = str(tmp_path / "foreign")  # a video folder nothing indexes: someone else's, never overwritten
+    os.makedirs(os.path.join(foreign, records[0]["video"]))
+    with pytest.raises(UserError, match="refusing to overwrite"):
+        collect(episodes, scenes_dir(), foreign, tiny_config(), "oracle", beta=1.0, progress=False)
+    assert sorted(os.listdir(foreign)) == ["images"]
+
+
+def test_a_torn_log_line_and_a_lagging_index_are_repaired(tmp_path, oracle_data):
+    import shutil
+
+    reference, episodes, _ = oracle_data
+    out = str(tmp_path / "torn")
+    shutil.copytree(reference, out)
+    log = os.path.join(out, "collect_log.jsonl")
+    with open(log) as f:
+        lines = f.readlines()
+    with open(log, "w") as f:  # a kill mid-append of the 2nd line, after the 1st was indexed
+        f.write(lines[0] + lines[1][: len(lines[1]) // 2])
+    with open(os.path.join(out, "annotations.json"), "w") as f:
+        f.write("[]")  # and an index that lags its log
+    stats = collect(episodes, scenes_dir(), out, tiny_config(), "oracle", beta=1.0, progress=False)
+    assert (stats.written, stats.already_done) == (1, 1)
+    assert tree(out) == tree(reference)
+    with open(log) as f:
+        assert [json.loads(line)["video"] for line in f] == [json.loads(line)["video"] for line in lines]

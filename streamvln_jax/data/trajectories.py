@@ -255,11 +255,19 @@ def write_episode(
 
 
 def write_annotations(folder: str, records: Sequence[dict]) -> str:
-    """Write annotations.json atomically (a reader never sees a half-written file)."""
+    """Write annotations.json atomically and durably (a reader, or a run after a crash, never sees a
+    half-written file: the new file is flushed to disk before it replaces the old one)."""
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, ANNOTATIONS)
     tmp = path + ".tmp"
     with open(tmp, "w", encoding="utf-8") as f:
         json.dump(list(records), f, ensure_ascii=False)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)  # the rename itself
+    finally:
+        os.close(fd)
     return path

@@ -6,6 +6,11 @@
 Writes DIR/annotations.json + DIR/images/<scene>_<dataset>_<id:06d>/{rgb/NNN.jpg, depth/NNN.png, poses.npy}
 (docs/data_format.md), which the training pipeline reads unchanged. Frames are rendered at the config's
 sim.height x sim.width (configs/tiny.yaml: 112x112; `sim.height=480 sim.width=640` gives the release's 640x480).
+
+Collection is incremental: each finished trajectory is indexed at once (DIR/collect_log.jsonl, then
+annotations.json rewritten atomically), so a killed run loses only the episode in progress, and rerunning the
+same command continues where it stopped. A rerun into an existing folder extends it and never rewrites what is
+there (CollectionLog).
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 class CollectStats:
     written: int = 0
     skipped_long: int = 0  # over MAX_ACTIONS, or the expert never stopped within the step limit
+    already_done: int = 0  # in the folder's collection log or annotations.json before this run (not redone)
+    kept: int = 0  # of those, records of annotations.json that no collection log holds (kept as they are)
     policy_chunks: int = 0
     expert_chunks: int = 0
 
@@ -127,7 +134,12 @@ def agent_geometry(agent, env, depth: list, poses: list) -> tuple:
 
 def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "oracle", beta: float = 0.5,
             seed: int = 0, dataset: str = "gridworld", progress: bool = True) -> CollectStats:
-    """Writes the trajectories of `episodes` to out_dir; returns counts."""
+    """Writes the trajectories of `episodes` to out_dir, each indexed as soon as it is finished; returns counts.
+
+    Resumable: episodes the folder's collection log already holds (written or skipped) are not collected again,
+    so a rerun after a crash continues where it stopped, and a rerun with more episodes extends the folder.
+    Nothing indexed is ever rewritten: an episode logged with other settings, or a video folder that no index
+    knows and no log of this folder explains, is a UserError."""
     import numpy as np
     from tqdm import tqdm
 
@@ -138,34 +150,240 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
 
     if not 0.0 <= beta <= 1.0:
         raise UserError(f"--beta must be in [0, 1], got {beta}")
-    agent = None
-    if policy != "oracle":
-        from streamvln_jax.eval.runner import build_policy
+    settings = collection_settings(config, policy, beta, seed)
+    videos = [video_name(e.scene_name, dataset, _record_id(e, i)) for i, e in enumerate(episodes)]
+    log = CollectionLog(out_dir)
+    todo = log.plan(episodes, videos, settings)  # checks every episode before anything is written
+    log.begin()
+    stats = CollectStats(already_done=len(episodes) - len(todo), kept=log.kept)
+    if todo:
+        agent = None
+        if policy != "oracle":
+            from streamvln_jax.eval.runner import build_policy
 
-        bundle = build_policy(policy, config, 1)
-        agent = bundle.jitted.agent
-    env = core.EnvParams.from_config(config.sim, render=True)
-    store = SceneStore(scenes_dir, [e.scene_id for e in episodes])
-    stepper = _Stepper(env)
-    rng = np.random.default_rng(seed)
-    stats = CollectStats()
-    records = []
-    for index, episode in enumerate(tqdm(episodes, desc="collect", unit="episode", disable=not progress)):
-        scene = core.to_device(store[episode.scene_id])
-        arrays = core.to_device(store.episode_arrays(episode, waypoint_fields=True))
-        result = collect_episode(stepper, scene, arrays, episode, agent, beta, rng, stats)
-        if result is None:
-            stats.skipped_long += 1
-            continue
-        rgb, depth, poses, actions = result
-        record_id = int(episode.episode_id) if episode.episode_id.isdigit() else index
-        video = video_name(episode.scene_name, dataset, record_id)
-        records.append(write_episode(out_dir, record_id, video, rgb, actions, [episode.instruction], depth, poses))
-        stats.written += 1
-    if not records:
+            agent = build_policy(policy, config, 1).jitted.agent
+        env = core.EnvParams.from_config(config.sim, render=True)
+        store = SceneStore(scenes_dir, [episodes[i].scene_id for i in todo])
+        stepper = _Stepper(env)
+        for index in tqdm(todo, desc="collect", unit="episode", disable=not progress):
+            episode, video = episodes[index], videos[index]
+            scene = core.to_device(store[episode.scene_id])
+            arrays = core.to_device(store.episode_arrays(episode, waypoint_fields=True))
+            rng = np.random.default_rng([seed, _episode_key(episode)])  # a resumed run draws what a whole run does
+            result = collect_episode(stepper, scene, arrays, episode, agent, beta, rng, stats)
+            if result is None:
+                stats.skipped_long += 1
+                log.add(episode, video, settings, None)
+                continue
+            rgb, depth, poses, actions = result
+            record = write_episode(log.staging(), _record_id(episode, index), video, rgb, actions, [episode.instruction],
+                                   depth, poses)
+            log.add(episode, video, settings, record)
+            write_annotations(out_dir, log.records())
+            stats.written += 1
+        log.finish()
+    if not log.records():
         raise UserError(f"collect: no trajectory written to {out_dir} ({stats.skipped_long} skipped as too long)")
-    write_annotations(out_dir, records)
     return stats
+
+
+def collection_settings(config, policy: str, beta: float, seed: int) -> dict:
+    """What a trajectory depends on besides its episode: logged with it, compared when an episode is rerun."""
+    import json
+
+    from streamvln_jax.config import to_dict
+
+    settings = {"policy": policy, "sim": to_dict(config.sim)}
+    if policy != "oracle":  # the oracle is deterministic: beta, seed and the agent do not change its output
+        settings.update(policy=os.path.abspath(policy), beta=beta, seed=seed, agent=to_dict(config.agent))
+    return json.loads(json.dumps(settings))
+
+
+def _record_id(episode, index: int) -> int:
+    return int(episode.episode_id) if episode.episode_id.isdigit() else index
+
+
+def _episode_key(episode) -> int:
+    import zlib
+
+    return int(episode.episode_id) if episode.episode_id.isdigit() else zlib.crc32(episode.episode_id.encode())
+
+
+class CollectionLog:
+    """The collection log of one trajectory folder: `collect_log.jsonl`, one JSON line per finished episode
+    (written with its annotation record, or skipped), appended and fsynced when the episode is done. It is the
+    commit point: a trajectory's frames are written to `.collect_partial/` and moved into place before its line
+    is appended, and annotations.json is rebuilt from the records (atomically) after every line, so a kill at
+    any moment loses at most the episode in progress and leaves annotations.json listing only complete
+    trajectories. A torn last line (a kill mid-append) is dropped on the next run."""
+
+    NAME = "collect_log.jsonl"
+    PARTIAL = ".collect_partial"
+
+    def __init__(self, folder: str):
+        from streamvln_jax.data.trajectories import ANNOTATIONS
+
+        self.folder = folder
+        self.path = os.path.join(folder, self.NAME)
+        self.entries: dict = {}  # video -> log line
+        existed = os.path.isfile(self.path)
+        os.makedirs(folder, exist_ok=True)
+        if existed:
+            self._read()
+        # annotations.json records this log does not hold (a folder collected before logs, or by other tools):
+        # kept first and untouched; their videos are never collected again.
+        self.base = [r for r in self._annotations(os.path.join(folder, ANNOTATIONS))
+                     if r.get("video") not in self.entries]
+        self.kept = 0
+        self.logged = existed  # False: a folder this log did not start, whose unknown video folders are refused
+
+    def begin(self) -> None:
+        """After `plan` accepted the folder: marks it as a collection folder (its unindexed leftovers are ours
+        to clear), clears trajectories killed mid-write and repairs an index that lags the log."""
+        with open(self.path, "a", encoding="utf-8"):
+            pass
+        partial = os.path.join(self.folder, self.PARTIAL)
+        if os.path.isdir(partial):
+            import shutil
+
+            shutil.rmtree(partial)  # trajectories killed mid-write: never indexed, collected again
+        if self.entries:
+            from streamvln_jax.data.trajectories import write_annotations
+
+            write_annotations(self.folder, self.records())  # a kill between a log line and the index rewrite
+
+    def _read(self) -> None:
+        import json
+
+        from streamvln_jax.errors import UserError
+
+        with open(self.path, "rb") as f:
+            data = f.read()
+        end = data.rfind(b"\n") + 1
+        if end < len(data):  # a line cut short by a kill: its episode was not indexed; collect it again
+            with open(self.path, "r+b") as f:
+                f.truncate(end)
+        for number, line in enumerate(data[:end].splitlines(), start=1):
+            try:
+                entry = json.loads(line)
+                self.entries[entry["video"]] = entry
+            except (ValueError, KeyError, TypeError) as err:
+                raise UserError(f"{self.path}:{number}: unreadable log line ({err}); the folder's index is "
+                                f"annotations.json, move the log away to start a new one") from None
+
+    @staticmethod
+    def _annotations(path: str) -> list:
+        import json
+
+        from streamvln_jax.errors import UserError
+
+        if not os.path.isfile(path):
+            return []
+        try:
+            with open(path, encoding="utf-8") as f:
+                records = json.load(f)
+        except (OSError, ValueError) as err:
+            raise UserError(f"{path}: unreadable ({err}); refusing to collect over it") from None
+        if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
+            raise UserError(f"{path}: not a list of records; refusing to collect over it")
+        return records
+
+    def plan(self, episodes, videos, settings: dict) -> list:
+        """Indices of the episodes still to collect; a UserError for one that would overwrite something."""
+        from streamvln_jax.errors import UserError
+
+        indexed = {r.get("video") for r in self.base}
+        todo, seen = [], {}
+        for index, video in enumerate(videos):
+            if video in seen:
+                raise UserError(f"episodes {episodes[seen[video]].episode_id} and {episodes[index].episode_id} "
+                                f"would both be written to {video}")
+            seen[video] = index
+            entry = self.entries.get(video)
+            if entry is not None:
+                if entry["settings"] != settings:
+                    differences = _differences(entry["settings"], settings)
+                    raise UserError(f"{self.path}: {video} was collected with {differences}; collect into another "
+                                    "--out, or use another --dataset (it names the videos)")
+                continue
+            if video in indexed:
+                self.kept += 1
+                continue
+            if not self.logged and os.path.exists(os.path.join(self.folder, video)):
+                raise UserError(f"{os.path.join(self.folder, video)} exists but no annotations.json record or "
+                                f"collection log in {self.folder} knows it; refusing to overwrite it")
+            todo.append(index)
+        return todo
+
+    def finish(self) -> None:
+        """Removes the (now empty) staging folder."""
+        import shutil
+
+        shutil.rmtree(os.path.join(self.folder, self.PARTIAL), ignore_errors=True)
+
+    def staging(self) -> str:
+        """The folder to write a trajectory into (as into the trajectory folder); `add` moves it into place."""
+        partial = os.path.join(self.folder, self.PARTIAL)
+        os.makedirs(partial, exist_ok=True)
+        return partial
+
+    def add(self, episode, video: str, settings: dict, record) -> None:
+        """Logs a finished episode (record None: skipped); a written one's staged frames move into place first."""
+        import json
+
+        if record is not None:
+            final = os.path.join(self.folder, video)
+            staged = os.path.join(self.folder, self.PARTIAL, video)
+            _fsync_tree(staged)
+            if os.path.exists(final):  # moved in by a run killed before its log line: not indexed, ours
+                import shutil
+
+                shutil.rmtree(final)
+            os.makedirs(os.path.dirname(final), exist_ok=True)
+            os.replace(staged, final)
+            _fsync_dir(os.path.dirname(final))
+        entry = {"video": video, "episode_id": episode.episode_id, "scene_id": episode.scene_id,
+                 "written": record is not None, "record": record, "settings": settings}
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(entry, ensure_ascii=False) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.entries[video] = entry
+
+    def records(self) -> list:
+        """annotations.json: the kept records, then the written ones in log order."""
+        return self.base + [e["record"] for e in self.entries.values() if e["written"]]
+
+
+def _differences(logged: dict, now: dict, prefix: str = "") -> str:
+    keys = sorted(set(logged) | set(now))
+    out = []
+    for key in keys:
+        a, b = logged.get(key), now.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            inner = _differences(a, b, f"{prefix}{key}.")
+            if inner:
+                out.append(inner)
+        elif a != b:
+            out.append(f"{prefix}{key}={a!r} (now {b!r})")
+    return ", ".join(out)
+
+
+def _fsync_dir(path: str) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(path: str) -> None:
+    """Flushes a trajectory's files and folders to disk before the log line that indexes them."""
+    for root, _, files in os.walk(path):
+        for name in files:
+            with open(os.path.join(root, name), "rb") as f:
+                os.fsync(f.fileno())
+        _fsync_dir(root)
 
 
 def run(args) -> int:
@@ -182,5 +400,6 @@ def run(args) -> int:
     stats = collect(episodes, scenes_dir, args.out, config, args.policy, beta, args.seed, args.dataset,
                     progress=not args.no_progress)
     print(f"wrote {stats.written} trajectories to {args.out} (skipped {stats.skipped_long} over {MAX_ACTIONS} "
-          f"actions or without STOP; chunks: expert {stats.expert_chunks}, policy {stats.policy_chunks})")
+          f"actions or without STOP; {stats.already_done} already there; chunks: expert {stats.expert_chunks}, "
+          f"policy {stats.policy_chunks})")
     return 0
