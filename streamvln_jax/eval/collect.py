@@ -176,8 +176,8 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
                 log.add(episode, video, settings, None)
                 continue
             rgb, depth, poses, actions = result
-            record = write_episode(log.staging(), _record_id(episode, index), video, rgb, actions, [episode.instruction],
-                                   depth, poses)
+            record = write_episode(log.staging(), _record_id(episode, index), video, rgb, actions,
+                                   [episode.instruction], depth, poses)
             log.add(episode, video, settings, record)
             write_annotations(out_dir, log.records())
             stats.written += 1
