@@ -47,6 +47,7 @@ class ScriptedServer:
     def __init__(self, delay: float = 0.0):
         self.delay = delay
         self.fail_text = None
+        self.drop_at_step = None  # drop the connection once, at this many step requests received
         self.received = []
         self.sessions = {}
         self._server = serve(self._handle, "127.0.0.1", 0, max_size=protocol.MAX_MESSAGE_BYTES, compression=None)
@@ -60,6 +61,11 @@ class ScriptedServer:
         for data in connection:
             request = protocol.decode_message(data)
             self.received.append(request)
+            if request["type"] == "step" and self.drop_at_step is not None and \
+                    sum(m["type"] == "step" for m in self.received) == self.drop_at_step:
+                self.drop_at_step = None
+                connection.close()
+                return
             connection.send(protocol.encode_message(self._answer(request)))
 
     def _answer(self, request):
@@ -294,3 +300,17 @@ def test_heading_is_the_left_positive_yaw_from_minus_z():
         quat = [0.0, math.sin(yaw / 2), 0.0, math.cos(yaw / 2)]
         assert heading(quat) == pytest.approx(yaw, abs=1e-9)
         assert heading([-q for q in quat]) == pytest.approx(yaw, abs=1e-9)  # q and -q are one rotation
+
+
+def test_a_lost_connection_reconnects_and_resumes(server, tmp_path, capsys):
+    out = str(tmp_path / "out")
+    server.drop_at_step = 5  # in the second episode (3 model calls per episode)
+    assert worker.main(args_for(out, server.url, "--max-episodes", "3", "--reconnect", "1", "--reconnect-wait",
+                                "0")) == 0
+    assert "lost the server" in capsys.readouterr().err
+    records = worker.read_results(out)
+    assert [r["episode_id"] for r in records] == [e.episode_id for e in first_episodes(3)]  # none twice
+    assert all(r["steps"] == 9 and not r.get("error") for r in records)
+    server.close()
+    with pytest.raises(SystemExit, match="unreachable.*rerun the same command to resume"):
+        worker.main(args_for(str(tmp_path / "other"), server.url, "--max-episodes", "1"))
