@@ -1,40 +1,212 @@
-"""Two JAX processes on localhost (CPU collectives, a local coordinator) run sharded train steps and agree on the
-loss. (The single-process equivalence of a sharded step is tested in test_train_step.py.)"""
+"""Two JAX processes on localhost (2 CPU devices each, gloo collectives, a local coordinator) train through the CLI
+on real collected GridWorld-CE trajectories whose windows fall into different length buckets: one job forms, the
+loss falls, both processes compute the same losses, checkpoints are written, the losses equal a one-process run
+on the same global batches, and a run killed after a checkpoint (and during the next save) resumes to the losses
+of the uninterrupted run. Without an agreed bucket per step the processes would build global arrays of different
+shapes and abort in the first mismatched collective."""
 
-import json
 import os
-import socket
+import shutil
 import subprocess
 import sys
+import threading
 
-from train_helpers import ROOT
+import numpy as np
+import pytest
+from multihost_helpers import (
+    OVERRIDES,
+    STEPS,
+    free_port,
+    gridworld_data,
+    losses,
+    process_records,
+    run_env,
+)
+from train_helpers import ROOT, TINY
 
-STEPS = 3
-WORKER = os.path.join(os.path.dirname(__file__), "train_multiprocess_worker.py")
+from streamvln_jax.config import load_config
+from streamvln_jax.data import windows
+from streamvln_jax.data.pipeline import make_train_pipeline, pad_batch
+from streamvln_jax.text.tokenizer import load_tokenizer, special_ids
+from streamvln_jax.train.batches import AgreedShapes
+
+TRAIN = [sys.executable, "-m", "streamvln_jax.cli", "train", "--config", TINY, "--no-progress", "--record-batches",
+         *OVERRIDES]
+TIMEOUT = 600
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("localhost", 0))
-        return s.getsockname()[1]
-
-
-def test_two_processes_agree_on_the_loss(tmp_path):
-    port = _free_port()
-    outs = [tmp_path / f"p{i}.json" for i in range(2)]
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
-    procs = [subprocess.Popen([sys.executable, WORKER, str(i), str(port), str(outs[i]), str(STEPS)], cwd=ROOT,
-                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-             for i in range(2)]
+def _two_processes(env: dict, data: str, tok: str, out) -> list[str]:
+    port = free_port()
+    cmd = TRAIN + ["--data", data, "--tokenizer", tok, "--out", str(out), "--coordinator", f"localhost:{port}",
+                   "--num-processes", "2"]
+    procs = [subprocess.Popen(cmd + ["--process-id", str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for i in range(2)]
     try:
-        logs = [p.communicate(timeout=300)[0] for p in procs]
+        logs = [p.communicate(timeout=TIMEOUT)[0] for p in procs]
     finally:
         for p in procs:
             p.kill()
-    assert all(p.returncode == 0 for p in procs), "\n".join(log[-2000:] for log in logs)
-    results = [json.loads(o.read_text()) for o in outs]
-    assert [r["processes"] for r in results] == [2, 2] and results[0]["devices"] == 4
-    assert results[0]["losses"] == results[1]["losses"]  # one global computation, replicated metrics
+    assert [p.returncode for p in procs] == [0, 0], "\n---\n".join(log[-3000:] for log in logs)
+    return logs
 
-    losses = results[0]["losses"]
-    assert all(0.0 < l < 20.0 for l in losses) and losses[-1] < losses[0]  # real, training steps
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    data, tok = gridworld_data(tmp_path_factory)
+    root = tmp_path_factory.mktemp("train_multiprocess")
+    env2 = run_env(tmp_path_factory, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    two_logs = _two_processes(env2, data, tok, root / "two")
+
+    # One process with the same 4 devices and mesh: the same global batches, rows in another order.
+    env1 = run_env(tmp_path_factory, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    one = subprocess.run(TRAIN + ["--data", data, "--tokenizer", tok, "--out", str(root / "one")], cwd=ROOT,
+                         env=env1, capture_output=True, text=True, timeout=TIMEOUT)
+    assert one.returncode == 0, one.stderr[-3000:]
+
+    # Killed after the step-2 checkpoint, during the step-4 save (orbax had not renamed its tmp folder yet).
+    ckpts = root / "killed" / "checkpoints"
+    shutil.copytree(root / "two" / "checkpoints", ckpts)
+    os.rename(ckpts / str(STEPS), ckpts / f"{STEPS}.orbax-checkpoint-tmp-1765650000000000")
+    shutil.rmtree(ckpts / f"{STEPS}.orbax-checkpoint-tmp-1765650000000000" / "state")
+    resumed_logs = _two_processes(env2, data, tok, root / "killed")
+    return {"data": data, "tok": tok, "root": root, "two_logs": two_logs, "resumed_logs": resumed_logs}
+
+
+def _local_pipelines(data, tok, n):
+    config = load_config(TINY, OVERRIDES)
+    tokenizer = load_tokenizer(tok)
+    return [make_train_pipeline(config, tokenizer, [data], batch_size=4 // n, shard_index=i, shard_count=n)
+            for i in range(n)]
+
+
+def test_the_data_puts_the_processes_in_different_buckets(tmp_path_factory):
+    """The precondition of the multi-process tests: on their own, the two shards would pick different buckets."""
+    data, tok = gridworld_data(tmp_path_factory)
+    its = [iter(p.dataset) for p in _local_pipelines(data, tok, 2)]
+    buckets = [[next(it)["input_ids"].shape[1] for _ in range(STEPS)] for it in its]
+    assert buckets[0] != buckets[1], buckets
+
+
+def test_shards_of_two_processes_hold_the_one_process_batches(tmp_path_factory):
+    """Step s of two processes is the same set of windows, with the same tokens, as step s of one process."""
+    data, tok = gridworld_data(tmp_path_factory)
+    (one,), two = _local_pipelines(data, tok, 1), _local_pipelines(data, tok, 2)
+    assert one.batches_per_epoch == two[0].batches_per_epoch == two[1].batches_per_epoch  # 47 windows: 11
+    it1, its2 = iter(one.dataset), [iter(p.dataset) for p in two]
+    for _ in range(STEPS):
+        b1, parts = next(it1), [next(it) for it in its2]
+        rows1 = {tuple(i): tuple(x[m]) for i, x, m in zip(b1["sample_ids"], b1["input_ids"], b1["attention_mask"])}
+        rows2 = {tuple(i): tuple(x[m]) for b in parts for i, x, m in
+                 zip(b["sample_ids"], b["input_ids"], b["attention_mask"])}
+        assert rows1 == rows2
+
+
+class ThreadAllgather:
+    """process_allgather for n threads standing in for processes."""
+
+    def __init__(self, n):
+        self.barrier, self.slots = threading.Barrier(n, timeout=120), [None] * n
+
+    def for_rank(self, rank):
+        def gather(local):
+            self.slots[rank] = local
+            self.barrier.wait()
+            out = np.stack(self.slots)
+            self.barrier.wait()  # every rank has read before the next round writes
+            return out
+        return gather
+
+
+def test_agreed_shapes_pad_every_process_to_the_step_bucket_and_resume_exactly(tmp_path_factory):
+    data, tok = gridworld_data(tmp_path_factory)
+    pipelines, pad = _local_pipelines(data, tok, 2), special_ids(load_tokenizer(tok)).pad
+    gather, out = ThreadAllgather(2), [[], []]
+
+    def process(rank, steps=7):
+        local = iter(pipelines[rank].dataset)
+        agreed = AgreedShapes(iter(pipelines[rank].dataset), pad, lookahead=3, allgather=gather.for_rank(rank))
+        for step in range(steps):
+            if step == 4:  # a resume from the state at step 4 (in the middle of a read-ahead of 3)
+                state = agreed.get_state()
+                agreed = AgreedShapes(iter(pipelines[rank].dataset), pad, lookahead=3,
+                                      allgather=gather.for_rank(rank))
+                agreed.set_state(state)
+            out[rank].append((next(local), next(agreed)))
+
+    threads = [threading.Thread(target=process, args=(r,)) for r in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=300)
+    assert all(len(o) == 7 for o in out)
+    for (raw0, got0), (raw1, got1) in zip(*out):
+        bucket = max(raw0["input_ids"].shape[1], raw1["input_ids"].shape[1])
+        for raw, got in ((raw0, got0), (raw1, got1)):
+            assert got["input_ids"].shape == (2, bucket)
+            np.testing.assert_array_equal(got["sample_ids"], raw["sample_ids"])  # the same rows, only padded
+            np.testing.assert_array_equal(got["input_ids"][:, :raw["input_ids"].shape[1]], raw["input_ids"])
+    assert any(a[0]["input_ids"].shape != b[0]["input_ids"].shape for a, b in zip(*out))  # padding happened
+
+
+def test_padding_to_the_agreed_bucket_equals_collating_to_it(tmp_path_factory):
+    data, tok = gridworld_data(tmp_path_factory)
+    (pipeline,) = _local_pipelines(data, tok, 1)
+    batch = next(iter(pipeline.dataset))  # its rows, un-padded, are collated again below
+    pad = special_ids(load_tokenizer(tok)).pad
+    n = batch["attention_mask"].sum(1)
+    samples = [{"input_ids": batch["input_ids"][r, :n[r]], "labels": batch["labels"][r, :n[r]],
+                "visual_index": batch["visual_index"][r, :n[r]],
+                "frames": batch["frames"][r, batch["frame_mask"][r]], "sample_id": batch["sample_ids"][r]}
+               for r in range(len(n))]
+    size, slots = batch["frames"].shape[2], batch["frames"].shape[1]
+    small = windows.collate(samples, [232, 256], slots, size, pad)
+    big = windows.collate(samples, [512], slots, size, pad)
+    padded = pad_batch(small, {k: v.shape for k, v in big.items()}, pad)
+    assert small["input_ids"].shape[1] < 512
+    for key in big:
+        np.testing.assert_array_equal(padded[key], big[key], err_msg=key)
+
+
+def test_one_job_forms_and_the_loss_falls(runs):
+    for i, log in enumerate(runs["two_logs"]):
+        assert f"process {i} of 2" in log and "of 4; mesh data=1 x fsdp=2 x tensor=2 (4 devices)" in log, log[-2000:]
+    two = losses(runs["root"] / "two")
+    assert sorted(two) == list(range(1, STEPS + 1))
+    assert all(np.isfinite(v) for v in two.values()) and two[STEPS] < 0.9 * two[1], two
+
+
+def test_both_processes_compute_the_same_losses_on_their_own_rows(runs):
+    records = process_records(runs["root"] / "two")
+    assert sorted(records) == [0, 1]
+    for step in range(1, STEPS + 1):
+        a, b = records[0][step], records[1][step]
+        assert a["loss"] == b["loss"], step  # one global computation
+        assert not {tuple(r) for r in a["sample_ids"]} & {tuple(r) for r in b["sample_ids"]}, step
+
+
+def test_checkpoints_are_written_with_one_data_state_per_process(runs):
+    ckpts = runs["root"] / "two" / "checkpoints"
+    for step in (2, STEPS):
+        assert (ckpts / str(step) / "state").is_dir()
+        assert sorted(p.name for p in (ckpts / str(step) / "data").glob("*.json")) == \
+            ["process_0-of-2.json", "process_1-of-2.json"]
+    assert (runs["root"] / "two" / "model.yaml").exists()
+
+
+def test_two_processes_match_one_process_on_the_same_global_batches(runs):
+    """Tolerance: relative 1e-5 (the same float32 program on 4 devices; only the rows' order differs)."""
+    two, one = process_records(runs["root"] / "two"), process_records(runs["root"] / "one")
+    for step in range(1, STEPS + 1):
+        ids = sorted(tuple(r) for p in (0, 1) for r in two[p][step]["sample_ids"])
+        assert ids == sorted(tuple(r) for r in one[0][step]["sample_ids"]), step
+        assert two[0][step]["loss"] == pytest.approx(one[0][step]["loss"], rel=1e-5), step
+
+
+def test_a_killed_run_resumes_to_the_losses_of_the_uninterrupted_run(runs):
+    assert "resumed from step 2" in runs["resumed_logs"][0], runs["resumed_logs"][0][-2000:]
+    first, resumed = process_records(runs["root"] / "two"), process_records(runs["root"] / "killed")
+    for p in (0, 1):
+        assert sorted(resumed[p]) == list(range(3, STEPS + 1))
+        for step in range(3, STEPS + 1):
+            assert resumed[p][step]["batch"] == first[p][step]["batch"], (p, step)  # the same batch contents
+            assert resumed[p][step]["loss"] == pytest.approx(first[p][step]["loss"], rel=1e-6), (p, step)

@@ -1,9 +1,9 @@
-"""The training input pipeline (grain): window source -> global shuffle -> shard -> decode/tokenise -> batch.
+"""The training input pipeline (grain): window source -> global shuffle -> decode/tokenise -> shard -> batch.
 
     MapDataset.source(WindowSource)           random access over (episode, instruction, start) triples
       .shuffle(seed).repeat()                 a new global permutation every epoch (grain folds in the epoch)
-      [shard_index::shard_count]              each JAX process takes every shard_count-th element
-      .random_map(WindowBuilder)              JPEG decode, augmentation, tokenisation; rng from (seed, index)
+      .random_map(WindowBuilder)              JPEG decode, augmentation, tokenisation; rng from (seed, global index)
+      [shard_index::shard_count]              each JAX process takes every shard_count-th element (lazily)
       .to_iter_dataset().mp_prefetch(n)       n worker processes run everything above (0: in this process)
       .filter(skipped samples, counted)       runs in the main process, so the counts are complete
       .batch(collate)                         fixed shapes, see windows.collate
@@ -14,6 +14,14 @@ StreamVLN windows span a narrow range (window 0 has no memory, the others ~1.6k 
 len(length_buckets) shapes are compiled and the padding cost is small. Everything up to the batch is a pure
 function of the element index, so the iterator state (grain's get_state/set_state, saved with orbax through
 grain.checkpoint.CheckpointSave) resumes exactly the batches an uninterrupted run would have seen.
+
+Several processes: the stream is endless (.repeat()), every process draws one batch per step and has the same
+number of batches per epoch (len // shard_count // batch_size), so no process runs out early and there is no
+partial last batch. The builder's rng depends on the *global* element index, so process i's k-th sample is
+global element i + k * shard_count with the same tokens and augmentation whatever the process count: the global
+batch of step s is the same set of windows on 1 or N processes (rows in another order). The one shape chosen per
+process, the length bucket, is agreed across processes by train/batches.AgreedShapes before the step (each
+process pads its batch to the largest bucket any process needs); `pad_batch` does that padding.
 """
 
 from __future__ import annotations
@@ -92,7 +100,8 @@ class WindowBuilder:
         spec = windows.WindowSpec(*(int(v) for v in element))
         episode = self.episodes[spec.episode]
         n_turns = len(range(spec.start, min(spec.start + self.geometry.num_frames, len(episode.actions)), self.geometry.actions_per_turn))
-        # The official code draws each turn's conjunction with random.choice (§3.3); here from the element's rng.
+        # The official code draws each turn's conjunction with random.choice
+        # (docs/streamvln_facts.md, "Dialogue template and labels"); here from the element's rng.
         phrases = rng.integers(0, len(dialogue.CONJUNCTIONS), size=n_turns).tolist()
         expanded, plan = self.tokens(spec, phrases)
         if len(expanded.input_ids) > self.max_tokens:
@@ -140,6 +149,30 @@ class TrainPipeline:
     batches_per_epoch: int  # for this shard
     episodes_skipped: collections.Counter  # reason -> episodes, found while reading the folders
     windows_skipped: SkipCounter  # reason -> windows, found while building samples (this process)
+    pad_id: int  # the tokenizer's pad id (what pad_batch fills input_ids with)
+
+
+# What each batch key is padded with (windows.collate's values); input_ids take the tokenizer's pad id.
+PAD_VALUES = {"labels": windows.IGNORE_INDEX, "attention_mask": False, "positions": 0, "visual_index": -1,
+              "frames": 0, "frame_mask": False}
+
+
+def pad_batch(batch: dict, shapes: dict[str, tuple[int, ...]], pad_id: int | None) -> dict:
+    """`batch` with every array right-padded to `shapes[key]` (same batch size, no dim smaller), filled as
+    windows.collate fills padding, so the result equals collating the same samples to the larger bucket."""
+    out = {}
+    for key, value in batch.items():
+        target = tuple(shapes.get(key, value.shape))
+        if target == value.shape:
+            out[key] = value
+            continue
+        if len(target) != value.ndim or target[0] != value.shape[0] or any(t < d for t, d in zip(target, value.shape)):
+            raise ValueError(f"batch key {key!r}: cannot pad shape {value.shape} to {target}")
+        fill = pad_id if key == "input_ids" else PAD_VALUES.get(key)
+        if fill is None:
+            raise ValueError(f"batch key {key!r}: no padding value known (shape {value.shape} -> {target})")
+        out[key] = np.pad(value, [(0, t - d) for t, d in zip(target, value.shape)], constant_values=fill)
+    return out
 
 
 def geometry_from_config(config) -> windows.WindowGeometry:
@@ -184,7 +217,7 @@ def make_train_pipeline(
     data = trajectories.load_trajectories(folders, verify_frames=verify_frames)
     specs = windows.window_specs([e.actions for e in data.episodes], [len(e.instructions) for e in data.episodes], geometry.num_frames)
     too_short = sum(len(e.actions) < windows.MIN_RAW_ACTIONS for e in data.episodes)
-    if too_short:  # §4.2: skipped as upstream does, counted but not an error
+    if too_short:  # docs/streamvln_facts.md, "Training windows": skipped as upstream does, counted but not an error
         data.skipped[f"fewer than {windows.MIN_RAW_ACTIONS} actions"] += too_short
     per_shard = len(specs) // shard_count
     if per_shard < batch_size:
@@ -201,7 +234,8 @@ def make_train_pipeline(
     skips = SkipCounter(max_consecutive=2 * per_shard)
     pad = special_ids(tokenizer).pad
     ds = grain.MapDataset.source(WindowSource(specs)).shuffle(seed=seed).repeat()
-    ds = ds[shard_index::shard_count].random_map(builder, seed=seed)
+    # random_map before the shard: a sample's rng is keyed by its global index, whatever the process count.
+    ds = ds.random_map(builder, seed=seed)[shard_index::shard_count]
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(1, min(4, 2 * batch_size)), prefetch_buffer_size=2 * batch_size))
     if config.data.num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=config.data.num_workers))
@@ -212,7 +246,7 @@ def make_train_pipeline(
             windows.collate, buckets=config.data.length_buckets, max_frames=geometry.max_frames, image_size=geometry.image_size, pad_id=pad
         ),
     )
-    return TrainPipeline(it, len(specs), per_shard // batch_size, data.skipped, skips)
+    return TrainPipeline(it, len(specs), per_shard // batch_size, data.skipped, skips, pad)
 
 
 def make_train_iterator(config, tokenizer, folders=None, batch_size=1, seed=None, shard_index=None, shard_count=None):

@@ -24,9 +24,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coordinator", help="multi-host: coordinator host:port (not needed on SLURM / TPU pods)")
     parser.add_argument("--num-processes", type=int, help="multi-host: number of processes")
     parser.add_argument("--process-id", type=int, help="multi-host: this process's index")
+    parser.add_argument("--multi-host", action="store_true",
+                        help="multi-host: always call jax.distributed.initialize() and let JAX detect the cluster "
+                             "(TPU VM pod slices, where nothing in the environment says so; launch/tpu_pod.sh)")
     parser.add_argument("--record-batches", action="store_true",
-                        help="store a hash of every batch in metrics.jsonl (to check that a resume sees the same data)")
+                        help="store a hash of every batch in metrics.jsonl, and each process's loss, batch hash and "
+                             "sample ids in batches/process-<i>.jsonl (to check what a resume or each process saw)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (log files only)")
+    parser.add_argument("--plan", metavar="PROCESSES,DEVICES",
+                        help="print the resolved config, data, tokenizer and output paths, the mesh and the batch "
+                             "split for PROCESSES processes of DEVICES devices each (0: unknown), check that the "
+                             "inputs exist, and exit without starting JAX (the launch scripts run this first)")
 
 
 def _tokenizer(args, config):
@@ -55,34 +63,108 @@ def _data_source(args, config):
                                     shard_index=jax.process_index(), shard_count=jax.process_count())
 
         return make, None, None, None
-    folders = [f for f in (args.data.split(",") if args.data else config.data.folders) if f]
+    folders = _folders(args, config)
     if not folders:
         raise UserError("no training data: pass --data DIR[,DIR...] or set data.folders (or use --synthetic)")
     from streamvln_jax.data.pipeline import make_train_pipeline
 
     tokenizer = _tokenizer(args, config)
     pipeline = make_train_pipeline(config, tokenizer, folders, batch_size=local, seed=config.data.seed)
-    return (lambda: iter(pipeline.dataset)), pipeline.batches_per_epoch, tokenizer, pipeline
+
+    def make():
+        import jax
+
+        from streamvln_jax.train.batches import AgreedShapes
+
+        it = iter(pipeline.dataset)
+        # Each process picks its batch's length bucket; several processes must agree on one per step.
+        return AgreedShapes(it, pipeline.pad_id) if jax.process_count() > 1 else it
+
+    return make, pipeline.batches_per_epoch, tokenizer, pipeline
+
+
+def _folders(args, config) -> list[str]:
+    return [f for f in (args.data.split(",") if args.data else config.data.folders) if f]
+
+
+def _load_config(args):
+    from streamvln_jax.config import load_config
+
+    overrides = list(args.overrides)
+    if args.out:
+        overrides.append(f"train.out_dir={args.out}")
+    return load_config(args.config, overrides)
+
+
+def plan(args: argparse.Namespace) -> list[str]:
+    """`key=value` lines of what a launch would run (paths absolute), or a UserError naming what is wrong."""
+    import os
+
+    from streamvln_jax.errors import UserError
+    from streamvln_jax.train.sharding import mesh_shape
+
+    try:
+        processes, devices = (int(v) for v in args.plan.split(","))
+    except ValueError:
+        raise UserError(f"--plan {args.plan!r}: expected PROCESSES,DEVICES (two integers)") from None
+    config = _load_config(args)
+    lines = [f"config={os.path.abspath(args.config) if args.config else '(defaults)'}"]
+    if args.synthetic:
+        lines.append("data=(synthetic)")
+    else:
+        folders = _folders(args, config)
+        if not folders:
+            raise UserError("no training data: pass --data DIR[,DIR...] or set data.folders")
+        for folder in folders:
+            if not os.path.isfile(os.path.join(folder, "annotations.json")):
+                raise UserError(f"data folder {os.path.abspath(folder)}: no annotations.json (missing, or not "
+                                "mounted here)")
+            lines.append(f"data={os.path.abspath(folder)}")
+        tokenizer = args.tokenizer or config.train.init_checkpoint
+        if not tokenizer:
+            raise UserError("no tokenizer: pass --tokenizer DIR or set train.init_checkpoint")
+        if not os.path.isdir(tokenizer):
+            raise UserError(f"tokenizer folder {os.path.abspath(tokenizer)} does not exist")
+        lines.append(f"tokenizer={os.path.abspath(tokenizer)}")
+    if config.train.init_checkpoint and not os.path.isdir(config.train.init_checkpoint):
+        raise UserError(f"train.init_checkpoint={config.train.init_checkpoint} does not exist")
+    lines.append(f"out_dir={os.path.abspath(config.train.out_dir)}")
+    batch = config.train.batch_size
+    if processes > 0:
+        if batch % processes:
+            raise UserError(f"train.batch_size={batch} must divide by the {processes} processes")
+        lines.append(f"processes={processes} (train.batch_size={batch}: {batch // processes} per process)")
+    if processes > 0 and devices > 0:
+        shape = mesh_shape(config.mesh, processes * devices)
+        lines.append(f"devices={processes * devices} ({devices} per process)")
+        lines.append("mesh=" + " x ".join(f"{n}={v}" for n, v in zip(("data", "fsdp", "tensor"), shape)))
+        split = shape[0] * shape[1] * config.train.grad_accum
+        if batch % split:
+            raise UserError(f"train.batch_size={batch} must divide by grad_accum x data x fsdp = {split}")
+    else:
+        lines.append(f"mesh=data={config.mesh.data} x fsdp={config.mesh.fsdp} x tensor={config.mesh.tensor} "
+                     "(-1: the remaining devices)")
+    return lines
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plan:
+        print("\n".join(plan(args)))
+        return 0
     from streamvln_jax.train import sharding
 
-    sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id)  # before any device use
+    # before any device use
+    sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id, args.multi_host)
 
     import logging
 
     import jax
 
-    from streamvln_jax.config import load_config
     from streamvln_jax.train.trainer import RunOptions, run_training, schedule_steps
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("streamvln_jax").setLevel(logging.INFO)  # ours at INFO; orbax/absl stay quiet
-    overrides = list(args.overrides)
-    if args.out:
-        overrides.append(f"train.out_dir={args.out}")
-    config = load_config(args.config, overrides)
+    config = _load_config(args)
     make_iterator, per_epoch, tokenizer, pipeline = _data_source(args, config)
     options = RunOptions(total_steps=schedule_steps(config, per_epoch), stop_after=args.stop_after,
                          peak_flops=args.peak_tflops * 1e12 if args.peak_tflops else None,

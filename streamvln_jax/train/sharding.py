@@ -1,4 +1,4 @@
-"""Mesh, logical-axis rules and multi-host set-up (DESIGN principle 3: one rules table).
+"""Mesh, logical-axis rules and multi-host set-up (one rules table maps every logical axis to the mesh).
 
 Logical axes come from model/params.py (`logical_axes(cfg)`); this module maps them to the mesh axes
 (data, fsdp, tensor). Params and optimizer state are FSDP-sharded on `embed`; heads / kv_heads / mlp / vocab go
@@ -127,10 +127,11 @@ def _launched_by_cluster() -> bool:
 
 
 def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
-                           process_id: int | None = None) -> bool:
+                           process_id: int | None = None, auto: bool = False) -> bool:
     """Start multi-host JAX when needed. Explicit arguments win (or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
-    JAX_PROCESS_ID); on SLURM and TPU pods `jax.distributed.initialize()` discovers them. Returns True when
-    running multi-process. Must run before any other JAX call touches the devices."""
+    JAX_PROCESS_ID); under SLURM with several tasks, or with `auto` (TPU VM pods, whose workers learn their
+    place from the metadata server, not the environment), `jax.distributed.initialize()` discovers them.
+    Returns True when running multi-process. Must run before any other JAX call touches the devices."""
     coordinator_address = coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS") or None
     if num_processes is None and os.environ.get("JAX_NUM_PROCESSES"):
         num_processes = int(os.environ["JAX_NUM_PROCESSES"])
@@ -141,10 +142,19 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
             raise UserError("multi-host: a coordinator address needs --num-processes and --process-id too")
         jax.distributed.initialize(coordinator_address, num_processes, process_id)
         return True
-    if _launched_by_cluster():
+    if auto or _launched_by_cluster():
         jax.distributed.initialize()
         return True
     return False
+
+
+def describe_process() -> str:
+    """This process's place in the job: index, count, host, its devices among all."""
+    import socket
+
+    local = [d.id for d in jax.local_devices()]
+    return (f"process {jax.process_index()} of {jax.process_count()} on {socket.gethostname()}: "
+            f"{jax.local_device_count()} local {jax.default_backend()} devices {local} of {jax.device_count()}")
 
 
 def describe(mesh: Mesh) -> str:

@@ -26,6 +26,7 @@ from streamvln_jax.train import monitor
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax.train import sharding as shd
 from streamvln_jax.train import step as step_lib
+from streamvln_jax.train.batches import AgreedShapes
 
 log = logging.getLogger(__name__)
 
@@ -106,10 +107,13 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
     iterator = make_iterator()
     if not (hasattr(iterator, "get_state") and hasattr(iterator, "set_state")):
         raise UserError("the data iterator must be checkpointable (get_state / set_state), like grain's")
+    if jax.process_count() > 1 and not isinstance(iterator, AgreedShapes):
+        iterator = AgreedShapes(iterator, pad_id=None)  # fixed-shape sources: checks that the shapes agree
     state, resumed = _restore_or_init(config, mesh, optimizer, shardings, checkpoints, iterator)
     start = int(jax.device_get(state.step))
     stop = min(options.total_steps, options.stop_after or options.total_steps)
-    log.info("mesh %s, steps %d..%d of %d", shd.describe(mesh), start, stop, options.total_steps)
+    log.info("%s; mesh %s; steps %d..%d of %d", shd.describe_process(), shd.describe(mesh), start, stop,
+             options.total_steps)
     peak = options.peak_flops or monitor.peak_flops(jax.devices()[0].device_kind)
     vision_trains = "vision" in opt_lib.trainable_parts(config.train)
     logger = monitor.MetricsLogger(out_dir, options.total_steps, start, primary, options.progress)
@@ -142,12 +146,31 @@ def _finish_step(config, logger, pending, mesh, peak, vision_trains, options) ->
     jax.block_until_ready(device_metrics)
     metrics = _step_metrics(config, device_metrics, host_batch, time.perf_counter() - began, mesh.devices.size,
                             peak, vision_trains)
+    show = step % max(1, config.train.log_every) == 0
     if options.record_batches:
         from streamvln_jax.train.synthetic import fingerprint
 
         metrics["batch"] = fingerprint(step_lib.select_batch(host_batch))
-    logger.log(step, metrics, show=step % max(1, config.train.log_every) == 0)
+        _record_process_batch(logger.out_dir, step, metrics, host_batch)
+    logger.log(step, metrics, show=show)
+    if show and not options.progress and ckpt_lib.is_primary():  # no bar: a log line instead
+        log.info("step %d: loss %.4f, lr %.3g, grad_norm %.3g, %.0f tokens/s, %.2f s/step", step, metrics["loss"],
+                 metrics.get("lr", float("nan")), metrics.get("grad_norm", float("nan")), metrics["tokens_per_s"],
+                 metrics["step_time"])
     return {step: metrics["loss"]}
+
+
+def _record_process_batch(out_dir: Path, step: int, metrics: dict, host_batch: dict) -> None:
+    """out_dir/batches/process-<i>.jsonl: what this process saw and computed at each step (tests, debugging)."""
+    import json
+
+    record = {"step": step, "loss": metrics["loss"], "batch": metrics["batch"]}
+    if "sample_ids" in host_batch:
+        record["sample_ids"] = [list(map(int, row)) for row in host_batch["sample_ids"]]
+    path = out_dir / "batches" / f"process-{jax.process_index()}.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
 
 
 def write_final_model(out_dir: Path, config: Config, params: dict, tokenizer: Any = None) -> None:
@@ -164,7 +187,8 @@ def write_final_model(out_dir: Path, config: Config, params: dict, tokenizer: An
 
 
 def schedule_steps(config: Config, batches_per_epoch: int | None) -> int:
-    """train.steps, or one epoch of this process's batches when it is 0 (REFERENCE §4.8: one epoch)."""
+    """train.steps, or one epoch of this process's batches when it is 0
+    (docs/streamvln_facts.md, "Training hyper-parameters": one epoch)."""
     if config.train.steps > 0:
         return config.train.steps
     if not batches_per_epoch:

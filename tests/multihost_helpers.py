@@ -1,0 +1,82 @@
+"""Shared by the multi-process training tests: real GridWorld-CE trajectories (made once per session with the
+CLI, as a user would), the tiny config of those runs, and a JAX compilation cache shared by every run of the
+session (the runs compile the same programs; only the first pays)."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+from train_helpers import ROOT, TINY
+
+STEPS = 4
+# Short windows (8 steps, 2 memory frames, 4 frame slots): 176-248 tokens on the collected data, so two buckets
+# split them and processes often disagree. A constant LR (no warm-up, min = peak). tensor=2 and fsdp=2 shard the
+# params over both processes.
+OVERRIDES = ["data.num_frames=8", "agent.memory_frames=2", "data.max_frames_per_sample=4",
+             "data.length_buckets=[232,256]", "data.augment=false", "train.batch_size=4", "train.warmup_ratio=0",
+             "train.min_learning_rate=1e-3", "train.log_every=1", "mesh.data=1", "mesh.fsdp=2", "mesh.tensor=2",
+             f"train.steps={STEPS}", "train.checkpoint_every=2", "train.keep_checkpoints=0"]
+VENV_BIN = os.path.dirname(sys.executable)
+
+
+def gridworld_data(tmp_path_factory) -> tuple[str, str]:
+    """(trajectory folder, tokenizer folder): make-episodes --scenes 3 --episodes-per-scene 3, then collect."""
+    root = tmp_path_factory.getbasetemp() / "gridworld_ce"
+    traj, tok = root / "trajectories", root / "tokenizer"
+    if (traj / "annotations.json").exists() and (tok / "tokenizer.json").exists():
+        return str(traj), str(tok)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    cli = [sys.executable, "-m", "streamvln_jax.cli"]
+    for cmd in (["make-episodes", "--out", str(root / "episodes"), "--scenes", "3", "--episodes-per-scene", "3"],
+                ["collect", "--config", TINY, "--episodes", str(root / "episodes/episodes/train/train.json.gz"),
+                 "--out", str(traj), "--no-progress"]):
+        proc = subprocess.run(cli + cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    from streamvln_jax.sim.episodes_gen import instruction_corpus
+    from streamvln_jax.text.tokenizer import build_tiny_tokenizer
+
+    build_tiny_tokenizer(instruction_corpus(), vocab_size=1024, out_dir=str(tok))
+    return str(traj), str(tok)
+
+
+def run_env(tmp_path_factory, **extra: str) -> dict:
+    """The caller's environment without the test process's device flags, with the session's compilation cache."""
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
+    env.update(JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.getbasetemp() / "jax_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1",
+               TOKENIZERS_PARALLELISM="false")
+    env.update(extra)
+    return env
+
+
+def free_port(low: int = 20000, high: int = 60000) -> int:
+    for _ in range(200):
+        port = random.randint(low, high)
+        with socket.socket() as s:
+            try:
+                s.bind(("localhost", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free port")
+
+
+def process_records(out: str | Path) -> dict[int, dict[int, dict]]:
+    """process index -> step -> {loss, batch, sample_ids} (train --record-batches; a resume appends, last wins)."""
+    records = {}
+    for path in sorted(Path(out).glob("batches/process-*.jsonl")):
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        records[int(path.stem.split("-")[1])] = {r["step"]: r for r in rows}
+    return records
+
+
+def losses(out: str | Path) -> dict[int, float]:
+    from streamvln_jax.train.monitor import read_metrics
+
+    return {r["step"]: r["loss"] for r in read_metrics(Path(out) / "metrics.jsonl")}
