@@ -7,10 +7,10 @@ Writes DIR/annotations.json + DIR/images/<scene>_<dataset>_<id:06d>/{rgb/NNN.jpg
 (docs/data_format.md), which the training pipeline reads unchanged. Frames are rendered at the config's
 sim.height x sim.width (configs/tiny.yaml: 112x112; `sim.height=480 sim.width=640` gives the release's 640x480).
 
-Collection is incremental: each finished trajectory is indexed at once (DIR/collect_log.jsonl, then
-annotations.json rewritten atomically), so a killed run loses only the episode in progress, and rerunning the
-same command continues where it stopped. A rerun into an existing folder extends it and never rewrites what is
-there (CollectionLog).
+Collection is incremental: each finished trajectory is indexed at once in DIR/collect_log.jsonl, and
+annotations.json is rewritten from it atomically (see INDEX_COST), so a killed run loses only the episode in
+progress, and rerunning the same command continues where it stopped. A rerun into an existing folder extends
+it and never rewrites what is there (CollectionLog).
 """
 
 from __future__ import annotations
@@ -21,6 +21,10 @@ import os
 
 from streamvln_jax.eval.cli import DEFAULT_CONFIG, default_scenes_dir
 
+# annotations.json is rewritten after a trajectory unless the last rewrite took over 1/INDEX_COST of the time
+# since: every trajectory for small folders, rewrites at most ~5% of the run for large ones (about 0.3 s for
+# 10,000 records). The collection log, appended per trajectory, is what resuming reads.
+INDEX_COST = 20
 MAX_ACTIONS = 498  # docs/streamvln_facts.md, "Trajectory data": the generator skips episodes with more actions
 
 
@@ -140,6 +144,8 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
     so a rerun after a crash continues where it stopped, and a rerun with more episodes extends the folder.
     Nothing indexed is ever rewritten: an episode logged with other settings, or a video folder that no index
     knows and no log of this folder explains, is a UserError."""
+    import time
+
     import numpy as np
     from tqdm import tqdm
 
@@ -165,6 +171,7 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
         env = core.EnvParams.from_config(config.sim, render=True)
         store = SceneStore(scenes_dir, [episodes[i].scene_id for i in todo])
         stepper = _Stepper(env)
+        index_due = 0.0  # monotonic time after which annotations.json is rewritten
         for index in tqdm(todo, desc="collect", unit="episode", disable=not progress):
             episode, video = episodes[index], videos[index]
             scene = core.to_device(store[episode.scene_id])
@@ -179,8 +186,13 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
             record = write_episode(log.staging(), _record_id(episode, index), video, rgb, actions,
                                    [episode.instruction], depth, poses)
             log.add(episode, video, settings, record)
-            write_annotations(out_dir, log.records())
             stats.written += 1
+            if time.monotonic() >= index_due:
+                started = time.monotonic()
+                write_annotations(out_dir, log.records())
+                index_due = time.monotonic() + INDEX_COST * (time.monotonic() - started)
+        if log.records():
+            write_annotations(out_dir, log.records())
         log.finish()
     if not log.records():
         raise UserError(f"collect: no trajectory written to {out_dir} ({stats.skipped_long} skipped as too long)")
@@ -213,9 +225,9 @@ class CollectionLog:
     """The collection log of one trajectory folder: `collect_log.jsonl`, one JSON line per finished episode
     (written with its annotation record, or skipped), appended and fsynced when the episode is done. It is the
     commit point: a trajectory's frames are written to `.collect_partial/` and moved into place before its line
-    is appended, and annotations.json is rebuilt from the records (atomically) after every line, so a kill at
-    any moment loses at most the episode in progress and leaves annotations.json listing only complete
-    trajectories. A torn last line (a kill mid-append) is dropped on the next run."""
+    is appended, and annotations.json is rebuilt from the records (atomically), so a kill at any moment loses
+    at most the episode in progress and leaves annotations.json listing only complete trajectories. The next
+    run drops a torn last line (a kill mid-append) and brings a lagging annotations.json up to the log."""
 
     NAME = "collect_log.jsonl"
     PARTIAL = ".collect_partial"
@@ -247,7 +259,7 @@ class CollectionLog:
             import shutil
 
             shutil.rmtree(partial)  # trajectories killed mid-write: never indexed, collected again
-        if self.entries:
+        if self.entries and self.records():
             from streamvln_jax.data.trajectories import write_annotations
 
             write_annotations(self.folder, self.records())  # a kill between a log line and the index rewrite

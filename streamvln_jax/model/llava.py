@@ -5,16 +5,34 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from streamvln_jax.config import ModelConfig
 from streamvln_jax.model.projector import project_and_pool
 from streamvln_jax.model.siglip import vision_tower
 
 
+# SigLIP's input for each byte value as transformers' image processor computes it (docs/streamvln_facts.md, "Image
+# preprocessing"): x * (1/255) in float64, cast to float32, then (x - 0.5) / 0.5 in float32. A 256-entry table
+# makes training and inference bit-identical on every backend (XLA may rewrite or fuse the arithmetic differently
+# in each program it compiles).
+PIXEL_VALUES = ((np.arange(256) * (1 / 255)).astype(np.float32) - np.float32(0.5)) / np.float32(0.5)
+
+
+def normalize_pixels(pixels):
+    """uint8 pixels -> float32 in [-1, 1] by PIXEL_VALUES; NumPy in, NumPy out; JAX in, JAX out."""
+    if isinstance(pixels, np.ndarray):
+        return PIXEL_VALUES[pixels]
+    return jnp.asarray(PIXEL_VALUES)[pixels]
+
+
 def encode_frames(cfg: ModelConfig, params: dict, pixels: jax.Array) -> jax.Array:
-    """pixels float32 [N, S, S, 3] normalised to [-1, 1] -> visual tokens [N, tokens_per_frame, hidden].
+    """pixels uint8 [N, S, S, 3] (normalised here, the one place) -> visual tokens [N, tokens_per_frame, hidden].
+    Float pixels are taken as SigLIP input already in [-1, 1] (the parity tests feed the reference's own input).
 
     Tower -> projector on all patches -> 2x2 bilinear pooling (REFERENCE Part I §1)."""
+    if pixels.dtype == jnp.uint8:
+        pixels = normalize_pixels(pixels)
     return project_and_pool(cfg, params, vision_tower(cfg, params, pixels))
 
 
