@@ -19,6 +19,21 @@ class ConfigError(ValueError):
     """A config file or override is malformed; the message names the file and key."""
 
 
+# The allowed values of the enum-like keys, checked when a config loads (`from_dict`); the modules that use a
+# value take its tuple from here.
+DTYPES = ("bfloat16", "float16", "float32")
+REMAT_POLICIES = ("none", "full", "dots")  # model.layers.remat_policy
+PROMPT_STYLES = ("train", "official_eval")  # the keys of the dialogue's MEMORY_PHRASES
+PRUNING_MODES = ("none", "memory", "all")
+DEPTH_REDUCTIONS = ("center", "median", "mean")  # agent.pruning
+TUNABLE_PARTS = ("mm_vision_tower", "mm_mlp_adapter", "mm_language_model")  # train.optimizer
+
+
+def choice(default: Any, choices: tuple) -> Any:
+    """A field whose value (or, for a tuple field, each element) must be one of `choices`."""
+    return field(default=default, metadata={"choices": choices})
+
+
 @dataclass(frozen=True)
 class VisionConfig:
     # SigLIP so400m as LLaVA-Video builds it
@@ -66,9 +81,9 @@ class ModelConfig:
     # 2x2 bilinear pooling after the projector; the stride is hard-coded to 2 upstream
     # (docs/streamvln_facts.md, "Projector and pooling").
     pool_stride: int = 2
-    dtype: str = "bfloat16"  # activations
-    param_dtype: str = "bfloat16"  # weights as stored and used at inference
-    remat: str = "none"  # none | full | dots: rematerialisation policy of the layer scan (training)
+    dtype: str = choice("bfloat16", DTYPES)  # activations
+    param_dtype: str = choice("bfloat16", DTYPES)  # weights as stored and used at inference
+    remat: str = choice("none", REMAT_POLICIES)  # rematerialisation policy of the layer scan (training)
 
     @property
     def pooled_grid(self) -> int:
@@ -88,19 +103,19 @@ class AgentConfig:
     memory_frames: int = 8
     cache_capacity: int = 4096
     frame_store_capacity: int = 128  # stored frames per row; halved uniformly when full
-    prompt_style: str = "train"  # train | official_eval (docs/streamvln_facts.md, "Quirks of the official code")
+    prompt_style: str = choice("train", PROMPT_STYLES)  # docs/streamvln_facts.md, "Quirks of the official code"
     # 1.05 reproduces the released generation_config (docs/streamvln_facts.md, "Decoding")
     repetition_penalty: float = 1.0
     # the instruction's share of a window start; real R2R val_seen needs at most 112 (tests/test_text_qwen2.py)
     max_instruction_tokens: int = 256
     seed: int = 0
-    pruning: str = "none"  # none | memory | all (docs/streamvln_facts.md, "Voxel pruning")
+    pruning: str = choice("none", PRUNING_MODES)  # docs/streamvln_facts.md, "Voxel pruning"
     # 0.15 m, stride 16: 26.5% of memory / 30.3% of visual tokens pruned on GridWorld-CE (paper: 28% / 32%),
     # tools/bench_pruning.py; docs/pruning.md
     voxel_size: float = 0.15
     prune_stride: int = 16
     prune_threshold: float = 0.1
-    depth_reduce: str = "center"
+    depth_reduce: str = choice("center", DEPTH_REDUCTIONS)
     max_depth: float = 10.0
     # The window-start prefill runs at the shortest of this many fixed chunk lengths that holds its kept tokens
     # (pruned and absent memory tokens compacted away); 1 = always the full length. docs/pruning.md
@@ -142,8 +157,8 @@ class TrainConfig:
     b1: float = 0.9
     b2: float = 0.999
     eps: float = 1e-8
-    tunable_parts: tuple[str, ...] = ("mm_vision_tower", "mm_mlp_adapter", "mm_language_model")
-    master_dtype: str = "float32"
+    tunable_parts: tuple[str, ...] = choice(TUNABLE_PARTS, TUNABLE_PARTS)
+    master_dtype: str = choice("float32", DTYPES)
     seed: int = 42
     checkpoint_every: int = 500
     keep_checkpoints: int = 3
@@ -232,7 +247,16 @@ def from_dict(cls: type, data: dict, where: str = "config") -> Any:
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; known keys are {sorted(names)}")
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    for f in dataclasses.fields(cls):
+        if f.name in kwargs and "choices" in f.metadata:
+            _check_choice(kwargs[f.name], f.metadata["choices"], f"{where}.{f.name}")
     return cls(**kwargs)
+
+
+def _check_choice(value: Any, choices: tuple, where: str) -> None:
+    for v in value if isinstance(value, tuple) else (value,):
+        if v not in choices:
+            raise ConfigError(f"{where}: {v!r} is not one of {', '.join(choices)}")
 
 
 def to_dict(cfg: Any) -> dict:

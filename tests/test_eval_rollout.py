@@ -91,3 +91,17 @@ def test_mask_after_stop():
 @pytest.mark.parametrize("max_steps,turns", [(500, 125), (40, 10), (41, 11)])
 def test_num_turns(max_steps, turns):
     assert rollout.num_turns(max_steps) == turns
+
+
+@pytest.mark.parametrize("spec,actions_per_turn,max_steps", [("oracle", 2, 60), ("agent", 3, 30)])
+def test_actions_per_turn_from_the_config(spec, actions_per_turn, max_steps):
+    """agent.actions_per_turn other than 4: turns of that many actions, jitted equal to imperative."""
+    episodes = [all_episodes()[i] for i in (0, 5)]
+    overrides = [f"sim.max_steps={max_steps}", f"agent.actions_per_turn={actions_per_turn}"]
+    jitted, reference, (program, _) = run_both(checkpoint(True) if spec == "agent" else spec, overrides, episodes,
+                                               batch_size=2)
+    assert_same(jitted, reference)
+    assert program.policy.chunk == actions_per_turn
+    assert program.turns == rollout.num_turns(max_steps, actions_per_turn) == -(-max_steps // actions_per_turn)
+    if spec == "agent":
+        assert all(r["steps"] == max_steps for r in jitted)  # never_stop: runs to the step limit

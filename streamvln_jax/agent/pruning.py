@@ -15,9 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from streamvln_jax.config import DEPTH_REDUCTIONS
+
 AXIS_BITS = 10  # per axis: voxel cells in [-2^9, 2^9) are packed collision-free into 30 bits
 AXIS_HALF = 1 << (AXIS_BITS - 1)
-REDUCTIONS = ("center", "median", "mean")
+REDUCTIONS = DEPTH_REDUCTIONS  # agent.depth_reduce, checked when a config loads
 
 
 def valid_depth(depth: jax.Array, max_depth: float) -> jax.Array:

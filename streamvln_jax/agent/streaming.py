@@ -23,10 +23,9 @@ import numpy as np
 from streamvln_jax.agent import core
 from streamvln_jax.agent.pruning import REDUCTIONS
 from streamvln_jax.agent.prompts import make_layout, pad_ids, start_variants, turn_variants
-from streamvln_jax.config import AgentConfig, Config
+from streamvln_jax.config import PROMPT_STYLES, AgentConfig, Config
 from streamvln_jax.data.image import preprocess_rgb
 
-PROMPT_STYLES = ("train", "official_eval")
 
 
 class StreamingAgent:

@@ -1,13 +1,15 @@
 """Host-side image preprocessing (REFERENCE Part I §1.2) and the training augmentation (§4.5).
 
-Frames are kept as uint8 [S,S,3] on the host and in batches; `normalize_pixels` turns them into SigLIP inputs
-on the device (or on the host), so batches stay 4x smaller than float32 pixels.
+Frames are kept as uint8 [S,S,3] on the host and in batches; `encode_frames` turns them into SigLIP inputs
+(model.llava.normalize_pixels) on the device, so batches stay 4x smaller than float32 pixels.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from PIL import Image, ImageEnhance, ImageOps
+
+from streamvln_jax.model.llava import normalize_pixels  # noqa: F401  (the one definition; encode_frames applies it)
 
 
 def to_pil_rgb(image) -> Image.Image:

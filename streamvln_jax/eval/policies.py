@@ -1,11 +1,11 @@
 """Policies for evaluation, each in two forms that must agree step for step:
 
 * a pure, batched form for the jitted rollout (`eval.rollout`): a hashable dataclass (the static argument) with
-  `turn(params, state, inputs) -> (state, chunk int32 [B, 4])`, one chunk of up to 4 actions per turn, -1 = no
+  `turn(params, state, inputs) -> (state, chunk int32 [B, chunk])`, up to `chunk` actions per turn, -1 = no
   action (only after a STOP). Its state is a pytree built on the host by `initial_state`.
 * an imperative form for the Python loop over `GridEnv` (`eval.runner.run_imperative`), one episode at a time.
 
-Policies: the streaming agent (one agent turn = up to 4 actions), the oracle (habitat's greedy geodesic follower,
+Policies: the streaming agent (one agent turn = up to agent.actions_per_turn actions), the oracle (habitat's greedy geodesic follower,
 REFERENCE Part II §3), and random (seeded; uniform over the 4 actions, STOP included, so most random episodes end
 early with a STOP: a floor for SR, not a wanderer).
 """
@@ -20,9 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from streamvln_jax.config import AgentConfig
 from streamvln_jax.sim import core, oracle
 
-CHUNK = 4  # actions per turn (REFERENCE Part I §5.3: num_future_steps = 4)
+# Actions per turn (a policy's `chunk`): config.agent.actions_per_turn, whose default is the paper's 4.
+DEFAULT_CHUNK = AgentConfig.actions_per_turn
 NO_ACTION = -1
 
 
@@ -46,7 +48,7 @@ def episode_seed(seed: int, scene_id: str, episode_id: str) -> int:
 
 
 def mask_after_stop(chunk: jax.Array) -> jax.Array:
-    """-1 for every entry after the first STOP (0) of each row: chunk int32 [..., 4]."""
+    """-1 for every entry after the first STOP (0) of each row: chunk int32 [..., chunk]."""
     stopped_before = jnp.cumsum(chunk == core.STOP, axis=-1) - (chunk == core.STOP)
     return jnp.where(stopped_before > 0, NO_ACTION, chunk)
 
@@ -61,6 +63,7 @@ class OraclePolicy:
 
     env: core.EnvParams
     goal_radius: float = 0.25
+    chunk: int = DEFAULT_CHUNK
     needs_rgb = False
     needs_depth = False
 
@@ -80,7 +83,7 @@ class OraclePolicy:
                 sim, _, _ = core.step(quiet, scene, episode, sim, jnp.maximum(action, 0))
                 return (sim, ostate), action
 
-            (_, ostate), actions = jax.lax.scan(body, (sim, ostate), None, length=CHUNK)
+            (_, ostate), actions = jax.lax.scan(body, (sim, ostate), None, length=self.chunk)
             return ostate, actions
 
         return jax.vmap(plan)(inputs.scenes, inputs.episodes, inputs.sim, state)
@@ -89,16 +92,17 @@ class OraclePolicy:
 # ------------------------------------------------------------------------------------------------ random
 
 
-def random_chunk(seed: jax.Array, turn: jax.Array) -> jax.Array:
-    """The random policy's chunk for one row: 4 uniform draws over {0,1,2,3}, -1 after a STOP."""
+def random_chunk(seed: jax.Array, turn: jax.Array, length: int = DEFAULT_CHUNK) -> jax.Array:
+    """The random policy's chunk for one row: `length` uniform draws over {0,1,2,3}, -1 after a STOP."""
     key = jax.random.fold_in(jax.random.key(seed.astype(jnp.uint32)), turn)
-    return mask_after_stop(jax.random.randint(key, (CHUNK,), 0, 4, dtype=jnp.int32))
+    return mask_after_stop(jax.random.randint(key, (length,), 0, 4, dtype=jnp.int32))
 
 
 @dataclasses.dataclass(frozen=True)
 class RandomPolicy:
     """Uniform random actions, STOP allowed, seeded per episode (`episode_seed`) and turn."""
 
+    chunk: int = DEFAULT_CHUNK
     needs_rgb = False
     needs_depth = False
 
@@ -106,7 +110,7 @@ class RandomPolicy:
         return jnp.asarray(seeds, jnp.uint32)
 
     def turn(self, params, state, inputs: TurnInputs):
-        return state, jax.vmap(random_chunk, in_axes=(0, None))(state, inputs.turn)
+        return state, jax.vmap(random_chunk, in_axes=(0, None, None))(state, inputs.turn, self.chunk)
 
 
 # ------------------------------------------------------------------------------------------------ agent
@@ -131,6 +135,10 @@ class AgentPolicy:
     @property
     def needs_depth(self) -> bool:
         return self.agent.static.agent.pruning != "none"
+
+    @property
+    def chunk(self) -> int:
+        return self.agent.static.agent.actions_per_turn
 
     def initial_state(self, episodes, seeds, instructions: Sequence[str]):
         state = self.agent.reset(list(instructions))
@@ -190,12 +198,15 @@ def pruning_counts(st, agent_state, stepped: jax.Array) -> dict:
 class ImperativeOracle:
     """Queries `GridEnv.oracle_action` (the greedy follower, radius from the env) before every step."""
 
+    def __init__(self, chunk: int = DEFAULT_CHUNK):
+        self.chunk = chunk
+
     def begin(self, env, episode, seed: int) -> None:
         pass
 
     def play_turn(self, env, obs, turn: int) -> tuple[dict, list]:
         done = []
-        for _ in range(CHUNK):
+        for _ in range(self.chunk):
             if env.episode_over:
                 break
             action = env.oracle_action("greedy")
@@ -216,15 +227,16 @@ def play_chunk(env, obs, chunk) -> tuple[dict, list]:
 
 
 class ImperativeRandom:
-    def __init__(self):
-        self._chunk = jax.jit(random_chunk)
+    def __init__(self, chunk: int = DEFAULT_CHUNK):
+        self._chunk = jax.jit(random_chunk, static_argnums=2)
+        self._length = chunk
         self._seed = 0
 
     def begin(self, env, episode, seed: int) -> None:
         self._seed = seed
 
     def play_turn(self, env, obs, turn: int):
-        chunk = np.asarray(self._chunk(jnp.uint32(self._seed), jnp.int32(turn)))
+        chunk = np.asarray(self._chunk(jnp.uint32(self._seed), jnp.int32(turn), self._length))
         return play_chunk(env, obs, chunk)
 
 
@@ -275,29 +287,3 @@ def observation_geometry(env, obs) -> tuple:
     depth = np.asarray(obs["depth"], np.float32)[..., 0] * np.float32(params.max_depth)
     pose = np.asarray(camera_to_world(position, np.float32(quaternion_to_yaw(rotation)), params.camera_height))
     return depth, pose.astype(np.float32), intrinsics_matrix(params)
-
-
-# ------------------------------------------------------------------------------------------------ tiny checkpoints
-
-
-def write_random_checkpoint(path: str, model_config, seed: int = 0, scale: float = 0.1, never_stop: bool = False):
-    """A random checkpoint folder that `eval --policy PATH` and `collect --policy PATH` load: model.yaml + params/
-    (model.save_pretrained) + a tiny tokenizer trained on the GridWorld-CE instruction corpus.
-
-    never_stop: STOP's lm_head column is zeroed and LEFT's set to minus FORWARD's, so greedy decoding never picks
-    STOP (max(FORWARD, LEFT) >= 0): episodes run to the step limit, which exercises window starts and memory."""
-    from streamvln_jax import model as M
-    from streamvln_jax.sim.episodes_gen import instruction_corpus
-    from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer
-    from streamvln_jax.train.step import host_init_params
-
-    tokenizer = build_tiny_tokenizer(instruction_corpus(), vocab_size=model_config.llm.vocab_size, out_dir=path)
-    params = host_init_params(model_config, seed, model_config.param_dtype, scale=scale)
-    if never_stop:
-        stop, forward, left, _ = action_token_ids(tokenizer)
-        head = np.array(params["llm"]["lm_head"])
-        head[:, stop] = 0.0
-        head[:, left] = -head[:, forward]
-        params = {**params, "llm": {**params["llm"], "lm_head": head}}
-    M.save_pretrained(path, model_config, params)
-    return path

@@ -23,7 +23,7 @@ import numpy as np
 
 from streamvln_jax.errors import UserError
 from streamvln_jax.eval.metrics_jax import episode_metrics_jax
-from streamvln_jax.eval.policies import CHUNK, NO_ACTION, TurnInputs, episode_seed
+from streamvln_jax.eval.policies import DEFAULT_CHUNK, NO_ACTION, TurnInputs, episode_seed
 from streamvln_jax.sim import core
 from streamvln_jax.sim.geodesic import grid_graph
 from streamvln_jax.sim.geometry import camera_to_world, intrinsics_matrix
@@ -32,8 +32,9 @@ from streamvln_jax.sim.scene import Scene, load_scene, pad_scene
 GRID_MULTIPLE = 64  # grids are padded up to a multiple of this, so nearby scene sizes share an executable
 
 
-def num_turns(max_steps: int) -> int:
-    return math.ceil(max_steps / CHUNK)
+def num_turns(max_steps: int, chunk: int = DEFAULT_CHUNK) -> int:
+    """Turns of `chunk` actions that cover max_steps steps."""
+    return math.ceil(max_steps / chunk)
 
 
 class SceneStore:
@@ -115,7 +116,7 @@ def _compact(acted, *values):
 def rollout(env: core.EnvParams, policy, turns: int, policy_params, policy_state, scenes, episodes, valid):
     """Runs `turns` turns for every row. Returns a dict of device arrays:
     actions i32 [B, T] (executed actions, then -1), positions f32 [B, T+1, 3], geodesic f32 [B, T+1],
-    steps i32 [B], stopped bool [B], and `metrics` (episode_metrics_jax per row), T = 4 * turns."""
+    steps i32 [B], stopped bool [B], and `metrics` (episode_metrics_jax per row), T = policy.chunk * turns."""
     quiet = dataclasses.replace(env, render=False)
     v_reset = jax.vmap(lambda s, e: core.reset(quiet, s, e)[0])
     v_step = jax.vmap(lambda s, e, st, a: core.step(quiet, s, e, st, a)[0])
@@ -146,8 +147,8 @@ def rollout(env: core.EnvParams, policy, turns: int, policy_params, policy_state
         return (sim, state), outputs
 
     (sim, state), (actions, positions, geodesic, acted) = jax.lax.scan(turn, (sim, policy_state), jnp.arange(turns))
-    # [turns, 4, B, ...] -> [B, T, ...]
-    flat = lambda x: jnp.moveaxis(x.reshape((turns * CHUNK,) + x.shape[2:]), 0, 1)  # noqa: E731
+    # [turns, chunk, B, ...] -> [B, T, ...]
+    flat = lambda x: jnp.moveaxis(x.reshape((turns * x.shape[1],) + x.shape[2:]), 0, 1)  # noqa: E731
     acted, actions, positions, geodesic = _compact(*map(flat, (acted, actions, positions, geodesic)))
     start = jax.vmap(lambda e: jnp.asarray(e.start_position, jnp.float32))(episodes)
     positions = jnp.concatenate([start[:, None], positions], axis=1)
@@ -190,7 +191,7 @@ class Rollout:
         self.env = env
         self.policy = policy
         self.policy_params = policy_params
-        self.turns = num_turns(env.max_steps if max_steps is None else max_steps)
+        self.turns = num_turns(env.max_steps if max_steps is None else max_steps, policy.chunk)
         self._program = _program(env, policy, self.turns)
 
     @property

@@ -7,6 +7,7 @@ one episode at a time): the reference of the tests and the baseline of tools/ben
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 from typing import Iterable, Sequence
@@ -51,11 +52,14 @@ def build_policy(spec: str, config, batch_size: int, oracle_radius: float = 0.25
     """`oracle`, `random` or a checkpoint folder (model.yaml + params/ + tokenizer files)."""
     from streamvln_jax.eval import policies
 
+    chunk = config.agent.actions_per_turn
     if spec == "oracle":
         env = env_params_for(config, spec, False)
-        return PolicyBundle(spec, policies.OraclePolicy(env, oracle_radius), None, config, policies.ImperativeOracle)
+        return PolicyBundle(spec, policies.OraclePolicy(env, oracle_radius, chunk), None, config,
+                            functools.partial(policies.ImperativeOracle, chunk))
     if spec == "random":
-        return PolicyBundle(spec, policies.RandomPolicy(), None, config, policies.ImperativeRandom)
+        return PolicyBundle(spec, policies.RandomPolicy(chunk), None, config,
+                            functools.partial(policies.ImperativeRandom, chunk))
     return _checkpoint_policy(spec, config, batch_size)
 
 

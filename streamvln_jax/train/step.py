@@ -24,10 +24,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from streamvln_jax.config import Config, ModelConfig
 from streamvln_jax.model import decoder_hidden, embed_tokens, encode_frames, logits_from_hidden, splice_visual
 from streamvln_jax.model.params import abstract_params
+from streamvln_jax.text.dialogue import IGNORE_INDEX
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax.train import sharding as shd
 
-IGNORE_INDEX = -100
 LOGITS_CHUNK = 1024  # sequence positions per float32 logits chunk: B * 1024 * 152064 * 4 bytes at 7B
 
 # The batch contract of the data pipeline: key -> ndim (fixed shapes per bucket).
@@ -70,7 +70,7 @@ def forward_hidden(cfg: ModelConfig, params: dict, batch: dict, constrain=_no_co
     computed and never gathered), spliced into the token embeddings, one causal forward."""
     frames = batch["frames"]
     b, f, s = frames.shape[:3]
-    pixels = constrain(normalize_frames(frames.reshape(b * f, s, s, 3)))
+    pixels = constrain(frames.reshape(b * f, s, s, 3))  # uint8: encode_frames normalises on the device
     visual = constrain(encode_frames(cfg, params, pixels).reshape(b, f * cfg.tokens_per_frame, -1))
     embeds = constrain(splice_visual(embed_tokens(cfg, params, batch["input_ids"]), visual, batch["visual_index"]))
     return constrain(decoder_hidden(cfg, params, embeds, batch["attention_mask"], batch["positions"]))

@@ -14,9 +14,9 @@ import json
 import numpy as np
 
 from streamvln_jax.config import Config
+from streamvln_jax.text.dialogue import IGNORE_INDEX
 
 PAD_ID = 0
-IGNORE_INDEX = -100
 NUM_CLASSES = 4  # like the four actions
 
 
