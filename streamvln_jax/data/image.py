@@ -11,6 +11,8 @@ from PIL import Image, ImageEnhance, ImageOps
 
 from streamvln_jax.model.llava import normalize_pixels  # noqa: F401  (the one definition; encode_frames applies it)
 
+from streamvln_jax.model.llava import normalize_pixels  # noqa: F401  (the one definition; encode_frames applies it)
+
 
 def to_pil_rgb(image) -> Image.Image:
     if isinstance(image, Image.Image):
@@ -25,12 +27,6 @@ def preprocess_rgb(image, size: int) -> np.ndarray:
     """uint8 [H,W,3] or PIL -> uint8 [size,size,3]: PIL bicubic squash, no crop or pad (§1.2, §8.13).
     PIL's antialiased bicubic on uint8 rounds back to uint8, as the official processor does."""
     return np.asarray(to_pil_rgb(image).resize((size, size), Image.BICUBIC), dtype=np.uint8)
-
-
-def normalize_pixels(pixels):
-    """uint8 -> float32 in [-1, 1]: x/255, then (x - 0.5) / 0.5 (§1.2 steps 3-4). Works on numpy and jax arrays."""
-    x = pixels.astype("float32") / 255.0
-    return (x - 0.5) / 0.5
 
 
 def augment_frame(image, rng: np.random.Generator) -> Image.Image:

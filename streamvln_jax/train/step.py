@@ -25,6 +25,7 @@ from streamvln_jax.config import Config, ModelConfig
 from streamvln_jax.model import decoder_hidden, embed_tokens, encode_frames, logits_from_hidden, splice_visual
 from streamvln_jax.model.params import abstract_params
 from streamvln_jax.text.dialogue import IGNORE_INDEX
+from streamvln_jax.text.dialogue import IGNORE_INDEX
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax.train import sharding as shd
 
@@ -42,11 +43,6 @@ class TrainState(NamedTuple):
 
 
 # ------------------------------------------------------------------------------------------------ forward + loss
-
-
-def normalize_frames(frames: jax.Array) -> jax.Array:
-    # REFERENCE Part I §1.2: x/255, then (x - 0.5)/0.5 -> [-1, 1]; done on device to keep batches uint8.
-    return frames.astype(jnp.float32) * (2.0 / 255.0) - 1.0
 
 
 def _no_constraint(x: jax.Array) -> jax.Array:
