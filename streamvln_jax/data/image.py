@@ -11,8 +11,6 @@ from PIL import Image, ImageEnhance, ImageOps
 
 from streamvln_jax.model.llava import normalize_pixels  # noqa: F401  (the one definition; encode_frames applies it)
 
-from streamvln_jax.model.llava import normalize_pixels  # noqa: F401  (the one definition; encode_frames applies it)
-
 
 def to_pil_rgb(image) -> Image.Image:
     if isinstance(image, Image.Image):
