@@ -28,7 +28,7 @@ SUBCOMMANDS = {
 
 
 # Top-level modules of the `jax` extra: a missing one means a client-only install.
-FULL_INSTALL_MODULES = {"jax", "jaxlib", "flax", "optax", "orbax", "grain", "transformers", "tokenizers",
+FULL_INSTALL_MODULES = {"jax", "jaxlib", "optax", "orbax", "grain", "transformers", "tokenizers",
                         "safetensors", "PIL", "yaml", "tqdm", "imageio", "matplotlib", "scipy", "tensorboardX"}
 
 
