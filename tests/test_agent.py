@@ -9,6 +9,7 @@ import pytest
 
 from streamvln_jax import model as M
 from streamvln_jax.agent import StreamingAgent
+from streamvln_jax.agent import turn as agent_turn
 from streamvln_jax.config import load_config
 from streamvln_jax.testing import never_stop_head as never_stop
 from streamvln_jax.text import dialogue
@@ -90,8 +91,12 @@ _encode = jax.jit(lambda p, x: M.encode_frames(CFG.model, p, x))
 _full_hidden = jax.jit(lambda p, e, m: M.decoder_hidden(CFG.model, p, e, m))
 
 
-def test_cached_turns_equal_full_recomputation_across_windows(params, tokenizer):
+@pytest.mark.parametrize("passes", [False, True], ids=["one_pass", "prefill_in_passes"])
+def test_cached_turns_equal_full_recomputation_across_windows(params, tokenizer, passes, monkeypatch):
+    if passes:  # 32-token prefill passes (agent.turn.sub_chunk), as a large batch runs its window starts
+        monkeypatch.setattr(agent_turn, "PREFILL_TOKENS", 64)
     agent = StreamingAgent(CFG, params, tokenizer, batch_size=2)
+    assert (agent_turn.sub_chunk(agent.static, agent.static.start_chunk) < agent.static.start_chunk) == passes
     state = agent.reset(INSTRUCTIONS)
     turns = 20  # windows start at turns 0, 8 and 16: two boundaries
     logs = {0: [], 1: []}

@@ -252,13 +252,14 @@ def test_pruning_agent_no_recompiles_bounded_memory_and_store_thinning(tokenizer
     assert compiles == [], f"{len(compiles)} compilations after warm-up"
     assert sizes[0] == sizes[1]
     # Row 1 took turns 0..31 (every t with t % 5 != 4): 16 slots filled and halved after turns 15 and 30 ->
-    # stride 4, 8 frames; slot i holds its turn 4i, whose frame is the geometry of step t = turn + turn // 4.
+    # stride 4, 8 frames; logical slot i (physical slot store_map[i]) holds its turn 4i, whose frame is the
+    # geometry of step t = turn + turn // 4.
     count, stride = int(state.store_count[1]), int(state.store_stride[1])
     assert stride == 4 and count == 8
     origin = geometry_for(0)[1][:3, 3]
     for i in range(count):
         turn = i * stride
-        np.testing.assert_array_equal(np.asarray(state.store_voxels[1, i]),
+        np.testing.assert_array_equal(np.asarray(state.store_voxels[1, int(state.store_map[1, i])]),
                                       voxels_for(turn + turn // 4, origin, PRUNE["voxel_size"]))
     assert not bool(state.cache.overflow.any())
 

@@ -23,30 +23,25 @@ from streamvln_jax.model import kv_cache as kvc
 
 def store_frame(st: AgentStatic, state: AgentState, tokens: jax.Array, voxels: jax.Array) -> AgentState:
     """Keep the current turn's visual tokens (and their voxel ids) when the turn is on the store's stride; a full
-    store drops every other frame and doubles its stride, so memory stays bounded with uniform coverage."""
+    store drops every other frame and doubles its stride, so memory stays bounded with uniform coverage.
+
+    Frames never move: thinning permutes only the small logical -> physical slot map (the dropped frames'
+    slots become the free ones at its end), so the store is written in place, one frame per turn."""
     cap = st.agent.frame_store_capacity
     b = st.batch_size
     write = state.active & (state.turn % state.store_stride == 0)
-    slot = jnp.where(write, state.store_count, cap)  # out of range -> dropped
+    free = jnp.take_along_axis(state.store_map, jnp.minimum(state.store_count, cap - 1)[:, None], axis=1)[:, 0]
+    slot = jnp.where(write, free, cap)  # out of range -> dropped
     rows = jnp.arange(b)
     store = state.store_tokens.at[rows, slot].set(tokens.astype(state.store_tokens.dtype), mode="drop")
     store_vox = state.store_voxels.at[rows, slot].set(voxels, mode="drop")
     count = state.store_count + write.astype(jnp.int32)
     full = count >= cap
-
-    def halve(args):
-        store, store_vox, count, stride = args
-
-        def thin(x):  # slot i holds turn i*stride
-            kept = jnp.concatenate([x[:, ::2], x[:, 1::2]], axis=1)
-            return jnp.where(full.reshape((b,) + (1,) * (x.ndim - 1)), kept, x)
-
-        return thin(store), thin(store_vox), jnp.where(full, cap // 2, count), jnp.where(full, stride * 2, stride)
-
-    store, store_vox, count, stride = jax.lax.cond(full.any(), halve, lambda a: a,
-                                                   (store, store_vox, count, state.store_stride))
-    return dataclasses.replace(state, store_tokens=store, store_voxels=store_vox, store_count=count,
-                               store_stride=stride)
+    thinned = jnp.concatenate([state.store_map[:, ::2], state.store_map[:, 1::2]], axis=1)  # logical i <- 2i
+    return dataclasses.replace(state, store_tokens=store, store_voxels=store_vox,
+                               store_map=jnp.where(full[:, None], thinned, state.store_map),
+                               store_count=jnp.where(full, cap // 2, count),
+                               store_stride=jnp.where(full, state.store_stride * 2, state.store_stride))
 
 
 def memory_slots(st: AgentStatic, state: AgentState) -> jax.Array:
@@ -62,15 +57,21 @@ def memory_slots(st: AgentStatic, state: AgentState) -> jax.Array:
     return jnp.clip(turns // state.store_stride[:, None], 0, jnp.maximum(state.store_count - 1, 0)[:, None])
 
 
+def stored_slots(state: AgentState, logical: jax.Array) -> jax.Array:
+    """Physical store slots [B, N] of logical slots [B, N]."""
+    return jnp.take_along_axis(state.store_map, logical, axis=1)
+
+
 def memory_tokens(st: AgentStatic, state: AgentState) -> jax.Array:
     """[B, memory_frames * tpf, D]: the memory frames' visual tokens."""
-    frames = jnp.take_along_axis(state.store_tokens, memory_slots(st, state)[:, :, None, None], axis=1)
+    frames = jnp.take_along_axis(state.store_tokens, stored_slots(state, memory_slots(st, state))[:, :, None, None],
+                                 axis=1)
     return frames.reshape(st.batch_size, st.memory_tokens, -1)
 
 
 def memory_voxels(st: AgentStatic, state: AgentState) -> jax.Array:
     """[B, memory_frames, tpf] voxel ids of the memory frames; -1 (never kept) where the window has no memory."""
-    vox = jnp.take_along_axis(state.store_voxels, memory_slots(st, state)[:, :, None], axis=1)
+    vox = jnp.take_along_axis(state.store_voxels, stored_slots(state, memory_slots(st, state))[:, :, None], axis=1)
     return jnp.where((state.turn > 0)[:, None, None], vox, -1)
 
 

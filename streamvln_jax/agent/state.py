@@ -79,7 +79,8 @@ class AgentState:
     start_len: jax.Array  # [B, 2, P]
     turn_ids: jax.Array  # [P, turn_text - tail] later-turn ids by phrase (shared by all rows)
     turn_len: jax.Array  # [P]
-    store_tokens: jax.Array  # [B, C, tpf, D] visual tokens of stored turn frames
+    store_tokens: jax.Array  # [B, C, tpf, D] visual tokens of stored turn frames, at physical slots
+    store_map: jax.Array  # [B, C] int32 physical slot of logical slot i (the frame of turn i * stride)
     store_count: jax.Array  # [B] frames stored
     store_stride: jax.Array  # [B] a frame is stored every `stride` turns (doubles when the store fills)
     # Voxel pruning (docs/pruning.md); unused (-1) without pruning.
@@ -125,6 +126,7 @@ def init_state(st: AgentStatic, turn_ids: np.ndarray, turn_len: np.ndarray) -> A
         turn_ids=jnp.asarray(turn_ids, jnp.int32),
         turn_len=jnp.asarray(turn_len, jnp.int32),
         store_tokens=jnp.zeros((b, c, st.tpf, st.model.llm.hidden_size), dtype),
+        store_map=jnp.broadcast_to(jnp.arange(c, dtype=jnp.int32), (b, c)),
         store_count=jnp.zeros((b,), jnp.int32),
         store_stride=jnp.ones((b,), jnp.int32),
         store_voxels=jnp.full((b, c, st.tpf), -1, jnp.int32),
@@ -150,6 +152,8 @@ def reset_rows(st: AgentStatic, state: AgentState, rows: jax.Array, start_ids: j
         seed=pick(seed.astype(jnp.uint32), state.seed),
         start_ids=pick(start_ids, state.start_ids),
         start_len=pick(start_len, state.start_len),
+        store_map=pick(jnp.broadcast_to(jnp.arange(state.store_map.shape[1], dtype=jnp.int32), state.store_map.shape),
+                       state.store_map),
         store_count=pick(jnp.zeros_like(state.store_count), state.store_count),
         store_stride=pick(jnp.ones_like(state.store_stride), state.store_stride),
     )

@@ -6,8 +6,9 @@
     state, actions = agent.act(state, rgb, depth, pose, intrinsics)   # with agent.pruning = memory | all
     state = agent.reset_row(state, row, instruction)   # a new episode in one row
 
-The host tokenises (instructions at reset) and resizes frames (PIL bicubic, REFERENCE Part I §1.2); the device
-runs two executables: `reset_rows` and `agent_step`, both with the state donated.
+The host tokenises (instructions at reset) and resizes frames (PIL bicubic,
+docs/streamvln_facts.md, "Image preprocessing"); the device runs two
+executables: `reset_rows` and `agent_step`, both with the state donated.
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
-from streamvln_jax.agent import core
+from streamvln_jax.agent import core, sharding
 from streamvln_jax.agent.pruning import REDUCTIONS
 from streamvln_jax.agent.prompts import make_layout, pad_ids, start_variants, turn_variants
 from streamvln_jax.config import PROMPT_STYLES, AgentConfig, Config
@@ -29,10 +31,11 @@ from streamvln_jax.data.image import preprocess_rgb
 
 
 class StreamingAgent:
-    def __init__(self, config: Config, params: dict, tokenizer, batch_size: int = 1, **options):
+    def __init__(self, config: Config, params: dict, tokenizer, batch_size: int = 1, mesh=None, **options):
         agent_cfg = _agent_config(config.agent, options)
         self.config = dataclasses.replace(config, agent=agent_cfg)
-        self.params = params
+        self.mesh = mesh
+        self.params = self._place_params(params)
         self.tokenizer = tokenizer
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -46,8 +49,12 @@ class StreamingAgent:
             raise ValueError("agent.frame_store_capacity must be even and at least 2 * agent.memory_frames")
         turn = turn_variants(tokenizer, agent_cfg.prompt_style)
         self._turn_ids, self._turn_len = pad_ids(turn, layout.turn_text - layout.tail, layout.pad, "turn prompt")
-        self._step = jax.jit(core.agent_step, static_argnums=0, donate_argnums=2)
-        self._reset = jax.jit(core.reset_rows, static_argnums=0, donate_argnums=1)
+        self._state_sh = None
+        if mesh is not None:
+            self._state_sh = sharding.state_shardings(jax.eval_shape(self._initial_state), mesh)
+        self._step = jax.jit(core.agent_step, static_argnums=0, donate_argnums=2, **self.step_shardings())
+        self._reset = jax.jit(core.reset_rows, static_argnums=0, donate_argnums=1,
+                              **({} if mesh is None else {"out_shardings": self._state_sh}))
 
     @property
     def batch_size(self) -> int:
@@ -56,7 +63,45 @@ class StreamingAgent:
     # ------------------------------------------------------------------------------------------ episodes
 
     def initial_state(self) -> core.AgentState:
+        state = self._initial_state()
+        return state if self.mesh is None else jax.device_put(state, self._state_sh)
+
+    def _initial_state(self) -> core.AgentState:
         return core.init_state(self.static, self._turn_ids, self._turn_len)
+
+    # ------------------------------------------------------------------------------------------ sharding
+
+    def _place_params(self, params: dict) -> dict:
+        if self.mesh is None or any(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(params)):
+            return params
+        return jax.device_put(params, sharding.param_shardings(self.config.model, self.mesh))
+
+    def step_shardings(self) -> dict:
+        """jax.jit keyword arguments of the turn: the state's layout kept, actions and aux replicated."""
+        if self.mesh is None:
+            return {}
+        rep = NamedSharding(self.mesh, PartitionSpec())
+        return {"out_shardings": (self._state_sh, rep, rep)}
+
+    def abstract_params(self):
+        """The params as ShapeDtypeStructs with their shardings (ahead-of-time compilation)."""
+        shardings = (None if self.mesh is None else sharding.param_shardings(self.config.model, self.mesh))
+        if shardings is None:
+            return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), self.params)
+        return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), self.params, shardings)
+
+    def abstract_state(self, state=None):
+        state = jax.eval_shape(self._initial_state) if state is None else state
+        if self.mesh is None:
+            return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
+        return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), state, self._state_sh)
+
+    def _rows(self, x):
+        """Per-row host inputs laid out over the mesh's batch axes (as-is without a mesh)."""
+        if self.mesh is None:
+            return x
+        x = np.asarray(x)
+        return jax.device_put(x, sharding.batch_sharding(self.mesh, x.shape))
 
     def reset(self, instructions: Sequence[str], seeds: Sequence[int] | None = None) -> core.AgentState:
         """A fresh state with a new episode in every row."""
@@ -135,7 +180,7 @@ class StreamingAgent:
         `rows` (bool [B]) steps only those rows; the others keep their state and get -1. depth [B, H, W] float
         metres (planar z-depth), pose [B, 4, 4] camera-to-world (OpenCV camera axes: x right, y down, z forward)
         and intrinsics [B, 4, 4] of the depth image as given are used by pruning (agent.pruning != "none") and
-        ignored otherwise; they stay float32 (REFERENCE Part I §5.7)."""
+        ignored otherwise; they stay float32 (docs/streamvln_facts.md, "Camera, pose and intrinsics")."""
         state, actions, _ = self.act_with_aux(state, rgb, depth, pose, intrinsics, rows)
         return state, actions
 
@@ -153,7 +198,9 @@ class StreamingAgent:
             if missing:
                 raise ValueError(f"agent.pruning={self.static.agent.pruning!r} needs {', '.join(missing)} every turn")
             geometry = tuple(np.asarray(v, np.float32) for v in (depth, pose, intrinsics))
-        state, actions, aux = self._step(self.static, self.params, state, jnp.asarray(pixels), step_rows, *geometry)
+        geometry = tuple(self._rows(g) for g in geometry)
+        pixels = jnp.asarray(pixels) if self.mesh is None else self._rows(pixels)
+        state, actions, aux = self._step(self.static, self.params, state, pixels, self._rows(step_rows), *geometry)
         return state, np.asarray(actions), aux
 
 

@@ -113,6 +113,16 @@ def chunk_lengths(st: AgentStatic, out_len: int) -> tuple[int, ...]:
     return tuple(out_len - mem + -(-k * mem // n) for k in range(1, n + 1))
 
 
+PREFILL_TOKENS = 8192  # rows x tokens one pass of a prefill computes at most (bounds its activations)
+
+
+def sub_chunk(st: AgentStatic, out_len: int) -> int:
+    """Tokens per pass of a prefill of out_len tokens: all of them while B * out_len <= PREFILL_TOKENS (one pass,
+    fewest weight reads), else PREFILL_TOKENS // B (at least 16): a batch-32 window start then holds activations
+    for 256 tokens per row at a time instead of ~2,100."""
+    return min(out_len, max(16, PREFILL_TOKENS // st.batch_size))
+
+
 def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Array, text: jax.Array,
             text_len: jax.Array, visual: jax.Array, out_len: int, visual_keep: jax.Array | None = None,
             lengths: tuple[int, ...] | None = None) -> Chunk:
@@ -121,10 +131,13 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     visual_keep [B, M] (optional) masks visual tokens: a pruned token is never attended to, exactly as if
     removed with the positions of the rest kept (the cache masks by position and validity only). With several
     `lengths`, the kept tokens are gathered to the front with their own RoPE positions and the chunk runs at the
-    shortest of those static lengths that holds every row (one `lax.switch` branch per length), so pruned and
-    absent tokens cost neither compute nor slots; otherwise a pruned token keeps its slot, masked."""
+    shortest of those static lengths that holds every row, so pruned and absent tokens cost neither compute nor
+    slots; otherwise a pruned token keeps its slot, masked.
+
+    When the chunk is too big for one pass (`sub_chunk`), it runs as consecutive sub-chunks of static length in
+    a while loop, as many as the longest row needs (this also skips pruned and absent tokens); each sub-chunk is
+    written into the cache (carried, updated in place) and attends to the ones before it there."""
     ids, vidx, count = expand_placeholders(st, text, text_len, out_len)
-    embeds = splice_visual(embed_tokens(st.model, params, ids), visual, vidx)
     positions = next_pos[:, None] + jnp.arange(out_len, dtype=jnp.int32)[None, :]
     real = jnp.arange(out_len)[None, :] < count[:, None]
     if visual_keep is not None:
@@ -132,24 +145,51 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
         real = real & jnp.where(vidx >= 0, kept, True)
     lengths = lengths or (out_len,)
     compact = len(lengths) > 1
+    c = sub_chunk(st, out_len)
+    if c == out_len:  # one pass: splice all embeddings at once
+        embeds = splice_visual(embed_tokens(st.model, params, ids), visual, vidx)
     if compact:
         order = jnp.argsort(~real, axis=1, stable=True)  # kept tokens first, in sequence order
-        embeds = jnp.take_along_axis(embeds, order[:, :, None], axis=1)
-        positions, real, vidx = (jnp.take_along_axis(x, order, axis=1) for x in (positions, real, vidx))
+        if c == out_len:
+            embeds = jnp.take_along_axis(embeds, order[:, :, None], axis=1)
+        positions, real, vidx, ids = (jnp.take_along_axis(x, order, axis=1) for x in (positions, real, vidx, ids))
         vidx = jnp.where(real, vidx, -1)
     written = real.sum(axis=1).astype(jnp.int32) if compact else count  # slots each row advances
 
-    def run(n):
-        def go(cache):
-            hidden, cache = cached_forward(st.model, params, cache, embeds[:, :n], positions[:, :n], real[:, :n],
-                                           written)
-            return cache, jnp.take_along_axis(hidden, jnp.maximum(written - 1, 0)[:, None, None], axis=1)[:, 0]
-        return go
-
     slots = visual_slots(st, vidx, cache.length, visual.shape[1])
-    branch = jnp.searchsorted(jnp.asarray(lengths), written.max())
-    cache, last = jax.lax.switch(jnp.minimum(branch, len(lengths) - 1), [run(n) for n in lengths], cache)
+    if c == out_len:
+        branch = jnp.minimum(jnp.searchsorted(jnp.asarray(lengths), written.max()), len(lengths) - 1)
+        hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, written, lengths, branch)
+        last = jnp.take_along_axis(hidden, jnp.maximum(written - 1, 0)[:, None, None], axis=1)[:, 0]
+    else:
+        cache, last = _prefill_in_passes(st, params, cache, ids, vidx, visual, positions, real, written, c)
     return Chunk(cache=cache, next_pos=next_pos + count, last=last, visual_slots=slots)
+
+
+def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, ids, vidx, visual, positions, real,
+                       written, c: int):
+    """`prefill`'s chunk as ceil(max(written) / c) passes of c tokens. Returns (cache, last hidden [B, D])."""
+    b, t = ids.shape
+    n = -(-t // c)
+
+    def pad(x, value):
+        return jnp.pad(x, ((0, 0), (0, n * c - t)), constant_values=value)
+
+    ids, vidx, positions, real = pad(ids, st.layout.pad), pad(vidx, -1), pad(positions, 0), pad(real, False)
+
+    def one(j, carry):
+        cache, last = carry
+        part = lambda x: jax.lax.dynamic_slice_in_dim(x, j * c, c, axis=1)  # noqa: E731
+        embeds = splice_visual(embed_tokens(st.model, params, part(ids)), visual, part(vidx))
+        counts = jnp.clip(written - j * c, 0, c)
+        hidden, cache = cached_forward(st.model, params, cache, embeds, part(positions), part(real), counts)
+        index = written - 1 - j * c  # each row's last written token, if it is in this pass
+        here = (index >= 0) & (index < c)
+        h = jnp.take_along_axis(hidden, jnp.clip(index, 0, c - 1)[:, None, None], axis=1)[:, 0]
+        return cache, jnp.where(here[:, None], h, last)
+
+    last = jnp.zeros((b, st.model.llm.hidden_size), jnp.dtype(st.model.dtype))
+    return jax.lax.fori_loop(0, -(-written.max() // c), one, (cache, last))
 
 
 def window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array, phrase: jax.Array,

@@ -73,6 +73,18 @@ def write_layer(k_layer: jax.Array, new: jax.Array, slots: jax.Array) -> jax.Arr
     return k_layer.at[rows, slots].set(new.astype(k_layer.dtype), mode="drop")
 
 
+def write_layer_at(k_all: jax.Array, layer: jax.Array, new: jax.Array, slots: jax.Array) -> jax.Array:
+    """k_all [L, B, S, KV, D] <- new [B, T, KV, D] at (layer, row, slots [B, T]), a scatter into the given buffer
+    (in place when it is a loop carry or a donated input); out-of-range slots are dropped."""
+    rows = jnp.arange(new.shape[0])[:, None]
+    return k_all.at[layer, rows, slots].set(new.astype(k_all.dtype), mode="drop")
+
+
+def layer(k_all: jax.Array, index: jax.Array) -> jax.Array:
+    """[B, S, KV, D] of layer `index` (traced) of k_all [L, B, S, KV, D]."""
+    return jax.lax.dynamic_index_in_dim(k_all, index, axis=0, keepdims=False)
+
+
 def attention_mask(cache: KVCache, query_pos: jax.Array) -> jax.Array:
     """bool [B, T, S]: a query attends to valid slots at positions <= its own."""
     return cache.valid[:, None, :] & (cache.pos[:, None, :] <= query_pos[:, :, None])

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import logging
+import os
+
 import jax
 import jax.numpy as jnp
 
 F32 = jnp.float32
+logger = logging.getLogger(__name__)
 NEG_INF = -1e30  # finite, so fully masked rows (padding queries) stay NaN-free
 
 
@@ -63,16 +67,98 @@ def one_shot_fits(b: int, t: int, s: int, h: int, backend: str | None = None) ->
     return b * h * t * s * 4 <= ACCELERATOR_SCORE_BYTES
 
 
-def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
-    """Grouped-query attention. q [B,T,H,D], k/v [B,S,KV,D], mask bool [B,T,S] (True = attend) or None.
+IMPLEMENTATIONS = ("one_shot", "blocked", "cudnn", "tpu_flash")
+ATTENTION_ENV = "STREAMVLN_ATTENTION"  # auto (default) or one of IMPLEMENTATIONS, to force a path
+_LOGGED: set = set()
 
-    Scores and softmax in float32 (as the reference's eager/flash kernels accumulate). `one_shot_fits` picks
-    the one-shot path or `blocked_attention` (same math, memory bounded by a tile).
-    """
-    b, t, h, _ = q.shape
-    if one_shot_fits(b, t, k.shape[1], h):
+
+def attention_impl(b: int, t: int, s: int, h: int, d: int, dtype, backend: str | None = None,
+                   causal_lengths: bool = False) -> tuple[str, str]:
+    """(implementation, why) of `attention` for q [b, t, h, d] over s slots; static, so one per traced shape.
+
+    GPU: cuDNN's fused flash attention (jax.nn.dot_product_attention, implementation="cudnn") for bf16/fp16 with
+    head_dim a multiple of 8 up to 128; the mask goes in as cuDNN's bias, or as causal + key lengths when the
+    caller says it is one (`causal_lengths`). TPU: the Pallas flash kernel for causal + key-length masks on square
+    shapes whose length is a multiple of 128 (arbitrary cache masks cannot be expressed to it). Otherwise XLA:
+    the one-shot path where `one_shot_fits`, the blocked kernel beyond. STREAMVLN_ATTENTION forces a path."""
+    backend = backend or jax.default_backend()
+    forced = os.environ.get(ATTENTION_ENV, "auto")
+    if forced != "auto":
+        if forced not in IMPLEMENTATIONS:
+            raise ValueError(f"{ATTENTION_ENV}={forced!r}: use auto or one of {IMPLEMENTATIONS}")
+        return forced, f"forced by {ATTENTION_ENV}"
+    low_precision = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+    if backend == "gpu" and low_precision and d % 8 == 0 and d <= 128:
+        return "cudnn", "GPU, bf16/fp16, head_dim <= 128"
+    if backend == "tpu" and causal_lengths and t == s and t % 128 == 0 and d % 128 == 0:
+        return "tpu_flash", "TPU, causal + key-length mask"
+    if one_shot_fits(b, t, s, h, backend):
+        return "one_shot", "scores fit" if backend == "cpu" else f"scores fit ({backend}, no fused kernel here)"
+    return "blocked", "scores too large for one shot"
+
+
+def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None,
+              causal_lengths: jax.Array | None = None) -> jax.Array:
+    """Grouped-query attention, the one entry point. q [B,T,H,D], k/v [B,S,KV,D], mask bool [B,T,S] (True =
+    attend) or None. `causal_lengths` [B] (optional) says the mask is exactly "key j <= query i and j <
+    causal_lengths[b]" (T == S), which lets the TPU kernel and cuDNN's causal mode take it without a dense mask.
+
+    Scores and softmax in float32 (as the reference's eager/flash kernels accumulate). A query row that attends
+    nowhere gets the mean of v over all S slots on every path. `attention_impl` picks the path; each choice is
+    logged once per process."""
+    b, t, h, d = q.shape
+    impl, why = attention_impl(b, t, k.shape[1], h, d, q.dtype, causal_lengths=causal_lengths is not None)
+    if impl not in _LOGGED:
+        _LOGGED.add(impl)
+        logger.info("attention: %s (%s), first used for q %s over %d slots", impl, why, (b, t, h, d), k.shape[1])
+    if impl == "cudnn":
+        return cudnn_attention(q, k, v, mask, causal_lengths)
+    if impl == "tpu_flash":
+        return tpu_flash_attention(q, k, v, causal_lengths)
+    if impl == "one_shot":
         return one_shot_attention(q, k, v, mask)
     return blocked_attention(q, k, v, mask)
+
+
+def _nowhere_to_mean(out: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
+    """Rows of out [B,T,H,D] whose mask row is all False -> the mean of v over all slots (the one-shot value)."""
+    if mask is None:
+        return out
+    b, t, h, d = out.shape
+    kv = v.shape[2]
+    mean_v = jnp.mean(v.astype(F32), axis=1)  # [B, KV, D]
+    mean_v = jnp.repeat(mean_v, h // kv, axis=1)[:, None].astype(out.dtype)  # [B, 1, H, D]
+    return jnp.where(mask.any(axis=-1)[:, :, None, None], out, mean_v)
+
+
+def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None,
+                    causal_lengths: jax.Array | None = None) -> jax.Array:
+    """cuDNN flash attention (GPU only). GQA is native; the mask goes in as causal + key lengths when given so,
+    else densely (cuDNN adds it as a bias)."""
+    if causal_lengths is not None:
+        out = jax.nn.dot_product_attention(q, k, v, is_causal=True, implementation="cudnn",
+                                           key_value_seq_lengths=causal_lengths.astype(jnp.int32))
+        real = jnp.arange(q.shape[1])[None, :] < causal_lengths[:, None]
+        out = jnp.where(real[:, :, None, None], out, 0)  # padding queries: unspecified, kept finite
+    else:
+        out = jax.nn.dot_product_attention(q, k, v, mask=None if mask is None else mask[:, None],
+                                           implementation="cudnn")
+    return _nowhere_to_mean(out, v, mask)
+
+
+def tpu_flash_attention(q: jax.Array, k: jax.Array, v: jax.Array, causal_lengths: jax.Array,
+                        interpret: bool = False) -> jax.Array:
+    """The Pallas TPU flash kernel for a causal + key-length mask (T == S). Tokens past a row's length form their
+    own segment, so real queries see exactly their causal prefix; padding queries' outputs are unspecified."""
+    from jax.experimental.pallas.ops.tpu import flash_attention as fa
+
+    b, t, h, d = q.shape
+    g = h // k.shape[2]
+    segment = (jnp.arange(t)[None, :] < causal_lengths[:, None]).astype(jnp.int32)
+    qh, kh, vh = (jnp.moveaxis(x, 2, 1) for x in (q, jnp.repeat(k, g, axis=2), jnp.repeat(v, g, axis=2)))
+    out = fa.flash_attention(qh, kh, vh, segment_ids=fa.SegmentIds(segment, segment), causal=True,
+                             sm_scale=d**-0.5, interpret=interpret)
+    return jnp.moveaxis(out, 1, 2)
 
 
 def one_shot_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
@@ -162,6 +248,18 @@ def _pad_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
     widths = [(0, 0)] * x.ndim
     widths[axis] = (0, extra)
     return jnp.pad(x, widths)
+
+
+def token_blocks(fn, x: jax.Array, block: int) -> jax.Array:
+    """fn applied to x [B, T, ...] in blocks of `block` tokens one after another (lax.map), for a per-token fn
+    whose intermediates would not fit at once; fn(x) itself when one block holds T."""
+    b, t = x.shape[:2]
+    if block >= t:
+        return fn(x)
+    n = -(-t // block)
+    blocks = _pad_axis(x, 1, n * block).reshape((b, n, block) + x.shape[2:])
+    out = jax.lax.map(fn, jnp.moveaxis(blocks, 1, 0))
+    return jnp.moveaxis(out, 0, 1).reshape((b, n * block) + out.shape[3:])[:, :t]
 
 
 def remat_policy(name: str):

@@ -10,7 +10,11 @@ import jax.numpy as jnp
 
 from streamvln_jax.config import ModelConfig
 from streamvln_jax.model import kv_cache as kvc
-from streamvln_jax.model.layers import F32, apply_rope, attention, dense, rms_norm, rope_tables, scan_layers
+from streamvln_jax.model.layers import (F32, apply_rope, attention, dense, rms_norm, rope_tables, scan_layers,
+                                       token_blocks)
+
+
+MLP_BLOCK_BYTES = 1 << 29  # cached_forward: the MLP's intermediate activations per block of tokens (0.5 GB)
 
 
 def embed_tokens(cfg: ModelConfig, params: dict, ids: jax.Array) -> jax.Array:
@@ -29,11 +33,23 @@ def _qkv(cfg: ModelConfig, lp: dict, x: jax.Array, cos: jax.Array, sin: jax.Arra
     return apply_rope(q, cos, sin), apply_rope(k, cos, sin), v
 
 
-def _finish(cfg: ModelConfig, lp: dict, x: jax.Array, attn_out: jax.Array) -> jax.Array:
-    x = x + jnp.einsum("bthk,hkd->btd", attn_out, lp["o_kernel"].astype(attn_out.dtype))
+def _mlp(cfg: ModelConfig, lp: dict, x: jax.Array) -> jax.Array:
     h = rms_norm(x, lp["post_norm"], cfg.llm.rms_norm_eps)
     gated = jax.nn.silu(dense(h, lp["gate_kernel"])) * dense(h, lp["up_kernel"])
     return x + dense(gated, lp["down_kernel"])
+
+
+def _finish(cfg: ModelConfig, lp: dict, x: jax.Array, attn_out: jax.Array, mlp_bytes: int | None = None
+            ) -> jax.Array:
+    """Attention output projection + residual, then the SwiGLU MLP + residual. With `mlp_bytes`, the MLP runs
+    over blocks of tokens whose [B, block, intermediate] activations stay under that many bytes (it is per
+    token, so the result is the same; a batch-32 window start otherwise holds three 4.7 GB intermediates)."""
+    x = x + jnp.einsum("bthk,hkd->btd", attn_out, lp["o_kernel"].astype(attn_out.dtype))
+    if mlp_bytes is None:
+        return _mlp(cfg, lp, x)
+    b, t, _ = x.shape
+    block = max(1, mlp_bytes // (b * cfg.llm.intermediate_size * jnp.dtype(x.dtype).itemsize))
+    return token_blocks(lambda y: _mlp(cfg, lp, y), x, block)
 
 
 def final_norm(cfg: ModelConfig, params: dict, x: jax.Array) -> jax.Array:
@@ -51,15 +67,17 @@ def decoder_hidden(cfg: ModelConfig, params: dict, embeds: jax.Array, attention_
     """Full causal forward without cache. embeds [B, T, D]; attention_mask bool [B, T] (right padding);
     positions default to arange(T) as HF's cache_position. Returns the final-normed hidden states."""
     b, t, _ = embeds.shape
+    lengths = None  # with default positions the mask is index-causal + right padding: fused kernels take it as is
     if positions is None:
         positions = jnp.broadcast_to(jnp.arange(t, dtype=jnp.int32), (b, t))
+        lengths = jnp.full((b,), t, jnp.int32) if attention_mask is None else attention_mask.sum(-1, dtype=jnp.int32)
     causal = positions[:, None, :] <= positions[:, :, None]
     mask = causal if attention_mask is None else causal & attention_mask[:, None, :].astype(bool)
     cos, sin = rope_tables(positions, cfg.llm.head_dim, cfg.llm.rope_theta)
 
     def body(x, lp):
         q, k, v = _qkv(cfg, lp, x, cos, sin)
-        return _finish(cfg, lp, x, attention(q, k, v, mask)), None
+        return _finish(cfg, lp, x, attention(q, k, v, mask, lengths)), None
 
     x, _ = scan_layers(body, embeds.astype(jnp.dtype(cfg.dtype)), params["llm"]["layers"], cfg.remat)
     return final_norm(cfg, params, x)
@@ -72,31 +90,65 @@ def lm_logits(cfg: ModelConfig, params: dict, embeddings: jax.Array, attention_m
 
 
 def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: jax.Array, positions: jax.Array,
-                   token_valid: jax.Array, counts: jax.Array) -> tuple[jax.Array, kvc.KVCache]:
+                   token_valid: jax.Array, counts: jax.Array, lengths: tuple[int, ...] | None = None,
+                   branch: jax.Array | None = None) -> tuple[jax.Array, kvc.KVCache]:
     """Write a right-padded chunk into the cache at each row's length and attend over the whole cache.
 
     embeds [B, T, D]; positions int [B, T] (RoPE positions); token_valid bool [B, T] (False for padding and
     for masked tokens); counts int [B]: how many slots each row advances (its real tokens, a prefix of the chunk;
     rows with 0 write nothing that stays). Prefill and one-token decode are the same call.
+    `lengths` (static, increasing, the last = T) and `branch` (traced index into them): compute only the first
+    lengths[branch] tokens of the chunk (the rest must be padding: token_valid False); their hidden states are
+    as if the chunk had that length, the others' are unspecified.
     Returns the final-normed hidden states [B, T, D] and the updated cache.
+
+    The whole cache rides in the layer scan's carry and layer i's K/V are scattered into it in place (a while-loop
+    buffer XLA updates without copying; scanning it as xs and rebuilding it as ys allocates a second cache). Only
+    the per-layer pieces branch on the chunk length (`lax.switch` over small arrays), never the cache: a switch
+    whose branches each update the cache makes XLA copy it into every branch.
     """
     t = embeds.shape[1]
+    lengths = lengths or (t,)
+    if lengths[-1] != t or list(lengths) != sorted(lengths):
+        raise ValueError(f"cached_forward: lengths {lengths} must increase up to the chunk length {t}")
     slots = kvc.write_slots(cache, t)
     in_range = slots < cache.capacity
     cache = kvc.update_meta(cache, positions, token_valid & in_range, counts)
     mask = kvc.attention_mask(cache, positions)
     cos, sin = rope_tables(positions, cfg.llm.head_dim, cfg.llm.rope_theta)
 
-    def body(x, layer):
-        lp, k_cache, v_cache = layer
-        q, k, v = _qkv(cfg, lp, x, cos, sin)
-        k_cache = kvc.write_layer(k_cache, k, slots)
-        v_cache = kvc.write_layer(v_cache, v, slots)
-        out = attention(q, k_cache.astype(q.dtype), v_cache.astype(q.dtype), mask)
-        return _finish(cfg, lp, x, out), (k_cache, v_cache)
+    def by_length(make):
+        """make(n) -> fn of arrays with T-long axis 1; run the one for lengths[branch], padded back to T."""
+        if len(lengths) == 1:
+            return make(t)
+        return lambda *xs: jax.lax.switch(branch, [make(n) for n in lengths], *xs)
 
-    x, (k_new, v_new) = scan_layers(body, embeds.astype(jnp.dtype(cfg.dtype)),
-                                    (params["llm"]["layers"], cache.k, cache.v))
+    def pad(y, like, n):
+        return y if n == t else jnp.concatenate([y, like[:, n:].astype(y.dtype)], axis=1)
+
+    def body(carry, lp):
+        x, k_all, v_all, i = carry
+
+        def project(n):
+            def go(x):
+                q, k, v = _qkv(cfg, lp, x[:, :n], cos[:, :n], sin[:, :n])
+                return tuple(pad(y, jnp.zeros(x.shape[:2] + y.shape[2:], y.dtype), n) for y in (q, k, v))
+            return go
+
+        def attend(n):
+            def go(x, q, k_i, v_i):
+                out = attention(q[:, :n], k_i.astype(q.dtype), v_i.astype(q.dtype), mask[:, :n])
+                return pad(_finish(cfg, lp, x[:, :n], out, MLP_BLOCK_BYTES), x, n)
+            return go
+
+        q, k, v = by_length(project)(x)
+        k_all = kvc.write_layer_at(k_all, i, k, slots)
+        v_all = kvc.write_layer_at(v_all, i, v, slots)
+        x = by_length(attend)(x, q, kvc.layer(k_all, i), kvc.layer(v_all, i))
+        return (x, k_all, v_all, i + 1), None
+
+    x = embeds.astype(jnp.dtype(cfg.dtype))
+    (x, k_new, v_new, _), _ = scan_layers(body, (x, cache.k, cache.v, jnp.int32(0)), params["llm"]["layers"])
     cache = kvc.KVCache(k=k_new, v=v_new, pos=cache.pos, valid=cache.valid, length=cache.length,
                         overflow=cache.overflow)
     return final_norm(cfg, params, x), cache
