@@ -238,3 +238,20 @@ def test_a_torn_log_line_and_a_lagging_index_are_repaired(tmp_path, oracle_data)
     assert tree(out) == tree(reference)
     with open(log) as f:
         assert [json.loads(line)["video"] for line in f] == [json.loads(line)["video"] for line in lines]
+
+
+def test_dagger_draws_do_not_depend_on_the_episodes_before(tmp_path):
+    """What makes a resumed DAgger run equal an uninterrupted one: an episode's beta draws come from the seed and
+    its id, not from the episodes collected before it in the same process."""
+    first, second = all_episodes()[:2]
+    alone, after = str(tmp_path / "alone"), str(tmp_path / "after")
+    collect([first], scenes_dir(), alone, tiny_config(), checkpoint(True), beta=0.5, seed=3, progress=False)
+    stats = collect([second, first], scenes_dir(), after, tiny_config(), checkpoint(True), beta=0.5, seed=3,
+                    progress=False)
+    assert stats.written == 2 and stats.policy_chunks > 0 and stats.expert_chunks > 0
+    files = tree(after)
+    video = json.load(open(os.path.join(alone, "annotations.json")))[0]["video"]
+    assert {p: b for p, b in files.items() if p.startswith(video)} == {p: b for p, b in tree(alone).items()
+                                                                         if p.startswith(video)}
+    records = {r["video"]: r for r in json.load(open(os.path.join(after, "annotations.json")))}
+    assert records[video] == json.load(open(os.path.join(alone, "annotations.json")))[0]
