@@ -218,6 +218,10 @@ def test_a_folder_without_a_log_is_extended_and_unknown_videos_are_refused(tmp_p
     with pytest.raises(UserError, match="refusing to overwrite"):
         collect(episodes, scenes_dir(), foreign, tiny_config(), "oracle", beta=1.0, progress=False)
     assert sorted(os.listdir(foreign)) == ["images"]
+    with open(os.path.join(foreign, "collect_log.jsonl"), "w"):
+        pass  # a log that does not announce the folder does not make it ours either
+    with pytest.raises(UserError, match="refusing to overwrite"):
+        collect(episodes, scenes_dir(), foreign, tiny_config(), "oracle", beta=1.0, progress=False)
 
 
 def test_a_torn_log_line_and_a_lagging_index_are_repaired(tmp_path, oracle_data):
@@ -229,15 +233,16 @@ def test_a_torn_log_line_and_a_lagging_index_are_repaired(tmp_path, oracle_data)
     log = os.path.join(out, "collect_log.jsonl")
     with open(log) as f:
         lines = f.readlines()
-    with open(log, "w") as f:  # a kill mid-append of the 2nd line, after the 1st was indexed
-        f.write(lines[0] + lines[1][: len(lines[1]) // 2])
+    assert json.loads(lines[-2]).get("moving") and json.loads(lines[-1])["written"]
+    with open(log, "w") as f:  # a kill mid-append of the last trajectory's line, after its frames moved in
+        f.write("".join(lines[:-1]) + lines[-1][: len(lines[-1]) // 2])
     with open(os.path.join(out, "annotations.json"), "w") as f:
         f.write("[]")  # and an index that lags its log
     stats = collect(episodes, scenes_dir(), out, tiny_config(), "oracle", beta=1.0, progress=False)
-    assert (stats.written, stats.already_done) == (1, 1)
+    assert (stats.written, stats.already_done) == (1, 1)  # the moved-in, unlogged folder was replaced
     assert tree(out) == tree(reference)
     with open(log) as f:
-        assert [json.loads(line)["video"] for line in f] == [json.loads(line)["video"] for line in lines]
+        assert f.readlines() == lines[:-1] + lines[-2:]  # the torn line dropped, then moving + written again
 
 
 def test_dagger_draws_do_not_depend_on_the_episodes_before(tmp_path):

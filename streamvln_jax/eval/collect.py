@@ -225,9 +225,10 @@ class CollectionLog:
     """The collection log of one trajectory folder: `collect_log.jsonl`, one JSON line per finished episode
     (written with its annotation record, or skipped), appended and fsynced when the episode is done. It is the
     commit point: a trajectory's frames are written to `.collect_partial/` and moved into place before its line
-    is appended, and annotations.json is rebuilt from the records (atomically), so a kill at any moment loses
-    at most the episode in progress and leaves annotations.json listing only complete trajectories. The next
-    run drops a torn last line (a kill mid-append) and brings a lagging annotations.json up to the log."""
+    is appended (the move announced by a `moving` line first: a video folder the log does not know is never
+    ours to replace), and annotations.json is rebuilt from the records (atomically), so a kill at any moment
+    loses at most the episode in progress and leaves annotations.json listing only complete trajectories. The
+    next run drops a torn last line (a kill mid-append) and brings a lagging annotations.json up to the log."""
 
     NAME = "collect_log.jsonl"
     PARTIAL = ".collect_partial"
@@ -237,7 +238,8 @@ class CollectionLog:
 
         self.folder = folder
         self.path = os.path.join(folder, self.NAME)
-        self.entries: dict = {}  # video -> log line
+        self.entries: dict = {}  # video -> log line of a finished episode
+        self.moving: set = set()  # videos this log announced moving into place (a kill may have left them there)
         existed = os.path.isfile(self.path)
         os.makedirs(folder, exist_ok=True)
         if existed:
@@ -247,11 +249,10 @@ class CollectionLog:
         self.base = [r for r in self._annotations(os.path.join(folder, ANNOTATIONS))
                      if r.get("video") not in self.entries]
         self.kept = 0
-        self.logged = existed  # False: a folder this log did not start, whose unknown video folders are refused
 
     def begin(self) -> None:
-        """After `plan` accepted the folder: marks it as a collection folder (its unindexed leftovers are ours
-        to clear), clears trajectories killed mid-write and repairs an index that lags the log."""
+        """After `plan` accepted the folder: creates the log, clears trajectories killed mid-write and repairs an
+        index that lags the log."""
         with open(self.path, "a", encoding="utf-8"):
             pass
         partial = os.path.join(self.folder, self.PARTIAL)
@@ -278,7 +279,10 @@ class CollectionLog:
         for number, line in enumerate(data[:end].splitlines(), start=1):
             try:
                 entry = json.loads(line)
-                self.entries[entry["video"]] = entry
+                if entry.get("moving"):
+                    self.moving.add(entry["video"])
+                else:
+                    self.entries[entry["video"]] = entry
             except (ValueError, KeyError, TypeError) as err:
                 raise UserError(f"{self.path}:{number}: unreadable log line ({err}); the folder's index is "
                                 f"annotations.json, move the log away to start a new one") from None
@@ -321,7 +325,7 @@ class CollectionLog:
             if video in indexed:
                 self.kept += 1
                 continue
-            if not self.logged and os.path.exists(os.path.join(self.folder, video)):
+            if video not in self.moving and os.path.exists(os.path.join(self.folder, video)):
                 raise UserError(f"{os.path.join(self.folder, video)} exists but no annotations.json record or "
                                 f"collection log in {self.folder} knows it; refusing to overwrite it")
             todo.append(index)
@@ -341,12 +345,11 @@ class CollectionLog:
 
     def add(self, episode, video: str, settings: dict, record) -> None:
         """Logs a finished episode (record None: skipped); a written one's staged frames move into place first."""
-        import json
-
         if record is not None:
             final = os.path.join(self.folder, video)
             staged = os.path.join(self.folder, self.PARTIAL, video)
             _fsync_tree(staged)
+            self._append({"video": video, "moving": True})  # so a kill after the move leaves a folder known as ours
             if os.path.exists(final):  # moved in by a run killed before its log line: not indexed, ours
                 import shutil
 
@@ -356,11 +359,16 @@ class CollectionLog:
             _fsync_dir(os.path.dirname(final))
         entry = {"video": video, "episode_id": episode.episode_id, "scene_id": episode.scene_id,
                  "written": record is not None, "record": record, "settings": settings}
+        self._append(entry)
+        self.entries[video] = entry
+
+    def _append(self, line: dict) -> None:
+        import json
+
         with open(self.path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(entry, ensure_ascii=False) + "\n")
+            f.write(json.dumps(line, ensure_ascii=False) + "\n")
             f.flush()
             os.fsync(f.fileno())
-        self.entries[video] = entry
 
     def records(self) -> list:
         """annotations.json: the kept records, then the written ones in log order."""
