@@ -1,4 +1,5 @@
-"""Host-side image preprocessing (REFERENCE Part I §1.2) and the training augmentation (§4.5).
+"""Host-side image preprocessing (docs/streamvln_facts.md, "Image preprocessing") and the training augmentation
+(docs/streamvln_facts.md, "Augmentation").
 
 Frames are kept as uint8 [S,S,3] on the host and in batches; `encode_frames` turns them into SigLIP inputs
 (model.llava.normalize_pixels) on the device, so batches stay 4x smaller than float32 pixels.
@@ -22,14 +23,16 @@ def to_pil_rgb(image) -> Image.Image:
 
 
 def preprocess_rgb(image, size: int) -> np.ndarray:
-    """uint8 [H,W,3] or PIL -> uint8 [size,size,3]: PIL bicubic squash, no crop or pad (§1.2, §8.13).
-    PIL's antialiased bicubic on uint8 rounds back to uint8, as the official processor does."""
+    """uint8 [H,W,3] or PIL -> uint8 [size,size,3]: PIL bicubic squash, no crop or pad
+    (docs/streamvln_facts.md, "Image preprocessing", "Quirks of the official code"). PIL's antialiased bicubic on uint8
+    rounds back to uint8, as the official processor does."""
     return np.asarray(to_pil_rgb(image).resize((size, size), Image.BICUBIC), dtype=np.uint8)
 
 
 def augment_frame(image, rng: np.random.Generator) -> Image.Image:
-    """§4.5, per frame, before preprocessing: ColorJitter(brightness=0.2, saturation=0.2) with the two
-    adjustments in random order, then posterize(4 bits), sharpness(1.5) and autocontrast, each with p=0.5.
+    """docs/streamvln_facts.md, "Augmentation", per frame, before preprocessing: ColorJitter(brightness=0.2,
+    saturation=0.2) with the two adjustments in random order, then posterize(4 bits), sharpness(1.5) and
+    autocontrast, each with p=0.5.
 
     PIL implementations of the same operations (torchvision's v2 pipeline runs them on tensors; PIL's
     saturation blends with ITU-R 601 luma 0.299/0.587/0.114 where torchvision uses 0.2989/0.587/0.114), so

@@ -1,5 +1,5 @@
 """The LLaVA-Video glue: frames -> visual tokens, spliced into the token embeddings by a gather
-(DESIGN principle 4: the host reserves the slots, the device fills them; no data-dependent shapes)."""
+(the host reserves the slots, the device fills them; no data-dependent shapes)."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def encode_frames(cfg: ModelConfig, params: dict, pixels: jax.Array) -> jax.Arra
     """pixels uint8 [N, S, S, 3] (normalised here, the one place) -> visual tokens [N, tokens_per_frame, hidden].
     Float pixels are taken as SigLIP input already in [-1, 1] (the parity tests feed the reference's own input).
 
-    Tower -> projector on all patches -> 2x2 bilinear pooling (REFERENCE Part I §1)."""
+    Tower -> projector on all patches -> 2x2 bilinear pooling (docs/streamvln_facts.md, "Model data path")."""
     if pixels.dtype == jnp.uint8:
         pixels = normalize_pixels(pixels)
     return project_and_pool(cfg, params, vision_tower(cfg, params, pixels))
