@@ -31,8 +31,6 @@ LAYERS = [
 # Upward arrows known and not yet removed, (from, to) -> where and why. The layer test fails on any other upward
 # arrow, and on an entry here that the code no longer has (delete it then).
 PENDING = {
-    ("client", "config"): "client/habitat_worker.py GridWorldAdapter, the `--sim gridworld` path the tests drive",
-    ("client", "sim"): "client/habitat_worker.py GridWorldAdapter, the `--sim gridworld` path the tests drive",
     ("agent", "train"): "agent/sharding.py reuses train.sharding's mesh and rules table (it belongs below both)",
 }
 JAX_FREE = ("errors", "vlnce", "client")

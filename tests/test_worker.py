@@ -22,6 +22,7 @@ from streamvln_jax.eval.runner import public_record, run_imperative
 from streamvln_jax.serve.cli import load_agent
 from streamvln_jax.serve.server import BackgroundServer, PolicyServer
 from streamvln_jax.sim import GridEnv, core, geometry
+from streamvln_jax.sim import worker as gridworld_worker
 from streamvln_jax.sim.episodes_gen import make_dataset
 from streamvln_jax.testing import write_tiny_checkpoint
 
@@ -87,19 +88,19 @@ def assert_same_records(got, expected):
 def test_worker_through_the_server_matches_the_in_process_runner_and_resumes(agent, dataset, tmp_path):
     out = str(tmp_path / "results")
     with BackgroundServer(PolicyServer(agent, "tiny")) as server:
-        assert worker.main(worker_args(dataset, out, "--server", server.url)) == 0
+        assert gridworld_worker.main(worker_args(dataset, out, "--server", server.url)) == 0
         first = worker.read_results(out)
         expected = reference_records(agent, dataset)
         assert_same_records(first, expected)
         assert all(not np.isnan(r["metrics"]["ndtw"]) for r in first)  # the _gt file was found
         # A rerun has nothing left to do; a kill mid-line is repaired and only the cut episode runs again.
-        assert worker.main(worker_args(dataset, out, "--server", server.url)) == 0
+        assert gridworld_worker.main(worker_args(dataset, out, "--server", server.url)) == 0
         assert worker.read_results(out) == first
         path = os.path.join(out, worker.RESULTS)
         lines = open(path).read().splitlines(keepends=True)
         with open(path, "w") as f:
             f.writelines(lines[:-1] + [lines[-1][:20]])
-        assert worker.main(worker_args(dataset, out, "--server", server.url)) == 0
+        assert gridworld_worker.main(worker_args(dataset, out, "--server", server.url)) == 0
         assert_same_records(worker.read_results(out), expected)
         assert server.server.sessions.in_use == 0
 
@@ -108,7 +109,7 @@ def test_ranks_split_the_episodes_and_merge(agent, dataset, tmp_path):
     out = str(tmp_path / "results")
     with BackgroundServer(PolicyServer(agent, "tiny")) as server:
         for rank in range(2):
-            worker.main(worker_args(dataset, out, "--server", server.url, "--rank", str(rank), "--world-size", "2",
+            gridworld_worker.main(worker_args(dataset, out, "--server", server.url, "--rank", str(rank), "--world-size", "2",
                                     "--max-episodes", "1"))
     assert sorted(os.listdir(out)) == ["results.rank0.jsonl", "results.rank1.jsonl"]
     summary = worker.merge_results(out)

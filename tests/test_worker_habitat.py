@@ -291,8 +291,10 @@ def test_the_test_split_loads_without_goals_and_runs_to_a_leaderboard_submission
     summary = json.load(open(os.path.join(out, "summary.json")))
     assert summary["episodes"] == 0 and summary["unscored_episodes"] == 3
     # Asking for metrics on such episodes is a clear error, not a crash.
+    from streamvln_jax.sim import worker as gridworld_worker
+
     with pytest.raises(SystemExit, match="has no 'goals'.*cannot be computed"):
-        worker.main(args[:-1] + ["--sim", "gridworld", "--scenes", str(tmp_path)])
+        gridworld_worker.main(args[:-1] + ["--sim", "gridworld", "--scenes", str(tmp_path)])
 
 
 def test_heading_is_the_left_positive_yaw_from_minus_z():

@@ -9,7 +9,8 @@ Habitat env factory. Each episode streams as the official loop does (docs/stream
 the instruction at open/reset, then RGB + depth + pose each time the action queue is empty, the returned actions
 executed one by one until STOP or the step limit. Metrics come from streamvln_jax.vlnce.metrics (nDTW from the `_gt`
 files); the results JSONL has the records and file names of `streamvln-jax eval`, and a rerun skips the episodes done.
-`--sim gridworld --scenes DIR` drives GridWorld-CE instead (that path imports JAX), which is how it is tested.
+`python -m streamvln_jax.sim.worker --scenes DIR` runs this loop over GridWorld-CE instead (that path imports JAX and
+lives in `sim`, above this package), which is how it is tested; `main(simulators=...)` takes such back-ends.
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 from streamvln_jax.vlnce.actions import STOP
-from streamvln_jax.vlnce.camera import camera_to_world, intrinsics_values, pinhole
-from streamvln_jax.vlnce.episodes import filter_episodes, load_episodes, require_goals
+from streamvln_jax.vlnce.camera import camera_to_world, pinhole
+from streamvln_jax.vlnce.episodes import filter_episodes, load_episodes
 from streamvln_jax.vlnce.metrics import episode_metrics, format_summary, summarize
 from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, done_keys, episode_key,  # noqa: F401
                                         merge_results, read_results, results_path, shard_episodes)
@@ -42,44 +43,6 @@ HABITAT_SETTINGS = {
 
 # ----------------------------------------------------------------------------------------------------------------
 # Simulators: reset(episode) -> obs, step(action) -> obs, episode_over, frame(obs), finish(actions) -> metrics
-
-
-class GridWorldAdapter:
-    """GridWorld-CE's imperative env (imports JAX; for tests and runs without Habitat)."""
-
-    def __init__(self, episodes, scenes_dir: str, sim_config: Optional[str], overrides: Sequence[str]):
-        from streamvln_jax.config import load_config
-        from streamvln_jax.sim import GridEnv, core
-
-        config = load_config(sim_config, list(overrides))
-        self.params = core.EnvParams.from_config(config.sim)
-        self.env = GridEnv(episodes, scenes_dir, self.params)
-        self.image_size = (self.params.height, self.params.width)
-        fx, fy, cx, cy = intrinsics_values(self.params.height, self.params.width, self.params.hfov,
-                                           self.params.squash_from)
-        self.intrinsics = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-
-    def reset(self, episode) -> dict:
-        return self.env.reset(episode)
-
-    def step(self, action: int) -> dict:
-        return self.env.step(action)
-
-    @property
-    def episode_over(self) -> bool:
-        return self.env.episode_over
-
-    def frame(self, obs: dict):
-        """(rgb uint8 [H, W, 3], depth metres [H, W], camera-to-world pose)."""
-        depth = np.asarray(obs["depth"], np.float64)[..., 0] * self.params.max_depth
-        position, rotation = self.env.agent_pose()
-        return np.asarray(obs["rgb"]), depth, camera_to_world(position, rotation, self.params.camera_height)
-
-    def finish(self, actions: List[int], episode) -> dict:
-        return self.env.get_metrics()  # streamvln_jax.vlnce.metrics.episode_metrics over the logged path
-
-    def close(self) -> None:
-        self.env.close()
 
 
 DEFAULT_HABITAT_CONFIG = "benchmark/nav/vln_r2r.yaml"
@@ -274,7 +237,7 @@ def evaluate(client, sim, episodes: Sequence, out_dir: str, rank: int = 0, world
     return written
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(simulators: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m streamvln_jax.client.habitat_worker",
                                      description=__doc__.strip().splitlines()[0])
     parser.add_argument("--episodes", help="R2R-CE / RxR-CE episode file (.json.gz); may contain {split}, {role}")
@@ -294,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--reconnect", type=int, default=3,
                         help="reconnect this many times when the server connection is lost (default 3)")
     parser.add_argument("--reconnect-wait", type=float, default=10.0, help="seconds between reconnects (default 10)")
-    parser.add_argument("--sim", choices=("habitat", "gridworld"), default="habitat", help="simulator (default habitat)")
+    parser.add_argument("--sim", choices=("habitat", *simulators), default="habitat", help="simulator (default habitat)")
     parser.add_argument("--scenes", help="gridworld: the scenes folder; habitat: scenes_dir (data/scene_datasets)")
     parser.add_argument("--habitat-config", help="habitat config to start from (default benchmark/nav/vln_r2r.yaml)")
     parser.add_argument("--max-steps", type=int, help="habitat: the step limit (default 500, StreamVLN's)")
@@ -344,13 +307,11 @@ def habitat_loadable_copy(path: str, out_dir: str) -> str:
     return copy
 
 
-def make_sim(args, episodes):
+def make_sim(args, episodes, simulators: Optional[dict] = None):
+    """The `--sim` back-end: habitat here, any other name from `simulators` (name -> factory(args, episodes))."""
     scored = all(e.has_goal for e in episodes)
-    if args.sim == "gridworld":
-        require_goals(episodes, "GridWorld-CE episodes")
-        if not args.scenes:
-            raise SystemExit("error: --sim gridworld needs --scenes DIR")
-        return GridWorldAdapter(episodes, args.scenes, args.sim_config, args.set)
+    if args.sim != "habitat":
+        return simulators[args.sim](args, episodes)
     path = args.episodes.replace("{split}", args.split)
     if not scored:
         path = habitat_loadable_copy(path, args.out)
@@ -386,10 +347,12 @@ def _run_with_reconnects(args, sim, episodes) -> List[dict]:
     return records
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Optional[Sequence[str]] = None, simulators: Optional[dict] = None) -> int:
+    """The worker; `simulators` adds back-ends to `--sim` (name -> factory(args, episodes) -> adapter)."""
     from streamvln_jax.errors import UserError
 
-    args = build_parser().parse_args(argv)
+    simulators = simulators or {}
+    args = build_parser(tuple(simulators)).parse_args(argv)
     try:
         if args.merge:
             print(format_summary(merge_results(args.out)))
@@ -405,7 +368,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"rank {args.rank}: no episodes in this shard")
         return 0
     try:
-        sim = make_sim(args, mine)
+        sim = make_sim(args, mine, simulators)
     except UserError as err:
         raise SystemExit(f"error: {err}") from None
     try:
