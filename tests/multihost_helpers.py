@@ -16,9 +16,10 @@ from train_helpers import ROOT, TINY
 
 STEPS = 4
 # Short windows (8 steps, 2 memory frames, 4 frame slots): 176-248 tokens on the collected data, so two buckets
-# split them and processes often disagree. A constant LR (no warm-up, min = peak). tensor=2 and fsdp=2 shard the
-# params over both processes.
-OVERRIDES = ["data.num_frames=8", "agent.memory_frames=2", "data.max_frames_per_sample=4",
+# split them. With data.seed=0 the two shards pick different buckets at steps 1-3 (see the first test) while every
+# global batch needs 256: one compiled step per run. A constant LR (no warm-up, min = peak). tensor=2 and fsdp=2
+# shard the params over both processes.
+OVERRIDES = ["data.seed=0", "data.num_frames=8", "agent.memory_frames=2", "data.max_frames_per_sample=4",
              "data.length_buckets=[232,256]", "data.augment=false", "train.batch_size=4", "train.warmup_ratio=0",
              "train.min_learning_rate=1e-3", "train.log_every=1", "mesh.data=1", "mesh.fsdp=2", "mesh.tensor=2",
              f"train.steps={STEPS}", "train.checkpoint_every=2", "train.keep_checkpoints=0"]

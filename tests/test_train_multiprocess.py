@@ -181,6 +181,7 @@ def test_both_processes_compute_the_same_losses_on_their_own_rows(runs):
     for step in range(1, STEPS + 1):
         a, b = records[0][step], records[1][step]
         assert a["loss"] == b["loss"], step  # one global computation
+        assert a["shapes"] == b["shapes"], step  # the agreed bucket
         assert not {tuple(r) for r in a["sample_ids"]} & {tuple(r) for r in b["sample_ids"]}, step
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import jax
+import numpy as np
 
 from streamvln_jax.config import Config, save_config
 from streamvln_jax.errors import UserError
@@ -164,7 +165,8 @@ def _record_process_batch(out_dir: Path, step: int, metrics: dict, host_batch: d
     """out_dir/batches/process-<i>.jsonl: what this process saw and computed at each step (tests, debugging)."""
     import json
 
-    record = {"step": step, "loss": metrics["loss"], "batch": metrics["batch"]}
+    record = {"step": step, "loss": metrics["loss"], "batch": metrics["batch"],
+              "shapes": {k: list(np.shape(v)) for k, v in host_batch.items()}}
     if "sample_ids" in host_batch:
         record["sample_ids"] = [list(map(int, row)) for row in host_batch["sample_ids"]]
     path = out_dir / "batches" / f"process-{jax.process_index()}.jsonl"
