@@ -7,7 +7,7 @@ past_key_values) and against no cache reuse (the whole window recomputed every t
 CPU mode. One random model for all three, shared weights: Qwen2-0.5B dims (hidden 896, 14 heads, 2 kv heads,
 head_dim 64, intermediate 4864, `--layers` deep, 24 by default), vocab 1024 (the tiny tokenizer's), a small
 SigLIP (hidden 384, 6 layers, 6 heads, 14 px patches, `--image-size` px), float32, batch 1. The LM head is edited
-so greedy decoding never picks STOP (as tests/test_agent.py's `never_stop`), so every window has 8 full turns.
+so greedy decoding never picks STOP (as streamvln_jax.testing.never_stop_head), so every window has 8 full turns.
   (a) ours: `StreamingAgent.act` (one jitted executable per turn, fixed-shape KV cache).
   (b) official: docs/streamvln_facts.md, "Streaming inference" in
   transformers: per turn SigLIP + projector + pool on the current frame
@@ -88,7 +88,7 @@ def shared_weights(cfg, tokenizer):
 
     ref = Reference(cfg.model, seed=0)
     stop, fwd, left, _ = action_token_ids(tokenizer)
-    with torch.no_grad():  # max(FORWARD, LEFT) >= 0 = STOP's logit (tests/test_agent.py `never_stop`)
+    with torch.no_grad():  # max(FORWARD, LEFT) >= 0 = STOP's logit (streamvln_jax.testing.never_stop_head)
         w = ref.llm.lm_head.weight
         w[stop] = 0.0
         w[left] = -w[fwd]
