@@ -34,6 +34,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene-names", default=None,
                         help="evaluate only these scenes (scan names or scene_ids), comma-separated")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--mesh", action="store_true",
+                        help="shard a checkpoint's agent over this process's devices by mesh.* (data x fsdp x "
+                             "tensor, as training: e.g. mesh.tensor=2 mesh.fsdp=1); default: one device")
+    parser.add_argument("--no-refill", action="store_true",
+                        help="fixed batches, each scanned to the step limit (the old path; default: a finished row "
+                             "pulls the next episode at once)")
+    parser.add_argument("--records-per-call", type=int, default=None,
+                        help="refill: episodes recorded per device call, the most a crash loses (default 4 x batch)")
 
 
 def default_scenes_dir(episodes_path: str) -> str:
@@ -79,9 +87,15 @@ def run(args) -> int:
     if not os.path.isdir(scenes_dir):
         raise UserError(f"--scenes {scenes_dir}: scene folder not found")
     rank, world_size = resolve_rank(args.rank, args.world_size)
-    bundle = runner.build_policy(args.policy, config, args.batch)
+    mesh = None
+    if args.mesh:
+        from streamvln_jax.agent.sharding import make_mesh
+
+        mesh = make_mesh(config.mesh)
+    bundle = runner.build_policy(args.policy, config, args.batch, mesh=mesh)
     options = runner.EvalOptions(out_dir=args.out, batch_size=args.batch, rank=rank, world_size=world_size,
-                                 videos=args.video, seed=args.seed, progress=not args.no_progress)
+                                 videos=args.video, seed=args.seed, progress=not args.no_progress,
+                                 refill=not args.no_refill, records_per_call=args.records_per_call)
     summary = runner.run_eval(bundle, episodes, scenes_dir, options)
     runner.print_summary(summary)
     return 0

@@ -6,8 +6,8 @@
 * an imperative form for the Python loop over `GridEnv` (`eval.runner.run_imperative`), one episode at a time.
 
 Policies: the streaming agent (one agent turn = up to agent.actions_per_turn actions), the oracle (habitat's greedy geodesic follower,
-REFERENCE Part II §3), and random (seeded; uniform over the 4 actions, STOP included, so most random episodes end
-early with a STOP: a floor for SR, not a wanderer).
+docs/streamvln_facts.md, "Oracle follower"), and random (seeded; uniform over the 4 actions, STOP included, so
+most random episodes end early with a STOP: a floor for SR, not a wanderer).
 """
 
 from __future__ import annotations
@@ -36,7 +36,8 @@ class TurnInputs(NamedTuple):
     scenes: Any  # Scene [B]
     episodes: core.EpisodeArrays  # [B]
     turn: jax.Array  # i32 [] turn index
-    # Geometry for voxel pruning, None unless the policy needs it (needs_depth True); float32 (REFERENCE Part I §5.7)
+    # Geometry for voxel pruning, None unless the policy needs it (needs_depth True); float32
+    # (docs/streamvln_facts.md, "Camera, pose and intrinsics")
     depth: Any = None  # [B, H, W] metres, planar z-depth of the rendered frame
     pose: Any = None  # [B, 4, 4] camera-to-world, OpenCV camera axes
     intrinsics: Any = None  # [B, 4, 4] of the rendered frame
@@ -110,7 +111,8 @@ class RandomPolicy:
         return jnp.asarray(seeds, jnp.uint32)
 
     def turn(self, params, state, inputs: TurnInputs):
-        return state, jax.vmap(random_chunk, in_axes=(0, None, None))(state, inputs.turn, self.chunk)
+        per_row = 0 if jnp.ndim(inputs.turn) else None  # the refill rollout's rows are at different turns
+        return state, jax.vmap(random_chunk, in_axes=(0, per_row, None))(state, inputs.turn, self.chunk)
 
 
 # ------------------------------------------------------------------------------------------------ agent
@@ -172,8 +174,8 @@ PRUNING_COUNTS = ("memory_tokens", "memory_kept", "visual_tokens", "visual_kept"
 def pruning_counts(st, agent_state, stepped: jax.Array) -> dict:
     """What pruning kept of the window's context after this turn, for the rows that took it (int32 [B] each):
     memory_tokens / memory_kept over the memory frames at window starts with memory (the paper's Prune-Mem
-    share, REFERENCE Part I §6), visual_tokens / visual_kept over the memory and streaming frames the context
-    holds at every turn (Prune-All's share of visual tokens). Recomputes the agent's own keep mask
+    share, docs/streamvln_facts.md, "Voxel pruning"), visual_tokens / visual_kept over the memory and streaming frames
+    the context holds at every turn (Prune-All's share of visual tokens). Recomputes the agent's own keep mask
     (`context_keep`) from the context's voxel map."""
     from streamvln_jax.agent.core import context_keep
 
@@ -279,7 +281,8 @@ class ImperativeAgent:
 
 def observation_geometry(env, obs) -> tuple:
     """(depth [H, W] metres, pose [4, 4], intrinsics [4, 4]), float32, from a GridEnv and its observation
-    (obs depth is metres / max_depth, as habitat's normalize_depth, REFERENCE Part I §5.7)."""
+    (obs depth is metres / max_depth, as habitat's normalize_depth,
+    docs/streamvln_facts.md, "Camera, pose and intrinsics")."""
     from streamvln_jax.sim.geometry import camera_to_world, intrinsics_matrix, quaternion_to_yaw
 
     params = env.params

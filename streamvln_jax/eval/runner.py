@@ -48,8 +48,9 @@ def env_params_for(config, policy_name: str, needs_rgb: bool):
     return core.EnvParams.from_config(config.sim, render=False)
 
 
-def build_policy(spec: str, config, batch_size: int, oracle_radius: float = 0.25) -> PolicyBundle:
-    """`oracle`, `random` or a checkpoint folder (model.yaml + params/ + tokenizer files)."""
+def build_policy(spec: str, config, batch_size: int, oracle_radius: float = 0.25, mesh=None) -> PolicyBundle:
+    """`oracle`, `random` or a checkpoint folder (model.yaml + params/ + tokenizer files); a checkpoint's agent
+    is sharded over `mesh` when one is given (agent.sharding)."""
     from streamvln_jax.eval import policies
 
     chunk = config.agent.actions_per_turn
@@ -60,10 +61,10 @@ def build_policy(spec: str, config, batch_size: int, oracle_radius: float = 0.25
     if spec == "random":
         return PolicyBundle(spec, policies.RandomPolicy(chunk), None, config,
                             functools.partial(policies.ImperativeRandom, chunk))
-    return _checkpoint_policy(spec, config, batch_size)
+    return _checkpoint_policy(spec, config, batch_size, mesh)
 
 
-def _checkpoint_policy(path: str, config, batch_size: int) -> PolicyBundle:
+def _checkpoint_policy(path: str, config, batch_size: int, mesh=None) -> PolicyBundle:
     from streamvln_jax.agent import StreamingAgent
     from streamvln_jax.eval import policies
     from streamvln_jax.model import load_pretrained
@@ -74,9 +75,9 @@ def _checkpoint_policy(path: str, config, batch_size: int) -> PolicyBundle:
     model_cfg, params = load_pretrained(path)
     tokenizer = load_tokenizer(path)
     config = dataclasses.replace(config, model=model_cfg)
-    agent = StreamingAgent(config, params, tokenizer, batch_size=batch_size)
+    agent = StreamingAgent(config, params, tokenizer, batch_size=batch_size, mesh=mesh)
     make_imperative = lambda: policies.ImperativeAgent(StreamingAgent(config, params, tokenizer, 1))  # noqa: E731
-    return PolicyBundle(path, policies.AgentPolicy(agent), params, config, make_imperative)
+    return PolicyBundle(path, policies.AgentPolicy(agent), agent.params, config, make_imperative)
 
 
 # ------------------------------------------------------------------------------------------------ episodes
@@ -99,6 +100,8 @@ class EvalOptions:
     seed: int = 0
     progress: bool = True
     fail_after: int | None = None  # raise after writing this many records (tests of resuming)
+    refill: bool = True  # continuous batching (eval.refill); False: fixed batches of a whole scan each
+    records_per_call: int | None = None  # refill: records per device call (default 4 x batch): what a crash can lose
 
 
 def _batches(items: list, size: int) -> Iterable[list]:
@@ -110,7 +113,7 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     """Evaluates this rank's share of `episodes`; returns the summary of every record in the results files."""
     from tqdm import tqdm
 
-    from streamvln_jax.eval.rollout import Rollout, SceneStore, make_batch
+    from streamvln_jax.eval.rollout import SceneStore
 
     mine = shard_episodes(episodes, options.rank, options.world_size)
     done = {episode_key(r["scene_id"], r["episode_id"]) for r in read_results(options.out_dir)}
@@ -122,12 +125,12 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     try:
         if todo:
             store = SceneStore(scenes_dir, [e.scene_id for e in todo])
-            program = Rollout(env, bundle.jitted, bundle.params)
+            by_key = {episode_key(e.scene_id, e.episode_id): e for e in todo}
             bar = tqdm(total=len(todo), desc=f"eval {os.path.basename(bundle.name.rstrip('/'))}", unit="episode",
                        disable=not options.progress)
-            for chunk in _batches(todo, options.batch_size):
-                batch = make_batch(store, chunk, options.batch_size, options.seed)
-                for episode, record in zip(chunk, program(batch)):
+            for records in _record_chunks(bundle, env, store, todo, options):
+                for record in records:
+                    episode = by_key[episode_key(record["scene_id"], record["episode_id"])]
                     writer.write(public_record(record))
                     written.append(record)
                     if episode_key(episode.scene_id, episode.episode_id) in video_keys:
@@ -148,6 +151,22 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     with open(os.path.join(options.out_dir, name), "w", encoding="utf-8") as f:
         json.dump(summary, f, indent=1)
     return summary
+
+
+def _record_chunks(bundle, env, store, todo: list, options: EvalOptions) -> Iterable[list]:
+    """Lists of records as the device hands them over: with refill, as episodes finish (at most
+    records_per_call + batch per list); without, one fixed batch at a time."""
+    from streamvln_jax.eval.refill import RefillRollout
+    from streamvln_jax.eval.rollout import Rollout, make_batch
+
+    if options.refill:
+        program = RefillRollout(env, bundle.jitted, bundle.params, batch_size=options.batch_size,
+                                records_per_call=options.records_per_call)
+        yield from program.chunks(store, todo, options.seed)
+        return
+    program = Rollout(env, bundle.jitted, bundle.params)
+    for chunk in _batches(todo, options.batch_size):
+        yield program(make_batch(store, chunk, options.batch_size, options.seed))
 
 
 def pruning_summary(records: Sequence[dict]) -> dict:
