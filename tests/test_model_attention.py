@@ -4,6 +4,7 @@ Tolerances (relative L2, ||x - ref|| / ||ref||): float32 outputs 1e-5, float32 g
 outputs 1e-2 against the float64 reference of the same bf16-rounded inputs (one bf16 rounding of the
 probabilities and of the output; measured 2.0e-3 blocked, 2.4e-3 one-shot)."""
 
+import dataclasses
 import functools
 
 import jax
@@ -141,3 +142,92 @@ def test_blocked_under_batch_sharding_on_8_devices():
     out = fn(q, k, v, mask)
     assert out.sharding.is_equivalent_to(rows, out.ndim)
     assert rel(out, reference_attention(q, k, v, mask)) < F32_TOL
+
+
+# ------------------------------------------------------------------------------------------------ entry point
+
+
+def test_entry_point_choice_by_backend_dtype_and_mask(monkeypatch):
+    monkeypatch.delenv(L.ATTENTION_ENV, raising=False)
+    bf16, f32 = jnp.bfloat16, jnp.float32
+    assert L.attention_impl(1, 16, 64, 4, 32, f32, "cpu")[0] == "one_shot"
+    assert L.attention_impl(1, 300, 300, 4, 32, f32, "cpu")[0] == "blocked"
+    assert L.attention_impl(32, 2115, 4096, 28, 128, bf16, "gpu")[0] == "cudnn"
+    assert L.attention_impl(1, 1, 4096, 28, 128, bf16, "gpu")[0] == "cudnn"
+    assert L.attention_impl(1, 1923, 4096, 28, 128, f32, "gpu")[0] == "blocked"  # cuDNN: bf16/fp16 only
+    assert L.attention_impl(1, 300, 300, 28, 256, bf16, "gpu")[0] == "one_shot"  # head_dim > 128
+    assert L.attention_impl(1, 2048, 2048, 28, 128, bf16, "tpu", causal_lengths=True)[0] == "tpu_flash"
+    # A cache mask (or a ragged length) cannot be given to the TPU kernel: XLA paths.
+    assert L.attention_impl(1, 2048, 4096, 28, 128, bf16, "tpu", causal_lengths=False)[0] == "blocked"
+    assert L.attention_impl(1, 100, 100, 28, 128, bf16, "tpu", causal_lengths=True)[0] == "one_shot"
+    monkeypatch.setenv(L.ATTENTION_ENV, "blocked")
+    assert L.attention_impl(1, 16, 64, 4, 32, f32, "cpu") == ("blocked", f"forced by {L.ATTENTION_ENV}")
+    monkeypatch.setenv(L.ATTENTION_ENV, "flash")
+    with pytest.raises(ValueError, match="STREAMVLN_ATTENTION"):
+        L.attention_impl(1, 16, 64, 4, 32, f32, "cpu")
+
+
+def test_each_choice_is_logged_once(monkeypatch, caplog):
+    monkeypatch.delenv(L.ATTENTION_ENV, raising=False)
+    monkeypatch.setattr(L, "_LOGGED", set())
+    # Shapes no other test traces (traces are cached per shape; the choice is made, and logged, at trace time).
+    with caplog.at_level("INFO", logger=L.__name__):
+        for t in (11, 12, 13):
+            jax.make_jaxpr(L.attention)(*random_case(7, 1, t, 40, 4, 2, 8, "cache"))
+        monkeypatch.setenv(L.ATTENTION_ENV, "blocked")
+        for t in (14, 15):
+            jax.make_jaxpr(L.attention)(*random_case(7, 1, t, 40, 4, 2, 8, "cache"))
+    lines = [r.getMessage() for r in caplog.records if r.name == L.__name__]
+    assert len(lines) == 2 and lines[0].startswith("attention: one_shot") and lines[1].startswith("attention: blocked")
+
+
+@pytest.mark.parametrize("kind", ["random", "cache", "none"])
+def test_fused_call_wrapper_equals_reference(kind):
+    # The cuDNN path's call (dense mask as [B, 1, T, S], native GQA, rows attending nowhere -> mean of v) run
+    # through XLA's implementation of the same jax.nn.dot_product_attention, which runs on the CPU.
+    q, k, v, mask = random_case(8, 2, 40, 72, 6, 2, 16, kind)
+    out = L.cudnn_attention(q, k, v, mask, implementation="xla")
+    assert rel(out, reference_attention(q, k, v, mask)) < F32_TOL
+
+
+def causal_length_case(seed, t=256, lengths=(256, 200), h=4, kv=2, d=128):
+    q, k, v, _ = random_case(seed, len(lengths), t, t, h, kv, d, "none")
+    i = np.arange(t)
+    lens = jnp.asarray(lengths, jnp.int32)
+    mask = jnp.asarray((i[None, None, :] <= i[None, :, None]) & (i[None, None, :] < np.asarray(lengths)[:, None, None]))
+    real = (i[None, :] < np.asarray(lengths)[:, None])[:, :, None, None]
+    return q, k, v, mask, lens, real
+
+
+def test_causal_length_paths_equal_the_dense_mask_on_real_queries():
+    q, k, v, mask, lens, real = causal_length_case(9)
+    expected = reference_attention(q, k, v, mask) * real
+    xla = L.cudnn_attention(q, k, v, mask, lens, implementation="xla")
+    assert rel(np.asarray(xla) * real, expected) < F32_TOL
+    import jax.experimental.pallas.tpu as pltpu
+
+    with pltpu.force_tpu_interpret_mode():  # the Pallas TPU kernel, interpreted on the CPU
+        flash = L.tpu_flash_attention(q, k, v, lens)
+    assert rel(np.asarray(flash) * real, expected) < F32_TOL
+
+
+def test_decoder_hidden_declares_its_causal_mask(monkeypatch):
+    # decoder_hidden with default positions hands the fused kernels causal + key lengths; forcing the TPU kernel
+    # (interpreted here) gives the same hidden states on the real tokens as the XLA paths.
+    import jax.experimental.pallas.tpu as pltpu
+
+    from streamvln_jax.config import load_config
+    from streamvln_jax.model import decoder_hidden, init_params
+
+    cfg = load_config("configs/tiny.yaml").model
+    llm = dataclasses.replace(cfg.llm, head_dim=128, num_heads=2, num_kv_heads=1)
+    cfg = dataclasses.replace(cfg, llm=llm)
+    params = init_params(cfg, jax.random.key(0), scale=0.1)
+    embeds = jax.random.normal(jax.random.key(1), (2, 128, cfg.llm.hidden_size))
+    attention_mask = jnp.arange(128)[None, :] < jnp.asarray([[128], [90]])
+    want = decoder_hidden(cfg, params, embeds, attention_mask)
+    monkeypatch.setenv(L.ATTENTION_ENV, "tpu_flash")
+    with pltpu.force_tpu_interpret_mode():
+        got = decoder_hidden(cfg, params, embeds, attention_mask)
+    real = np.asarray(attention_mask)[:, :, None]
+    assert rel(np.asarray(got) * real, np.asarray(want) * real) < F32_TOL

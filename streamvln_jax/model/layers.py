@@ -132,22 +132,21 @@ def _nowhere_to_mean(out: jax.Array, v: jax.Array, mask: jax.Array | None) -> ja
 
 
 def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None,
-                    causal_lengths: jax.Array | None = None) -> jax.Array:
+                    causal_lengths: jax.Array | None = None, implementation: str = "cudnn") -> jax.Array:
     """cuDNN flash attention (GPU only). GQA is native; the mask goes in as causal + key lengths when given so,
-    else densely (cuDNN adds it as a bias)."""
+    else densely (cuDNN adds it as a bias). implementation="xla" runs the same call on any backend (tests)."""
     if causal_lengths is not None:
-        out = jax.nn.dot_product_attention(q, k, v, is_causal=True, implementation="cudnn",
+        out = jax.nn.dot_product_attention(q, k, v, is_causal=True, implementation=implementation,
                                            key_value_seq_lengths=causal_lengths.astype(jnp.int32))
         real = jnp.arange(q.shape[1])[None, :] < causal_lengths[:, None]
         out = jnp.where(real[:, :, None, None], out, 0)  # padding queries: unspecified, kept finite
     else:
         out = jax.nn.dot_product_attention(q, k, v, mask=None if mask is None else mask[:, None],
-                                           implementation="cudnn")
+                                           implementation=implementation)
     return _nowhere_to_mean(out, v, mask)
 
 
-def tpu_flash_attention(q: jax.Array, k: jax.Array, v: jax.Array, causal_lengths: jax.Array,
-                        interpret: bool = False) -> jax.Array:
+def tpu_flash_attention(q: jax.Array, k: jax.Array, v: jax.Array, causal_lengths: jax.Array) -> jax.Array:
     """The Pallas TPU flash kernel for a causal + key-length mask (T == S). Tokens past a row's length form their
     own segment, so real queries see exactly their causal prefix; padding queries' outputs are unspecified."""
     from jax.experimental.pallas.ops.tpu import flash_attention as fa
@@ -157,7 +156,7 @@ def tpu_flash_attention(q: jax.Array, k: jax.Array, v: jax.Array, causal_lengths
     segment = (jnp.arange(t)[None, :] < causal_lengths[:, None]).astype(jnp.int32)
     qh, kh, vh = (jnp.moveaxis(x, 2, 1) for x in (q, jnp.repeat(k, g, axis=2), jnp.repeat(v, g, axis=2)))
     out = fa.flash_attention(qh, kh, vh, segment_ids=fa.SegmentIds(segment, segment), causal=True,
-                             sm_scale=d**-0.5, interpret=interpret)
+                             sm_scale=d**-0.5)
     return jnp.moveaxis(out, 1, 2)
 
 
@@ -274,7 +273,41 @@ def remat_policy(name: str):
 
 
 def scan_layers(body, carry, xs, remat: str = "none"):
+    """lax.scan of body over stacked layers, or, for a tuple of per-layer trees (`unstack_layers`), the same body
+    unrolled: each layer's matmuls then read their weights in place instead of a per-layer dynamic-slice copy."""
     policy = remat_policy(remat)
     if remat != "none":
         body = jax.checkpoint(body, policy=policy, prevent_cse=False)
-    return jax.lax.scan(body, carry, xs)
+    if not isinstance(xs, tuple):
+        return jax.lax.scan(body, carry, xs)
+    ys = []
+    for layer_params in xs:
+        carry, y = body(carry, layer_params)
+        ys.append(y)
+    stacked = None if all(y is None for y in ys) else jax.tree.map(lambda *a: jnp.stack(a), *ys)
+    return carry, stacked
+
+
+def unstack_layers(params: dict) -> dict:
+    """params with every stacked `layers` subtree split into a tuple of per-layer trees (idempotent), for
+    inference: inside a scan XLA copies each layer's weights out of the stack before its matmuls (at batch 1 on
+    CPU that copy costs more than the matmul; tools/profile_agent.py)."""
+    def split(tree):
+        if not isinstance(tree, dict):
+            return tree
+        out = {}
+        for key, value in tree.items():
+            if key == "layers" and isinstance(value, dict):
+                n = jax.tree.leaves(value)[0].shape[0]
+                out[key] = tuple(jax.tree.map(lambda x, i=i: _layer_of(x, i), value) for i in range(n))
+            else:
+                out[key] = split(value)
+        return out
+
+    return split(params)
+
+
+def _layer_of(x, i: int):
+    if isinstance(x, jax.ShapeDtypeStruct):  # abstract params (ahead-of-time compilation, dry runs)
+        return jax.ShapeDtypeStruct(x.shape[1:], x.dtype)
+    return x[i]
