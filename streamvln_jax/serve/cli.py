@@ -26,10 +26,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="YAML config for the agent settings (default: the built-in defaults)")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. agent.pruning=none")
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    parser.add_argument("--mesh", action="store_true",
+                        help="shard the agent over the devices by mesh.* (data x fsdp x tensor, as training: e.g. "
+                             "mesh.tensor=2 mesh.fsdp=1); default: one device")
 
 
-def load_agent(checkpoint: str, config_path, overrides, max_sessions: int):
-    """A StreamingAgent of B = max_sessions rows from a checkpoint folder and an agent config."""
+def load_agent(checkpoint: str, config_path, overrides, max_sessions: int, mesh: bool = False):
+    """A StreamingAgent of B = max_sessions rows from a checkpoint folder and an agent config; with `mesh`,
+    sharded over the devices by the config's mesh.* (agent.sharding)."""
     import dataclasses
 
     from streamvln_jax.agent import StreamingAgent
@@ -45,6 +49,10 @@ def load_agent(checkpoint: str, config_path, overrides, max_sessions: int):
     config = dataclasses.replace(config, model=model_config)
     tokenizer = load_tokenizer(checkpoint)
     try:
+        if mesh:
+            from streamvln_jax.agent.sharding import make_mesh
+
+            return StreamingAgent(config, params, tokenizer, batch_size=max_sessions, mesh=make_mesh(config.mesh))
         return StreamingAgent(config, params, tokenizer, batch_size=max_sessions)
     except (TypeError, ValueError) as err:
         raise UserError(f"{config_path or 'config'}: {err}") from None
@@ -71,7 +79,7 @@ def run(args) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.batch_window_ms < 0 or args.idle_timeout_s <= 0:
         raise UserError("--batch-window-ms must be >= 0 and --idle-timeout-s > 0")
-    agent = load_agent(args.checkpoint, args.config, args.overrides, args.max_sessions)
+    agent = load_agent(args.checkpoint, args.config, args.overrides, args.max_sessions, args.mesh)
     server = PolicyServer(agent, model_name=os.path.basename(os.path.normpath(args.checkpoint)),
                           batch_window_ms=args.batch_window_ms, idle_timeout_s=args.idle_timeout_s)
     print("compiling the agent ...", flush=True)
