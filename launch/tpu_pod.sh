@@ -14,12 +14,13 @@
 # Environment:
 #   TPU, ZONE       the TPU VM name and zone (required); PROJECT: its project (default: gcloud's)
 #   REMOTE_DIR      the repository copy on each worker, relative to its home (default streamvln-jax)
-#   SETUP=1         first copy this repository to every worker (a tarball of the tracked and untracked files, no
-#                   .git/.venv) and install the training stack into REMOTE_DIR/.venv:
+#   SETUP=1         first copy this repository to every worker (a tarball of git's tracked and untracked,
+#                   non-ignored files) and install the training stack into REMOTE_DIR/.venv:
 #                   pip install $PIP_ARGS "$JAX_PIP_SPEC" -e '.[jax]'
 #   JAX_PIP_SPEC    the JAX requirement installed by SETUP (default 'jax[tpu]'; e.g. 'jax[tpu]==0.10.2')
 #   PIP_ARGS        extra pip arguments for SETUP (e.g. "--no-index --find-links /mnt/wheels")
-#   PYTHON          the interpreter that creates the venv on the workers (default python3; needs >= 3.11)
+#   PYTHON          the interpreter that creates the venv on the workers (default python3; the training stack
+#                   needs Python 3.11 or later)
 set -euo pipefail
 
 die() {
@@ -53,8 +54,12 @@ ssh_all() {
 if [[ "${SETUP:-0}" == "1" ]]; then
   TARBALL=$(mktemp -t streamvln-jax-XXXXXX.tar.gz)
   trap 'rm -f "$TARBALL"' EXIT
-  (cd "$REPO" && git ls-files -z --cached --others --exclude-standard | tar -czf "$TARBALL" --ignore-failed-read --null -T -) \
-    || die "cannot pack $REPO (a git checkout is needed)"
+  if git -C "$REPO" rev-parse --is-inside-work-tree > /dev/null 2>&1; then
+    (cd "$REPO" && git ls-files -z --cached --others --exclude-standard \
+      | tar -czf "$TARBALL" --ignore-failed-read --null -T -) || die "cannot pack $REPO"
+  else  # not a git checkout: everything but virtual environments and caches
+    tar -czf "$TARBALL" -C "$REPO" --exclude=.git --exclude=.venv --exclude=__pycache__ . || die "cannot pack $REPO"
+  fi
   gcloud compute tpus tpu-vm scp "$TARBALL" "$TPU:streamvln-jax.tar.gz" --zone "$ZONE" "${PROJECT_ARGS[@]}" --worker=all
   # shellcheck disable=SC2016  # $HOME and the rest expand on the workers
   ssh_all "set -e; mkdir -p ~/$(printf %q "$REMOTE_DIR") && cd ~/$(printf %q "$REMOTE_DIR") && tar -xzf ~/streamvln-jax.tar.gz && \

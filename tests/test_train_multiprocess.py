@@ -211,3 +211,34 @@ def test_a_killed_run_resumes_to_the_losses_of_the_uninterrupted_run(runs):
         for step in range(3, STEPS + 1):
             assert resumed[p][step]["batch"] == first[p][step]["batch"], (p, step)  # the same batch contents
             assert resumed[p][step]["loss"] == pytest.approx(first[p][step]["loss"], rel=1e-6), (p, step)
+
+
+class _ListIterator:
+    def __init__(self, batches):
+        self.batches, self.i = batches, 0
+
+    def __next__(self):
+        self.i += 1
+        return self.batches[self.i - 1]
+
+    def get_state(self):
+        return {"i": self.i}
+
+    def set_state(self, state):
+        self.i = state["i"]
+
+
+def test_agreed_shapes_refuse_what_padding_cannot_fix():
+    from streamvln_jax.errors import UserError
+
+    mine = {"input_ids": np.zeros((2, 8), np.int32)}
+
+    def elsewhere(shape):  # another process drew a batch of `shape`
+        return lambda local: np.stack([local, np.asarray([[2, *shape]] * len(local))])
+
+    with pytest.raises(UserError, match="no pad id"):  # a fixed-shape source whose shapes differ anyway
+        next(AgreedShapes(_ListIterator([mine] * 4), None, allgather=elsewhere((2, 16))))
+    with pytest.raises(UserError, match="per-process batch size"):
+        next(AgreedShapes(_ListIterator([mine] * 4), 0, allgather=elsewhere((3, 8))))
+    padded = next(AgreedShapes(_ListIterator([mine] * 4), 7, allgather=elsewhere((2, 16))))
+    assert padded["input_ids"].shape == (2, 16) and (padded["input_ids"][:, 8:] == 7).all()
