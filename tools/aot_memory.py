@@ -15,11 +15,12 @@ scratch: everything live at once beyond the arguments and outputs), cache (the K
 temp/cache. The turn needs args + out - alias + temp at its peak; temp/cache near 0 means the cache is updated in
 place, 1 means one whole extra copy of it per turn.
 
-Why float32 (--dtype, default float32 on CPU): XLA's CPU backend has no bf16 matmuls; it converts bf16 weights
-and activations to float32 copies inside the executable, so a bf16 probe's temp is dominated by those converted
-weights (14 GB at 7B) and says nothing about the cache. With float32 everywhere no conversion happens and temp
-is what the program itself needs; on a GPU or TPU run the probe in bfloat16 (--dtype bfloat16), where the
-numbers halve with the element size.
+Why float32 (--dtype, default float32 on CPU): XLA's CPU backend runs bf16 matmuls by converting weights and
+activations to float32 copies inside the executable, so a bf16 probe's temp is dominated by those copies and
+says nothing about the cache (measured: the 7B batch-1 turn reports 54.9 GB of temp in bfloat16, 1.47 GB in
+float32, and took 716 s to compile against 35 s). With float32 everywhere nothing is converted and temp
+is what the program itself needs, at twice bf16's bytes; on a GPU or TPU run the probe in bfloat16 (the default
+there).
 """
 
 from __future__ import annotations

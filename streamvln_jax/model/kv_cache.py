@@ -4,6 +4,10 @@ Every slot stores its RoPE position and a validity bit, so attention masks come 
 invalidating a slot is exactly like removing that token while the others keep their
 positions. Rows fill independently: `length[b]` is the next free slot of row b. Writes past the capacity are
 dropped (never clamped onto other slots) and flagged in `overflow`.
+
+The k/v buffers [L, B, S, KV, D] are meant to be updated in place: `write_layer_at` scatters one layer's new
+entries into the whole buffer (a loop carry or a donated input, which XLA updates without copying) and `layer`
+reads one layer back; nothing rebuilds the buffer.
 """
 
 from __future__ import annotations
@@ -65,12 +69,6 @@ def update_meta(cache: KVCache, positions: jax.Array, token_valid: jax.Array, co
     overflow = cache.overflow | (new_length > cache.capacity)
     return dataclasses.replace(cache, pos=pos, valid=valid, length=jnp.minimum(new_length, cache.capacity),
                                overflow=overflow)
-
-
-def write_layer(k_layer: jax.Array, new: jax.Array, slots: jax.Array) -> jax.Array:
-    """k_layer [B, S, KV, D] <- new [B, T, KV, D] at slots [B, T]; out-of-range slots are dropped."""
-    rows = jnp.arange(new.shape[0])[:, None]
-    return k_layer.at[rows, slots].set(new.astype(k_layer.dtype), mode="drop")
 
 
 def write_layer_at(k_all: jax.Array, layer: jax.Array, new: jax.Array, slots: jax.Array) -> jax.Array:
