@@ -112,16 +112,6 @@ def visual_slots(st: AgentStatic, vidx: jax.Array, base: jax.Array, num_visual: 
     return jnp.full((b, num_visual), -1, jnp.int32).at[jnp.arange(b)[:, None], where].set(slot, mode="drop")
 
 
-SLOT_BUCKETS = 4
-
-
-def slot_buckets(st: AgentStatic) -> tuple[int, ...]:
-    """The cache prefixes attention may run over: 1/n, 2/n, ..., n/n of the capacity (n = SLOT_BUCKETS), so a turn
-    early in a window does not attend over the empty rest of the cache."""
-    cap = st.agent.cache_capacity
-    return tuple(sorted({-(-k * cap // SLOT_BUCKETS) for k in range(1, SLOT_BUCKETS + 1)}))
-
-
 def chunk_lengths(st: AgentStatic, out_len: int) -> tuple[int, ...]:
     """The fixed lengths a window-start chunk may run at: the text and current frame, plus 1/n, 2/n, ..., n/n of
     the memory slots (n = agent.prefill_buckets; 1 = always the full length)."""
@@ -175,8 +165,7 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     slots = visual_slots(st, vidx, cache.length, visual.shape[1])
     if c == out_len:
         branch = jnp.minimum(jnp.searchsorted(jnp.asarray(lengths), written.max()), len(lengths) - 1)
-        hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, written, lengths, branch,
-                                   slot_buckets(st))
+        hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, written, lengths, branch)
         last = jnp.take_along_axis(hidden, jnp.maximum(written - 1, 0)[:, None, None], axis=1)[:, 0]
     else:
         cache, last = _prefill_in_passes(st, params, cache, ids, vidx, visual, positions, real, written, c)
@@ -298,7 +287,7 @@ def decode_actions(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: 
         token = action_ids[jnp.maximum(action, 0)][:, None]
         embeds = embed_tokens(st.model, params, token)
         new_hidden, cache = cached_forward(st.model, params, cache, embeds, next_pos[:, None], alive[:, None],
-                                           alive.astype(jnp.int32), slot_buckets=slot_buckets(st))
+                                           alive.astype(jnp.int32))
         return (cache, next_pos + alive, new_hidden[:, 0], alive, generated), (action, hidden, logits)
 
     generated = jnp.zeros((st.batch_size, 4), bool)
@@ -317,10 +306,9 @@ def decode_actions(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: 
 
 def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Array,
                step_rows: jax.Array | None = None, depth: jax.Array | None = None, pose: jax.Array | None = None,
-               intrinsics: jax.Array | None = None, start_fn=None):
+               intrinsics: jax.Array | None = None):
     """One turn for every row (or only the rows where step_rows [B] is True; the others keep their state, as
-    a server needs when only some sessions sent a frame). start_fn replaces `window_start` (same arguments and
-    result; agent.lanes passes its lane version). pixels uint8 [B, S, S, 3] already resized
+    a server needs when only some sessions sent a frame). pixels uint8 [B, S, S, 3] already resized
     (docs/streamvln_facts.md, "Image preprocessing"). With agent.pruning != "none", depth [B, H, W] float32
     metres (planar z-depth), pose [B, 4, 4] camera-to-world (OpenCV camera axes) and intrinsics [B, 4, 4] of
     that depth image are required.
@@ -345,8 +333,7 @@ def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Arr
     def skip(_):
         return Prefilled(Window.of(state), jnp.zeros((st.batch_size, st.model.llm.hidden_size), frame.dtype))
 
-    start_fn = start_fn or window_start
-    started = jax.lax.cond(starts.any(), lambda _: start_fn(st, params, state, starts, phrase, frame, frame_vox),
+    started = jax.lax.cond(starts.any(), lambda _: window_start(st, params, state, starts, phrase, frame, frame_vox),
                            skip, None)
     state = started.window.into(state)
     prompted = jax.lax.cond(turns.any(), lambda _: later_turn(st, params, state, turns, phrase, frame, frame_vox),
