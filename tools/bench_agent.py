@@ -142,23 +142,55 @@ class Dialogue:
 
 # ---------------------------------------------------------------------------------------------- (a) ours
 
-def run_ours(cfg, params, tokenizer, frames, batch: int, turns: int) -> tuple[list[float], list, list]:
-    """Per-turn wall ms of agent.act after a 2-turn warm-up episode; also the actions and phrases of row 0."""
-    from streamvln_jax.agent import StreamingAgent
+def make_agent(cfg, params, tokenizer, batch: int, legacy: bool = False):
+    """Our agent; `legacy`: as before the batch-1 profile (tools/profile_agent.py): layers scanned over stacked
+    weights (a per-layer weight copy) and attention over every cache slot, for old-vs-new in one run."""
+    import contextlib
+
+    import jax
+
+    from streamvln_jax.agent import StreamingAgent, core
+    from streamvln_jax.agent import turn as agent_turn
 
     agent = StreamingAgent(cfg, params, tokenizer, batch_size=batch)
+    if legacy:
+        @contextlib.contextmanager
+        def one_bucket():
+            saved, agent_turn.SLOT_BUCKETS = agent_turn.SLOT_BUCKETS, 1
+            try:
+                yield
+            finally:
+                agent_turn.SLOT_BUCKETS = saved
+
+        def step(st, p, state, *inputs):
+            with one_bucket():  # read while tracing, so this executable keeps a single bucket
+                return core.agent_step(st, p, state, *inputs)
+
+        agent.params = params
+        agent._step = jax.jit(step, static_argnums=0, donate_argnums=2)
+    return agent
+
+
+def our_turns(agent, frames, turns: int):
+    """Yields (ms, actions of row 0, phrase of row 0) per turn of agent.act after a 2-turn warm-up episode."""
+    batch = agent.batch_size
     state = agent.reset([INSTRUCTION] * batch)
     for t in range(2):  # warm-up: a window start and a later turn compile the one executable
         state, _ = agent.act(state, np.repeat(frames[t][None], batch, 0))
     state = agent.reset([INSTRUCTION] * batch)
-    ms, actions, phrases = [], [], []
+    yield None  # warmed up
     for t in range(turns):
         rgb = np.repeat(frames[t][None], batch, 0)
         began = time.perf_counter()
         state, acts, aux = agent.act_with_aux(state, rgb)  # returns host numpy actions: synchronised
-        ms.append(1e3 * (time.perf_counter() - began))
-        actions.append(acts[0].tolist())
-        phrases.append(int(aux["phrase"][0]))
+        yield 1e3 * (time.perf_counter() - began), acts[0].tolist(), int(aux["phrase"][0])
+
+
+def run_ours(cfg, params, tokenizer, frames, batch: int, turns: int) -> tuple[list[float], list, list]:
+    """Per-turn wall ms of agent.act after a 2-turn warm-up episode; also the actions and phrases of row 0."""
+    gen = our_turns(make_agent(cfg, params, tokenizer, batch), frames, turns)
+    next(gen)
+    ms, actions, phrases = (list(x) for x in zip(*gen))
     return ms, actions, phrases
 
 
@@ -210,11 +242,15 @@ class OfficialTorch:
 
     def run(self, frames: np.ndarray, phrases: list[int], first: int, turns: int):
         """Turns first..first+turns-1 of one episode (starting at turn 0 for the history). ms and actions."""
+        out = list(self.turns(frames, phrases, first, turns))
+        return [m for m, _ in out], [a for _, a in out]
+
+    def turns(self, frames: np.ndarray, phrases: list[int], first: int, turns: int):
+        """Yields (ms, actions) for turns first..first+turns-1 (run() as a generator, for lockstep timing)."""
         torch = self.torch
         from transformers import DynamicCache
 
         a = self.cfg.agent
-        ms, actions = [], []
         cache = cum = None
         generated: list[int] = []
         with torch.no_grad():
@@ -242,9 +278,8 @@ class OfficialTorch:
                                        use_cache=True, logits_to_keep=1)
                     generated.append(self.pick(out.logits))
                 if t >= first:
-                    ms.append(1e3 * (time.perf_counter() - began))
-                    actions.append([self.dlg.action_ids.index(g) for g in generated])
-        return ms, actions
+                    ms = 1e3 * (time.perf_counter() - began)
+                    yield ms, [self.dlg.action_ids.index(g) for g in generated]
 
 
 # ---------------------------------------------------------------------------------------------- (c) no reuse
@@ -357,7 +392,7 @@ def cpu_mode(args) -> dict:
 
     from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 
-    torch.set_num_threads(os.cpu_count())  # XLA's CPU client uses every core too
+    torch.set_num_threads(len(os.sched_getaffinity(0)))  # every core this process may use, as XLA's CPU client
     cfg = mid_config(args.layers, args.image_size)
     tokenizer = build_tiny_tokenizer([INSTRUCTION], vocab_size=cfg.model.llm.vocab_size)
     began = time.perf_counter()
@@ -367,35 +402,89 @@ def cpu_mode(args) -> dict:
     frames = make_frames(cfg.model.vision.image_size, TIMED_TURNS)
     results = {}
 
-    print("(a) ours ...", file=sys.stderr, flush=True)
-    ms, ours_actions, phrases = run_ours(cfg, params, tokenizer, frames, 1, TIMED_TURNS)
-    results["a_ours"] = percentiles(ms)
-
-    print("(b) official (torch) ...", file=sys.stderr, flush=True)
-    official = OfficialTorch(ref, cfg, tokenizer)
-    official.run(frames, phrases, 0, 2)  # warm-up: a window start and a later turn
-    ms, b_actions = official.run(frames, phrases, 0, TIMED_TURNS)
-    results["b_official_torch"] = {**percentiles(ms), "actions_equal_to_a": agreement(ours_actions, b_actions)}
-
-    print("(c) no cache reuse ...", file=sys.stderr, flush=True)
-    nocache = NoCacheJax(cfg, params, tokenizer, args.bucket)
-    began = time.perf_counter()
-    programs = nocache.warm_up(window_length(cfg, tokenizer))
-    warm_s = time.perf_counter() - began
-    ms, c_actions = nocache.run(frames, phrases, TIMED_TURNS)
-    results["c_no_cache"] = {**percentiles(ms), "actions_equal_to_a": agreement(ours_actions, c_actions),
-                             "compiled_lengths": programs, "warm_up_s": warm_s}
+    print("(a) ours, (a0) ours before the profile, (b) official (torch): one turn each in turn ...", file=sys.stderr,
+          flush=True)
+    ms, actions, phrases = lockstep(cfg, params, ref, tokenizer, frames, TIMED_TURNS, legacy=not args.no_legacy)
+    ours_actions = actions["a"]
+    results["a_ours"] = percentiles(ms["a"])
+    results["b_official_torch"] = {**percentiles(ms["b"]), "actions_equal_to_a": agreement(ours_actions, actions["b"])}
+    if "a0" in ms:
+        results["a0_ours_before"] = {**percentiles(ms["a0"]), "actions_equal_to_a": agreement(ours_actions,
+                                                                                               actions["a0"])}
+    results["by_kind"] = {k: turn_kinds(v) for k, v in ms.items()}
+    results["load_avg"] = os.getloadavg()
+    if not args.skip_no_cache:
+        print("(c) no cache reuse ...", file=sys.stderr, flush=True)
+        nocache = NoCacheJax(cfg, params, tokenizer, args.bucket)
+        began = time.perf_counter()
+        programs = nocache.warm_up(window_length(cfg, tokenizer))
+        warm_s = time.perf_counter() - began
+        ms, c_actions = nocache.run(frames, phrases, TIMED_TURNS)
+        results["c_no_cache"] = {**percentiles(ms), "actions_equal_to_a": agreement(ours_actions, c_actions),
+                                 "compiled_lengths": programs, "warm_up_s": warm_s}
 
     if args.batch8 > 0:
         print(f"(a) ours at batch {args.batch8} ...", file=sys.stderr, flush=True)
         ms, _, _ = run_ours(cfg, params, tokenizer, frames, args.batch8, WINDOW_TURNS)
         results["a_ours_batch"] = {"batch": args.batch8, "turns_per_s": args.batch8 * len(ms) / (sum(ms) / 1e3),
                                    **percentiles(ms)}
-    a, b, c = (results[k]["p50_ms"] for k in ("a_ours", "b_official_torch", "c_no_cache"))
-    a90, b90, c90 = (results[k]["p90_ms"] for k in ("a_ours", "b_official_torch", "c_no_cache"))
-    results["ratios"] = {"a_over_b_p50": a / b, "a_over_c_p50": a / c, "a_over_b_p90": a90 / b90,
-                         "a_over_c_p90": a90 / c90}
-    return {"mode": "cpu", "device": jax.devices()[0].device_kind, "cpu_count": os.cpu_count(),
+    return cpu_result(args, cfg, results)
+
+
+def lockstep(cfg, params, ref, tokenizer, frames, turns: int, legacy: bool):
+    """Per-turn ms and actions of (a) ours, (a0) ours before the profile (`make_agent(legacy=True)`) and (b) the
+    official approach, one turn of each in turn, so load drifts on a shared machine hit all three alike."""
+    agents = {"a": our_turns(make_agent(cfg, params, tokenizer, 1), frames, turns)}
+    if legacy:
+        agents["a0"] = our_turns(make_agent(cfg, params, tokenizer, 1, legacy=True), frames, turns)
+    for gen in agents.values():
+        next(gen)  # compiled and warmed up
+    official = OfficialTorch(ref, cfg, tokenizer)
+    official.run(frames, [0, 0], 0, 2)  # warm-up: a window start and a later turn
+    phrases: list[int] = []
+    torch_gen = official.turns(frames, phrases, 0, turns)  # reads phrases[t] at turn t: (a) draws it first
+    ms = {k: [] for k in (*agents, "b")}
+    actions = {k: [] for k in ms}
+    for _ in range(turns):
+        for key, gen in agents.items():
+            m, act, phrase = next(gen)
+            ms[key].append(m)
+            actions[key].append(act)
+            if key == "a":
+                phrases.append(phrase)
+        m, act = next(torch_gen)
+        ms["b"].append(m)
+        actions["b"].append(act)
+    return ms, actions, phrases
+
+
+def turn_kinds(ms: list[float]) -> dict:
+    """p50 of the window-start turns and of the later turns (turn % WINDOW_TURNS == 0 starts a window)."""
+    starts = [m for t, m in enumerate(ms) if t % WINDOW_TURNS == 0]
+    later = [m for t, m in enumerate(ms) if t % WINDOW_TURNS]
+    return {"window_start_p50_ms": float(np.percentile(starts, 50)), "later_p50_ms": float(np.percentile(later, 50)),
+            "whole_p50_ms": float(np.percentile(ms, 50))}
+
+
+def cpu_result(args, cfg, results: dict) -> dict:
+    import jax
+    import torch
+
+    a, b = results["a_ours"]["p50_ms"], results["b_official_torch"]["p50_ms"]
+    a90, b90 = results["a_ours"]["p90_ms"], results["b_official_torch"]["p90_ms"]
+    ratios = {"a_over_b_p50": a / b, "a_over_b_p90": a90 / b90}
+    kinds = results["by_kind"]
+    ratios["a_over_b_later_p50"] = kinds["a"]["later_p50_ms"] / kinds["b"]["later_p50_ms"]
+    ratios["a_over_b_start_p50"] = kinds["a"]["window_start_p50_ms"] / kinds["b"]["window_start_p50_ms"]
+    if "a0" in kinds:
+        for kind in ("whole", "later", "window_start"):
+            ratios[f"a_over_a0_{kind}_p50"] = kinds["a"][f"{kind}_p50_ms"] / kinds["a0"][f"{kind}_p50_ms"]
+            ratios[f"a0_over_b_{kind}_p50"] = kinds["a0"][f"{kind}_p50_ms"] / kinds["b"][f"{kind}_p50_ms"]
+    if "c_no_cache" in results:
+        c, c90 = results["c_no_cache"]["p50_ms"], results["c_no_cache"]["p90_ms"]
+        ratios.update({"a_over_c_p50": a / c, "a_over_c_p90": a90 / c90})
+    results["ratios"] = ratios
+    return {"mode": "cpu", "device": jax.devices()[0].device_kind, "cpu_count": len(os.sched_getaffinity(0)),
             "torch_threads": torch.get_num_threads(), "layers": args.layers, "image_size": args.image_size,
             "tokens_per_frame": cfg.model.tokens_per_frame, "vocab_size": cfg.model.llm.vocab_size,
             "bucket": args.bucket, "cache_capacity": cfg.agent.cache_capacity, "warm_up": "2 turns of a throwaway episode (a, b); one forward per bucket (c)",
@@ -410,16 +499,28 @@ def print_cpu_table(res: dict) -> None:
           f"(torch threads {res['torch_threads']})")
     print(f"{res['timed_turns']} timed turns = 3 windows; warm-up: {res['warm_up']}; our KV cache "
           f"{res['cache_capacity']} slots; (c) padded to multiples of {res['bucket']}")
-    print(f"{'implementation':<48}{'p50 ms':>10}{'p90 ms':>10}{'same actions':>14}")
-    names = {"a_ours": "(a) ours: StreamingAgent.act (jitted, KV cache)",
-             "b_official_torch": "(b) official: torch DynamicCache + re-embed",
-             "c_no_cache": "(c) no cache reuse: 4 full forwards/turn"}
-    for key, name in names.items():
+    print(f"load average at the end of (a)/(a0)/(b): {r['load_avg'][0]:.1f}")
+    print(f"{'implementation':<48}{'p50 ms':>8}{'p90 ms':>8}{'starts':>8}{'later':>8}{'same actions':>14}")
+    names = {"a_ours": ("a", "(a) ours: StreamingAgent.act (jitted, KV cache)"),
+             "a0_ours_before": ("a0", "(a0) ours before the batch-1 profile"),
+             "b_official_torch": ("b", "(b) official: torch DynamicCache + re-embed"),
+             "c_no_cache": (None, "(c) no cache reuse: 4 full forwards/turn")}
+    for key, (kind, name) in names.items():
+        if key not in r:
+            continue
         same = f"{r[key]['actions_equal_to_a']:.0%}" if "actions_equal_to_a" in r[key] else "-"
-        print(f"{name:<48}{r[key]['p50_ms']:>10.0f}{r[key]['p90_ms']:>10.0f}{same:>14}")
+        k = r["by_kind"].get(kind, {})
+        starts, later = (f"{k[f]:>8.0f}" if k else f"{'-':>8}" for f in ("window_start_p50_ms", "later_p50_ms"))
+        print(f"{name:<48}{r[key]['p50_ms']:>8.0f}{r[key]['p90_ms']:>8.0f}{starts}{later}{same:>14}")
     q = r["ratios"]
-    print(f"a/b: p50 {q['a_over_b_p50']:.2f}  p90 {q['a_over_b_p90']:.2f}   (goal on CPU: <= 0.5)")
-    print(f"a/c: p50 {q['a_over_c_p50']:.2f}  p90 {q['a_over_c_p90']:.2f}")
+    print(f"a/b: p50 {q['a_over_b_p50']:.2f}  p90 {q['a_over_b_p90']:.2f}  later turns p50 {q['a_over_b_later_p50']:.2f}"
+          f"  window starts p50 {q['a_over_b_start_p50']:.2f}")
+    if "a_over_a0_whole_p50" in q:
+        print(f"a/a0 (new/old, same run): p50 {q['a_over_a0_whole_p50']:.2f}  later {q['a_over_a0_later_p50']:.2f}  "
+              f"starts {q['a_over_a0_window_start_p50']:.2f};  a0/b: p50 {q['a0_over_b_whole_p50']:.2f}  later "
+              f"{q['a0_over_b_later_p50']:.2f}")
+    if "a_over_c_p50" in q:
+        print(f"a/c: p50 {q['a_over_c_p50']:.2f}  p90 {q['a_over_c_p90']:.2f}")
     if "a_ours_batch" in r:
         x = r["a_ours_batch"]
         print(f"ours at batch {x['batch']}: {x['turns_per_s']:.2f} turns/s over one 8-turn window "
@@ -490,6 +591,8 @@ def main(argv=None) -> int:
     parser.add_argument("--image-size", type=int, default=224, help="SigLIP input px (14 px patches)")
     parser.add_argument("--bucket", type=int, default=256, help="(c): pad the context to multiples of this")
     parser.add_argument("--batch8", type=int, default=8, help="batch for our agent's turns/s (0: skip)")
+    parser.add_argument("--no-legacy", action="store_true", help="skip (a0), ours before the batch-1 profile")
+    parser.add_argument("--skip-no-cache", action="store_true", help="skip (c), the no-cache-reuse baseline")
     parser.add_argument("--gpu-7b", action="store_true", help="7B shapes, random bf16 weights on the device")
     parser.add_argument("--batch", type=int, default=32, help="--gpu-7b: batch for turns/s")
     parser.add_argument("--dry-run", action="store_true", help="--gpu-7b: build shapes with jax.eval_shape only")

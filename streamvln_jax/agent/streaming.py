@@ -27,6 +27,7 @@ from streamvln_jax.agent.pruning import REDUCTIONS
 from streamvln_jax.agent.prompts import make_layout, pad_ids, start_variants, turn_variants
 from streamvln_jax.config import PROMPT_STYLES, AgentConfig, Config
 from streamvln_jax.data.image import preprocess_rgb
+from streamvln_jax.model.layers import unstack_layers
 
 
 
@@ -36,6 +37,8 @@ class StreamingAgent:
         self.config = dataclasses.replace(config, agent=agent_cfg)
         self.mesh = mesh
         self.params = self._place_params(params)
+        if mesh is None and jax.default_backend() == "cpu":  # measured on CPU only (tools/profile_agent.py)
+            self.params = unstack_layers(self.params)
         self.tokenizer = tokenizer
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")

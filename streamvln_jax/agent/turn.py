@@ -112,6 +112,16 @@ def visual_slots(st: AgentStatic, vidx: jax.Array, base: jax.Array, num_visual: 
     return jnp.full((b, num_visual), -1, jnp.int32).at[jnp.arange(b)[:, None], where].set(slot, mode="drop")
 
 
+SLOT_BUCKETS = 4
+
+
+def slot_buckets(st: AgentStatic) -> tuple[int, ...]:
+    """The cache prefixes attention may run over: 1/n, 2/n, ..., n/n of the capacity (n = SLOT_BUCKETS), so a turn
+    early in a window does not attend over the empty rest of the cache."""
+    cap = st.agent.cache_capacity
+    return tuple(sorted({-(-k * cap // SLOT_BUCKETS) for k in range(1, SLOT_BUCKETS + 1)}))
+
+
 def chunk_lengths(st: AgentStatic, out_len: int) -> tuple[int, ...]:
     """The fixed lengths a window-start chunk may run at: the text and current frame, plus 1/n, 2/n, ..., n/n of
     the memory slots (n = agent.prefill_buckets; 1 = always the full length)."""
@@ -165,7 +175,8 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     slots = visual_slots(st, vidx, cache.length, visual.shape[1])
     if c == out_len:
         branch = jnp.minimum(jnp.searchsorted(jnp.asarray(lengths), written.max()), len(lengths) - 1)
-        hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, written, lengths, branch)
+        hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, written, lengths, branch,
+                                   slot_buckets(st))
         last = jnp.take_along_axis(hidden, jnp.maximum(written - 1, 0)[:, None, None], axis=1)[:, 0]
     else:
         cache, last = _prefill_in_passes(st, params, cache, ids, vidx, visual, positions, real, written, c)
@@ -287,7 +298,7 @@ def decode_actions(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: 
         token = action_ids[jnp.maximum(action, 0)][:, None]
         embeds = embed_tokens(st.model, params, token)
         new_hidden, cache = cached_forward(st.model, params, cache, embeds, next_pos[:, None], alive[:, None],
-                                           alive.astype(jnp.int32))
+                                           alive.astype(jnp.int32), slot_buckets=slot_buckets(st))
         return (cache, next_pos + alive, new_hidden[:, 0], alive, generated), (action, hidden, logits)
 
     generated = jnp.zeros((st.batch_size, 4), bool)

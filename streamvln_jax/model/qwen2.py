@@ -91,7 +91,8 @@ def lm_logits(cfg: ModelConfig, params: dict, embeddings: jax.Array, attention_m
 
 def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: jax.Array, positions: jax.Array,
                    token_valid: jax.Array, counts: jax.Array, lengths: tuple[int, ...] | None = None,
-                   branch: jax.Array | None = None) -> tuple[jax.Array, kvc.KVCache]:
+                   branch: jax.Array | None = None, slot_buckets: tuple[int, ...] | None = None
+                   ) -> tuple[jax.Array, kvc.KVCache]:
     """Write a right-padded chunk into the cache at each row's length and attend over the whole cache.
 
     embeds [B, T, D]; positions int [B, T] (RoPE positions); token_valid bool [B, T] (False for padding and
@@ -100,6 +101,9 @@ def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: j
     `lengths` (static, increasing, the last = T) and `branch` (traced index into them): compute only the first
     lengths[branch] tokens of the chunk (the rest must be padding: token_valid False); their hidden states are
     as if the chunk had that length, the others' are unspecified.
+    `slot_buckets` (static, increasing, the last = the capacity): attend over the shortest prefix of the cache
+    that holds every row's filled slots (`lax.switch`; slots past a row's length are never valid, so real tokens
+    get the same result as over all slots; queries that attend nowhere, padding, differ).
     Returns the final-normed hidden states [B, T, D] and the updated cache.
 
     The whole cache rides in the layer scan's carry and layer i's K/V are scattered into it in place (a while-loop
@@ -116,6 +120,17 @@ def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: j
     cache = kvc.update_meta(cache, positions, token_valid & in_range, counts)
     mask = kvc.attention_mask(cache, positions)
     cos, sin = rope_tables(positions, cfg.llm.head_dim, cfg.llm.rope_theta)
+    if slot_buckets and (slot_buckets[-1] != cache.capacity or list(slot_buckets) != sorted(slot_buckets)):
+        raise ValueError(f"cached_forward: slot_buckets {slot_buckets} must increase up to the capacity "
+                         f"{cache.capacity}")
+    slot_branch = jnp.minimum(jnp.searchsorted(jnp.asarray(slot_buckets or (cache.capacity,)), cache.length.max()),
+                              len(slot_buckets or (0,)) - 1)
+
+    def attend_slots(q, k_i, v_i, m):
+        if not slot_buckets or len(slot_buckets) == 1:
+            return attention(q, k_i, v_i, m)
+        return jax.lax.switch(slot_branch, [lambda q, k, v, m, s=s: attention(q, k[:, :s], v[:, :s], m[..., :s])
+                                            for s in slot_buckets], q, k_i, v_i, m)
 
     def by_length(make):
         """make(n) -> fn of arrays with T-long axis 1; run the one for lengths[branch], padded back to T."""
@@ -137,7 +152,7 @@ def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: j
 
         def attend(n):
             def go(x, q, k_i, v_i):
-                out = attention(q[:, :n], k_i.astype(q.dtype), v_i.astype(q.dtype), mask[:, :n])
+                out = attend_slots(q[:, :n], k_i.astype(q.dtype), v_i.astype(q.dtype), mask[:, :n])
                 return pad(_finish(cfg, lp, x[:, :n], out, MLP_BLOCK_BYTES), x, n)
             return go
 

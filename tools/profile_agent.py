@@ -1,0 +1,449 @@
+"""Where a batch-1 later turn's time goes: each piece of our jitted turn timed alone at the turn's own shapes,
+next to the official approach's (torch) same piece, interleaved in one run, plus bare kernels in XLA vs torch.
+
+    python tools/profile_agent.py --layers 2 --image-size 168 [--reps 15] [--json runs/bench/profile_agent.json]
+    python tools/profile_agent.py --layers 2 --image-size 168 --flags     # + XLA CPU flag sweep (subprocesses)
+
+The model, weights, tokenizer and token stream are tools/bench_agent.py's (`mid_config`, `shared_weights`). Both
+sides are brought to the same later turn (`--turn`, default 5: the 6th turn of the first window) by running the
+turns before it; then every piece is timed `--reps` times, ours and torch's alternately (the machine is shared:
+alternating keeps load drifts out of the ratios), from copies of the same state (our state is donated; torch's
+DynamicCache is cropped back after each call). Reported: p50 ms per piece, and ours / torch.
+
+Pieces (ours, each its own jitted executable): the vision tower + projector + pool on one uint8 frame; the
+later-turn prefill (`agent.turn.later_turn`, the fixed `turn_chunk` tokens) and `cached_forward` at exactly the
+turn's real token count (the padding's cost); the decode (`decode_actions`: 3 cached one-token forwards + 4 action
+heads); the whole device step (`agent_step` jitted, inputs already on the device); `StreamingAgent.act` (host
+checks, transfer, dispatch, the state pytree, the actions back to the host). torch: the same vision, the tail
+prefill at its exact length with the growing cache, 3 one-token steps, and the whole turn.
+Kernels at the same shapes: the LLM's MLP matmul [T, 896] x [896, 4864] and attention of the turn's T queries
+(14 heads, 2 kv heads, head_dim 64) over the cache's valid length and over all cache_capacity slots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+
+# XLA CPU flags that exist in jaxlib 0.10.2 (XLA aborts at start-up on an unknown flag; each set runs in its own
+# process). Values other than the default only.
+FLAG_SETS = {
+    "default": "",
+    "no_thunk_runtime": "--xla_cpu_use_thunk_runtime=false",
+    "no_multi_thread_eigen": "--xla_cpu_multi_thread_eigen=false",
+    "fast_math": "--xla_cpu_enable_fast_math=true",
+    "no_xnnpack": "--xla_cpu_use_xnnpack=false",
+    "onednn": "--xla_cpu_use_onednn=true",
+    "prefer_vector_width_512": "--xla_cpu_prefer_vector_width=512",
+}
+
+
+def timed(fn, sync) -> float:
+    began = time.perf_counter()
+    sync(fn())
+    return 1e3 * (time.perf_counter() - began)
+
+
+def p50(xs) -> float:
+    return float(np.percentile(xs, 50))
+
+
+# ---------------------------------------------------------------------------------------------- HLO census
+
+HLO_OPS = ("copy", "convert", "transpose", "scatter", "pad", "dynamic-update-slice", "dynamic-slice", "gather",
+           "conditional", "while", "dot", "fusion", "custom-call", "concatenate", "broadcast")
+
+
+def hlo_census(compiled_text: str) -> dict:
+    """Counts of the ops of interest in an optimized HLO module, and the bytes the top-level copies move."""
+    counts = Counter()
+    copy_bytes = 0
+    sizes = {"f32": 4, "s32": 4, "u32": 4, "pred": 1, "bf16": 2, "f16": 2, "u8": 1, "s8": 1}
+    for line in compiled_text.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%?[\w.\-]+ = (.+?) ([a-z][\w\-]*)\(", line)
+        if not m:
+            continue
+        shape, op = m.groups()
+        if op in HLO_OPS:
+            counts[op] += 1
+            arr = re.fullmatch(r"(\w+)\[([\d,]*)\]\S*", shape)
+            if op == "copy" and arr:
+                dtype, dims = arr.groups()
+                n = int(np.prod([int(d) for d in dims.split(",") if d])) if dims else 1
+                copy_bytes += n * sizes.get(dtype, 4)
+    return {**{op: counts[op] for op in HLO_OPS}, "copy_bytes": copy_bytes}
+
+
+# ---------------------------------------------------------------------------------------------- setup
+
+def build(args):
+    import jax
+
+    import bench_agent as B
+    from streamvln_jax.agent import StreamingAgent
+    from streamvln_jax.text.tokenizer import build_tiny_tokenizer
+
+    cfg = B.mid_config(args.layers, args.image_size)
+    tokenizer = build_tiny_tokenizer([B.INSTRUCTION], vocab_size=cfg.model.llm.vocab_size)
+    ref, params = B.shared_weights(cfg, tokenizer)
+    frames = B.make_frames(cfg.model.vision.image_size, args.turn + 1)
+    agent = StreamingAgent(cfg, params, tokenizer, batch_size=1)
+    state = agent.reset([B.INSTRUCTION])
+    phrases = []
+    for t in range(args.turn):
+        state, _, aux = agent.act_with_aux(state, frames[t][None])
+        phrases.append(int(aux["phrase"][0]))
+    jax.block_until_ready(state)
+    return B, cfg, tokenizer, ref, params, frames, agent, state, phrases
+
+
+def copy_state(state):
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(jnp.copy, state)
+
+
+# ---------------------------------------------------------------------------------------------- ours
+
+def our_pieces(cfg, params_stacked, agent, state, frame_u8):
+    """name -> zero-arg callable returning something to block on, at the later turn's shapes."""
+    import jax
+    import jax.numpy as jnp
+
+    from streamvln_jax.agent import turn as T
+    from streamvln_jax.agent.state import draw_phrase
+    from streamvln_jax.model.llava import encode_frames
+    from streamvln_jax.model.qwen2 import cached_forward
+
+    st = agent.static
+    params = agent.params  # as the agent runs them (per-layer trees on CPU)
+    pixels = jnp.asarray(frame_u8[None])
+    rows = jnp.ones((1,), bool)
+    encode = jax.jit(lambda p, x: encode_frames(st.model, p, x))
+    frame = encode(params, pixels)
+    vox = jnp.full((1, st.tpf), -1, jnp.int32)
+    phrase = draw_phrase(state.seed, state.turn)
+    # the real token count of this turn's chunk: tail + this phrase's turn prompt + the frame's extra slots
+    exact = int(st.layout.tail + state.turn_len[int(phrase[0])] + st.tpf - 1)
+    later = jax.jit(lambda p, s, f: T.later_turn(st, p, s, rows, phrase, f, vox), donate_argnums=1)
+    d = st.model.llm.hidden_size
+    emb = jax.random.normal(jax.random.key(1), (1, exact, d), jnp.float32)
+
+    def fwd(p, cache, pos, n):
+        positions = pos[:, None] + jnp.arange(n, dtype=jnp.int32)[None]
+        return cached_forward(st.model, p, cache, emb[:, :n], positions, jnp.ones((1, n), bool),
+                              jnp.full((1,), n, jnp.int32))
+
+    exact_fwd = jax.jit(lambda p, c, pos: fwd(p, c, pos, exact), donate_argnums=1)
+    chunk_fwd = jax.jit(lambda p, c, pos: fwd_padded(p, c, pos), donate_argnums=1)
+
+    def fwd_padded(p, cache, pos):
+        n = st.turn_chunk
+        e = jnp.pad(emb, ((0, 0), (0, n - exact), (0, 0)))
+        positions = pos[:, None] + jnp.arange(n, dtype=jnp.int32)[None]
+        return cached_forward(st.model, p, cache, e, positions, jnp.arange(n)[None] < exact,
+                              jnp.full((1,), exact, jnp.int32))
+
+    hidden = jnp.zeros((1, d), jnp.float32)
+    decode = jax.jit(lambda p, c, pos, h: T.decode_actions(st, p, c, pos, h, rows), donate_argnums=1)
+    step = jax.jit(T.agent_step, static_argnums=0, donate_argnums=2)
+
+    def act():
+        s, a, _ = agent.act_with_aux(copy_state(state), frame_u8[None])
+        return a
+
+    import bench_agent as B
+    legacy = B.make_agent(agent.config, params_stacked, agent.tokenizer, 1, legacy=True)
+
+    cache = state.cache
+    return {
+        "vision tower + projector + pool, 1 frame": lambda: encode(params, pixels),
+        f"later-turn prefill (turn_chunk {st.turn_chunk} tokens)": lambda: later(params, copy_state(state), frame),
+        f"cached_forward, {st.turn_chunk}-token chunk ({exact} real)": lambda: chunk_fwd(
+            params, copy_state(cache), state.next_pos),
+        f"cached_forward, exactly {exact} tokens": lambda: exact_fwd(params, copy_state(cache), state.next_pos),
+        "decode: 3 cached 1-token steps + 4 action heads": lambda: decode(params, copy_state(cache), state.next_pos,
+                                                                          hidden),
+        "agent_step on the device (inputs already there)": lambda: step(st, params, copy_state(state), pixels,
+                                                                        rows)[1],
+        "StreamingAgent.act (host + device)": act,
+        "agent_step before the profile (stacked weights, all slots)": lambda: legacy._step(
+            st, params_stacked, copy_state(state), pixels, rows)[1],
+    }, exact, {"step": step, "pixels": pixels, "rows": rows}
+
+
+# ---------------------------------------------------------------------------------------------- torch
+
+class TorchTurn:
+    """The official approach (bench_agent.OfficialTorch) brought to a later turn, then its pieces one by one."""
+
+    def __init__(self, B, ref, cfg, tokenizer, frames, phrases, turn):
+        import torch
+        from transformers import DynamicCache
+
+        self.torch, self.ref = torch, ref
+        self.off = B.OfficialTorch(ref, cfg, tokenizer)
+        self.a = cfg.agent
+        cache, cum, generated = DynamicCache(), None, []
+        with torch.no_grad():
+            for t in range(turn):  # same chunks as OfficialTorch.run (one window, no memory)
+                frame = self.off.encode(frames[t:t + 1])
+                ids = self.off.dlg.chunk(0, t, phrases[t])
+                new = self.off.chunk_embeds(ids, None, frame) if t == 0 else torch.cat(
+                    [ref.llm.model.embed_tokens(torch.tensor([generated])), self.off.chunk_embeds(ids, None, frame)],
+                    dim=1)
+                cum = new if cum is None else torch.cat([cum, new], dim=1)
+                out = ref.llm(inputs_embeds=cum[:, cache.get_seq_length():], cache=cache, use_cache=True,
+                              logits_to_keep=1)
+                generated = [self.off.pick(out.logits)]
+                for _ in range(self.a.actions_per_turn - 1):
+                    out = ref.llm(input_ids=torch.tensor([[generated[-1]]]), cache=cache, use_cache=True,
+                                  logits_to_keep=1)
+                    generated.append(self.off.pick(out.logits))
+        self.cache, self.cum, self.generated = cache, cum, generated
+        self.base = cache.get_seq_length()
+        self.frame_u8 = frames[turn:turn + 1]
+        self.ids = self.off.dlg.chunk(0, turn, 0)
+
+    def crop(self):
+        """Back to the turn's start (transformers 5 crops by a negative count of tokens to remove)."""
+        extra = self.cache.get_seq_length() - self.base
+        if extra:
+            self.cache.crop(-extra)
+
+    def tail(self):
+        torch = self.torch
+        frame = self.off.encode(self.frame_u8)
+        new = torch.cat([self.ref.llm.model.embed_tokens(torch.tensor([self.generated])),
+                         self.off.chunk_embeds(self.ids, None, frame)], dim=1)
+        return torch.cat([self.cum, new], dim=1)[:, self.base:]
+
+    def pieces(self):
+        torch = self.torch
+        tail = self.tail()
+        self.tail_len = tail.shape[1]
+        ref, cache = self.ref, self.cache
+
+        def vision():
+            with torch.no_grad():
+                return self.off.encode(self.frame_u8)
+
+        def prefill():
+            with torch.no_grad():
+                out = ref.llm(inputs_embeds=tail, cache=cache, use_cache=True, logits_to_keep=1)
+            self.crop()
+            return out.logits
+
+        def decode():
+            with torch.no_grad():
+                ref.llm(inputs_embeds=tail, cache=cache, use_cache=True, logits_to_keep=1)
+                began = time.perf_counter()
+                tok = self.off.action_ids[1]
+                for _ in range(self.a.actions_per_turn - 1):
+                    out = ref.llm(input_ids=torch.tensor([[int(tok)]]), cache=cache, use_cache=True,
+                                  logits_to_keep=1)
+                    tok = self.off.pick(out.logits)
+                ms = 1e3 * (time.perf_counter() - began)
+            self.crop()
+            return ms
+
+        def whole():
+            with torch.no_grad():
+                t = self.tail()
+                out = ref.llm(inputs_embeds=t, cache=cache, use_cache=True, logits_to_keep=1)
+                gen = [self.off.pick(out.logits)]
+                for _ in range(self.a.actions_per_turn - 1):
+                    out = ref.llm(input_ids=torch.tensor([[gen[-1]]]), cache=cache, use_cache=True,
+                                  logits_to_keep=1)
+                    gen.append(self.off.pick(out.logits))
+            self.crop()
+            return gen
+
+        return {"vision": vision, "prefill": prefill, "decode": decode, "whole": whole}
+
+
+# ---------------------------------------------------------------------------------------------- kernels
+
+def kernel_pieces(t: int, length: int, capacity: int):
+    """(name, ours, torch) for bare kernels at the turn's shapes, float32."""
+    import jax
+    import jax.numpy as jnp
+    import torch
+    import torch.nn.functional as F
+
+    from streamvln_jax.model.layers import attention, one_shot_attention
+
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((t, 896), np.float32)
+    w = rng.standard_normal((896, 4864), np.float32) * 0.03
+    xj, wj, xt, wt = jnp.asarray(x), jnp.asarray(w), torch.from_numpy(x), torch.from_numpy(w)
+    mm = jax.jit(lambda a, b: a @ b)
+    x1j, x1t = xj[:1], xt[:1]
+    out = [(f"matmul [{t}, 896] x [896, 4864]", lambda: mm(xj, wj), lambda: xt @ wt),
+           ("matmul [1, 896] x [896, 4864]", lambda: mm(x1j, wj), lambda: x1t @ wt)]
+    for s in (length, capacity):
+        q = rng.standard_normal((1, t, 14, 64), np.float32)
+        k = rng.standard_normal((1, s, 2, 64), np.float32)
+        v = rng.standard_normal((1, s, 2, 64), np.float32)
+        mask = np.ones((1, t, s), bool)
+        qj, kj, vj, mj = map(jnp.asarray, (q, k, v, mask))
+        entry = jax.jit(attention)
+        one = jax.jit(one_shot_attention)
+        qt = torch.from_numpy(q).transpose(1, 2)
+        kt = torch.from_numpy(k).transpose(1, 2)
+        vt = torch.from_numpy(v).transpose(1, 2)
+        mt = torch.from_numpy(mask)[:, None]
+
+        def sdpa(qt=qt, kt=kt, vt=vt, mt=mt):
+            return F.scaled_dot_product_attention(qt, kt, vt, attn_mask=mt, enable_gqa=True)
+
+        out.append((f"attention {t} q over {s} slots (layers.attention)",
+                    lambda e=entry, a=(qj, kj, vj, mj): e(*a), sdpa))
+        out.append((f"attention {t} q over {s} slots (one-shot)", lambda e=one, a=(qj, kj, vj, mj): e(*a), sdpa))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- main
+
+def run_profile(args) -> dict:
+    import jax
+    import torch
+
+    torch.set_num_threads(len(os.sched_getaffinity(0)))
+    B, cfg, tokenizer, ref, params, frames, agent, state, phrases = build(args)
+    st = agent.static
+    length = int(state.cache.length[0])
+    ours, exact, extra = our_pieces(cfg, params, agent, state, frames[args.turn])
+    if args.ours_only:  # the flag sweep: XLA flags do not touch torch
+        theirs = dict.fromkeys(("vision", "prefill", "decode", "whole"), lambda: 0.0)
+        tail_len = None
+    else:
+        tt = TorchTurn(B, ref, cfg, tokenizer, frames, phrases, args.turn)
+        theirs = tt.pieces()
+        tail_len = tt.tail_len
+    pairs = list(zip(ours.items(), [theirs["vision"], theirs["prefill"], theirs["prefill"], theirs["prefill"],
+                                    theirs["decode"], theirs["whole"], theirs["whole"], theirs["whole"]]))
+    kernels = kernel_pieces(st.turn_chunk, length, st.agent.cache_capacity)
+
+    def sync_j(x):
+        jax.block_until_ready(x)
+
+    def run_torch(fn):
+        began = time.perf_counter()
+        r = fn()
+        ms = 1e3 * (time.perf_counter() - began)
+        return r if fn is theirs["decode"] else ms
+
+    for (_, fn), tfn in pairs:  # compile + warm
+        sync_j(fn())
+        run_torch(tfn)
+    for _, fn, tfn in kernels:
+        sync_j(fn())
+        tfn()
+    rows = {name: ([], []) for (name, _), _ in pairs}
+    krows = {name: ([], []) for name, _, _ in kernels}
+    for _ in range(args.reps):
+        for (name, fn), tfn in pairs:
+            rows[name][0].append(timed(fn, sync_j))
+            rows[name][1].append(run_torch(tfn))
+        for name, fn, tfn in kernels:
+            krows[name][0].append(timed(fn, sync_j))
+            krows[name][1].append(1.0 if args.ours_only else timed(tfn, lambda _: None))
+    step_hlo = extra["step"].lower(st, agent.params, state, extra["pixels"], extra["rows"]).compile().as_text()
+    return {
+        "layers": args.layers, "image_size": args.image_size, "turn": args.turn, "reps": args.reps,
+        "cache_length": length, "cache_capacity": st.agent.cache_capacity, "turn_chunk": st.turn_chunk,
+        "exact_tokens": exact, "torch_tail_tokens": tail_len, "load_before": os.getloadavg(),
+        "pieces": {n: {"ours_ms": p50(a), "torch_ms": p50(b), "ratio": p50(a) / max(p50(b), 1e-9)}
+                   for n, (a, b) in rows.items()},
+        "kernels": {n: {"xla_ms": p50(a), "torch_ms": p50(b), "ratio": p50(a) / p50(b)} for n, (a, b) in krows.items()},
+        "agent_step_hlo": hlo_census(step_hlo),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def print_profile(res: dict) -> None:
+    print(f"{res['layers']} layers, {res['image_size']} px, later turn {res['turn']}: cache {res['cache_length']} of "
+          f"{res['cache_capacity']} slots; our chunk {res['turn_chunk']} tokens ({res['exact_tokens']} real), torch's "
+          f"tail {res['torch_tail_tokens']}; p50 of {res['reps']}; load {res['load_before'][0]:.1f}"
+          + (f"; XLA_FLAGS={res['xla_flags']}" if res["xla_flags"] else ""))
+    print(f"{'piece':<58}{'ours ms':>9}{'torch ms':>10}{'ratio':>7}")
+    for name, r in res["pieces"].items():
+        print(f"{name:<58}{r['ours_ms']:>9.1f}{r['torch_ms']:>10.1f}{r['ratio']:>7.2f}")
+    for name, r in res["kernels"].items():
+        print(f"{name:<58}{r['xla_ms']:>9.2f}{r['torch_ms']:>10.2f}{r['ratio']:>7.2f}")
+    print("agent_step optimized HLO:", ", ".join(f"{k} {v}" for k, v in res["agent_step_hlo"].items()))
+
+
+STEP = "agent_step on the device (inputs already there)"
+VISION = "vision tower + projector + pool, 1 frame"
+DECODE = "decode: 3 cached 1-token steps + 4 action heads"
+
+
+def flag_sweep(args) -> dict:
+    """Each flag set in its own process (XLA reads XLA_FLAGS once); the default set runs first and last."""
+    names = ["default"] + [n for n in FLAG_SETS if n != "default"] + ["default"]
+    out = []
+    for name in names:
+        env = {**os.environ, "XLA_FLAGS": FLAG_SETS[name]}
+        path = Path(f"/tmp/profile_agent_{name}_{len(out)}.json")
+        cmd = [sys.executable, __file__, "--layers", str(args.layers), "--image-size", str(args.image_size),
+               "--reps", str(args.flag_reps), "--turn", str(args.turn), "--json", str(path), "--ours-only"]
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if proc.returncode != 0:
+            out.append({"flags": name, "error": proc.stderr.strip().splitlines()[-1:]})
+            print(f"{name}: failed: {out[-1]['error']}", flush=True)
+            continue
+        res = json.loads(path.read_text())
+        out.append({"flags": name, "XLA_FLAGS": FLAG_SETS[name], "pieces": res["pieces"], "kernels": res["kernels"]})
+        p, k = res["pieces"], res["kernels"]
+        mm = next(v for n, v in k.items() if n.startswith("matmul [") and not n.startswith("matmul [1,"))
+        print(f"{name:<24} agent_step {p[STEP]['ours_ms']:6.1f} ms; vision {p[VISION]['ours_ms']:5.1f}; decode "
+              f"{p[DECODE]['ours_ms']:5.1f}; MLP matmul {mm['xla_ms']:5.2f}", flush=True)
+    return {"flag_sweep": out}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--layers", type=int, default=2)
+    parser.add_argument("--image-size", type=int, default=168)
+    parser.add_argument("--turn", type=int, default=5, help="the later turn profiled (1..7: within the 1st window)")
+    parser.add_argument("--reps", type=int, default=15)
+    parser.add_argument("--flags", action="store_true", help="also sweep XLA CPU flags (one process per set)")
+    parser.add_argument("--flag-reps", type=int, default=7)
+    parser.add_argument("--ours-only", action="store_true", help="skip torch (the flag sweep's runs)")
+    parser.add_argument("--flags-only", action="store_true", help="only the XLA CPU flag sweep")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    if not 1 <= args.turn < 8:
+        parser.error("--turn must be a later turn of the first window (1..7)")
+    if args.flags_only:
+        res = flag_sweep(args)
+    else:
+        res = run_profile(args)
+        print_profile(res)
+    if args.flags:
+        res.update(flag_sweep(args))
+    path = Path(args.json or ROOT / "runs" / "bench" / f"profile_agent_{args.layers}l.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(res, indent=1))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
