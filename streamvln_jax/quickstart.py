@@ -14,9 +14,12 @@ from __future__ import annotations
 import argparse
 
 SIZES = {
-    # scenes, episodes per scene, training steps and batch, max steps per evaluated episode
-    "default": dict(scenes=24, episodes=12, steps=420, batch=8, max_steps=120),
-    "small": dict(scenes=2, episodes=6, steps=4, batch=8, max_steps=24),  # the integration test: 1 train, 1 val scene
+    # scenes, episodes per scene, training steps per round and batch, max steps per evaluated episode, DAgger
+    # expert share. Round 0 trains on the oracle's trajectories; every later round first collects DAgger
+    # trajectories on the train episodes with the previous round's model, then continues training it on all the
+    # trajectories so far (docs/quickstart_diagnosis.md says why).
+    "default": dict(scenes=24, episodes=12, rounds=(200, 220), batch=8, max_steps=120, beta=0.5),
+    "small": dict(scenes=2, episodes=6, rounds=(2, 2), batch=8, max_steps=24, beta=0.5),  # the integration test
 }
 
 
@@ -26,10 +29,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="default: the README run (~15 min on 2 cores); small: a smoke run")
     parser.add_argument("--config", default=None, help="model/training config (default: configs/tiny.yaml values)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. train.steps=300")
+    parser.add_argument("--rounds", default=None,
+                        help="training steps per round, comma-separated (default: the size's); every round after "
+                             "the first is preceded by a DAgger collection with the previous round's model")
+    parser.add_argument("--beta", type=float, default=None, help="DAgger: the expert's share of chunks")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                        help="config overrides, e.g. train.learning_rate=5e-4")
 
 
 def run(args) -> int:
+    import functools
     import json
     import logging
     import os
@@ -37,7 +46,7 @@ def run(args) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     began = time.perf_counter()
-    size = SIZES[args.size]
+    size = _size(args)
     config = _config(args, size)
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
@@ -57,7 +66,16 @@ def run(args) -> int:
     scenes_dir = os.path.join(paths["data"], "scenes")
     stage("2/5 oracle trajectories", lambda: _collect(train_eps, scenes_dir, paths["trajectories"], config))
     stage("untrained checkpoint", lambda: _untrained(paths["untrained"], config, tokenizer))
-    stage("3/5 training", lambda: _train(config, paths["trajectories"], paths["train"], tokenizer))
+    folders, previous = [paths["trajectories"]], None
+    for r, steps in enumerate(size["rounds"]):
+        model_dir = paths["train"] if r == len(size["rounds"]) - 1 else os.path.join(out, f"train_round{r}")
+        if r > 0:
+            folders.append(os.path.join(out, f"dagger{r}"))
+            stage(f"3/5 DAgger trajectories, round {r}", functools.partial(
+                _collect, train_eps, scenes_dir, folders[-1], config, policy=previous, beta=size["beta"], seed=r))
+        stage(f"3/5 training, round {r}", functools.partial(
+            _train, _round_config(config, steps, previous), list(folders), model_dir, tokenizer))
+        previous = model_dir
     rows = stage("4/5 evaluation on val_unseen", lambda: _evaluate(
         config, val_eps, scenes_dir, paths, {"random": "random", "untrained model": paths["untrained"],
                                              "trained model": paths["train"], "oracle": "oracle"}))
@@ -67,7 +85,8 @@ def run(args) -> int:
     loss_png = os.path.join(paths["train"], "loss.png")
     elapsed = time.perf_counter() - began
     peak_rss = _peak_rss_mib()
-    report = {"rows": rows, "stage_seconds": stage_times, "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
+    report = {"rows": rows, "stage_seconds": stage_times, "rounds": list(size["rounds"]), "beta": size["beta"],
+              "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
               "video": video, "loss_plot": loss_png, "size": args.size, "train_episodes": len(train_eps),
               "val_episodes": len(val_eps)}
     with open(os.path.join(out, "quickstart.json"), "w") as f:
@@ -83,13 +102,38 @@ def run(args) -> int:
 # ---------------------------------------------------------------------------------------------- stages
 
 
+def _size(args) -> dict:
+    from streamvln_jax.errors import UserError
+
+    size = dict(SIZES[args.size])
+    if getattr(args, "rounds", None):
+        try:
+            size["rounds"] = tuple(int(v) for v in args.rounds.split(","))
+        except ValueError:
+            raise UserError(f"--rounds {args.rounds!r}: expected comma-separated step counts, e.g. 300,150") from None
+        if not all(v > 0 for v in size["rounds"]):
+            raise UserError(f"--rounds {args.rounds!r}: every round needs at least one step")
+    if getattr(args, "beta", None) is not None:
+        size["beta"] = args.beta
+    return size
+
+
 def _config(args, size):
     from streamvln_jax.config import load_config
 
     path = args.config or _default_config_path()
-    overrides = [f"train.steps={size['steps']}", f"train.batch_size={size['batch']}", f"sim.max_steps={size['max_steps']}",
+    overrides = [f"train.batch_size={size['batch']}", f"sim.max_steps={size['max_steps']}",
                  f"train.seed={args.seed}", "train.checkpoint_every=200", *args.overrides]
     return load_config(path, overrides)
+
+
+def _round_config(config, steps: int, init: str | None):
+    """A training round: its step count, and the previous round's model as the starting point (fresh AdamW
+    state and a fresh warm-up + cosine schedule)."""
+    import dataclasses
+
+    train = dataclasses.replace(config.train, steps=steps, init_checkpoint=init or config.train.init_checkpoint)
+    return dataclasses.replace(config, train=train)
 
 
 def _default_config_path() -> str:
@@ -139,7 +183,8 @@ def _episodes(data_dir: str):
     return split("train"), split("val_unseen")
 
 
-def _collect(episodes, scenes_dir: str, out: str, config) -> None:
+def _collect(episodes, scenes_dir: str, out: str, config, policy: str = "oracle", beta: float = 1.0,
+             seed: int = 0) -> None:
     import os
 
     from streamvln_jax.eval.collect import collect
@@ -149,10 +194,12 @@ def _collect(episodes, scenes_dir: str, out: str, config) -> None:
         return
     import dataclasses
 
-    # The evaluation's shorter step limit must not cut the oracle's demonstrations (REFERENCE Part I §4.1: 498).
+    # The evaluation's shorter step limit must not cut the oracle's demonstrations
+    # (docs/streamvln_facts.md, "Trajectory data": 498).
     config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, max_steps=500))
-    stats = collect(episodes, scenes_dir, out, config, policy="oracle")
-    print(f"wrote {stats.written} trajectories to {out}")
+    stats = collect(episodes, scenes_dir, out, config, policy=policy, beta=beta, seed=seed)
+    print(f"wrote {stats.written} trajectories to {out} (skipped {stats.skipped_long}; chunks driven by the expert "
+          f"{stats.expert_chunks}, by the policy {stats.policy_chunks})")
 
 
 def _untrained(out: str, config, tokenizer) -> None:
@@ -169,7 +216,7 @@ def _untrained(out: str, config, tokenizer) -> None:
     tokenizer.save_pretrained(out)
 
 
-def _train(config, trajectories: str, out: str, tokenizer) -> None:
+def _train(config, folders: list, out: str, tokenizer) -> None:
     import dataclasses
     import os
 
@@ -179,8 +226,8 @@ def _train(config, trajectories: str, out: str, tokenizer) -> None:
     if os.path.exists(os.path.join(out, "model.yaml")):
         print(f"reusing {out}")
         return
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=(trajectories,)))
-    pipeline = make_train_pipeline(config, tokenizer, [trajectories], batch_size=local_batch_size(config),
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(folders)))
+    pipeline = make_train_pipeline(config, tokenizer, list(folders), batch_size=local_batch_size(config),
                                    seed=config.data.seed)
     print(f"{pipeline.num_windows} training windows, {config.train.steps} steps of {config.train.batch_size}")
     result = run_training(config, lambda: iter(pipeline.dataset), out, RunOptions(total_steps=config.train.steps),

@@ -4,7 +4,10 @@ import argparse
 import json
 import os
 
+import pytest
+
 from streamvln_jax import quickstart
+from streamvln_jax.errors import UserError
 
 
 def test_quickstart_small_end_to_end(tmp_path, capsys):
@@ -13,9 +16,15 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     assert quickstart.run(args) == 0
     for path in ("data/episodes/train/train.json.gz", "data/episodes/val_unseen/val_unseen.json.gz",
                  "tokenizer/tokenizer.json", "trajectories/annotations.json", "untrained/model.yaml",
+                 "train_round0/model.yaml", "dagger1/annotations.json",  # the small size runs one DAgger round
                  "train/model.yaml", "train/metrics.jsonl", "train/loss.png", "results.md", "quickstart.json"):
         assert (out / path).exists(), path
     report = json.loads((out / "quickstart.json").read_text())
+    # round 1 trains on the oracle's and the DAgger trajectories, starting from round 0's model
+    dagger = json.loads((out / "dagger1" / "annotations.json").read_text())
+    assert len(dagger) == len(json.loads((out / "trajectories" / "annotations.json").read_text()))
+    metrics = [json.loads(line) for line in (out / "train" / "metrics.jsonl").read_text().splitlines() if line]
+    assert [m["step"] for m in metrics][-1] == quickstart.SIZES["small"]["rounds"][1]
     assert [r["policy"] for r in report["rows"]] == ["random", "untrained model", "trained model", "oracle"]
     assert all(r["episodes"] == report["val_episodes"] > 0 for r in report["rows"])
     assert report["video"] and os.path.exists(report["video"])
@@ -26,3 +35,13 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     assert quickstart.run(args) == 0
     again = json.loads((out / "quickstart.json").read_text())
     assert again["rows"] == report["rows"]
+
+
+def test_rounds_and_beta_options():
+    args = argparse.Namespace(size="default", rounds="300,150", beta=0.25)
+    size = quickstart._size(args)
+    assert size["rounds"] == (300, 150) and size["beta"] == 0.25
+    assert quickstart._size(argparse.Namespace(size="small"))["rounds"] == quickstart.SIZES["small"]["rounds"]
+    for bad in ("300,x", "300,0"):
+        with pytest.raises(UserError, match="--rounds"):
+            quickstart._size(argparse.Namespace(size="default", rounds=bad, beta=None))
