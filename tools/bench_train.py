@@ -4,7 +4,8 @@
                                               (baseline remat=none; remat=full; grad_accum=2)
   python tools/bench_train.py --memory        per-device memory of the 7B train step, 8 fake CPU devices, FSDP,
                                               from AOT compiles on abstract inputs, remat none vs full
-  python tools/bench_train.py --gpu-mfu       reduced-depth model at 7B width, bf16, on the local accelerator:
+  python tools/bench_train.py --gpu-mfu       reduced-depth model at 7B width, bf16, on the local accelerator
+                                              (also --gpu-7b; tools/gpu_check.sh runs it):
                                               step time, tokens/s, MFU (keep it under ~3 minutes)
 
 --memory numbers come from XLA:CPU's buffer assignment (fake CPU devices), which upcasts bf16 matmuls and
@@ -202,7 +203,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tiny", action="store_true")
     p.add_argument("--memory", action="store_true")
-    p.add_argument("--gpu-mfu", action="store_true")
+    p.add_argument("--gpu-mfu", "--gpu-7b", dest="gpu_mfu", action="store_true",
+                   help="7B width at --layers depth on the local accelerator (--gpu-7b: the name every bench shares)")
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--seq-len", type=int, default=4096)
     p.add_argument("--frames", type=int, default=16)

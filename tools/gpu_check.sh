@@ -9,7 +9,7 @@
 #                                              turns apart), turns/s at batch 32
 #   model   tools/bench_model.py --gpu-7b      window-start prefill (2,115 tokens: the 7B agent's start chunk)
 #                                              and decode ms/step over a 1,900-token context, batch 1
-#   train   tools/bench_train.py --gpu-mfu     train step at 7B width, 4 LLM + 4 tower layers (fits one GPU):
+#   train   tools/bench_train.py --gpu-7b      train step at 7B width, 4 LLM + 4 tower layers (fits one GPU):
 #                                              step time, tokens/s, MFU
 #   eval    tools/bench_eval.py --gpu-7b       jitted rollout episodes/h at batch 32 (64-step episodes)
 #   aot     tools/aot_memory.py                XLA's memory analysis of the 7B agent turn at batch 32, bfloat16
@@ -41,7 +41,7 @@ step() {  # step NAME LIMIT_S command...
 step agent 170 python tools/bench_agent.py --gpu-7b --json "$OUT/agent.json"
 step model 80 python tools/bench_model.py --gpu-7b --batches 1 --prefill 2115 --decode-steps 32 --context 1900 \
   --capacity 4096 --json "$OUT/model.json"
-step train 100 python tools/bench_train.py --gpu-mfu --layers 4 --steps 3 --json "$OUT/train.json"
+step train 100 python tools/bench_train.py --gpu-7b --layers 4 --steps 3 --json "$OUT/train.json"
 step eval 110 python tools/bench_eval.py --gpu-7b --max-steps 64 --out "$OUT/eval.json"
 LEFT=$((465 - (SECONDS - START)))
 if [ "$LEFT" -gt 30 ]; then
