@@ -1,13 +1,18 @@
-"""Evaluation throughput: episodes per hour, the jitted batched rollout against the imperative Python loop over
-GridEnv (one episode at a time, the same policy and simulator), for the oracle and the tiny model.
+"""Evaluation throughput: episodes per hour of the jitted rollout, the old fixed batches (every batch scans to
+the step limit, `eval.rollout.Rollout`) against continuous batching (a finished row pulls the next episode,
+`eval.refill.RefillRollout`), in the same run, with the utilisation of each; and the imperative Python loop over
+GridEnv (one episode at a time) as a baseline.
 
-    python tools/bench_eval.py [--max-steps 40] [--out bench_eval.json]            # CPU: batch 1, 8, 32
+    python tools/bench_eval.py [--max-steps 500] [--batches 8 32] [--out bench_eval.json]      # CPU, tiny model
+    python tools/bench_eval.py --config YAML ...                                                 # other widths
     python tools/bench_eval.py --gpu-7b [--max-steps 64] [--with-batch1]            # 7B shapes, random weights
 
-CPU mode keeps the run short (a few minutes on 2 cores): few episodes, short max_steps (default 40 = 10 turns, so
-one window start with memory), compile time excluded (each program runs once before it is timed). The tiny model
-is a random checkpoint that never STOPs, so every episode runs to max_steps. The imperative loop renders every
-step (as a habitat env does); the jitted rollout renders once per turn (the agent looks once per turn).
+CPU mode: the oracle and a tiny random checkpoint whose STOP column of lm_head is scaled (--stop-scale) so that
+episodes end after a spread of turns (as a trained agent's do: most R2R episodes take 15 to 25 turns of a
+500-step limit) instead of never or at once. Compile time is excluded (each program runs once before it is
+timed). Utilisation: useful row-turns (turns that advanced a live episode) / row-turns computed (rows x loop
+iterations). The imperative loop renders every step (as a habitat env does); the jitted rollouts render once per
+turn (the agent looks once per turn).
 
 --gpu-7b: Qwen2-7B + SigLIP shapes (configs/streamvln_7b.yaml model section) with random bf16 weights, 384x384
 frames, batch 32 episodes on one device, against the official setup's one episode at a time per GPU: the paper's
@@ -17,19 +22,22 @@ batch 1. Prints a table and writes JSON."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
+import math
 import os
 import sys
 import tempfile
 import time
 
 import jax
+import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from streamvln_jax.config import load_config  # noqa: E402
-from streamvln_jax.eval import policies, rollout, runner  # noqa: E402
+from streamvln_jax.eval import policies, refill, rollout, runner  # noqa: E402
 from streamvln_jax.vlnce.episodes import load_episodes  # noqa: E402
 from streamvln_jax.sim.episodes_gen import make_dataset  # noqa: E402
 from streamvln_jax.sim.gridenv import GridEnv  # noqa: E402
@@ -66,9 +74,11 @@ def time_jitted(bundle, config, episodes, scenes_dir, batch: int, max_steps: int
             "steps": steps, "batch_episodes": batch, "compiles": program.compiles}
 
 
-def time_imperative(bundle, episodes, scenes_dir, count: int) -> dict:
+def time_imperative(bundle, episodes, scenes_dir, count: int, params=None) -> dict:
     env = GridEnv(episodes, scenes_dir, runner.env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb))
     policy = bundle.make_imperative()
+    if params is not None:  # the agent with other weights
+        policy.agent.params = params
     runner.run_imperative(env, policy, episodes[:1])  # compile
     began = time.perf_counter()
     records = runner.run_imperative(env, policy, cycle(episodes[1:] or episodes, count))
@@ -77,22 +87,86 @@ def time_imperative(bundle, episodes, scenes_dir, count: int) -> dict:
             "batch_episodes": count}
 
 
+def stopping_params(bundle, scale: float) -> dict:
+    """The random checkpoint's params with a head that STOPs now and then: LEFT's lm_head column is minus
+    FORWARD's (so max(FORWARD, LEFT) >= 0, as testing.never_stop_head) and STOP's is its random column x `scale`,
+    so STOP wins only where its logit beats |FORWARD| and RIGHT (0: never; larger: sooner)."""
+    stop, forward, left, _ = bundle.jitted.agent.static.layout.action_ids
+    head = np.array(bundle.params["llm"]["lm_head"])
+    head[:, left] = -head[:, forward]
+    head[:, stop] *= scale
+    return {**bundle.params, "llm": {**bundle.params["llm"], "lm_head": head}}
+
+
+def time_fixed(bundle, params, store, episodes, batch: int, max_steps: int) -> dict:
+    """The old path: fixed batches of `batch` episodes, each scanned for the whole step limit."""
+    env = runner.env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb)
+    program = rollout.Rollout(env, bundle.jitted, params, max_steps)
+    program(rollout.make_batch(store, episodes[:batch], batch))  # compile + first run
+    began = time.perf_counter()
+    records = []
+    for start in range(0, len(episodes), batch):
+        records += program(rollout.make_batch(store, episodes[start: start + batch], batch))
+    seconds = time.perf_counter() - began
+    chunk = bundle.jitted.chunk
+    useful = sum(math.ceil(r["steps"] / chunk) for r in records)
+    computed = batch * program.turns * math.ceil(len(episodes) / batch)
+    return summary_row(records, seconds, program.compiles, useful, computed)
+
+
+def time_refill(bundle, params, store, episodes, batch: int, max_steps: int) -> dict:
+    """The new path: continuous batching over the whole list."""
+    env = runner.env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb)
+    program = refill.RefillRollout(env, bundle.jitted, params, max_steps, batch_size=batch)
+    program(store, episodes[:batch])  # compile + first run (the same padded table size: the same executable)
+    began = time.perf_counter()
+    records = program(store, episodes)
+    seconds = time.perf_counter() - began
+    u = program.utilisation
+    return summary_row(records, seconds, program.compiles, u["useful_turns"], u["row_turns"])
+
+
+def summary_row(records, seconds, compiles, useful, computed) -> dict:
+    steps = [r["steps"] for r in records]
+    return {"episodes_per_hour": 3600 * len(records) / seconds, "seconds": seconds, "episodes": len(records),
+            "steps": sum(steps), "mean_steps": float(np.mean(steps)), "compiles": compiles,
+            "useful_row_turns": useful, "row_turns": computed, "utilisation": useful / computed,
+            "success": float(np.mean([r["metrics"]["success"] for r in records]))}
+
+
 def cpu_mode(args) -> dict:
     work = tempfile.mkdtemp(prefix="bench_eval_")
-    episodes, scenes_dir = make_episodes(work, scenes=2, per_scene=4)
-    config = load_config(os.path.join(ROOT, "configs", "tiny.yaml"), [f"sim.max_steps={args.max_steps}"])
-    ckpt = write_tiny_checkpoint(os.path.join(work, "tiny_ckpt"), config.model, never_stop=True)
+    base, scenes_dir = make_episodes(work, scenes=2, per_scene=8)
+    config = load_config(args.config, [f"sim.max_steps={args.max_steps}"])
+    ckpt = write_tiny_checkpoint(os.path.join(work, "ckpt"), config.model, never_stop=False)
     rows = []
-    for name, spec in (("oracle", "oracle"), ("tiny model", ckpt)):
-        base = time_imperative(runner.build_policy(spec, config, 1), episodes, scenes_dir, args.imperative_episodes)
-        rows.append({"policy": name, "runner": "imperative", "batch": 1, **base, "ratio": 1.0})
+    for name, spec in [(n, s) for n, s in (("oracle", "oracle"), ("agent", ckpt)) if n in args.policies]:
         for batch in args.batches:
-            res = time_jitted(runner.build_policy(spec, config, batch), config, episodes, scenes_dir, batch,
-                              args.max_steps)
-            rows.append({"policy": name, "runner": "jitted", "batch": batch, **res,
-                         "ratio": res["episodes_per_hour"] / base["episodes_per_hour"]})
-            print(f"  {name} batch {batch}: {res['episodes_per_hour']:.0f} episodes/h", file=sys.stderr)
-    return {"mode": "cpu", "max_steps": args.max_steps, "rows": rows}
+            bundle = runner.build_policy(spec, config, batch)
+            params = stopping_params(bundle, args.stop_scale) if spec == ckpt else bundle.params
+            episodes = cycle(base, args.episodes_per_row * batch)
+            store = rollout.SceneStore(scenes_dir, [e.scene_id for e in episodes])
+            old = time_fixed(bundle, params, store, episodes, batch, args.max_steps)
+            new = time_refill(bundle, params, store, episodes, batch, args.max_steps)
+            rows.append({"policy": name, "runner": "fixed batches (old)", "batch": batch, **old, "ratio": 1.0})
+            rows.append({"policy": name, "runner": "refill (new)", "batch": batch, **new,
+                         "ratio": new["episodes_per_hour"] / old["episodes_per_hour"]})
+            if spec == ckpt and args.lanes:  # refill + window-start lanes
+                laned = dataclasses.replace(config, agent=dataclasses.replace(config.agent,
+                                                                              start_lanes=tuple(args.lanes)))
+                lbundle = runner.build_policy(spec, laned, batch)
+                res = time_refill(lbundle, params, store, episodes, batch, args.max_steps)
+                rows.append({"policy": name, "runner": f"refill + lanes {tuple(args.lanes)} (new)", "batch": batch,
+                             **res, "ratio": res["episodes_per_hour"] / old["episodes_per_hour"]})
+            print(f"  {name} batch {batch}: old {old['episodes_per_hour']:.0f}, new {new['episodes_per_hour']:.0f} "
+                  f"episodes/h; utilisation {old['utilisation']:.2f} -> {new['utilisation']:.2f}", file=sys.stderr)
+        if args.with_imperative:
+            bundle = runner.build_policy(spec, config, 1)
+            res = time_imperative(bundle, base, scenes_dir, args.imperative_episodes,
+                                  stopping_params(bundle, args.stop_scale) if spec == ckpt else None)
+            rows.append({"policy": name, "runner": "imperative loop", "batch": 1, **res, "ratio": math.nan})
+    return {"mode": "cpu", "config": args.config, "max_steps": args.max_steps, "stop_scale": args.stop_scale,
+            "rows": rows}
 
 
 def gpu_7b_mode(args) -> dict:
@@ -124,33 +198,50 @@ def gpu_7b_mode(args) -> dict:
         res = time_jitted(bundle, config, episodes, scenes_dir, batch, args.max_steps)
         rows.append({"policy": "StreamVLN 7B", "runner": "jitted", "batch": batch, **res,
                      "ratio": res["episodes_per_hour"] / paper})
+        if batch > 1:  # never-STOP weights: every episode runs to the limit, so this measures refill's overhead
+            store = rollout.SceneStore(scenes_dir, [e.scene_id for e in episodes])
+            res = time_refill(bundle, params, store, cycle(episodes, 2 * batch), batch, args.max_steps)
+            rows.append({"policy": "StreamVLN 7B", "runner": "refill", "batch": batch, **res,
+                         "ratio": res["episodes_per_hour"] / paper})
     return {"mode": "gpu-7b", "max_steps": args.max_steps, "turns": turns, "init_s": init_s, "rows": rows}
 
 
 def print_table(result: dict) -> None:
     print(f"device: {jax.devices()[0].device_kind}   max_steps {result['max_steps']}")
-    print(f"{'policy':<14}{'runner':<46}{'batch':>6}{'episodes/h':>13}{'ratio':>9}{'steps/ep':>10}{'compile s':>11}")
+    print(f"{'policy':<14}{'runner':<46}{'batch':>6}{'episodes/h':>12}{'ratio':>7}{'steps/ep':>9}{'util':>6}"
+          f"{'compile s':>10}")
     for r in result["rows"]:
         compile_s = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
-        per_episode = f"{r['steps'] / r['batch_episodes']:.1f}" if "steps" in r else "-"
-        print(f"{r['policy']:<14}{r['runner']:<46}{r['batch']:>6}{r['episodes_per_hour']:>13.0f}{r['ratio']:>9.2f}"
-              f"{per_episode:>10}{compile_s:>11}")
+        per_episode = f"{r['steps'] / r.get('episodes', r.get('batch_episodes', 1)):.1f}" if "steps" in r else "-"
+        util = f"{r['utilisation']:.2f}" if "utilisation" in r else "-"
+        print(f"{r['policy']:<14}{r['runner']:<46}{r['batch']:>6}{r['episodes_per_hour']:>12.0f}{r['ratio']:>7.2f}"
+              f"{per_episode:>9}{util:>6}{compile_s:>10}")
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--gpu-7b", action="store_true", help="7B shapes, random weights, one device")
     parser.add_argument("--max-steps", type=int, default=None, help="step limit (default 40 CPU, 64 GPU)")
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32], help="CPU mode batch sizes")
+    parser.add_argument("--batches", type=int, nargs="+", default=[8, 32], help="CPU mode batch sizes")
+    parser.add_argument("--episodes-per-row", type=int, default=6, help="CPU mode: episodes timed = this x batch")
+    parser.add_argument("--stop-scale", type=float, default=0.5,
+                        help="CPU mode: STOP's lm_head column x this (episode lengths spread over the limit)")
+    parser.add_argument("--lanes", type=int, nargs="*", default=[1, 2, 4],
+                        help="CPU mode: agent.start_lanes of the extra refill + lanes row (none: no such row)")
+    parser.add_argument("--policies", nargs="+", default=["oracle", "agent"], choices=["oracle", "agent"],
+                        help="CPU mode: which policies to time")
+    parser.add_argument("--with-imperative", action="store_true", help="CPU mode: also time the imperative loop")
     parser.add_argument("--batch", type=int, default=32, help="--gpu-7b batch size")
-    parser.add_argument("--config", default=os.path.join(ROOT, "configs", "streamvln_7b.yaml"),
-                        help="--gpu-7b: the model config (configs/tiny.yaml for a dry run on CPU)")
+    parser.add_argument("--config", default=None,
+                        help="the model config (default configs/tiny.yaml; --gpu-7b: configs/streamvln_7b.yaml)")
     parser.add_argument("--with-batch1", action="store_true", help="--gpu-7b: also time our rollout at batch 1")
     parser.add_argument("--imperative-episodes", type=int, default=2, help="CPU mode: episodes timed in the loop")
     parser.add_argument("--out", default="bench_eval.json")
     args = parser.parse_args()
     if args.max_steps is None:
-        args.max_steps = 64 if args.gpu_7b else 40
+        args.max_steps = 64 if args.gpu_7b else 500
+    if args.config is None:
+        args.config = os.path.join(ROOT, "configs", "streamvln_7b.yaml" if args.gpu_7b else "tiny.yaml")
     result = gpu_7b_mode(args) if args.gpu_7b else cpu_mode(args)
     result["device"] = jax.devices()[0].device_kind
     print_table(result)

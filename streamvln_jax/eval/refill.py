@@ -133,13 +133,12 @@ def build_table(store, policy, episodes: Sequence, seed: int = 0) -> Table:
 
 
 class Carry(NamedTuple):
-    """The loop state, kept on the device between calls."""
+    """The per-row loop state, kept on the device between calls (the rows' scene and episode arrays, large, are
+    separate inputs: see `advance`)."""
 
     sim: core.State  # [B]
     policy: Any  # the policy state [B]
     episode: jax.Array  # i32 [B] table index of each row's episode, -1: none
-    scenes: Any  # Scene [B] of the rows' episodes
-    episodes: core.EpisodeArrays  # [B]
     turn: jax.Array  # i32 [B] turns the row's episode has taken
     steps: jax.Array  # i32 [B] actions it has executed
     actions: jax.Array  # i32 [B, T]
@@ -154,128 +153,131 @@ def _take(tree, index):
     return jax.tree.map(lambda t: t[index], tree)
 
 
-def advance(env: core.EnvParams, policy, turns: int, target: int, params, carry: Carry, table: Table):
-    """Runs turns until `target` more episodes are recorded or the split is done. Returns (carry, out): out holds
-    target + B records (`filled` of them real, in order of completion) with the table index of each."""
-    b, t = carry.actions.shape
-    size = target + b
+def load(env: core.EnvParams, policy, carry: Carry, scenes, episodes, table: Table):
+    """Rows without an episode take the next ones of the table: their scene and episode arrays (written in place,
+    the inputs are donated), the simulator's reset and the policy's per-row reset. Returns (carry, scenes,
+    episodes); rows left without an episode (the table is used up) stay done."""
+    b = carry.episode.shape[0]
     quiet = dataclasses.replace(env, render=False)
-    v_reset = jax.vmap(lambda s, e: core.reset(quiet, s, e)[0])
+    need = carry.episode < 0
+    new = carry.next_episode + jnp.cumsum(need) - 1
+    fill = need & (new < table.count)
+    index = jnp.where(fill, new, 0)
+    order = jnp.argsort(~fill, stable=True)  # the rows to load first
+
+    def load_row(k, arrays):
+        # one row's arrays (grids: large) written in place, so a call costs the rows it loads, not B
+        row = order[k]
+        put = lambda rows, tab, i: jax.tree.map(  # noqa: E731
+            lambda r, x: jax.lax.dynamic_update_index_in_dim(r, jax.lax.dynamic_index_in_dim(x, i, 0, False), row, 0),
+            rows, tab)
+        scenes, episodes = arrays
+        return put(scenes, table.scenes, table.scene_index[new[row]]), put(episodes, table.episodes, new[row])
+
+    scenes, episodes = jax.lax.fori_loop(0, fill.sum(), load_row, (scenes, episodes))
+    sim = _where_rows(fill, jax.vmap(lambda s, e: core.reset(quiet, s, e)[0])(scenes, episodes), carry.sim)
+    start = jnp.asarray(episodes.start_position, jnp.float32)
+    geodesic = jax.vmap(core.distance_to_goal)(scenes, episodes, start)
+    c = carry
+    carry = c._replace(
+        sim=sim, policy=reset_policy_rows(policy, c.policy, fill, _take(table.policy, index), episodes),
+        episode=jnp.where(fill, new, c.episode), turn=jnp.where(fill, 0, c.turn), steps=jnp.where(fill, 0, c.steps),
+        positions=c.positions.at[:, 0].set(jnp.where(fill[:, None], start, c.positions[:, 0])),
+        geodesic=c.geodesic.at[:, 0].set(jnp.where(fill, geodesic, c.geodesic[:, 0])),
+        next_episode=c.next_episode + fill.sum().astype(jnp.int32))
+    return carry, scenes, episodes
+
+
+def advance(env: core.EnvParams, policy, turns: int, params, carry: Carry, scenes, episodes):
+    """Runs turns (`lax.while_loop`) until some row's episode ends (or no row has one). Returns (carry, out): out
+    holds B entries, the first `filled` of them the ended episodes (table index, actions, path, steps, stopped,
+    policy stats); their rows are emptied for `load`. The rows' scenes and episodes are fixed inputs of the call,
+    not loop state: carried through a while loop, XLA re-touched those large arrays at every turn."""
+    b, t = carry.actions.shape
+    quiet = dataclasses.replace(env, render=False)
     v_step = jax.vmap(lambda s, e, st, a: core.step(quiet, s, e, st, a)[0])
     v_geo = jax.vmap(core.distance_to_goal)
     v_render = jax.vmap(lambda s, st: core.render(env, s, st.position, st.yaw))
     needs_depth = getattr(policy, "needs_depth", False)
     rb = jnp.arange(b)
 
-    def refill(c: Carry) -> Carry:
-        need = c.episode < 0
-        new = c.next_episode + jnp.cumsum(need) - 1
-        fill = need & (new < table.count)
-
-        def load(c: Carry) -> Carry:
-            index = jnp.where(fill, new, 0)
-            episodes = _take(table.episodes, index)
-            scenes = _take(table.scenes, table.scene_index[index])
-            episodes = _where_rows(fill, episodes, c.episodes)
-            scenes = _where_rows(fill, scenes, c.scenes)
-            sim = _where_rows(fill, v_reset(scenes, episodes), c.sim)
-            start = jnp.asarray(episodes.start_position, jnp.float32)
-            return c._replace(
-                sim=sim, scenes=scenes, episodes=episodes,
-                policy=reset_policy_rows(policy, c.policy, fill, _take(table.policy, index), episodes),
-                episode=jnp.where(fill, new, c.episode), turn=jnp.where(fill, 0, c.turn),
-                steps=jnp.where(fill, 0, c.steps),
-                positions=c.positions.at[:, 0].set(jnp.where(fill[:, None], start, c.positions[:, 0])),
-                geodesic=c.geodesic.at[:, 0].set(jnp.where(fill, v_geo(scenes, episodes, start), c.geodesic[:, 0])),
-                next_episode=c.next_episode + fill.sum().astype(jnp.int32))
-
-        return jax.lax.cond(fill.any(), load, lambda c: c, c)
-
-    def observe(c: Carry, inputs):
+    def observe(sim, inputs):
         if needs_depth:  # one render gives both
-            rgb, depth = v_render(c.scenes, c.sim)
-            return inputs._replace(rgb=rgb, depth=depth[..., 0].astype(jnp.float32), pose=camera_poses(env, c.sim),
+            rgb, depth = v_render(scenes, sim)
+            return inputs._replace(rgb=rgb, depth=depth[..., 0].astype(jnp.float32), pose=camera_poses(env, sim),
                                    intrinsics=jnp.broadcast_to(intrinsics_matrix(env), (b, 4, 4)))
-        return inputs._replace(rgb=v_render(c.scenes, c.sim)[0]) if policy.needs_rgb else inputs
+        return inputs._replace(rgb=v_render(scenes, sim)[0]) if policy.needs_rgb else inputs
 
-    def sub_step(c: Carry, action):
-        acted = (action >= 0) & ~c.sim.done
-        sim = _where_rows(acted, v_step(c.scenes, c.episodes, c.sim, jnp.maximum(action, 0)), c.sim)
-        at = jnp.where(acted, c.steps, t + 1)  # out of range: dropped
-        return c._replace(
-            sim=sim, steps=c.steps + acted,
-            actions=c.actions.at[rb, at].set(action, mode="drop"),
-            positions=c.positions.at[rb, at + 1].set(sim.position, mode="drop"),
-            geodesic=c.geodesic.at[rb, at + 1].set(v_geo(c.scenes, c.episodes, sim.position), mode="drop")), None
-
-    def record(c: Carry, out: dict, finished):
-        slot = jnp.where(finished, out["filled"] + jnp.cumsum(finished) - 1, size)  # size: dropped
-
-        def write(out):
-            valid = jnp.arange(t + 1)[None, :] <= c.steps[:, None]
-            metrics = jax.vmap(lambda p, g, m, s, gl, gm: episode_metrics_jax(p, g, m, s, gl, gm,
-                                                                              env.success_distance))(
-                c.positions, c.geodesic, valid, c.sim.stopped, c.episodes.gt_locations, c.episodes.gt_mask)
-            actions = jnp.where(jnp.arange(t)[None, :] < c.steps[:, None], c.actions, NO_ACTION)
-            rows = {"episode": c.episode, "actions": actions, "positions": c.positions, "geodesic": c.geodesic,
-                    "steps": c.steps, "stopped": c.sim.stopped, "metrics": metrics,
-                    "policy_stats": policy.stats(c.policy) if hasattr(policy, "stats") else {}}
-            new = jax.tree.map(lambda o, r: o.at[slot].set(r, mode="drop"), {k: out[k] for k in rows}, rows)
-            return {**new, "filled": out["filled"] + finished.sum().astype(jnp.int32)}
-
-        return jax.lax.cond(finished.any(), write, lambda o: o, out)
+    def sub_step(small, action):
+        sim, steps, actions, positions, geodesic = small
+        acted = (action >= 0) & ~sim.done
+        sim = _where_rows(acted, v_step(scenes, episodes, sim, jnp.maximum(action, 0)), sim)
+        at = jnp.where(acted, steps, t + 1)  # out of range: dropped
+        return (sim, steps + acted, actions.at[rb, at].set(action, mode="drop"),
+                positions.at[rb, at + 1].set(sim.position, mode="drop"),
+                geodesic.at[rb, at + 1].set(v_geo(scenes, episodes, sim.position), mode="drop")), None
 
     def body(loop):
-        c, out = loop
-        c = refill(c)
+        c, _ = loop
         live = (c.episode >= 0) & ~c.sim.done
-        inputs = observe(c, TurnInputs(None, c.sim, c.scenes, c.episodes, c.turn))
-        state, chunk = policy.turn(params, c.policy, inputs)
-        c, _ = jax.lax.scan(sub_step, c._replace(policy=state), jnp.asarray(chunk, jnp.int32).T)
+        state, chunk = policy.turn(params, c.policy, observe(c.sim, TurnInputs(None, c.sim, scenes, episodes, c.turn)))
+        small = (c.sim, c.steps, c.actions, c.positions, c.geodesic)
+        (sim, steps, actions, positions, geodesic), _ = jax.lax.scan(sub_step, small, jnp.asarray(chunk, jnp.int32).T)
         took = live & (jnp.asarray(chunk) >= 0).any(axis=1)  # rows that wait (no action yet) take no turn
-        c = c._replace(turn=c.turn + took, row_turns=c.row_turns + b,
+        c = c._replace(policy=state, sim=sim, steps=steps, actions=actions, positions=positions, geodesic=geodesic,
+                       turn=c.turn + took, row_turns=c.row_turns + b,
                        useful_turns=c.useful_turns + took.sum().astype(jnp.int32))
-        finished = (c.episode >= 0) & (c.sim.done | (c.turn >= turns))
-        out = record(c, out, finished)
-        c = c._replace(episode=jnp.where(finished, -1, c.episode), sim=c.sim._replace(done=c.sim.done | finished))
-        return c, out
+        return c, (c.episode >= 0) & (c.sim.done | (c.turn >= turns))
 
     def more(loop):
-        c, out = loop
-        return (out["filled"] < target) & ((c.episode >= 0).any() | (c.next_episode < table.count))
+        c, finished = loop
+        return ~finished.any() & ((c.episode >= 0) & ~c.sim.done).any()
 
-    out = empty_output(policy, carry, size)
-    return jax.lax.while_loop(more, body, (carry, out))
+    carry, finished = jax.lax.while_loop(more, body, (carry, jnp.zeros((b,), bool)))
+    order = jnp.argsort(~finished, stable=True)  # the ended rows first
+    out = {"episode": jnp.where(finished, carry.episode, -1)[order], "steps": carry.steps[order],
+           "actions": jnp.where(jnp.arange(t)[None, :] < carry.steps[:, None], carry.actions, NO_ACTION)[order],
+           "positions": carry.positions[order], "geodesic": carry.geodesic[order],
+           "stopped": carry.sim.stopped[order], "filled": finished.sum().astype(jnp.int32),
+           "policy_stats": jax.tree.map(lambda x: x[order],
+                                        policy.stats(carry.policy) if hasattr(policy, "stats") else {})}
+    carry = carry._replace(episode=jnp.where(finished, -1, carry.episode),
+                           sim=carry.sim._replace(done=carry.sim.done | finished))
+    return carry, out
 
 
-def empty_output(policy, carry: Carry, size: int) -> dict:
-    b, t = carry.actions.shape
-    zeros = lambda x: jnp.zeros((size,) + x.shape[1:], x.dtype)  # noqa: E731
-    metrics = jax.eval_shape(lambda: episode_metrics_jax(carry.positions[0], carry.geodesic[0],
-                                                         jnp.ones((t + 1,), bool), carry.sim.stopped[0],
-                                                         carry.episodes.gt_locations[0], carry.episodes.gt_mask[0]))
-    stats = policy.stats(carry.policy) if hasattr(policy, "stats") else {}
-    return {"episode": jnp.full((size,), -1, jnp.int32), "actions": zeros(carry.actions),
-            "positions": zeros(carry.positions), "geodesic": zeros(carry.geodesic), "steps": zeros(carry.steps),
-            "stopped": zeros(carry.sim.stopped), "metrics": {k: jnp.zeros((size,), v.dtype) for k, v in metrics.items()},
-            "policy_stats": {k: zeros(v) for k, v in stats.items()}, "filled": jnp.int32(0)}
+def chunk_metrics(env: core.EnvParams, out: dict, table: Table) -> dict:
+    """episode_metrics_jax of a chunk of recorded episodes (positions [K, T+1, 3] ...), once per chunk."""
+    t = out["actions"].shape[1]
+    index = jnp.maximum(out["episode"], 0)
+    valid = jnp.arange(t + 1)[None, :] <= out["steps"][:, None]
+    return jax.vmap(lambda p, g, m, s, gl, gm: episode_metrics_jax(p, g, m, s, gl, gm, env.success_distance))(
+        out["positions"], out["geodesic"], valid, out["stopped"], table.episodes.gt_locations[index],
+        table.episodes.gt_mask[index])
 
 
 @functools.lru_cache(maxsize=None)
-def _program(env, policy, turns: int, target: int):
-    """The jitted `advance` of one (env, policy, turns, target), shared by every RefillRollout of the process."""
-    def program(params, carry, table):  # its own function, so its jit cache counts only this key
-        return advance(env, policy, turns, target, params, carry, table)
+def _programs(env, policy, turns: int):
+    """The jitted load / advance / chunk_metrics of one (env, policy, turns), shared by the process."""
+    def advance_program(params, carry, scenes, episodes):  # own functions: their jit caches count this key only
+        return advance(env, policy, turns, params, carry, scenes, episodes)
 
-    return jax.jit(program, donate_argnums=1)
+    def load_program(carry, scenes, episodes, table):
+        return load(env, policy, carry, scenes, episodes, table)
+
+    def metrics_program(out, table):
+        return chunk_metrics(env, out, table)
+
+    return (jax.jit(load_program, donate_argnums=(0, 1, 2)), jax.jit(advance_program, donate_argnums=1),
+            jax.jit(metrics_program))
 
 
 class RefillRollout:
     """`RefillRollout(env, policy, params, batch_size=B)`: plays a list of episodes on B rows with refill.
 
-    `chunks(store, episodes)` yields lists of records (the keys of `rollout.records_from_arrays`), at most
-    `records_per_call + B` per list, as the episodes finish; `__call__` returns all of them in table order.
-    After a run, `utilisation` holds the row-turns computed and the useful ones."""
+    `chunks(store, episodes)` yields lists of `records_per_call` records (the keys of
+    `rollout.records_from_arrays`; the last list shorter) as the episodes finish; `__call__` returns all of them
+    in the order of the list. After a run, `utilisation` holds the row-turns computed and the useful ones."""
 
     def __init__(self, env: core.EnvParams, policy, policy_params=None, max_steps: int | None = None,
                  batch_size: int = 8, records_per_call: int | None = None):
@@ -285,45 +287,59 @@ class RefillRollout:
         self.batch_size = batch_size
         self.turns = num_turns(env.max_steps if max_steps is None else max_steps, policy.chunk)
         self.records_per_call = records_per_call or 4 * batch_size
-        self._program = _program(env, policy, self.turns, self.records_per_call)
+        self._load, self._program, self._metrics = _programs(env, policy, self.turns)
         self.utilisation: dict = {}
 
     @property
     def compiles(self) -> int:
+        """Executables of the turn loop (1 in steady state)."""
         return self._program._cache_size()
 
-    def initial_carry(self, table: Table, first) -> Carry:
-        """Every row empty (done, no episode); its arrays are those of the table's first episode."""
+    def initial_carry(self, table: Table, first):
+        """(carry, scenes, episodes): every row empty (done, no episode), its arrays the table's first episode's."""
         b, t = self.batch_size, self.turns * self.policy.chunk
         episodes = jax.tree.map(lambda x: jnp.broadcast_to(x[0], (b,) + x.shape[1:]), table.episodes)
         scenes = jax.tree.map(lambda x: jnp.broadcast_to(x[table.scene_index[0]], (b,) + x.shape[1:]), table.scenes)
         quiet = dataclasses.replace(self.env, render=False)
         sim = jax.vmap(lambda s, e: core.reset(quiet, s, e)[0])(scenes, episodes)
-        seeds = np.zeros((b,), np.uint32)
-        state = self.policy.initial_state(episodes, seeds, [first.instruction] * b)
+        state = self.policy.initial_state(episodes, np.zeros((b,), np.uint32), [first.instruction] * b)
         zeros = jnp.int32(0)
         carry = Carry(sim=sim._replace(done=jnp.ones((b,), bool)), policy=state,
-                     episode=jnp.full((b,), -1, jnp.int32), scenes=scenes, episodes=episodes,
-                     turn=jnp.zeros((b,), jnp.int32), steps=jnp.zeros((b,), jnp.int32),
-                     actions=jnp.full((b, t), NO_ACTION, jnp.int32), positions=jnp.zeros((b, t + 1, 3), jnp.float32),
-                     geodesic=jnp.zeros((b, t + 1), jnp.float32), next_episode=zeros, row_turns=zeros,
-                     useful_turns=zeros)
-        return jax.tree.map(lambda x: jnp.array(x, copy=True), carry)  # distinct buffers: the carry is donated
+                      episode=jnp.full((b,), -1, jnp.int32), turn=jnp.zeros((b,), jnp.int32),
+                      steps=jnp.zeros((b,), jnp.int32), actions=jnp.full((b, t), NO_ACTION, jnp.int32),
+                      positions=jnp.zeros((b, t + 1, 3), jnp.float32), geodesic=jnp.zeros((b, t + 1), jnp.float32),
+                      next_episode=zeros, row_turns=zeros, useful_turns=zeros)
+        # distinct buffers: they are donated
+        return jax.tree.map(lambda x: jnp.array(x, copy=True), (carry, scenes, episodes))
 
     def chunks(self, store, episodes: Sequence, seed: int = 0) -> Iterator[list]:
         episodes = list(episodes)
         table = build_table(store, self.policy, episodes, seed)
-        carry = self.initial_carry(table, episodes[0])
+        carry, scenes, episodes_b = self.initial_carry(table, episodes[0])
+        pending: list = []  # ended episodes not yet handed over (host arrays, one dict per episode)
         done = 0
         while done < len(episodes):
-            carry, out = self._program(self.policy_params, carry, table)
+            carry, scenes, episodes_b = self._load(carry, scenes, episodes_b, table)
+            carry, out = self._program(self.policy_params, carry, scenes, episodes_b)
             out = jax.device_get(out)
             filled = int(out["filled"])
             if filled == 0:
-                raise RuntimeError("refill rollout: a call finished no episode")
+                raise RuntimeError("refill rollout: a call ended no episode")
             done += filled
-            self.utilisation = {"row_turns": int(carry.row_turns), "useful_turns": int(carry.useful_turns)}
-            yield records_from_output(episodes, out, filled)
+            pending += [jax.tree.map(lambda x: x[k], {k2: v for k2, v in out.items() if k2 != "filled"})
+                        for k in range(filled)]
+            if len(pending) >= self.records_per_call or done == len(episodes):
+                self.utilisation = {"row_turns": int(carry.row_turns), "useful_turns": int(carry.useful_turns)}
+                while pending:
+                    part, pending = pending[: self.records_per_call], pending[self.records_per_call:]
+                    yield self._records(episodes, part, table)
+
+    def _records(self, episodes: Sequence, part: list, table: Table) -> list:
+        """Records of `part` (ended episodes), metrics computed on the device over a fixed-size chunk."""
+        size = self.records_per_call
+        stacked = jax.tree.map(lambda *xs: np.stack(xs + (xs[0],) * (size - len(xs))), *part)
+        out = dict(stacked, metrics=jax.device_get(self._metrics(stacked, table)))
+        return records_from_output(episodes, out, len(part))
 
     def __call__(self, store, episodes: Sequence, seed: int = 0) -> list:
         """All records, in the order of `episodes`."""
