@@ -45,3 +45,33 @@ def test_rounds_and_beta_options():
     for bad in ("300,x", "300,0"):
         with pytest.raises(UserError, match="--rounds"):
             quickstart._size(argparse.Namespace(size="default", rounds=bad, beta=None))
+
+
+def _diagnose_module():
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), "..", "tools", "diagnose_policy.py")
+    spec = importlib.util.spec_from_file_location("diagnose_policy", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_diagnose_reads_actions_back_from_simulator_poses():
+    """The label-alignment check of tools/diagnose_policy.py classifies the camera motion between the poses the
+    simulator gives for a known action sequence, a blocked FORWARD (no motion) included."""
+    import numpy as np
+
+    from streamvln_jax.sim import geometry
+
+    diagnose = _diagnose_module()
+    actions = [1, 1, 2, 2, 3, 1, 1]  # FORWARD, LEFT, RIGHT; the last FORWARD is blocked by a wall
+    position, yaw, poses = np.zeros(3, np.float32), 0.3, []
+    for t, action in enumerate([None, *actions]):
+        if action == 1 and t < len(actions):
+            position = position + np.float32(0.25) * np.array([-np.sin(yaw), 0.0, -np.cos(yaw)], np.float32)
+        yaw += {2: np.radians(15.0), 3: -np.radians(15.0)}.get(action, 0.0)
+        poses.append(np.asarray(geometry.camera_to_world(position, np.float32(yaw), 1.25)))
+    motion = diagnose.observed_motion(np.stack(poses))
+    assert motion.tolist() == [1, 1, 2, 2, 3, 1, 0]
+    np.testing.assert_allclose(diagnose.camera_yaw(np.stack(poses))[0], 0.3, atol=1e-5)
