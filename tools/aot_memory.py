@@ -4,7 +4,9 @@
     python tools/aot_memory.py --parts agent --batches 32       # one row of the table
     python tools/aot_memory.py --config configs/tiny.yaml       # seconds; what tests/test_aot_memory.py checks
 
-Each executable is `jax.jit(...).lower(abstract inputs).compile().memory_analysis()` on the default backend:
+Each executable is `jax.jit(...).lower(abstract inputs).compile().memory_analysis()` on the default backend,
+with the layers stacked and scanned as on a GPU or TPU (on the CPU, StreamingAgent unrolls them for batch-1
+speed; that variant is not what this probe is for):
   agent    one `agent_step` with the state donated (as StreamingAgent and the server run it)
   rollout  two agent turns inside a jitted lax.scan over turns, state carried and donated (how the jitted
            evaluation runs the agent; the simulator is left out, it is small next to the model)
@@ -82,7 +84,12 @@ def agent_inputs(agent):
     state = jax.eval_shape(agent.initial_state)
     pixels = jax.ShapeDtypeStruct((b, size, size, 3), jnp.uint8)
     rows = jax.ShapeDtypeStruct((b,), jnp.bool_)
-    return agent.abstract_params(), agent.abstract_state(state), pixels, rows
+    params = agent.abstract_params()
+    if agent.mesh is None:  # the stacked layers GPUs and TPUs scan over (StreamingAgent unrolls them on the CPU)
+        from streamvln_jax.model import abstract_params
+
+        params = abstract_params(agent.config.model)
+    return params, agent.abstract_state(state), pixels, rows
 
 
 def agent_turn(cfg, batch: int, mesh=None) -> dict:
