@@ -295,6 +295,30 @@ def kernel_pieces(t: int, length: int, capacity: int):
     x1j, x1t = xj[:1], xt[:1]
     out = [(f"matmul [{t}, 896] x [896, 4864]", lambda: mm(xj, wj), lambda: xt @ wt),
            ("matmul [1, 896] x [896, 4864]", lambda: mm(x1j, wj), lambda: x1t @ wt)]
+    # The per-layer weight copy: 2 layers of x @ W_i (W_i [896, 4864]) scanned over a stacked [2, 896, 4864] vs
+    # an unrolled loop over 2 separate weights (unstack_layers); torch: the loop over separate weights.
+    stack = jnp.stack([wj, wj * 0.5])
+    layers = (wj, wj * 0.5)
+
+    def scanned(x, ws):
+        return jax.lax.scan(lambda c, w: (jnp.tanh(c @ w)[:, :896], None), x, ws)[0]
+
+    def unrolled(x, ws):
+        for w in ws:
+            x = jnp.tanh(x @ w)[:, :896]
+        return x
+
+    scan_j, loop_j = jax.jit(scanned), jax.jit(unrolled)
+    layers_t = (wt, wt * 0.5)
+
+    def loop_t():
+        x = x1t
+        for w in layers_t:
+            x = torch.tanh(x @ w)[:, :896]
+        return x
+
+    out += [("2 layers x @ W, W scanned out of a [2, 896, 4864] stack", lambda: scan_j(x1j, stack), loop_t),
+            ("2 layers x @ W, separate weights (unrolled)", lambda: loop_j(x1j, layers), loop_t)]
     for s in (length, capacity):
         q = rng.standard_normal((1, t, 14, 64), np.float32)
         k = rng.standard_normal((1, s, 2, 64), np.float32)
