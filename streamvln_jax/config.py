@@ -120,6 +120,10 @@ class AgentConfig:
     # The window-start prefill runs at the shortest of this many fixed chunk lengths that holds its kept tokens
     # (pruned and absent memory tokens compacted away); 1 = always the full length. docs/pruning.md
     prefill_buckets: int = 4
+    # Window-start lanes (agent/lanes.py): at most max(start_lanes) rows prefill a window start per turn, into a
+    # small fresh cache inserted into their rows, at the smallest of these counts that holds the turn's starters;
+    # the other starters wait a turn. () = every starter at once over the whole batch (agent_step as is).
+    start_lanes: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -58,13 +58,14 @@ def test_random_refill_equals_imperative():
     assert program.compiles == 1
 
 
-@pytest.mark.parametrize("pruning", ["memory"])
-def test_tiny_agent_refill_equals_batch1(pruning):
+@pytest.mark.parametrize("pruning,lanes", [("memory", "[]"), ("all", "[1]")])
+def test_tiny_agent_refill_equals_batch1(pruning, lanes):
     """The agent, with STOPs (episodes end at different turns, rows refill mid-run), 9 turns at most: a refilled
-    row starts its episode from the agent's per-row reset exactly like a fresh batch-1 agent. Pruning "memory"
-    also restarts the row's voxel map and pruning counts (the plain path is the same reset without them)."""
+    row starts its episode from the agent's per-row reset exactly like a fresh batch-1 agent. Pruning also
+    restarts the row's voxel map and pruning counts. With one window-start lane, a second starter waits a turn
+    (the simulator does not advance it) and still takes the same actions."""
     episodes = [all_episodes()[i] for i in (0, 1, 5, 6, 2)]
-    overrides = ["sim.max_steps=36", f"agent.pruning={pruning}"] + (PRUNE if pruning != "none" else [])
+    overrides = ["sim.max_steps=36", f"agent.pruning={pruning}", f"agent.start_lanes={lanes}"] + PRUNE
     bundle, env, store, program = setup(checkpoint(False), overrides, batch_size=2, records_per_call=2)
     got = program(store, episodes)
     reference = runner.run_imperative(GridEnv(episodes, scenes_dir(), env), bundle.make_imperative(), episodes)

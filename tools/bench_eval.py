@@ -118,7 +118,7 @@ def time_refill(bundle, params, store, episodes, batch: int, max_steps: int) -> 
     """The new path: continuous batching over the whole list."""
     env = runner.env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb)
     program = refill.RefillRollout(env, bundle.jitted, params, max_steps, batch_size=batch)
-    program(store, episodes[:batch])  # compile + first run (the same padded table size: the same executable)
+    program(store, episodes[:batch], table_size=len(episodes))  # compile + first run, the same table shapes
     began = time.perf_counter()
     records = program(store, episodes)
     seconds = time.perf_counter() - began
@@ -158,6 +158,8 @@ def cpu_mode(args) -> dict:
                 res = time_refill(lbundle, params, store, episodes, batch, args.max_steps)
                 rows.append({"policy": name, "runner": f"refill + lanes {tuple(args.lanes)} (new)", "batch": batch,
                              **res, "ratio": res["episodes_per_hour"] / old["episodes_per_hour"]})
+                print(f"  {name} batch {batch} lanes: {res['episodes_per_hour']:.0f} episodes/h; utilisation "
+                      f"{res['utilisation']:.2f}", file=sys.stderr)
             print(f"  {name} batch {batch}: old {old['episodes_per_hour']:.0f}, new {new['episodes_per_hour']:.0f} "
                   f"episodes/h; utilisation {old['utilisation']:.2f} -> {new['utilisation']:.2f}", file=sys.stderr)
         if args.with_imperative:

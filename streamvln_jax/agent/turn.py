@@ -317,9 +317,10 @@ def decode_actions(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: 
 
 def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Array,
                step_rows: jax.Array | None = None, depth: jax.Array | None = None, pose: jax.Array | None = None,
-               intrinsics: jax.Array | None = None):
+               intrinsics: jax.Array | None = None, start_fn=None):
     """One turn for every row (or only the rows where step_rows [B] is True; the others keep their state, as
-    a server needs when only some sessions sent a frame). pixels uint8 [B, S, S, 3] already resized
+    a server needs when only some sessions sent a frame). start_fn replaces `window_start` (same arguments and
+    result; agent.lanes passes its lane version). pixels uint8 [B, S, S, 3] already resized
     (docs/streamvln_facts.md, "Image preprocessing"). With agent.pruning != "none", depth [B, H, W] float32
     metres (planar z-depth), pose [B, 4, 4] camera-to-world (OpenCV camera axes) and intrinsics [B, 4, 4] of
     that depth image are required.
@@ -344,7 +345,8 @@ def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Arr
     def skip(_):
         return Prefilled(Window.of(state), jnp.zeros((st.batch_size, st.model.llm.hidden_size), frame.dtype))
 
-    started = jax.lax.cond(starts.any(), lambda _: window_start(st, params, state, starts, phrase, frame, frame_vox),
+    start_fn = start_fn or window_start
+    started = jax.lax.cond(starts.any(), lambda _: start_fn(st, params, state, starts, phrase, frame, frame_vox),
                            skip, None)
     state = started.window.into(state)
     prompted = jax.lax.cond(turns.any(), lambda _: later_turn(st, params, state, turns, phrase, frame, frame_vox),

@@ -150,16 +150,18 @@ class AgentPolicy:
         return state, {key: zeros for key in PRUNING_COUNTS}
 
     def turn(self, params, state, inputs: TurnInputs):
-        from streamvln_jax.agent.core import agent_step
+        # agent_step, with window-start lanes when agent.start_lanes is set (a waiting row gets no action: the
+        # rollout does not advance it this turn)
+        from streamvln_jax.agent.lanes import lane_step
 
         rows = ~inputs.sim.done
         if not self.needs_depth:
-            state, actions, _ = agent_step(self.agent.static, params, state, inputs.rgb, rows)
+            state, actions, _ = lane_step(self.agent.static, params, state, inputs.rgb, rows)
             return state, actions
         agent_state, counts = state
-        stepped = agent_state.active & rows
-        agent_state, actions, _ = agent_step(self.agent.static, params, agent_state, inputs.rgb, rows,
-                                             inputs.depth, inputs.pose, inputs.intrinsics)
+        agent_state, actions, aux = lane_step(self.agent.static, params, agent_state, inputs.rgb, rows,
+                                              inputs.depth, inputs.pose, inputs.intrinsics)
+        stepped = state[0].active & rows & ~aux["waiting"]
         counts = {k: counts[k] + v for k, v in pruning_counts(self.agent.static, agent_state, stepped).items()}
         return (agent_state, counts), actions
 

@@ -112,12 +112,13 @@ class Table(NamedTuple):
     count: jax.Array  # i32 []
 
 
-def build_table(store, policy, episodes: Sequence, seed: int = 0) -> Table:
+def build_table(store, policy, episodes: Sequence, seed: int = 0, size: int | None = None) -> Table:
+    """The table of `episodes`, padded to a multiple of TABLE_MULTIPLE that holds max(len(episodes), size)."""
     episodes = list(episodes)
     if not episodes:
         raise ValueError("build_table: no episodes")
     scene_ids = sorted({e.scene_id for e in episodes})
-    padded = -(-len(episodes) // TABLE_MULTIPLE) * TABLE_MULTIPLE
+    padded = -(-max(len(episodes), size or 0) // TABLE_MULTIPLE) * TABLE_MULTIPLE
     rows = episodes + [episodes[0]] * (padded - len(episodes))
     seeds = np.array([episode_seed(seed, e.scene_id, e.episode_id) for e in rows], np.uint32)
     arrays = [store.episode_arrays(e) for e in episodes]
@@ -312,9 +313,11 @@ class RefillRollout:
         # distinct buffers: they are donated
         return jax.tree.map(lambda x: jnp.array(x, copy=True), (carry, scenes, episodes))
 
-    def chunks(self, store, episodes: Sequence, seed: int = 0) -> Iterator[list]:
+    def chunks(self, store, episodes: Sequence, seed: int = 0, table_size: int | None = None) -> Iterator[list]:
+        """table_size: pad the table as for that many episodes (a warm-up run that compiles a longer run's
+        programs)."""
         episodes = list(episodes)
-        table = build_table(store, self.policy, episodes, seed)
+        table = build_table(store, self.policy, episodes, seed, table_size)
         carry, scenes, episodes_b = self.initial_carry(table, episodes[0])
         pending: list = []  # ended episodes not yet handed over (host arrays, one dict per episode)
         done = 0
@@ -341,10 +344,10 @@ class RefillRollout:
         out = dict(stacked, metrics=jax.device_get(self._metrics(stacked, table)))
         return records_from_output(episodes, out, len(part))
 
-    def __call__(self, store, episodes: Sequence, seed: int = 0) -> list:
+    def __call__(self, store, episodes: Sequence, seed: int = 0, table_size: int | None = None) -> list:
         """All records, in the order of `episodes`."""
         order = {(e.scene_id, e.episode_id): i for i, e in enumerate(episodes)}
-        records = [r for chunk in self.chunks(store, episodes, seed) for r in chunk]
+        records = [r for chunk in self.chunks(store, episodes, seed, table_size) for r in chunk]
         return sorted(records, key=lambda r: order[(r["scene_id"], r["episode_id"])])
 
 

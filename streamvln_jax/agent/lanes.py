@@ -1,0 +1,119 @@
+"""Window-start lanes: a turn prefills at most P window starts, in a small fresh cache, instead of the whole batch.
+
+`agent_step` alone runs `window_start` over all B rows whenever any row starts a window (about 9x the tokens of a
+later turn per row). Once episodes drift out of phase nearly every turn has a starter, so nearly every turn pays
+B window starts. `lane_step` (the engine pattern of serving systems: prefill into a small batch, insert into the
+decode state's slots, generate for all) instead:
+
+    picks the turn's starters, lowest row first, at most P = max(agent.start_lanes); the others wait: they are
+    not stepped this turn (no frame stored, no actions: -1, their state untouched), so they start next turn with
+    the same observation, and every episode takes exactly the turns it would alone
+    runs window_start for those rows only, at the smallest lane count of agent.start_lanes that holds them
+    (`lax.switch` over the static counts), on a fresh cache of start_chunk slots (a window start resets the row),
+    and inserts that cache into the rows (slots beyond start_chunk left invalid, as a reset leaves them)
+
+Later turns and decoding are agent_step's, over the whole batch as before. In the jitted rollout a waiting row's
+simulator simply does not advance (eval.refill counts no turn for it); in the server its reply comes a turn later.
+Rows that wait are reported in aux["waiting"].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from streamvln_jax.agent.state import AgentState, AgentStatic, Window
+from streamvln_jax.agent.turn import Prefilled, agent_step, window_start
+from streamvln_jax.model import kv_cache as kvc
+
+SHARED_FIELDS = ("turn_ids", "turn_len")  # AgentState fields without a batch axis
+
+
+def lane_counts(st: AgentStatic) -> tuple[int, ...]:
+    """The static lane counts, sorted, each at most B; () when lanes are off (agent.start_lanes empty)."""
+    lanes = st.agent.start_lanes
+    if not lanes:
+        return ()
+    if any(int(p) < 1 for p in lanes):
+        raise ValueError(f"agent.start_lanes must be positive lane counts, got {lanes}")
+    return tuple(sorted({min(int(p), st.batch_size) for p in lanes}))
+
+
+def _rows_of(state: AgentState, index: jax.Array, cache: kvc.KVCache) -> AgentState:
+    """The state of rows `index` [P] (cache replaced by `cache`, the shared fields as they are)."""
+    picked = {f.name: getattr(state, f.name)[index] for f in dataclasses.fields(state)
+              if f.name not in SHARED_FIELDS + ("cache",)}
+    return dataclasses.replace(state, cache=cache, **picked)
+
+
+def insert_cache(cache: kvc.KVCache, small: kvc.KVCache, index: jax.Array) -> kvc.KVCache:
+    """`cache` with rows index [P] (out of range: skipped) replaced by `small` [P] of fewer slots; the slots
+    beyond small's are left invalid, as a row reset leaves them."""
+    n = small.capacity
+    pad = lambda x, value: jnp.pad(x, ((0, 0), (0, cache.capacity - n)), constant_values=value)  # noqa: E731
+    return dataclasses.replace(
+        cache,
+        k=cache.k.at[:, index, :n].set(small.k.astype(cache.k.dtype), mode="drop"),
+        v=cache.v.at[:, index, :n].set(small.v.astype(cache.v.dtype), mode="drop"),
+        pos=cache.pos.at[index].set(pad(small.pos, 0), mode="drop"),
+        valid=cache.valid.at[index].set(pad(small.valid, False), mode="drop"),
+        length=cache.length.at[index].set(small.length, mode="drop"),
+        overflow=cache.overflow.at[index].set(small.overflow, mode="drop"))
+
+
+def lane_window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array, phrase: jax.Array,
+                      frame: jax.Array, frame_vox: jax.Array) -> Prefilled:
+    """`window_start` for the rows where rows [B] is True (at most max(lane_counts)), as P-row prefills."""
+    counts = lane_counts(st)
+    b = st.batch_size
+
+    def run(p: int):
+        small_st = dataclasses.replace(st, batch_size=p,
+                                       agent=dataclasses.replace(st.agent, cache_capacity=st.start_chunk))
+
+        def go(_):
+            index = jnp.argsort(~rows, stable=True)[:p]  # the starters first, in row order
+            lane = rows[index]
+            small = kvc.init_cache(st.model, p, st.start_chunk, state.cache.k.dtype)
+            sub = _rows_of(state, index, small)
+            pre = window_start(small_st, params, sub, lane, phrase[index], frame[index], frame_vox[index])
+            at = jnp.where(lane, index, b)  # padding lanes write nowhere
+            win = pre.window
+            window = Window(cache=insert_cache(state.cache, win.cache, at),
+                            next_pos=state.next_pos.at[at].set(win.next_pos, mode="drop"),
+                            context_voxels=state.context_voxels.at[at].set(win.context_voxels, mode="drop"),
+                            context_slots=state.context_slots.at[at].set(win.context_slots, mode="drop"))
+            last = jnp.zeros((b,) + pre.last.shape[1:], pre.last.dtype).at[at].set(pre.last, mode="drop")
+            return Prefilled(window, last)
+
+        return go
+
+    branch = jnp.minimum(jnp.searchsorted(jnp.asarray(counts), rows.sum()), len(counts) - 1)
+    return jax.lax.switch(branch, [run(p) for p in counts], None)
+
+
+def waiting_rows(st: AgentStatic, state: AgentState, step_rows: jax.Array | None) -> jax.Array:
+    """bool [B]: the starters beyond the lanes this turn (lowest rows go first)."""
+    rows = state.active if step_rows is None else state.active & step_rows
+    starts = rows & (state.turn % st.agent.window_turns == 0)
+    return starts & (jnp.cumsum(starts) > max(lane_counts(st)))
+
+
+def lane_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Array,
+              step_rows: jax.Array | None = None, depth: jax.Array | None = None, pose: jax.Array | None = None,
+              intrinsics: jax.Array | None = None):
+    """`agent_step` with window-start lanes (agent.start_lanes; plain agent_step when empty). Same arguments and
+    results; aux["waiting"] [B] marks the starters that wait a turn (actions -1, state untouched)."""
+    if not lane_counts(st):
+        state, actions, aux = agent_step(st, params, state, pixels, step_rows, depth, pose, intrinsics)
+        return state, actions, {**aux, "waiting": jnp.zeros_like(state.active)}
+    waiting = waiting_rows(st, state, step_rows)
+    step = ~waiting if step_rows is None else step_rows & ~waiting
+    state, actions, aux = agent_step(st, params, state, pixels, step, depth, pose, intrinsics,
+                                     start_fn=lane_window_start)
+    return state, actions, {**aux, "waiting": waiting}
+
+
