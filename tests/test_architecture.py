@@ -22,6 +22,7 @@ LAYERS = [
     {"client"},  # the JAX-free client and Habitat worker: vlnce and its own protocol only
     {"config"},
     {"text", "model"},
+    {"sharding"},  # the mesh and the one rules table from the model's logical axes to it
     {"data", "sim", "convert"},
     {"agent"},
     {"train", "eval", "serve"},
@@ -30,9 +31,7 @@ LAYERS = [
 ]
 # Upward arrows known and not yet removed, (from, to) -> where and why. The layer test fails on any other upward
 # arrow, and on an entry here that the code no longer has (delete it then).
-PENDING = {
-    ("agent", "train"): "agent/sharding.py reuses train.sharding's mesh and rules table (it belongs below both)",
-}
+PENDING: dict = {}
 JAX_FREE = ("errors", "vlnce", "client")
 BLOCKED = ("jax", "jaxlib", "flax", "optax", "orbax")
 MODULE_NAME = re.compile(r"streamvln_jax(\.[A-Za-z_][A-Za-z0-9_]*)+")

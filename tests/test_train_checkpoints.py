@@ -11,7 +11,7 @@ from streamvln_jax.errors import UserError
 from streamvln_jax.model import save_pretrained
 from streamvln_jax.train import checkpoints as ckpt_lib
 from streamvln_jax.train import optimizer as opt_lib
-from streamvln_jax.train import sharding as shd
+from streamvln_jax import sharding as shd
 from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.synthetic import SyntheticWindows
 from streamvln_jax.train.trainer import _restore_or_init

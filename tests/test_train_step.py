@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from streamvln_jax.train import optimizer as opt_lib
-from streamvln_jax.train import sharding as shd
+from streamvln_jax import sharding as shd
 from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.synthetic import SyntheticWindows
 from train_helpers import tiny_config

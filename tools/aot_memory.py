@@ -134,7 +134,7 @@ def train_step(cfg, batch: int, seq: int) -> dict:
     import jax.numpy as jnp
 
     from streamvln_jax.train import optimizer as opt_lib
-    from streamvln_jax.train import sharding as shd
+    from streamvln_jax import sharding as shd
     from streamvln_jax.train import step as step_lib
 
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch_size=batch, grad_accum=1,

@@ -95,7 +95,7 @@ def _abstract_batch(config, mesh, rows: int, seq_len: int, frames: int):
     import jax
     import jax.numpy as jnp
 
-    from streamvln_jax.train import sharding as shd
+    from streamvln_jax import sharding as shd
 
     s = config.model.vision.image_size
     shapes = {"input_ids": ((rows, seq_len), jnp.int32), "labels": ((rows, seq_len), jnp.int32),

@@ -1,6 +1,6 @@
 """Sharded inference: the agent's params and state laid out over a (data, fsdp, tensor) mesh by the trainer's rules.
 
-Params use `train.sharding.param_shardings` (the one rules table: heads / kv_heads / mlp / vocab over `tensor`,
+Params use `streamvln_jax.sharding.param_shardings` (the one rules table: heads / kv_heads / mlp / vocab over `tensor`,
 `embed` over `fsdp`). The state's per-row fields put their batch axis over (data, fsdp); the KV cache
 [L, B, S, KV, D] also puts its kv heads over `tensor`, as the k/v projections that write it. A dimension that
 does not divide by its mesh axes is replicated, as in training. With mesh=None everything stays on one device.
@@ -14,7 +14,7 @@ import jax
 from jax.sharding import Mesh, NamedSharding
 
 from streamvln_jax.config import MeshConfig, ModelConfig
-from streamvln_jax.train import sharding as shd
+from streamvln_jax import sharding as shd
 
 # Logical axes of the cache arrays; every other state field is (batch, ...) or shared by all rows.
 CACHE_AXES = {"k": ("layers", "batch", "seq", "kv_heads", "head_dim"),

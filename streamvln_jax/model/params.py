@@ -1,7 +1,7 @@
 """One declaration per parameter: shape, logical axes and initialiser.
 
 The params pytree is a nested dict of arrays. Its paths are shared by the converter (convert/), the sharding
-rules (train/sharding.py) and the optimizer (per-part learning rates key on the top-level names
+rules (streamvln_jax/sharding.py) and the optimizer (per-part learning rates key on the top-level names
 `vision`, `projector`, `llm`). Layers are stacked on a leading `layers` axis and applied with `lax.scan`.
 """
 

@@ -101,7 +101,7 @@ def plan(args: argparse.Namespace) -> list[str]:
     import os
 
     from streamvln_jax.errors import UserError
-    from streamvln_jax.train.sharding import mesh_shape
+    from streamvln_jax.sharding import mesh_shape
 
     try:
         processes, devices = (int(v) for v in args.plan.split(","))
@@ -151,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plan:
         print("\n".join(plan(args)))
         return 0
-    from streamvln_jax.train import sharding
+    from streamvln_jax import sharding
 
     # before any device use
     sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id, args.multi_host)

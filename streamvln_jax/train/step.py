@@ -3,11 +3,11 @@ logits_from_hidden), a chunked float32 cross-entropy, gradient accumulation, Ada
 shardings and a donated state.
 
 Loss normalisation: the summed token cross-entropy over the supervised tokens of the GLOBAL batch (all
-micro-batches, all devices) divided by their count. The official run (REFERENCE Part I §4.8) averaged per
-micro-batch of 2 windows, divided by the accumulation steps and averaged over 32 ranks, which weights a token in a
-short window more than one in a long window. The global token mean is independent of how the batch is split
-(devices, accumulation), which is what makes the mesh and accumulation tests exact; the two differ only in the
-per-window weighting.
+micro-batches, all devices) divided by their count. The official run
+(docs/streamvln_facts.md, "Training hyper-parameters") averaged per micro-batch of 2 windows, divided by the
+accumulation steps and averaged over 32 ranks, which weights a token in a short window more than one in a long window.
+The global token mean is independent of how the batch is split (devices, accumulation), which is what makes the mesh and
+accumulation tests exact; the two differ only in the per-window weighting.
 """
 
 from __future__ import annotations
@@ -25,9 +25,8 @@ from streamvln_jax.config import Config, ModelConfig
 from streamvln_jax.model import decoder_hidden, embed_tokens, encode_frames, logits_from_hidden, splice_visual
 from streamvln_jax.model.params import abstract_params
 from streamvln_jax.text.dialogue import IGNORE_INDEX
-from streamvln_jax.text.dialogue import IGNORE_INDEX
 from streamvln_jax.train import optimizer as opt_lib
-from streamvln_jax.train import sharding as shd
+from streamvln_jax import sharding as shd
 
 LOGITS_CHUNK = 1024  # sequence positions per float32 logits chunk: B * 1024 * 152064 * 4 bytes at 7B
 
@@ -73,7 +72,8 @@ def forward_hidden(cfg: ModelConfig, params: dict, batch: dict, constrain=_no_co
 
 
 def shift_labels(labels: jax.Array) -> jax.Array:
-    """targets[j] = labels[j + 1] (HF shifts inside the loss, REFERENCE §3.5); the last position is ignored."""
+    """targets[j] = labels[j + 1] (HF shifts inside the loss, docs/streamvln_facts.md, "Dialogue template and labels");
+    the last position is ignored."""
     pad = jnp.full_like(labels[:, :1], IGNORE_INDEX)
     return jnp.concatenate([labels[:, 1:], pad], axis=1)
 
