@@ -17,8 +17,9 @@ SIZES = {
     # scenes, episodes per scene, training steps per round and batch, max steps per evaluated episode, DAgger
     # expert share. Round 0 trains on the oracle's trajectories; every later round first collects DAgger
     # trajectories on the train episodes with the previous round's model, then continues training it on all the
-    # trajectories so far (docs/quickstart_diagnosis.md says why).
-    "default": dict(scenes=24, episodes=12, rounds=(200, 220), batch=8, max_steps=120, beta=0.5),
+    # trajectories so far. The default has no DAgger round: docs/quickstart_diagnosis.md measured one
+    # (--rounds 200,220) and it did not beat 420 oracle steps within the time budget.
+    "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5),
     "small": dict(scenes=2, episodes=6, rounds=(2, 2), batch=8, max_steps=24, beta=0.5),  # the integration test
 }
 
