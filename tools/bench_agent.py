@@ -21,8 +21,13 @@ so greedy decoding never picks STOP (as streamvln_jax.testing.never_stop_head), 
       LLM context is what is recomputed).
 Greedy choice among the 4 action ids in all three (our agent's constrained decoding), so the three run the same
 token stream; the table reports how many actions (b) and (c) share with (a).
-Warm-up (untimed): 2 turns (a window start and a later turn) of a throwaway episode for (a) and (b); for (c) one
-forward per bucket length. Then 24 timed turns = 3 windows (the 2nd and 3rd start with memory). Turns/s at
+  (a0) ours before the batch-1 profile (`make_agent(legacy=True)`: layers scanned over stacked weights, attention
+      over every cache slot), for old vs new in one run (--no-legacy skips it).
+(a), (a0) and (b) run in lockstep, one turn of each in turn, so load drifts on a shared machine hit all three alike;
+the table gives p50 of all turns, of the window starts and of the later turns. torch gets as many threads as the
+process has cores (`taskset -c 1 python tools/bench_agent.py ...` pins both sides to one core).
+Warm-up (untimed): 2 turns (a window start and a later turn) of a throwaway episode for (a), (a0) and (b); for (c)
+one forward per bucket length (--skip-no-cache skips (c)). Then 24 timed turns = 3 windows (the 2nd and 3rd start with memory). Turns/s at
 batch 8: our agent over one 8-turn window after the same warm-up.
 
 --gpu-7b: configs/streamvln_7b.yaml shapes, random bf16 weights from a jitted init on the device, tiny tokenizer
