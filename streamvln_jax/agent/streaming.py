@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from streamvln_jax.agent import core, sharding
+from streamvln_jax.agent import core, lanes, sharding
 from streamvln_jax.agent.pruning import REDUCTIONS
 from streamvln_jax.agent.prompts import make_layout, pad_ids, start_variants, turn_variants
 from streamvln_jax.config import PROMPT_STYLES, AgentConfig, Config
@@ -55,7 +55,9 @@ class StreamingAgent:
         self._state_sh = None
         if mesh is not None:
             self._state_sh = sharding.state_shardings(jax.eval_shape(self._initial_state), mesh)
-        self._step = jax.jit(core.agent_step, static_argnums=0, donate_argnums=2, **self.step_shardings())
+        # with agent.start_lanes, window starts run in lanes (agent.lanes; aux["waiting"]: rows to step again)
+        turn_fn = lanes.lane_step if agent_cfg.start_lanes else core.agent_step
+        self._step = jax.jit(turn_fn, static_argnums=0, donate_argnums=2, **self.step_shardings())
         self._reset = jax.jit(core.reset_rows, static_argnums=0, donate_argnums=1,
                               **({} if mesh is None else {"out_shardings": self._state_sh}))
 

@@ -186,7 +186,7 @@ class Batcher:
             return
         started = time.perf_counter()
         try:
-            actions, model_s = await self._loop.run_in_executor(self._model_pool, self._act, live)
+            actions, waiting, model_s = await self._loop.run_in_executor(self._model_pool, self._act, live)
         except Exception as err:
             log.exception("agent step failed")
             for item in live:
@@ -195,7 +195,13 @@ class Batcher:
         self.stats["batches"] += 1
         self.stats["steps"] += len(live)
         self.stats["rows_per_batch_max"] = max(self.stats["rows_per_batch_max"], len(live))
-        for item in live:
+        # A window start beyond the agent's lanes (agent.start_lanes) waited: its state is untouched, so the same
+        # step runs again first in the next batch and its reply comes a turn later.
+        for item in reversed([item for item in live if waiting[item.session.row]]):
+            item.session.pending += 1
+            self._pending.appendleft(item)
+            self.stats["waits"] = self.stats.get("waits", 0) + 1
+        for item in (item for item in live if not waiting[item.session.row]):
             chosen = [int(a) for a in actions[item.session.row] if a >= 0]
             if 0 in chosen:
                 item.session.stopped_at = item.step
@@ -231,9 +237,10 @@ class Batcher:
         """One batched turn for the rows in `live`; the other rows keep their state."""
         rgb, depth, pose, intrinsics, rows = self.batch_inputs(live)
         started = time.perf_counter()
-        self.state, actions = self.agent.act(self.state, rgb, depth=depth, pose=pose, intrinsics=intrinsics,
-                                             rows=rows)
-        return np.asarray(actions), time.perf_counter() - started
+        self.state, actions, aux = self.agent.act_with_aux(self.state, rgb, depth=depth, pose=pose,
+                                                           intrinsics=intrinsics, rows=rows)
+        waiting = np.asarray(aux["waiting"]) if "waiting" in aux else np.zeros(len(rows), bool)
+        return np.asarray(actions), waiting, time.perf_counter() - started
 
     def batch_inputs(self, live: List[Step]):
         """(rgb, depth, pose, intrinsics, rows) of one `agent.act` call: the live rows' frames, zeros elsewhere.
