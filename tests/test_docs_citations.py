@@ -14,7 +14,7 @@ CITATION = re.compile(r'streamvln_facts\.md,\s+((?:"[^"]+"(?:,\s*)?)+)')
 # The old notes' name in capitals only ("reference" is an ordinary word: reference path, reference modules); spelt
 # in two pieces so that grepping the tree for it finds nothing, this file included.
 OLD_NOTES = "REF" + "ERENCE"
-FORBIDDEN = re.compile(rf"(?-i:{OLD_NOTES})|DESIGN\.md|\bissue [0-9]|\bprinciple [0-9]|Part I+ §", re.IGNORECASE)
+FORBIDDEN = re.compile(rf"(?-i:{OLD_NOTES})|DESIGN\.md|\bissue [0-9]|\bprinciple [0-9]|Part I+ \N{{SECTION SIGN}}", re.IGNORECASE)
 
 
 def _files():
