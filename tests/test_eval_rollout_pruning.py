@@ -72,7 +72,9 @@ def test_eval_cli_with_memory_pruning_equals_imperative(tmp_path):
     for r in jitted:
         p = r["pruning"]
         assert p["visual_tokens"] - p["visual_kept"] == p["memory_tokens"] - p["memory_kept"]
-    program = rollout.Rollout(env, bundle.jitted, bundle.params)  # the CLI's program (same env, policy, turns)
+    from streamvln_jax.eval import refill
+
+    program = refill.RefillRollout(env, bundle.jitted, bundle.params, batch_size=2)  # the CLI's (episode refill)
     assert program.compiles == 1
 
 
