@@ -16,3 +16,18 @@ except ModuleNotFoundError:  # the client distribution's Python 3.9 venv (.ci/ru
     jax = None
 if jax is not None:
     jax.config.update("jax_default_matmul_precision", "highest")
+
+
+if jax is not None:
+    import gc
+
+    import pytest
+
+    @pytest.fixture(autouse=True, scope="module")
+    def _release_compiled_programs():
+        """Each test module's compiled programs are dropped after it, so one pytest process does not hold every
+        executable of the suite. Without this, two full runs of the suite crashed inside XLA's CPU compiler
+        (SIGSEGV, then SIGABRT) after about 75% of the tests; the cause was not pinned down."""
+        yield
+        jax.clear_caches()
+        gc.collect()
