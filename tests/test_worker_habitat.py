@@ -290,9 +290,10 @@ def test_the_test_split_loads_without_goals_and_runs_to_a_leaderboard_submission
     worker.merge_results(out)
     summary = json.load(open(os.path.join(out, "summary.json")))
     assert summary["episodes"] == 0 and summary["unscored_episodes"] == 3
-    # Asking for metrics on such episodes is a clear error, not a crash.
-    from streamvln_jax.sim import worker as gridworld_worker
-
+    # Asking for metrics on such episodes is a clear error, not a crash (the simulator is not in the client
+    # distribution; the main suite runs this part).
+    gridworld_worker = pytest.importorskip("streamvln_jax.sim.worker",
+                                           reason="streamvln_jax.sim is not in the client distribution")
     with pytest.raises(SystemExit, match="has no 'goals'.*cannot be computed"):
         gridworld_worker.main(args[:-1] + ["--sim", "gridworld", "--scenes", str(tmp_path)])
 
