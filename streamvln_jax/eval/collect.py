@@ -1,10 +1,12 @@
 """Collect oracle or DAgger trajectories in the StreamVLN trajectory format, with depth and poses.
 
-    streamvln-jax collect --episodes PATH --out DIR [--scenes DIR] [--policy oracle|CHECKPOINT --beta B] [--seed S]
-                          [--config YAML] [key=value ...]
+    streamvln-jax collect --episodes PATH --out DIR [--scenes DIR] [--policy oracle|CHECKPOINT --beta B]
+                          [--noise P] [--seed S] [--config YAML] [key=value ...]
 
 Writes DIR/annotations.json + DIR/images/<scene>_<dataset>_<id:06d>/{rgb/NNN.jpg, depth/NNN.png, poses.npy}
-(docs/data_format.md), which the training pipeline reads unchanged. Frames are rendered at the config's
+(docs/data_format.md), which the training pipeline reads unchanged. `--noise P` (DART-style) executes, with
+probability P per 4-action chunk, one random action (FORWARD, LEFT or RIGHT) four times instead of the chunk, while
+the expert still labels every step: off-path and wall-facing states with recovery labels, without a model. Frames are rendered at the config's
 sim.height x sim.width (configs/tiny.yaml: 112x112; `sim.height=480 sim.width=640` gives the release's 640x480).
 
 Collection is incremental: each finished trajectory is indexed at once in DIR/collect_log.jsonl, and
@@ -36,7 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--beta", type=float, default=0.5,
                         help="DAgger: probability that the expert drives a 4-action chunk (the policy drives "
                              "with 1-beta); ignored for --policy oracle")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the beta draws")
+    parser.add_argument("--noise", type=float, default=0.0,
+                        help="probability that a chunk executes a random action 4 times (the expert still labels)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the beta and noise draws")
     parser.add_argument("--dataset", default="gridworld", help="dataset name in the video folder names")
     parser.add_argument("--config", default=None, help=f"YAML config (default {DEFAULT_CONFIG})")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
@@ -52,6 +56,7 @@ class CollectStats:
     kept: int = 0  # of those, records of annotations.json that no collection log holds (kept as they are)
     policy_chunks: int = 0
     expert_chunks: int = 0
+    noise_chunks: int = 0  # chunks that executed a random action (--noise)
 
 
 class _Stepper:
@@ -83,13 +88,18 @@ def _jitted() -> dict:
     return _JITTED
 
 
-def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1.0, rng=None, stats=None):
+NOISE_ACTIONS = (1, 2, 3)  # FORWARD, LEFT, RIGHT: a noise chunk repeats one of them (1 m ahead or a 60 degree turn)
+
+
+def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1.0, rng=None, stats=None,
+                    noise: float = 0.0):
     """One trajectory: (rgb list, depth metres list, poses [L,4,4], stored actions [-1, l_0 .. l_{L-2}]) or None
     when the expert does not STOP within the step limit or needs more than MAX_ACTIONS actions.
 
     Every step is labelled with the expert's action; a chunk is driven by the policy with probability 1-beta,
     except that the policy's STOP (or no action) is replaced by the expert's action, and the episode ends when
-    the expert says STOP, so the final (unstored) STOP is the expert's (docs/streamvln_facts.md, "Trajectory data")."""
+    the expert says STOP, so the final (unstored) STOP is the expert's (docs/streamvln_facts.md, "Trajectory data").
+    With probability `noise` an expert-driven chunk executes one random action of NOISE_ACTIONS four times instead."""
     import numpy as np
 
     from streamvln_jax.sim import oracle
@@ -109,9 +119,13 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
             if agent is not None:  # the agent sees every turn's frame, so its streaming context stays whole
                 agent_state, chunk = agent.act(agent_state, rgb[-1][None], *agent_geometry(agent, env, depth, poses))
                 chunk = chunk[0]
+            noisy = expert_drives and noise > 0 and rng.random() < noise
+            if noisy:
+                expert_drives, chunk = False, [NOISE_ACTIONS[rng.integers(len(NOISE_ACTIONS))]] * 4
             if stats is not None:
                 stats.expert_chunks += int(expert_drives)
-                stats.policy_chunks += int(not expert_drives)
+                stats.policy_chunks += int(not expert_drives and not noisy)
+                stats.noise_chunks += int(noisy)
         label, ostate = stepper.expert(scene, arrays, state, ostate)
         label = int(label)
         if label == 0:
@@ -137,7 +151,7 @@ def agent_geometry(agent, env, depth: list, poses: list) -> tuple:
 
 
 def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "oracle", beta: float = 0.5,
-            seed: int = 0, dataset: str = "gridworld", progress: bool = True) -> CollectStats:
+            seed: int = 0, dataset: str = "gridworld", progress: bool = True, noise: float = 0.0) -> CollectStats:
     """Writes the trajectories of `episodes` to out_dir, each indexed as soon as it is finished; returns counts.
 
     Resumable: episodes the folder's collection log already holds (written or skipped) are not collected again,
@@ -156,7 +170,9 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
 
     if not 0.0 <= beta <= 1.0:
         raise UserError(f"--beta must be in [0, 1], got {beta}")
-    settings = collection_settings(config, policy, beta, seed)
+    if not 0.0 <= noise <= 1.0:
+        raise UserError(f"--noise must be in [0, 1], got {noise}")
+    settings = collection_settings(config, policy, beta, seed, noise)
     videos = [video_name(e.scene_name, dataset, _record_id(e, i)) for i, e in enumerate(episodes)]
     log = CollectionLog(out_dir)
     todo = log.plan(episodes, videos, settings)  # checks every episode before anything is written
@@ -177,7 +193,7 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
             scene = core.to_device(store[episode.scene_id])
             arrays = core.to_device(store.episode_arrays(episode, waypoint_fields=True))
             rng = np.random.default_rng([seed, _episode_key(episode)])  # a resumed run draws what a whole run does
-            result = collect_episode(stepper, scene, arrays, episode, agent, beta, rng, stats)
+            result = collect_episode(stepper, scene, arrays, episode, agent, beta, rng, stats, noise)
             if result is None:
                 stats.skipped_long += 1
                 log.add(episode, video, settings, None)
@@ -199,7 +215,7 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
     return stats
 
 
-def collection_settings(config, policy: str, beta: float, seed: int) -> dict:
+def collection_settings(config, policy: str, beta: float, seed: int, noise: float = 0.0) -> dict:
     """What a trajectory depends on besides its episode: logged with it, compared when an episode is rerun."""
     import json
 
@@ -208,6 +224,8 @@ def collection_settings(config, policy: str, beta: float, seed: int) -> dict:
     settings = {"policy": policy, "sim": to_dict(config.sim)}
     if policy != "oracle":  # the oracle is deterministic: beta, seed and the agent do not change its output
         settings.update(policy=os.path.abspath(policy), beta=beta, seed=seed, agent=to_dict(config.agent))
+    if noise > 0:
+        settings.update(noise=noise, seed=seed)
     return json.loads(json.dumps(settings))
 
 
@@ -418,8 +436,8 @@ def run(args) -> int:
         raise UserError(f"--scenes {scenes_dir}: scene folder not found")
     beta = 1.0 if args.policy == "oracle" else args.beta
     stats = collect(episodes, scenes_dir, args.out, config, args.policy, beta, args.seed, args.dataset,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, noise=args.noise)
     print(f"wrote {stats.written} trajectories to {args.out} (skipped {stats.skipped_long} over {MAX_ACTIONS} "
           f"actions or without STOP; {stats.already_done} already there; chunks: expert {stats.expert_chunks}, "
-          f"policy {stats.policy_chunks})")
+          f"policy {stats.policy_chunks}, noise {stats.noise_chunks})")
     return 0
