@@ -4,10 +4,11 @@
                           [--noise P] [--seed S] [--config YAML] [key=value ...]
 
 Writes DIR/annotations.json + DIR/images/<scene>_<dataset>_<id:06d>/{rgb/NNN.jpg, depth/NNN.png, poses.npy}
-(docs/data_format.md), which the training pipeline reads unchanged. `--noise P` (DART-style) executes, with
-probability P per 4-action chunk, one random action (FORWARD, LEFT or RIGHT) four times instead of the chunk, while
-the expert still labels every step: off-path and wall-facing states with recovery labels, without a model. Frames are rendered at the config's
+(docs/data_format.md), which the training pipeline reads unchanged. Frames are rendered at the config's
 sim.height x sim.width (configs/tiny.yaml: 112x112; `sim.height=480 sim.width=640` gives the release's 640x480).
+`--noise P` (DART-style perturbations): with probability P before each later turn, one random action (FORWARD,
+LEFT or RIGHT) is executed four times and not recorded, so the next frame shows an off-path or wall-facing state
+and the recorded chunk is the expert's recovery from it.
 
 Collection is incremental: each finished trajectory is indexed at once in DIR/collect_log.jsonl, and
 annotations.json is rewritten from it atomically (see INDEX_COST), so a killed run loses only the episode in
@@ -39,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="DAgger: probability that the expert drives a 4-action chunk (the policy drives "
                              "with 1-beta); ignored for --policy oracle")
     parser.add_argument("--noise", type=float, default=0.0,
-                        help="probability that a chunk executes a random action 4 times (the expert still labels)")
+                        help="probability that an unrecorded random action x4 precedes a turn (the expert recovers)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the beta and noise draws")
     parser.add_argument("--dataset", default="gridworld", help="dataset name in the video folder names")
     parser.add_argument("--config", default=None, help=f"YAML config (default {DEFAULT_CONFIG})")
@@ -56,7 +57,7 @@ class CollectStats:
     kept: int = 0  # of those, records of annotations.json that no collection log holds (kept as they are)
     policy_chunks: int = 0
     expert_chunks: int = 0
-    noise_chunks: int = 0  # chunks that executed a random action (--noise)
+    noise_chunks: int = 0  # unrecorded random perturbations (--noise)
 
 
 class _Stepper:
@@ -88,7 +89,7 @@ def _jitted() -> dict:
     return _JITTED
 
 
-NOISE_ACTIONS = (1, 2, 3)  # FORWARD, LEFT, RIGHT: a noise chunk repeats one of them (1 m ahead or a 60 degree turn)
+NOISE_ACTIONS = (1, 2, 3)  # FORWARD, LEFT, RIGHT: a perturbation repeats one 4 times (1 m ahead or a 60 degree turn)
 
 
 def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1.0, rng=None, stats=None,
@@ -99,7 +100,9 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
     Every step is labelled with the expert's action; a chunk is driven by the policy with probability 1-beta,
     except that the policy's STOP (or no action) is replaced by the expert's action, and the episode ends when
     the expert says STOP, so the final (unstored) STOP is the expert's (docs/streamvln_facts.md, "Trajectory data").
-    With probability `noise` an expert-driven chunk executes one random action of NOISE_ACTIONS four times instead."""
+    With probability `noise`, before each turn but the first, one random action of NOISE_ACTIONS is executed four
+    times and not recorded: every stored label is still the expert's action at its frame, and the chunk after a
+    perturbation is the expert's recovery (recording the perturbation would label its unseen in-chunk states)."""
     import numpy as np
 
     from streamvln_jax.sim import oracle
@@ -111,6 +114,12 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
     rgb, depth, poses, labels = [], [], [], []
     chunk = None
     for t in range(env.max_steps):
+        if t and t % 4 == 0 and noise > 0 and rng.random() < noise:
+            action = NOISE_ACTIONS[rng.integers(len(NOISE_ACTIONS))]
+            for _ in range(4):
+                state, obs, _ = stepper.step(env, scene, arrays, state, action)
+            if stats is not None:
+                stats.noise_chunks += 1
         rgb.append(np.asarray(obs["rgb"]))
         depth.append(np.asarray(obs["depth"], np.float32)[..., 0] * np.float32(env.max_depth))
         poses.append(np.asarray(stepper.pose(state), np.float32))
@@ -119,13 +128,9 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
             if agent is not None:  # the agent sees every turn's frame, so its streaming context stays whole
                 agent_state, chunk = agent.act(agent_state, rgb[-1][None], *agent_geometry(agent, env, depth, poses))
                 chunk = chunk[0]
-            noisy = expert_drives and noise > 0 and rng.random() < noise
-            if noisy:
-                expert_drives, chunk = False, [NOISE_ACTIONS[rng.integers(len(NOISE_ACTIONS))]] * 4
             if stats is not None:
                 stats.expert_chunks += int(expert_drives)
-                stats.policy_chunks += int(not expert_drives and not noisy)
-                stats.noise_chunks += int(noisy)
+                stats.policy_chunks += int(not expert_drives)
         label, ostate = stepper.expert(scene, arrays, state, ostate)
         label = int(label)
         if label == 0:
