@@ -341,6 +341,153 @@ def kernel_pieces(t: int, length: int, capacity: int):
     return out
 
 
+# ---------------------------------------------------------------------------------------------- candidates
+
+NEG_INF = -1e30
+
+
+def attention_candidates():
+    """name -> fn(q, k, v, mask): formulations of the same masked GQA attention (q [B,T,H,D], k/v [B,S,KV,D],
+    mask [B,T,S]); "layers.attention" is the library's (the one-shot path at these sizes)."""
+    import jax
+    import jax.numpy as jnp
+
+    from streamvln_jax.model.layers import attention
+
+    f32 = jnp.float32
+
+    def einsum_5d(q, k, v, mask):  # the one-shot path before this profile: scores [B, KV, G, T, S]
+        b, t, h, d = q.shape
+        qg = q.reshape(b, t, k.shape[2], h // k.shape[2], d)
+        s = jnp.einsum("btkgd,bskd->bkgts", qg, k, preferred_element_type=f32) * d**-0.5
+        p = jax.nn.softmax(jnp.where(mask[:, None, None], s, NEG_INF), axis=-1)
+        return jnp.einsum("bkgts,bskd->btkgd", p, v).reshape(b, t, h, d)
+
+    def additive_bias(q, k, v, mask):  # the same with the mask as a float bias
+        b, t, h, d = q.shape
+        qg = q.reshape(b, t, k.shape[2], h // k.shape[2], d)
+        bias = jnp.where(mask, 0.0, NEG_INF)[:, None, None]
+        s = jnp.einsum("btkgd,bskd->bkgts", qg, k, preferred_element_type=f32) * d**-0.5 + bias
+        return jnp.einsum("bkgts,bskd->btkgd", jax.nn.softmax(s, axis=-1), v).reshape(b, t, h, d)
+
+    def grouped_rows(q, k, v, mask, normalise_after=False):  # [B, KV, G*T, D] queries: two batched matmuls
+        b, t, h, d = q.shape
+        kv = k.shape[2]
+        qg = q.reshape(b, t, kv, h // kv, d).transpose(0, 2, 3, 1, 4).reshape(b, kv, -1, d)
+        s = jnp.einsum("bkqd,bskd->bkqs", qg, k, preferred_element_type=f32) * d**-0.5
+        m = jnp.broadcast_to(mask[:, None, None], (b, kv, h // kv, t, k.shape[1])).reshape(s.shape)
+        s = jnp.where(m, s, NEG_INF)
+        if normalise_after:
+            e = jnp.exp(s - s.max(-1, keepdims=True))
+            o = jnp.einsum("bkqs,bskd->bkqd", e, v) / e.sum(-1, keepdims=True)
+        else:
+            o = jnp.einsum("bkqs,bskd->bkqd", jax.nn.softmax(s, axis=-1), v)
+        return o.reshape(b, kv, h // kv, t, d).transpose(0, 3, 1, 2, 4).reshape(b, t, h, d)
+
+    def per_kv_head(q, k, v, mask):  # a Python loop over KV heads of 2-D-per-row matmuls
+        b, t, h, d = q.shape
+        kv = k.shape[2]
+        g = h // kv
+        outs = []
+        for j in range(kv):
+            qj = q[:, :, j * g:(j + 1) * g].reshape(b, t * g, d)
+            s = jnp.einsum("bqd,bsd->bqs", qj, k[:, :, j], preferred_element_type=f32) * d**-0.5
+            s = jnp.where(jnp.repeat(mask, g, axis=1), s, NEG_INF)
+            outs.append(jnp.einsum("bqs,bsd->bqd", jax.nn.softmax(s, axis=-1), v[:, :, j]).reshape(b, t, g, d))
+        return jnp.concatenate(outs, axis=2)
+
+    return {
+        "einsum [B,KV,G,T,S] (one-shot before)": einsum_5d,
+        "einsum [B,KV,G,T,S], additive mask bias": additive_bias,
+        "jax.nn.dot_product_attention (xla)": lambda q, k, v, m: jax.nn.dot_product_attention(
+            q, k, v, mask=m[:, None], implementation="xla"),
+        "loop over KV heads, [G*T, S] per head": per_kv_head,
+        "[B,KV,G*T,S], softmax then values": grouped_rows,
+        "[B,KV,G*T,S], values then divide": lambda q, k, v, m: grouped_rows(q, k, v, m, True),
+        "layers.attention (now)": attention,
+    }
+
+
+def candidate_rows(t: int, lengths) -> list:
+    """(name, xla fn, torch fn, max |diff| vs layers.attention) for attention candidates at [t q, s slots, 14 heads,
+    2 kv heads, head_dim 64] per s, and the SwiGLU MLP at t and 1 rows with gate/up as two [896, 4864] weights vs
+    one [896, 9728]; float32, with a causal cache-like mask (the last t slots causal, 10 empty slots at the end)."""
+    import jax
+    import jax.numpy as jnp
+    import torch
+    import torch.nn.functional as F
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for s in lengths:
+        q = rng.standard_normal((1, t, 14, 64), np.float32)
+        k, v = (rng.standard_normal((1, s, 2, 64), np.float32) for _ in range(2))
+        filled = s - 10
+        slots, qpos = np.arange(s), filled - t + np.arange(t)
+        mask = ((slots < filled)[None, :] & (slots[None, :] <= qpos[:, None]))[None]
+        args = tuple(map(jnp.asarray, (q, k, v, mask)))
+        qt, kt, vt = (torch.from_numpy(x).transpose(1, 2) for x in (q, k, v))
+        mt = torch.from_numpy(mask)[:, None]
+        ref = None
+        for name, fn in reversed(list(attention_candidates().items())):
+            jf = jax.jit(fn)
+            out = np.asarray(jf(*args))
+            ref = out if ref is None else ref
+            rows.append((f"attention {t} q over {s} slots: {name}", lambda f=jf, a=args: f(*a),
+                         lambda qt=qt, kt=kt, vt=vt, mt=mt: F.scaled_dot_product_attention(
+                             qt, kt, vt, attn_mask=mt, enable_gqa=True), float(np.abs(out - ref).max())))
+    g, u = (rng.standard_normal((896, 4864), np.float32) * 0.03 for _ in range(2))
+    dn = rng.standard_normal((4864, 896), np.float32) * 0.03
+    gj, uj, dj = map(jnp.asarray, (g, u, dn))
+    guj = jnp.concatenate([gj, uj], axis=1)
+    gt, ut, dt = map(torch.from_numpy, (g, u, dn))
+    separate = jax.jit(lambda x, g, u, d: (jax.nn.silu(x @ g) * (x @ u)) @ d)
+
+    @jax.jit
+    def fused(x, gu, d):
+        h = x @ gu
+        return (jax.nn.silu(h[:, :4864]) * h[:, 4864:]) @ d
+    for n in (t, 1):
+        x = rng.standard_normal((n, 896), np.float32)
+        xj, xt = jnp.asarray(x), torch.from_numpy(x)
+        ref = np.asarray(separate(xj, gj, uj, dj))
+
+        def torch_mlp(xt=xt):
+            return (F.silu(xt @ gt) * (xt @ ut)) @ dt
+
+        rows.append((f"MLP {n} rows: gate, up [896, 4864] each", lambda x=xj: separate(x, gj, uj, dj), torch_mlp, 0.0))
+        rows.append((f"MLP {n} rows: gate|up one [896, 9728]", lambda x=xj: fused(x, guj, dj), torch_mlp,
+                     float(np.abs(np.asarray(fused(xj, guj, dj)) - ref).max())))
+    return rows
+
+
+def run_candidates(args) -> dict:
+    """The candidates and torch interleaved, args.reps rounds, in one process."""
+    import jax
+    import torch
+
+    torch.set_num_threads(len(os.sched_getaffinity(0)))
+    rows = candidate_rows(args.candidate_tokens, args.candidate_slots)
+    for _, fn, tfn, _ in rows:
+        jax.block_until_ready(fn())
+        tfn()
+    times = {name: ([], []) for name, *_ in rows}
+    for _ in range(args.reps):
+        for name, fn, tfn, _ in rows:
+            times[name][0].append(timed(fn, jax.block_until_ready))
+            times[name][1].append(timed(tfn, lambda _: None))
+    res = {"load_before": os.getloadavg(), "reps": args.reps, "candidates": {
+        name: {"xla_ms": p50(times[name][0]), "xla_p10_ms": float(np.percentile(times[name][0], 10)),
+               "torch_ms": p50(times[name][1]), "ratio": p50(times[name][0]) / p50(times[name][1]),
+               "max_abs_diff": diff} for name, _, _, diff in rows}}
+    print(f"candidates, p50 of {args.reps}; load {res['load_before'][0]:.1f}")
+    print(f"{'kernel':<78}{'xla ms':>8}{'p10':>7}{'torch':>8}{'ratio':>7}{'max|diff|':>11}")
+    for name, r in res["candidates"].items():
+        print(f"{name:<78}{r['xla_ms']:>8.2f}{r['xla_p10_ms']:>7.2f}{r['torch_ms']:>8.2f}{r['ratio']:>7.2f}"
+              f"{r['max_abs_diff']:>11.1e}")
+    return res
+
+
 # ---------------------------------------------------------------------------------------------- main
 
 def run_profile(args) -> dict:
@@ -451,18 +598,25 @@ def main(argv=None) -> int:
     parser.add_argument("--flag-reps", type=int, default=7)
     parser.add_argument("--ours-only", action="store_true", help="skip torch (the flag sweep's runs)")
     parser.add_argument("--flags-only", action="store_true", help="only the XLA CPU flag sweep")
+    parser.add_argument("--candidates", action="store_true",
+                        help="only the attention / MLP formulation candidates vs torch (one process)")
+    parser.add_argument("--candidate-tokens", type=int, default=54)
+    parser.add_argument("--candidate-slots", type=int, nargs="+", default=[384, 512])
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
     if not 1 <= args.turn < 8:
         parser.error("--turn must be a later turn of the first window (1..7)")
-    if args.flags_only:
+    if args.candidates:
+        res = run_candidates(args)
+    elif args.flags_only:
         res = flag_sweep(args)
     else:
         res = run_profile(args)
         print_profile(res)
     if args.flags:
         res.update(flag_sweep(args))
-    path = Path(args.json or ROOT / "runs" / "bench" / f"profile_agent_{args.layers}l.json")
+    name = "profile_agent_candidates.json" if args.candidates else f"profile_agent_{args.layers}l.json"
+    path = Path(args.json or ROOT / "runs" / "bench" / name)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(res, indent=1))
     print(f"wrote {path}")

@@ -161,16 +161,24 @@ def tpu_flash_attention(q: jax.Array, k: jax.Array, v: jax.Array, causal_lengths
 
 
 def one_shot_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
-    """Materialises float32 scores [B, KV, G, T, S]; a fully masked query row averages v over all S slots."""
+    """Materialises float32 scores; a fully masked query row averages v over all S slots.
+
+    Each KV head's G query heads x T queries form one [G*T, D] matrix, so scores and values are two plain batched
+    matmuls over the KV heads, and the softmax's division is applied to the [G*T, D] output instead of the
+    [G*T, S] probabilities. XLA's CPU backend runs this faster than einsums over [B, KV, G, T, S] scores at the
+    batch-1 turn's shapes (tools/profile_agent.py --candidates)."""
     b, t, h, d = q.shape
     kv = k.shape[2]
-    qg = q.reshape(b, t, kv, h // kv, d)
-    scores = jnp.einsum("btkgd,bskd->bkgts", qg, k, preferred_element_type=F32) * (d**-0.5)
+    g = h // kv
+    qg = q.reshape(b, t, kv, g, d).transpose(0, 2, 3, 1, 4).reshape(b, kv, g * t, d)
+    scores = jnp.einsum("bkqd,bskd->bkqs", qg, k, preferred_element_type=F32) * (d**-0.5)
     if mask is not None:
-        scores = jnp.where(mask[:, None, None, :, :], scores, NEG_INF)
-    probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
-    out = jnp.einsum("bkgts,bskd->btkgd", probs, v)
-    return out.reshape(b, t, h, d)
+        mask = jnp.broadcast_to(mask[:, None, None], (b, kv, g, t, k.shape[1])).reshape(scores.shape)
+        scores = jnp.where(mask, scores, NEG_INF)
+    weights = jnp.exp(scores - scores.max(axis=-1, keepdims=True))
+    out = jnp.einsum("bkqs,bskd->bkqd", weights.astype(v.dtype), v, preferred_element_type=F32)
+    out = (out / weights.sum(axis=-1, keepdims=True)).astype(v.dtype)
+    return out.reshape(b, kv, g, t, d).transpose(0, 3, 1, 2, 4).reshape(b, t, h, d)
 
 
 def blocked_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None,
