@@ -29,7 +29,7 @@ from streamvln_jax.agent.state import AgentState, AgentStatic, Window
 from streamvln_jax.agent.turn import Prefilled, agent_step, window_start
 from streamvln_jax.model import kv_cache as kvc
 
-SHARED_FIELDS = ("turn_ids", "turn_len")  # AgentState fields without a batch axis
+SHARED_FIELDS = ("turn_ids", "turn_len", "prefill_tokens")  # AgentState fields without a batch axis
 
 
 def lane_counts(st: AgentStatic) -> tuple[int, ...]:
@@ -64,6 +64,19 @@ def insert_cache(cache: kvc.KVCache, small: kvc.KVCache, index: jax.Array) -> kv
         overflow=cache.overflow.at[index].set(small.overflow, mode="drop"))
 
 
+def lane_cache(st: AgentStatic, cache: kvc.KVCache, index: jax.Array, lane: jax.Array) -> kvc.KVCache:
+    """The P-row cache of start_chunk slots a lane prefill writes into. With agent.reuse_instruction_prefix: the
+    first start_chunk slots of rows `index` (window_start truncates a lane row to its instruction prefix; the
+    padding lanes, not lane, are emptied), a gather of P x start_chunk slots; else a fresh cache."""
+    n = st.start_chunk
+    if not st.agent.reuse_instruction_prefix:
+        return kvc.init_cache(st.model, len(index), n, cache.k.dtype)
+    small = kvc.KVCache(k=cache.k[:, index, :n], v=cache.v[:, index, :n], pos=cache.pos[index, :n],
+                        valid=cache.valid[index, :n], length=jnp.minimum(cache.length[index], n),
+                        overflow=cache.overflow[index])
+    return kvc.reset_rows(small, ~lane)
+
+
 def lane_window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array, phrase: jax.Array,
                       frame: jax.Array, frame_vox: jax.Array) -> Prefilled:
     """`window_start` for the rows where rows [B] is True (at most max(lane_counts)), as P-row prefills."""
@@ -77,7 +90,7 @@ def lane_window_start(st: AgentStatic, params: dict, state: AgentState, rows: ja
         def go(_):
             index = jnp.argsort(~rows, stable=True)[:p]  # the starters first, in row order
             lane = rows[index]
-            small = kvc.init_cache(st.model, p, st.start_chunk, state.cache.k.dtype)
+            small = lane_cache(st, state.cache, index, lane)
             sub = _rows_of(state, index, small)
             pre = window_start(small_st, params, sub, lane, phrase[index], frame[index], frame_vox[index])
             at = jnp.where(lane, index, b)  # padding lanes write nowhere
@@ -87,7 +100,7 @@ def lane_window_start(st: AgentStatic, params: dict, state: AgentState, rows: ja
                             context_voxels=state.context_voxels.at[at].set(win.context_voxels, mode="drop"),
                             context_slots=state.context_slots.at[at].set(win.context_slots, mode="drop"))
             last = jnp.zeros((b,) + pre.last.shape[1:], pre.last.dtype).at[at].set(pre.last, mode="drop")
-            return Prefilled(window, last)
+            return Prefilled(window, last, pre.tokens)
 
         return go
 

@@ -13,6 +13,7 @@ import dataclasses
 import numpy as np
 
 from streamvln_jax.text import dialogue
+from streamvln_jax.text.strings import INSTRUCTION_PROMPT, INSTRUCTION_SLOT, SYSTEM_MESSAGE
 from streamvln_jax.text.tokenizer import IM_START, action_token_ids, special_ids
 
 NUM_PHRASES = len(dialogue.CONJUNCTIONS)
@@ -23,6 +24,7 @@ class PromptLayout:
     """Static sizes of the agent's token chunks (all derived from the tokenizer and the config)."""
 
     start_text: int  # text budget of a window start (placeholders count 1)
+    start_suffix: int  # text budget of a window start after the instruction prefix (`instruction_prefix`)
     turn_text: int  # text budget of a later turn: tail of the last reply + user turn + generation prompt
     tail: int  # tokens that close the previous reply (last action, <|im_end|>, maybe "\n")
     action_ids: tuple[int, int, int, int]
@@ -39,11 +41,26 @@ def _forced_header(tokenizer, style: str) -> list[int]:
     return dialogue.encode_text(tokenizer, f"{IM_START}assistant\n") if style == "official_eval" else []
 
 
+def instruction_prefix(tokenizer, instruction: str) -> list[int]:
+    """Ids of the system turn and the first user turn up to the end of the instruction prompt: what every window
+    start of an episode begins with (the memory phrase and the observation phrase follow it)."""
+    user = INSTRUCTION_PROMPT.replace(INSTRUCTION_SLOT, instruction)
+    return dialogue.encode_message(tokenizer, "system", SYSTEM_MESSAGE) + dialogue.encode_text(
+        tokenizer, f"{IM_START}user\n{user}")
+
+
 def start_variants(tokenizer, instruction: str, style: str) -> list[list[list[int]]]:
-    """[has_memory][phrase] -> ids of a window start (system, first user turn, generation prompt)."""
+    """[has_memory][phrase] -> ids of a window start (system, first user turn, generation prompt). Every variant
+    begins with `instruction_prefix` (checked: agent.reuse_instruction_prefix keeps those slots across windows)."""
     header = _forced_header(tokenizer, style)
-    return [[dialogue.encode_window_start(tokenizer, instruction, bool(m), p, style) + header
-             for p in range(NUM_PHRASES)] for m in (0, 1)]
+    variants = [[dialogue.encode_window_start(tokenizer, instruction, bool(m), p, style) + header
+                 for p in range(NUM_PHRASES)] for m in (0, 1)]
+    prefix = instruction_prefix(tokenizer, instruction)
+    if any(v[: len(prefix)] != prefix for row in variants for v in row):
+        raise ValueError(f"prompt style {style!r}: the window-start prompts for instruction {instruction!r} do not "
+                         f"all begin with the {len(prefix)} ids of system + instruction prompt, so their KV cannot "
+                         "be reused across windows (the template in text/dialogue.py changed?)")
+    return variants
 
 
 def turn_variants(tokenizer, style: str) -> list[list[int]]:
@@ -56,9 +73,12 @@ def make_layout(tokenizer, style: str, max_instruction_tokens: int) -> PromptLay
     ids = special_ids(tokenizer)
     empty = start_variants(tokenizer, "", style)
     start_text = max(len(v) for row in empty for v in row) + max_instruction_tokens
+    # the text after the instruction prefix (memory and observation phrases, generation prompt): the same ids
+    # for every instruction, so a prefix-reusing window start prefills at most this much text
+    start_suffix = max(len(v) for row in empty for v in row) - len(instruction_prefix(tokenizer, ""))
     tail = 3 if style == "train" else 2  # last action + <|im_end|> (+ "\n" in the training format)
     turn_text = tail + max(len(v) for v in turn_variants(tokenizer, style))
-    return PromptLayout(start_text=start_text, turn_text=turn_text, tail=tail,
+    return PromptLayout(start_text=start_text, start_suffix=start_suffix, turn_text=turn_text, tail=tail,
                         action_ids=action_token_ids(tokenizer), im_end=ids.im_end, newline=ids.newline,
                         pad=ids.pad, style=style)
 

@@ -19,7 +19,7 @@ from streamvln_jax import sharding as shd
 # Logical axes of the cache arrays; every other state field is (batch, ...) or shared by all rows.
 CACHE_AXES = {"k": ("layers", "batch", "seq", "kv_heads", "head_dim"),
               "v": ("layers", "batch", "seq", "kv_heads", "head_dim")}
-SHARED_FIELDS = ("turn_ids", "turn_len")  # prompt ids by phrase, the same for every row
+SHARED_FIELDS = ("turn_ids", "turn_len", "prefill_tokens")  # prompt ids by phrase, counters: not per row
 
 
 def make_mesh(mesh_cfg: MeshConfig, devices=None) -> Mesh:

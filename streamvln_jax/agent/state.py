@@ -45,6 +45,11 @@ class AgentStatic:
         return self.layout.start_text + self.memory_tokens - 1 + self.tpf - 1
 
     @property
+    def suffix_chunk(self) -> int:
+        """A window start's chunk after the instruction prefix (agent.reuse_instruction_prefix)."""
+        return self.layout.start_suffix + self.memory_tokens - 1 + self.tpf - 1
+
+    @property
     def turn_chunk(self) -> int:
         return self.layout.turn_text + self.tpf - 1
 
@@ -88,6 +93,10 @@ class AgentState:
     context_voxels: jax.Array  # [B, context_frames, tpf] int32 voxel ids of the window's memory + streaming frames
     context_slots: jax.Array  # [B, context_frames, tpf] int32 cache slot of each of those tokens (-1: none)
     origin: jax.Array  # [B, 3] float32 camera position at the episode's first turn (voxels are relative to it)
+    # [2] int32 prefill tokens since init_state, all rows: computed (rows x static chunk length of every prefill
+    # pass that ran) and needed (the real, kept tokens; at a later window start without the instruction prefix,
+    # which a reusing engine need not compute). Benchmark counters; they wrap past 2^31.
+    prefill_tokens: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -133,6 +142,7 @@ def init_state(st: AgentStatic, turn_ids: np.ndarray, turn_len: np.ndarray) -> A
         context_voxels=jnp.full((b, st.context_frames, st.tpf), -1, jnp.int32),
         context_slots=jnp.full((b, st.context_frames, st.tpf), -1, jnp.int32),
         origin=jnp.zeros((b, 3), F32),
+        prefill_tokens=jnp.zeros((2,), jnp.int32),
     )
 
 

@@ -42,21 +42,25 @@ from streamvln_jax.text.dialogue import IMAGE_PLACEHOLDER, MEMORY_PLACEHOLDER
 @dataclasses.dataclass
 class Chunk:
     """What `prefill` leaves: the cache with the chunk written, the next RoPE position, the hidden state at each
-    row's last written token [B, D], and the cache slot of each visual token of the chunk [B, M] (-1: none)."""
+    row's last written token [B, D], the cache slot of each visual token of the chunk [B, M] (-1: none), and
+    tokens int32 [2]: (computed: rows x the static length of each pass that ran, needed: real kept tokens)."""
 
     cache: kvc.KVCache
     next_pos: jax.Array
     last: jax.Array
     visual_slots: jax.Array
+    tokens: jax.Array
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass
 class Prefilled:
-    """A turn's prompt prefilled: the rewritten window and the hidden state at the prompt's last token [B, D]."""
+    """A turn's prompt prefilled: the rewritten window, the hidden state at the prompt's last token [B, D] and
+    the prefill's (computed, needed) token counts [2] (`Chunk.tokens`)."""
 
     window: Window
     last: jax.Array
+    tokens: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -173,19 +177,24 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     written = real.sum(axis=1).astype(jnp.int32) if compact else count  # slots each row advances
 
     slots = visual_slots(st, vidx, cache.length, visual.shape[1])
+    b = st.batch_size
     if c == out_len:
         branch = jnp.minimum(jnp.searchsorted(jnp.asarray(lengths), written.max()), len(lengths) - 1)
         hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, written, lengths, branch,
                                    slot_buckets(st))
         last = jnp.take_along_axis(hidden, jnp.maximum(written - 1, 0)[:, None, None], axis=1)[:, 0]
+        computed = b * jnp.asarray(lengths, jnp.int32)[branch]
     else:
-        cache, last = _prefill_in_passes(st, params, cache, ids, vidx, visual, positions, real, written, c)
-    return Chunk(cache=cache, next_pos=next_pos + count, last=last, visual_slots=slots)
+        cache, last, passes = _prefill_in_passes(st, params, cache, ids, vidx, visual, positions, real, written, c)
+        computed = b * c * passes
+    tokens = jnp.stack([computed, real.sum()]).astype(jnp.int32)
+    return Chunk(cache=cache, next_pos=next_pos + count, last=last, visual_slots=slots, tokens=tokens)
 
 
 def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, ids, vidx, visual, positions, real,
                        written, c: int):
-    """`prefill`'s chunk as ceil(max(written) / c) passes of c tokens. Returns (cache, last hidden [B, D])."""
+    """`prefill`'s chunk as ceil(max(written) / c) passes of c tokens. Returns (cache, last hidden [B, D], the
+    number of passes run)."""
     b, t = ids.shape
     n = -(-t // c)
 
@@ -206,26 +215,65 @@ def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, ids, v
         return cache, jnp.where(here[:, None], h, last)
 
     last = jnp.zeros((b, st.model.llm.hidden_size), jnp.dtype(st.model.dtype))
-    return jax.lax.fori_loop(0, -(-written.max() // c), one, (cache, last))
+    passes = -(-written.max() // c)
+    cache, last = jax.lax.fori_loop(0, passes, one, (cache, last))
+    return cache, last, passes
+
+
+def instruction_prefix_len(state: AgentState) -> jax.Array:
+    """[B] int32: the leading ids every window-start variant of the row shares (system + instruction prompt,
+    `prompts.instruction_prefix`; no placeholder), at most the shortest variant's length minus one."""
+    ids = state.start_ids
+    same = (ids == ids[:, :1, :1]).all(axis=(1, 2)) & (ids[:, 0, 0] >= 0)
+    lead = jnp.cumprod(same, axis=1).sum(axis=1)
+    return jnp.clip(lead, 0, state.start_len.min(axis=(1, 2)) - 1).astype(jnp.int32)
+
+
+def window_start_text(st: AgentStatic, state: AgentState, rows: jax.Array, has_memory: jax.Array, phrase: jax.Array):
+    """(text [B, start_text], text_len [B], kept prefix [B]) of the rows' window starts. With
+    agent.reuse_instruction_prefix a row that starts a later window keeps its instruction prefix in the cache
+    (the same ids at the same positions as in its first window) and its text starts after it."""
+    rb = jnp.arange(st.batch_size)
+    full = state.start_ids[rb, has_memory, phrase]
+    x = full.shape[1]
+    reuse = rows & (has_memory > 0) if st.agent.reuse_instruction_prefix else jnp.zeros_like(rows)
+    prefix = jnp.where(reuse, instruction_prefix_len(state), 0)
+    at = prefix[:, None] + jnp.arange(x)[None, :]
+    text = jnp.where(at < x, jnp.take_along_axis(full, jnp.minimum(at, x - 1), axis=1), st.layout.pad)
+    return text, jnp.where(rows, state.start_len[rb, has_memory, phrase] - prefix, 0), prefix
+
+
+def start_lengths(st: AgentStatic) -> tuple[int, ...]:
+    """The window-start chunk's static lengths: `chunk_lengths` of the whole start and, with prefix reuse, of
+    the start after the prefix (shorter: the saved tokens are not computed)."""
+    lengths = set(chunk_lengths(st, st.start_chunk))
+    if st.agent.reuse_instruction_prefix:
+        lengths |= set(chunk_lengths(st, st.suffix_chunk))
+    return tuple(sorted(lengths))
 
 
 def window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array, phrase: jax.Array,
                  frame: jax.Array, frame_vox: jax.Array) -> Prefilled:
-    """Reset the rows' caches and prefill system + instruction + memory + the current frame, at the shortest
-    fixed chunk length that holds it (`chunk_lengths`). With pruning, the context's voxel map restarts as
-    [memory frames, current frame, nothing yet] and its pruned tokens are left out."""
+    """Reset the rows' caches (to their instruction prefix, `window_start_text`) and prefill system + instruction +
+    memory + the current frame (what follows the prefix), at the shortest fixed chunk length that holds it
+    (`start_lengths`). With pruning, the context's voxel map restarts as [memory frames, current frame, nothing
+    yet] and its pruned tokens are left out."""
     m, w, tpf, b = st.agent.memory_frames, st.agent.window_turns, st.tpf, st.batch_size
-    cache = kvc.reset_rows(state.cache, rows)
-    next_pos = jnp.where(rows, 0, state.next_pos)
     has_memory = (state.turn > 0).astype(jnp.int32)
-    rb = jnp.arange(b)
-    text = state.start_ids[rb, has_memory, phrase]
-    text_len = jnp.where(rows, state.start_len[rb, has_memory, phrase], 0)
+    text, text_len, prefix = window_start_text(st, state, rows, has_memory, phrase)
+    cache = kvc.truncate_rows(state.cache, rows, prefix)
+    next_pos = jnp.where(rows, prefix, state.next_pos)
+    # needed tokens exclude the prefix of every later window start, reused or not (comparable counts)
+    unsaved = jnp.where(rows & (has_memory > 0), instruction_prefix_len(state), 0).sum() - prefix.sum()
     visual = jnp.concatenate([memory_tokens(st, state), frame.astype(state.store_tokens.dtype)], axis=1)
-    lengths = chunk_lengths(st, st.start_chunk)
+    lengths = start_lengths(st)
+
+    def done(chunk: Chunk, window: Window) -> Prefilled:
+        return Prefilled(window, chunk.last, chunk.tokens - jnp.stack([0, unsaved]).astype(jnp.int32))
+
     if st.agent.pruning == "none":
         chunk = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk, lengths=lengths)
-        return Prefilled(Window(chunk.cache, chunk.next_pos, state.context_voxels, state.context_slots), chunk.last)
+        return done(chunk, Window(chunk.cache, chunk.next_pos, state.context_voxels, state.context_slots))
     empty = jnp.full((b, w - 1, tpf), -1, jnp.int32)
     ctx_vox = jnp.concatenate([memory_voxels(st, state), frame_vox[:, None], empty], axis=1)
     ctx_vox = jnp.where(rows[:, None, None], ctx_vox, state.context_voxels)
@@ -236,7 +284,7 @@ def window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Arr
     ctx_slots = jnp.concatenate([vslots[:, :st.memory_tokens].reshape(b, m, tpf), vslots[:, None, st.memory_tokens:],
                                  empty], axis=1)
     ctx_slots = jnp.where(rows[:, None, None], ctx_slots, state.context_slots)
-    return Prefilled(Window(chunk.cache, chunk.next_pos, ctx_vox, ctx_slots), chunk.last)
+    return done(chunk, Window(chunk.cache, chunk.next_pos, ctx_vox, ctx_slots))
 
 
 def later_turn(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array, phrase: jax.Array,
@@ -250,7 +298,8 @@ def later_turn(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array
     visual = jnp.concatenate([jnp.zeros((b, st.memory_tokens, frame.shape[-1]), frame.dtype), frame], axis=1)
     if st.agent.pruning == "none":
         chunk = prefill(st, params, state.cache, state.next_pos, text, text_len, visual, st.turn_chunk)
-        return Prefilled(Window(chunk.cache, chunk.next_pos, state.context_voxels, state.context_slots), chunk.last)
+        return Prefilled(Window(chunk.cache, chunk.next_pos, state.context_voxels, state.context_slots), chunk.last,
+                         chunk.tokens)
     rb = jnp.arange(b)
     index = st.agent.memory_frames + state.turn % st.agent.window_turns
     ctx_vox = state.context_voxels.at[rb, index].set(
@@ -263,7 +312,7 @@ def later_turn(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array
                     chunk_keep(st, keep, index))
     ctx_slots = state.context_slots.at[rb, index].set(
         jnp.where(rows[:, None], chunk.visual_slots[:, st.memory_tokens:], state.context_slots[rb, index]))
-    return Prefilled(Window(chunk.cache, chunk.next_pos, ctx_vox, ctx_slots), chunk.last)
+    return Prefilled(Window(chunk.cache, chunk.next_pos, ctx_vox, ctx_slots), chunk.last, chunk.tokens)
 
 
 # ---------------------------------------------------------------------------------------------- decode
@@ -343,7 +392,8 @@ def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Arr
     turns = state.active & ~starts
 
     def skip(_):
-        return Prefilled(Window.of(state), jnp.zeros((st.batch_size, st.model.llm.hidden_size), frame.dtype))
+        return Prefilled(Window.of(state), jnp.zeros((st.batch_size, st.model.llm.hidden_size), frame.dtype),
+                         jnp.zeros((2,), jnp.int32))
 
     start_fn = start_fn or window_start
     started = jax.lax.cond(starts.any(), lambda _: start_fn(st, params, state, starts, phrase, frame, frame_vox),
@@ -352,7 +402,8 @@ def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Arr
     prompted = jax.lax.cond(turns.any(), lambda _: later_turn(st, params, state, turns, phrase, frame, frame_vox),
                             lambda _: started, None)
     hidden = jnp.where(starts[:, None], started.last, prompted.last)
-    state = prompted.window.into(state)
+    tokens = started.tokens + jnp.where(turns.any(), prompted.tokens, 0)  # no later turn: prompted is started
+    state = dataclasses.replace(prompted.window.into(state), prefill_tokens=state.prefill_tokens + tokens)
     decoded = decode_actions(st, params, state.cache, state.next_pos, hidden, state.active)
     actions = decoded.actions
 

@@ -93,12 +93,19 @@ def invalidate(cache: KVCache, drop: jax.Array) -> KVCache:
     return dataclasses.replace(cache, valid=cache.valid & ~drop)
 
 
-def reset_rows(cache: KVCache, rows: jax.Array) -> KVCache:
-    """Empty the rows where rows [B] is True; k/v need no clearing since validity masks them."""
-    keep = ~rows
+def truncate_rows(cache: KVCache, rows: jax.Array, length: jax.Array) -> KVCache:
+    """Keep only slots [0, length[b]) of the rows where rows [B] is True (length int [B] or a scalar); the next
+    write of such a row goes to slot length[b]. k/v need no clearing since validity masks them."""
+    keep = jnp.arange(cache.capacity)[None, :] < jnp.broadcast_to(length, cache.length.shape)[:, None]
+    cut = rows[:, None] & ~keep
     return dataclasses.replace(
         cache,
-        valid=cache.valid & keep[:, None],
-        length=jnp.where(keep, cache.length, 0),
-        overflow=cache.overflow & keep,
+        valid=cache.valid & ~cut,
+        length=jnp.where(rows, jnp.minimum(cache.length, length), cache.length).astype(cache.length.dtype),
+        overflow=cache.overflow & ~rows,
     )
+
+
+def reset_rows(cache: KVCache, rows: jax.Array) -> KVCache:
+    """Empty the rows where rows [B] is True."""
+    return truncate_rows(cache, rows, 0)
