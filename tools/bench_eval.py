@@ -104,14 +104,19 @@ def time_fixed(bundle, params, store, episodes, batch: int, max_steps: int) -> d
     program = rollout.Rollout(env, bundle.jitted, params, max_steps)
     program(rollout.make_batch(store, episodes[:batch], batch))  # compile + first run
     began = time.perf_counter()
-    records = []
+    records, prefill = [], np.zeros(2, np.int64)
     for start in range(0, len(episodes), batch):
-        records += program(rollout.make_batch(store, episodes[start: start + batch], batch))
+        prepared = rollout.make_batch(store, episodes[start: start + batch], batch)
+        out = program.run_arrays(prepared)
+        records += rollout.records_from_arrays(prepared, out)
+        prefill += out["prefill_tokens"]
     seconds = time.perf_counter() - began
     chunk = bundle.jitted.chunk
     useful = sum(math.ceil(r["steps"] / chunk) for r in records)
     computed = batch * program.turns * math.ceil(len(episodes) / batch)
-    return summary_row(records, seconds, program.compiles, useful, computed)
+    return summary_row(records, seconds, program.compiles, {"useful_turns": useful, "row_turns": computed,
+                                                              "prefill_computed": int(prefill[0]),
+                                                              "prefill_needed": int(prefill[1])})
 
 
 def time_refill(bundle, params, store, episodes, batch: int, max_steps: int) -> dict:
@@ -122,16 +127,36 @@ def time_refill(bundle, params, store, episodes, batch: int, max_steps: int) -> 
     began = time.perf_counter()
     records = program(store, episodes)
     seconds = time.perf_counter() - began
-    u = program.utilisation
-    return summary_row(records, seconds, program.compiles, u["useful_turns"], u["row_turns"])
+    return summary_row(records, seconds, program.compiles, program.utilisation)
 
 
-def summary_row(records, seconds, compiles, useful, computed) -> dict:
+def summary_row(records, seconds, compiles, counts: dict) -> dict:
+    """counts: row_turns, useful_turns, prefill_computed, prefill_needed (refill also: waited_turns and the
+    tail's tail_row_turns, tail_useful_turns: after the last episode was handed out)."""
     steps = [r["steps"] for r in records]
-    return {"episodes_per_hour": 3600 * len(records) / seconds, "seconds": seconds, "episodes": len(records),
-            "steps": sum(steps), "mean_steps": float(np.mean(steps)), "compiles": compiles,
-            "useful_row_turns": useful, "row_turns": computed, "utilisation": useful / computed,
-            "success": float(np.mean([r["metrics"]["success"] for r in records]))}
+    row = {"episodes_per_hour": 3600 * len(records) / seconds, "seconds": seconds, "episodes": len(records),
+           "steps": sum(steps), "mean_steps": float(np.mean(steps)), "compiles": compiles, **counts,
+           "utilisation": counts["useful_turns"] / counts["row_turns"],
+           "success": float(np.mean([r["metrics"]["success"] for r in records]))}
+    if counts["prefill_needed"]:
+        row["prefill_ratio"] = counts["prefill_computed"] / counts["prefill_needed"]
+    if "tail_row_turns" in counts:
+        body = counts["row_turns"] - counts["tail_row_turns"]
+        row["utilisation_before_tail"] = (counts["useful_turns"] - counts["tail_useful_turns"]) / max(body, 1)
+        row["tail_share"] = counts["tail_row_turns"] / counts["row_turns"]
+        row["waited_share"] = counts["waited_turns"] / counts["row_turns"]
+    return row
+
+
+def scaled_lanes(batch: int) -> tuple[int, ...]:
+    """Lane counts 1, 2, 4, ... up to max(1, batch // 4): about the window starts of a turn at 8-turn windows is
+    batch / 8, so this leaves room for bursts."""
+    return tuple(2 ** k for k in range(max(1, batch // 4).bit_length()))
+
+
+def agent_variant(config, lanes: tuple, reuse: bool):
+    return dataclasses.replace(config, agent=dataclasses.replace(config.agent, start_lanes=tuple(lanes),
+                                                                 reuse_instruction_prefix=reuse))
 
 
 def cpu_mode(args) -> dict:
@@ -142,26 +167,28 @@ def cpu_mode(args) -> dict:
     rows = []
     for name, spec in [(n, s) for n, s in (("oracle", "oracle"), ("agent", ckpt)) if n in args.policies]:
         for batch in args.batches:
-            bundle = runner.build_policy(spec, config, batch)
+            # the old path: fixed batches, every window start over the whole batch, the whole prompt each time
+            old_config = agent_variant(config, (), False) if spec == ckpt else config
+            bundle = runner.build_policy(spec, old_config, batch)
             params = stopping_params(bundle, args.stop_scale) if spec == ckpt else bundle.params
             episodes = cycle(base, args.episodes_per_row * batch)
             store = rollout.SceneStore(scenes_dir, [e.scene_id for e in episodes])
             old = time_fixed(bundle, params, store, episodes, batch, args.max_steps)
-            new = time_refill(bundle, params, store, episodes, batch, args.max_steps)
             rows.append({"policy": name, "runner": "fixed batches (old)", "batch": batch, **old, "ratio": 1.0})
-            rows.append({"policy": name, "runner": "refill (new)", "batch": batch, **new,
-                         "ratio": new["episodes_per_hour"] / old["episodes_per_hour"]})
-            if spec == ckpt and args.lanes:  # refill + window-start lanes
-                laned = dataclasses.replace(config, agent=dataclasses.replace(config.agent,
-                                                                              start_lanes=tuple(args.lanes)))
-                lbundle = runner.build_policy(spec, laned, batch)
-                res = time_refill(lbundle, params, store, episodes, batch, args.max_steps)
-                rows.append({"policy": name, "runner": f"refill + lanes {tuple(args.lanes)} (new)", "batch": batch,
-                             **res, "ratio": res["episodes_per_hour"] / old["episodes_per_hour"]})
-                print(f"  {name} batch {batch} lanes: {res['episodes_per_hour']:.0f} episodes/h; utilisation "
-                      f"{res['utilisation']:.2f}", file=sys.stderr)
-            print(f"  {name} batch {batch}: old {old['episodes_per_hour']:.0f}, new {new['episodes_per_hour']:.0f} "
-                  f"episodes/h; utilisation {old['utilisation']:.2f} -> {new['utilisation']:.2f}", file=sys.stderr)
+            variants = [("refill", None)]
+            if spec == ckpt:
+                variants = [(f"refill{' + reuse' * reuse}{f' + lanes {lanes}' if lanes else ''}", (lanes, reuse))
+                            for lanes, reuse in agent_variants(args, batch)]
+            for label, variant in variants:
+                vbundle = bundle if variant is None else runner.build_policy(spec, agent_variant(config, *variant),
+                                                                            batch)
+                res = time_refill(vbundle, params, store, episodes, batch, args.max_steps)
+                rows.append({"policy": name, "runner": label, "batch": batch, **res,
+                             "ratio": res["episodes_per_hour"] / old["episodes_per_hour"]})
+                print(f"  {name} batch {batch} {label}: {res['episodes_per_hour']:.0f} episodes/h "
+                      f"(old {old['episodes_per_hour']:.0f}); utilisation {res['utilisation']:.2f} "
+                      f"(old {old['utilisation']:.2f}); prefill computed/needed {res.get('prefill_ratio', 0):.2f} "
+                      f"(old {old.get('prefill_ratio', 0):.2f})", file=sys.stderr)
         if args.with_imperative:
             bundle = runner.build_policy(spec, config, 1)
             res = time_imperative(bundle, base, scenes_dir, args.imperative_episodes,
@@ -169,6 +196,18 @@ def cpu_mode(args) -> dict:
             rows.append({"policy": name, "runner": "imperative loop", "batch": 1, **res, "ratio": math.nan})
     return {"mode": "cpu", "config": args.config, "max_steps": args.max_steps, "stop_scale": args.stop_scale,
             "rows": rows}
+
+
+def agent_variants(args, batch: int) -> list:
+    """(start_lanes, reuse_instruction_prefix) of the agent's refill rows: refill alone, lanes without and with
+    prefix reuse, and the lanes scaled to the batch."""
+    lanes = tuple(args.lanes)
+    out = [((), True)] if args.with_plain_refill else []
+    if lanes:
+        out += [(lanes, False), (lanes, True)]
+    if scaled_lanes(batch) != lanes:
+        out.append((scaled_lanes(batch), True))
+    return out
 
 
 def gpu_7b_mode(args) -> dict:
@@ -210,14 +249,15 @@ def gpu_7b_mode(args) -> dict:
 
 def print_table(result: dict) -> None:
     print(f"device: {jax.devices()[0].device_kind}   max_steps {result['max_steps']}")
-    print(f"{'policy':<14}{'runner':<46}{'batch':>6}{'episodes/h':>12}{'ratio':>7}{'steps/ep':>9}{'util':>6}"
-          f"{'compile s':>10}")
+    print(f"{'policy':<8}{'runner':<40}{'batch':>6}{'episodes/h':>12}{'ratio':>7}{'steps/ep':>9}{'util':>6}"
+          f"{'pre-tail':>9}{'tail':>6}{'waited':>7}{'prefill c/n':>12}{'compile s':>10}")
+    fmt = lambda r, k: f"{r[k]:.2f}" if k in r else "-"  # noqa: E731
     for r in result["rows"]:
         compile_s = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
         per_episode = f"{r['steps'] / r.get('episodes', r.get('batch_episodes', 1)):.1f}" if "steps" in r else "-"
-        util = f"{r['utilisation']:.2f}" if "utilisation" in r else "-"
-        print(f"{r['policy']:<14}{r['runner']:<46}{r['batch']:>6}{r['episodes_per_hour']:>12.0f}{r['ratio']:>7.2f}"
-              f"{per_episode:>9}{util:>6}{compile_s:>10}")
+        print(f"{r['policy']:<8}{r['runner']:<40}{r['batch']:>6}{r['episodes_per_hour']:>12.0f}{r['ratio']:>7.2f}"
+              f"{per_episode:>9}{fmt(r, 'utilisation'):>6}{fmt(r, 'utilisation_before_tail'):>9}"
+              f"{fmt(r, 'tail_share'):>6}{fmt(r, 'waited_share'):>7}{fmt(r, 'prefill_ratio'):>12}{compile_s:>10}")
 
 
 def main():
@@ -229,7 +269,10 @@ def main():
     parser.add_argument("--stop-scale", type=float, default=0.5,
                         help="CPU mode: STOP's lm_head column x this (episode lengths spread over the limit)")
     parser.add_argument("--lanes", type=int, nargs="*", default=[1, 2, 4],
-                        help="CPU mode: agent.start_lanes of the extra refill + lanes row (none: no such row)")
+                        help="CPU mode: agent.start_lanes of the refill + lanes rows, without and with prefix reuse "
+                             "(none: no such rows); a row with lanes scaled to the batch (1, 2, ... batch/4) follows")
+    parser.add_argument("--with-plain-refill", action="store_true",
+                        help="CPU mode: also the agent's refill row without lanes (slow at batch 32)")
     parser.add_argument("--policies", nargs="+", default=["oracle", "agent"], choices=["oracle", "agent"],
                         help="CPU mode: which policies to time")
     parser.add_argument("--with-imperative", action="store_true", help="CPU mode: also time the imperative loop")

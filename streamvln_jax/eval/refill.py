@@ -35,7 +35,8 @@ import numpy as np
 from streamvln_jax.eval import policies
 from streamvln_jax.eval.metrics_jax import episode_metrics_jax
 from streamvln_jax.eval.policies import NO_ACTION, TurnInputs, episode_seed
-from streamvln_jax.eval.rollout import _stack, _where_rows, camera_poses, num_turns, pruning_record, _py
+from streamvln_jax.eval.rollout import (_py, _stack, _where_rows, camera_poses, num_turns, prefill_tokens,
+                                        pruning_record)
 from streamvln_jax.sim import core
 from streamvln_jax.sim.geometry import intrinsics_matrix
 from streamvln_jax.sim.oracle import init_oracle_state
@@ -148,6 +149,10 @@ class Carry(NamedTuple):
     next_episode: jax.Array  # i32 [] the next table index to hand out
     row_turns: jax.Array  # i32 [] row-turns computed (B per loop iteration)
     useful_turns: jax.Array  # i32 [] row-turns that advanced a live episode
+    waited_turns: jax.Array  # i32 [] row-turns of live rows that waited (window-start lanes full)
+    drained: jax.Array  # bool [] every episode of the table has been handed out: the run's tail
+    tail_row_turns: jax.Array  # i32 [] row_turns / useful_turns of the tail alone
+    tail_useful_turns: jax.Array
 
 
 def _take(tree, index):
@@ -186,7 +191,7 @@ def load(env: core.EnvParams, policy, carry: Carry, scenes, episodes, table: Tab
         positions=c.positions.at[:, 0].set(jnp.where(fill[:, None], start, c.positions[:, 0])),
         geodesic=c.geodesic.at[:, 0].set(jnp.where(fill, geodesic, c.geodesic[:, 0])),
         next_episode=c.next_episode + fill.sum().astype(jnp.int32))
-    return carry, scenes, episodes
+    return carry._replace(drained=carry.next_episode >= table.count), scenes, episodes
 
 
 def advance(env: core.EnvParams, policy, turns: int, params, carry: Carry, scenes, episodes):
@@ -225,9 +230,12 @@ def advance(env: core.EnvParams, policy, turns: int, params, carry: Carry, scene
         small = (c.sim, c.steps, c.actions, c.positions, c.geodesic)
         (sim, steps, actions, positions, geodesic), _ = jax.lax.scan(sub_step, small, jnp.asarray(chunk, jnp.int32).T)
         took = live & (jnp.asarray(chunk) >= 0).any(axis=1)  # rows that wait (no action yet) take no turn
+        useful = took.sum().astype(jnp.int32)
         c = c._replace(policy=state, sim=sim, steps=steps, actions=actions, positions=positions, geodesic=geodesic,
-                       turn=c.turn + took, row_turns=c.row_turns + b,
-                       useful_turns=c.useful_turns + took.sum().astype(jnp.int32))
+                       turn=c.turn + took, row_turns=c.row_turns + b, useful_turns=c.useful_turns + useful,
+                       waited_turns=c.waited_turns + (live & ~took).sum().astype(jnp.int32),
+                       tail_row_turns=c.tail_row_turns + jnp.where(c.drained, b, 0),
+                       tail_useful_turns=c.tail_useful_turns + jnp.where(c.drained, useful, 0))
         return c, (c.episode >= 0) & (c.sim.done | (c.turn >= turns))
 
     def more(loop):
@@ -273,12 +281,17 @@ def _programs(env, policy, turns: int):
             jax.jit(metrics_program))
 
 
+UTILISATION_COUNTS = ("row_turns", "useful_turns", "waited_turns", "tail_row_turns", "tail_useful_turns")
+
+
 class RefillRollout:
     """`RefillRollout(env, policy, params, batch_size=B)`: plays a list of episodes on B rows with refill.
 
     `chunks(store, episodes)` yields lists of `records_per_call` records (the keys of
     `rollout.records_from_arrays`; the last list shorter) as the episodes finish; `__call__` returns all of them
-    in the order of the list. After a run, `utilisation` holds the row-turns computed and the useful ones."""
+    in the order of the list. After a run, `utilisation` holds the counts of UTILISATION_COUNTS (row-turns
+    computed, useful, waited; those of the tail after the last episode was handed out) and the prefill tokens
+    the agent computed and needed (`rollout.prefill_tokens`)."""
 
     def __init__(self, env: core.EnvParams, policy, policy_params=None, max_steps: int | None = None,
                  batch_size: int = 8, records_per_call: int | None = None):
@@ -309,7 +322,8 @@ class RefillRollout:
                       episode=jnp.full((b,), -1, jnp.int32), turn=jnp.zeros((b,), jnp.int32),
                       steps=jnp.zeros((b,), jnp.int32), actions=jnp.full((b, t), NO_ACTION, jnp.int32),
                       positions=jnp.zeros((b, t + 1, 3), jnp.float32), geodesic=jnp.zeros((b, t + 1), jnp.float32),
-                      next_episode=zeros, row_turns=zeros, useful_turns=zeros)
+                      next_episode=zeros, row_turns=zeros, useful_turns=zeros, waited_turns=zeros,
+                      drained=jnp.zeros((), bool), tail_row_turns=zeros, tail_useful_turns=zeros)
         # distinct buffers: they are donated
         return jax.tree.map(lambda x: jnp.array(x, copy=True), (carry, scenes, episodes))
 
@@ -332,7 +346,9 @@ class RefillRollout:
             pending += [jax.tree.map(lambda x: x[k], {k2: v for k2, v in out.items() if k2 != "filled"})
                         for k in range(filled)]
             if len(pending) >= self.records_per_call or done == len(episodes):
-                self.utilisation = {"row_turns": int(carry.row_turns), "useful_turns": int(carry.useful_turns)}
+                computed, needed = (int(x) for x in prefill_tokens(carry.policy))
+                self.utilisation = {"prefill_computed": computed, "prefill_needed": needed,
+                                    **{k: int(getattr(carry, k)) for k in UTILISATION_COUNTS}}
                 while pending:
                     part, pending = pending[: self.records_per_call], pending[self.records_per_call:]
                     yield self._records(episodes, part, table)

@@ -159,7 +159,16 @@ def rollout(env: core.EnvParams, policy, turns: int, policy_params, policy_state
     stats = policy.stats(state) if hasattr(policy, "stats") else {}
     return {"actions": jnp.where(acted, actions, NO_ACTION), "positions": positions, "geodesic": geodesic,
             "steps": jnp.sum(acted, axis=1).astype(jnp.int32), "stopped": sim.stopped & valid, "metrics": metrics,
-            "policy_stats": stats}
+            "policy_stats": stats, "prefill_tokens": prefill_tokens(state)}
+
+
+def prefill_tokens(policy_state) -> jax.Array:
+    """int32 [2] (computed, needed) prefill tokens the agent counted in its state (AgentState.prefill_tokens);
+    zeros for policies without a model."""
+    for part in (policy_state, *(policy_state if isinstance(policy_state, tuple) else ())):
+        if hasattr(part, "prefill_tokens"):
+            return part.prefill_tokens
+    return jnp.zeros((2,), jnp.int32)
 
 
 def camera_poses(env: core.EnvParams, sim: core.State) -> jax.Array:
