@@ -124,6 +124,9 @@ class AgentConfig:
     # small fresh cache inserted into their rows, at the smallest of these counts that holds the turn's starters;
     # the other starters wait a turn. () = every starter at once over the whole batch (agent_step as is).
     start_lanes: tuple[int, ...] = ()
+    # With start_lanes empty, eval's refill rollout and the policy server use lanes 1, 2, 4, ... up to
+    # max(4, batch / 4) (agent.lanes.default_lanes); false: no lanes unless start_lanes is set.
+    auto_lanes: bool = True
     # Later window starts keep the row's system + instruction KV (the same tokens at the same positions in every
     # window of an episode) and prefill only what follows (agent/turn.py, window_start); exact.
     reuse_instruction_prefix: bool = True

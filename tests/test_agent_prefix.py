@@ -59,10 +59,8 @@ def play(setup, reuse, pruning, start_lanes):
         pixels = np.stack([np.random.default_rng([r, t]).integers(0, 256, (S, S, 3), dtype=np.uint8)
                            for r, t in enumerate(taken)])
         geometry = [geometry_for(int(t) + 3 * r) for r, t in enumerate(taken)]
-        state, actions, aux = step(agent.static, agent.params, state, pixels, rows,
-                                   np.stack([g[0] for g in geometry]),
-                                   np.stack([g[1] for g in geometry]).astype(np.float32),
-                                   np.broadcast_to(K, (B, 4, 4)))
+        state, _, aux = step(agent.static, agent.params, state, pixels, rows, np.stack([g[0] for g in geometry]),
+                             np.stack([g[1] for g in geometry]).astype(np.float32), np.broadcast_to(K, (B, 4, 4)))
         for r in np.flatnonzero(rows & ~np.asarray(aux["waiting"])):
             log[r].append(np.asarray(aux["action_logits"][r]))
             taken[r] += 1

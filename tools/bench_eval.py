@@ -1,18 +1,24 @@
-"""Evaluation throughput: episodes per hour of the jitted rollout, the old fixed batches (every batch scans to
-the step limit, `eval.rollout.Rollout`) against continuous batching (a finished row pulls the next episode,
-`eval.refill.RefillRollout`), in the same run, with the utilisation of each; and the imperative Python loop over
-GridEnv (one episode at a time) as a baseline.
+"""Evaluation throughput: episodes per hour of the jitted rollout, the old path (fixed batches that each scan to
+the step limit, `eval.rollout.Rollout`; for the agent every window start over the whole batch with the whole
+prompt: no lanes, no prefix reuse) against continuous batching (a finished row pulls the next episode,
+`eval.refill.RefillRollout`; for the agent with window-start lanes, without and with instruction-prefix reuse),
+in the same run, with the utilisation of each; and the imperative Python loop over GridEnv (one episode at a
+time) as a baseline.
 
     python tools/bench_eval.py [--max-steps 500] [--batches 8 32] [--out bench_eval.json]      # CPU, tiny model
-    python tools/bench_eval.py --config YAML ...                                                 # other widths
+    python tools/bench_eval.py --config tools/bench_eval_qwen2_0.5b_widths.yaml ...             # other widths
     python tools/bench_eval.py --gpu-7b [--max-steps 64] [--with-batch1]            # 7B shapes, random weights
 
 CPU mode: the oracle and a tiny random checkpoint whose STOP column of lm_head is scaled (--stop-scale) so that
 episodes end after a spread of turns (as a trained agent's do: most R2R episodes take 15 to 25 turns of a
 500-step limit) instead of never or at once. Compile time is excluded (each program runs once before it is
 timed). Utilisation: useful row-turns (turns that advanced a live episode) / row-turns computed (rows x loop
-iterations). The imperative loop renders every step (as a habitat env does); the jitted rollouts render once per
-turn (the agent looks once per turn).
+iterations); for refill also before the tail (the turns after the last episode was handed out), the tail's
+share of the row-turns and the share of live rows that waited for a lane. Prefill computed / needed: the agent's
+own counters (AgentState.prefill_tokens): rows x the static chunk length of every prefill pass that ran, over
+the real kept tokens, counting no instruction prefix at later window starts (what a reusing engine must compute;
+the same "needed" for old and new). The imperative loop renders every step (as a habitat env does); the jitted
+rollouts render once per turn (the agent looks once per turn).
 
 --gpu-7b: Qwen2-7B + SigLIP shapes (configs/streamvln_7b.yaml model section) with random bf16 weights, 384x384
 frames, batch 32 episodes on one device, against the official setup's one episode at a time per GPU: the paper's
@@ -36,6 +42,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from streamvln_jax.agent.lanes import default_lanes  # noqa: E402
 from streamvln_jax.config import load_config  # noqa: E402
 from streamvln_jax.eval import policies, refill, rollout, runner  # noqa: E402
 from streamvln_jax.vlnce.episodes import load_episodes  # noqa: E402
@@ -149,8 +156,7 @@ def summary_row(records, seconds, compiles, counts: dict) -> dict:
 
 
 def scaled_lanes(batch: int) -> tuple[int, ...]:
-    """Lane counts 1, 2, 4, ... up to max(1, batch // 4): about the window starts of a turn at 8-turn windows is
-    batch / 8, so this leaves room for bursts."""
+    """Lane counts 1, 2, 4, ... up to max(1, batch // 4) (a turn at 8-turn windows has about batch / 8 starters)."""
     return tuple(2 ** k for k in range(max(1, batch // 4).bit_length()))
 
 
@@ -185,6 +191,8 @@ def cpu_mode(args) -> dict:
                 res = time_refill(vbundle, params, store, episodes, batch, args.max_steps)
                 rows.append({"policy": name, "runner": label, "batch": batch, **res,
                              "ratio": res["episodes_per_hour"] / old["episodes_per_hour"]})
+                with open(args.out + ".partial", "w") as f:  # a long run stopped early keeps its rows
+                    json.dump(rows, f, indent=1)
                 print(f"  {name} batch {batch} {label}: {res['episodes_per_hour']:.0f} episodes/h "
                       f"(old {old['episodes_per_hour']:.0f}); utilisation {res['utilisation']:.2f} "
                       f"(old {old['utilisation']:.2f}); prefill computed/needed {res.get('prefill_ratio', 0):.2f} "
@@ -199,14 +207,16 @@ def cpu_mode(args) -> dict:
 
 
 def agent_variants(args, batch: int) -> list:
-    """(start_lanes, reuse_instruction_prefix) of the agent's refill rows: refill alone, lanes without and with
-    prefix reuse, and the lanes scaled to the batch."""
+    """(start_lanes, reuse_instruction_prefix) of the agent's refill rows: refill alone (--with-plain-refill),
+    --lanes without and with prefix reuse, then with reuse the lanes scaled to the batch and the default
+    (agent.lanes.default_lanes) where they differ from those."""
     lanes = tuple(args.lanes)
     out = [((), True)] if args.with_plain_refill else []
     if lanes:
         out += [(lanes, False), (lanes, True)]
-    if scaled_lanes(batch) != lanes:
-        out.append((scaled_lanes(batch), True))
+    for extra in (scaled_lanes(batch), default_lanes(batch)):
+        if (extra, True) not in out:
+            out.append((extra, True))
     return out
 
 

@@ -3,7 +3,8 @@
 StreamVLN's slow-fast context (docs/streamvln_facts.md, "Streaming inference"): a window of `window_turns`
 dialogue turns lives in the KV cache (fast context); at every window start the row's cache is reset and
 re-prefilled with system + instruction + `memory_frames` memory frames sampled uniformly from the whole past
-(slow context) + the current frame. Every turn prefills the current
+(slow context) + the current frame (with agent.reuse_instruction_prefix, the default, a later window start
+keeps the system + instruction slots, identical in every window, and prefills the rest). Every turn prefills the current
 frame and its text, then decodes up to `actions_per_turn` action tokens constrained to the four action ids.
 Everything has static shapes; rows start windows and episodes independently.
 

@@ -1,4 +1,4 @@
-"""Window-start lanes: a turn prefills at most P window starts, in a small fresh cache, instead of the whole batch.
+"""Window-start lanes: a turn prefills at most P window starts, in a small cache, instead of the whole batch.
 
 `agent_step` alone runs `window_start` over all B rows whenever any row starts a window (about 9x the tokens of a
 later turn per row). Once episodes drift out of phase nearly every turn has a starter, so nearly every turn pays
@@ -9,8 +9,9 @@ decode state's slots, generate for all) instead:
     not stepped this turn (no frame stored, no actions: -1, their state untouched), so they start next turn with
     the same observation, and every episode takes exactly the turns it would alone
     runs window_start for those rows only, at the smallest lane count of agent.start_lanes that holds them
-    (`lax.switch` over the static counts), on a fresh cache of start_chunk slots (a window start resets the row),
-    and inserts that cache into the rows (slots beyond start_chunk left invalid, as a reset leaves them)
+    (`lax.switch` over the static counts), on a cache of start_chunk slots (a window start resets the row; with
+    prefix reuse it holds the rows' first slots, so a later window start keeps its instruction prefix), and
+    inserts that cache into the rows (slots beyond start_chunk left invalid, as a reset leaves them)
 
 Later turns and decoding are agent_step's, over the whole batch as before. In the jitted rollout a waiting row's
 simulator simply does not advance (eval.refill counts no turn for it); in the server its reply comes a turn later.
@@ -27,9 +28,30 @@ import jax.numpy as jnp
 
 from streamvln_jax.agent.state import AgentState, AgentStatic, Window
 from streamvln_jax.agent.turn import Prefilled, agent_step, window_start
+from streamvln_jax.config import Config
 from streamvln_jax.model import kv_cache as kvc
 
 SHARED_FIELDS = ("turn_ids", "turn_len", "prefill_tokens")  # AgentState fields without a batch axis
+
+
+def default_lanes(batch_size: int) -> tuple[int, ...]:
+    """Lane counts 1, 2, 4, ... up to max(4, B // 4), at most B; () at batch 1 (one row: a lane is the batch).
+    At 8-turn windows about B / 8 rows start a window per turn once episodes are out of phase; the headroom
+    takes the bursts (docs/evaluation.md, "Continuous batching")."""
+    if batch_size < 2:
+        return ()
+    top = min(batch_size, max(4, batch_size // 4))
+    return tuple(2 ** k for k in range(top.bit_length()) if 2 ** k <= top)
+
+
+def with_default_lanes(config: Config, batch_size: int) -> Config:
+    """`config` with agent.start_lanes = default_lanes(batch_size) when agent.auto_lanes is set and start_lanes
+    is empty: what eval's refill rollout and the policy server run (not the fixed-batch scan, where a waiting
+    row would lose a turn of its scan)."""
+    a = config.agent
+    if a.start_lanes or not a.auto_lanes:
+        return config
+    return dataclasses.replace(config, agent=dataclasses.replace(a, start_lanes=default_lanes(batch_size)))
 
 
 def lane_counts(st: AgentStatic) -> tuple[int, ...]:

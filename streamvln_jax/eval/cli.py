@@ -92,6 +92,10 @@ def run(args) -> int:
         from streamvln_jax.agent.sharding import make_mesh
 
         mesh = make_mesh(config.mesh)
+    if not args.no_refill:  # window starts in lanes unless agent.auto_lanes=false (the fixed scan has none)
+        from streamvln_jax.agent.lanes import with_default_lanes
+
+        config = with_default_lanes(config, args.batch)
     bundle = runner.build_policy(args.policy, config, args.batch, mesh=mesh)
     options = runner.EvalOptions(out_dir=args.out, batch_size=args.batch, rank=rank, world_size=world_size,
                                  videos=args.video, seed=args.seed, progress=not args.no_progress,

@@ -37,6 +37,7 @@ def load_agent(checkpoint: str, config_path, overrides, max_sessions: int, mesh:
     import dataclasses
 
     from streamvln_jax.agent import StreamingAgent
+    from streamvln_jax.agent.lanes import with_default_lanes
     from streamvln_jax.config import load_config
     from streamvln_jax.errors import UserError
     from streamvln_jax.model.checkpoint import load_pretrained
@@ -47,6 +48,7 @@ def load_agent(checkpoint: str, config_path, overrides, max_sessions: int, mesh:
     config = load_config(config_path, list(overrides or []))
     model_config, params = load_pretrained(checkpoint)
     config = dataclasses.replace(config, model=model_config)
+    config = with_default_lanes(config, max_sessions)  # window starts in lanes unless agent.auto_lanes=false
     tokenizer = load_tokenizer(checkpoint)
     try:
         if mesh:
