@@ -52,8 +52,19 @@ def test_unrolled_layers_equal_the_scan(params):
 
 
 @functools.partial(jax.jit, static_argnames="buckets")
-def _chunk(params, cache, chunk, pos, token_valid, real, buckets):
-    return cached_forward(CFG.model, params, cache, chunk, pos, token_valid, real, slot_buckets=buckets)
+def _chunk(params, cache, chunk, pos, token_valid, real, buckets, keep=None):
+    return cached_forward(CFG.model, params, cache, chunk, pos, token_valid, real, slot_buckets=buckets, keep=keep)
+
+
+def _filled_cache(params, counts, cap, seed):
+    """A cache whose rows hold counts[b] random tokens (the rest never valid)."""
+    rng = np.random.default_rng(seed)
+    d, b = CFG.model.llm.hidden_size, counts.shape[0]
+    fill = jnp.asarray(rng.standard_normal((b, cap, d)), jnp.float32)
+    positions = jnp.broadcast_to(jnp.arange(cap, dtype=jnp.int32), (b, cap))
+    valid = jnp.arange(cap)[None] < counts[:, None]
+    _, cache = _chunk(params, kvc.init_cache(CFG.model, b, cap), fill, positions, valid, counts, None)
+    return dataclasses.replace(cache, length=counts)
 
 
 def test_attention_over_a_cache_prefix_equals_all_slots(params):
@@ -63,11 +74,7 @@ def test_attention_over_a_cache_prefix_equals_all_slots(params):
     for filled in (5, 40, 100):
         rng = np.random.default_rng(filled)
         counts = jnp.array([filled, filled // 2], jnp.int32)
-        fill = jnp.asarray(rng.standard_normal((2, cap, d)), jnp.float32)
-        positions = jnp.broadcast_to(jnp.arange(cap, dtype=jnp.int32), (2, cap))
-        valid = jnp.arange(cap)[None] < counts[:, None]
-        _, cache = _chunk(params, kvc.init_cache(CFG.model, 2, cap), fill, positions, valid, counts, None)
-        cache = dataclasses.replace(cache, length=counts)  # a cache filled to `counts` (the rest never valid)
+        cache = _filled_cache(params, counts, cap, filled)
         chunk = jnp.asarray(rng.standard_normal((2, t, d)), jnp.float32)
         real = jnp.array([t, 3], jnp.int32)
         pos = counts[:, None] + jnp.arange(t, dtype=jnp.int32)[None]
@@ -85,3 +92,24 @@ def test_attention_over_a_cache_prefix_equals_all_slots(params):
                                            np.asarray(getattr(full_c, name))[:, valid], atol=TOL, rtol=TOL)
     with pytest.raises(ValueError, match="slot_buckets"):
         _chunk(params, cache, chunk, pos, token_valid, real, (32, 64))
+
+
+def test_keep_one_token_equals_every_token_through_the_last_layer(params):
+    """cached_forward(keep=...) runs the last layer's attention and MLP for one token per row (stacked layers: a
+    cond in the scan; per-layer: unrolled): that token's hidden state and the whole cache equal the every-token
+    forward's. Shapes as above, so the every-token programs are already compiled."""
+    cap, d, t, buckets = 128, CFG.model.llm.hidden_size, 8, (32, 64, 96, 128)
+    counts = jnp.array([40, 20], jnp.int32)
+    chunk = jnp.asarray(np.random.default_rng(2).standard_normal((2, t, d)), jnp.float32)
+    real = jnp.array([t, 3], jnp.int32)
+    pos = counts[:, None] + jnp.arange(t, dtype=jnp.int32)[None]
+    token_valid = jnp.arange(t)[None] < real[:, None]
+    keep = jnp.array([t - 1, 1], jnp.int32)
+    for p in (params, unstack_layers(params)):
+        cache = _filled_cache(p, counts, cap, 1)
+        full_h, full_c = _chunk(p, cache, chunk, pos, token_valid, real, buckets)
+        h, c = _chunk(p, cache, chunk, pos, token_valid, real, buckets, keep)
+        assert h.shape == (2, 1, d)
+        np.testing.assert_allclose(h[:, 0], full_h[jnp.arange(2), keep], atol=TOL, rtol=TOL)
+        for a, b in zip(jax.tree.leaves(c), jax.tree.leaves(full_c)):
+            np.testing.assert_array_equal(a, b)

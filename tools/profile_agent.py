@@ -48,6 +48,7 @@ FLAG_SETS = {
     "no_xnnpack": "--xla_cpu_use_xnnpack=false",
     "onednn": "--xla_cpu_use_onednn=true",
     "prefer_vector_width_512": "--xla_cpu_prefer_vector_width=512",
+    "no_ynn_fusion": "--xla_cpu_experimental_ynn_fusion_type=",  # no YNNPACK fusions: dots go to Eigen
 }
 
 
@@ -567,7 +568,8 @@ DECODE = "decode: 3 cached 1-token steps + 4 action heads"
 
 def flag_sweep(args) -> dict:
     """Each flag set in its own process (XLA reads XLA_FLAGS once); the default set runs first and last."""
-    names = ["default"] + [n for n in FLAG_SETS if n != "default"] + ["default"]
+    chosen = args.flag_sets or [n for n in FLAG_SETS if n != "default"]
+    names = ["default"] + [n for n in chosen if n != "default"] + ["default"]
     out = []
     for name in names:
         env = {**os.environ, "XLA_FLAGS": FLAG_SETS[name]}
@@ -596,6 +598,8 @@ def main(argv=None) -> int:
     parser.add_argument("--reps", type=int, default=15)
     parser.add_argument("--flags", action="store_true", help="also sweep XLA CPU flags (one process per set)")
     parser.add_argument("--flag-reps", type=int, default=7)
+    parser.add_argument("--flag-sets", nargs="+", choices=sorted(FLAG_SETS), default=None,
+                        help="the sweep's sets (default: all), each between two default runs")
     parser.add_argument("--ours-only", action="store_true", help="skip torch (the flag sweep's runs)")
     parser.add_argument("--flags-only", action="store_true", help="only the XLA CPU flag sweep")
     parser.add_argument("--candidates", action="store_true",

@@ -181,8 +181,8 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     if c == out_len:
         branch = jnp.minimum(jnp.searchsorted(jnp.asarray(lengths), written.max()), len(lengths) - 1)
         hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, written, lengths, branch,
-                                   slot_buckets(st))
-        last = jnp.take_along_axis(hidden, jnp.maximum(written - 1, 0)[:, None, None], axis=1)[:, 0]
+                                       slot_buckets(st), keep=jnp.maximum(written - 1, 0))
+        last = hidden[:, 0]
         computed = b * jnp.asarray(lengths, jnp.int32)[branch]
     else:
         cache, last, passes = _prefill_in_passes(st, params, cache, ids, vidx, visual, positions, real, written, c)
@@ -208,11 +208,11 @@ def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, ids, v
         part = lambda x: jax.lax.dynamic_slice_in_dim(x, j * c, c, axis=1)  # noqa: E731
         embeds = splice_visual(embed_tokens(st.model, params, part(ids)), visual, part(vidx))
         counts = jnp.clip(written - j * c, 0, c)
-        hidden, cache = cached_forward(st.model, params, cache, embeds, part(positions), part(real), counts)
         index = written - 1 - j * c  # each row's last written token, if it is in this pass
         here = (index >= 0) & (index < c)
-        h = jnp.take_along_axis(hidden, jnp.clip(index, 0, c - 1)[:, None, None], axis=1)[:, 0]
-        return cache, jnp.where(here[:, None], h, last)
+        hidden, cache = cached_forward(st.model, params, cache, embeds, part(positions), part(real), counts,
+                                       keep=jnp.clip(index, 0, c - 1))
+        return cache, jnp.where(here[:, None], hidden[:, 0], last)
 
     last = jnp.zeros((b, st.model.llm.hidden_size), jnp.dtype(st.model.dtype))
     passes = -(-written.max() // c)

@@ -91,8 +91,8 @@ def lm_logits(cfg: ModelConfig, params: dict, embeddings: jax.Array, attention_m
 
 def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: jax.Array, positions: jax.Array,
                    token_valid: jax.Array, counts: jax.Array, lengths: tuple[int, ...] | None = None,
-                   branch: jax.Array | None = None, slot_buckets: tuple[int, ...] | None = None
-                   ) -> tuple[jax.Array, kvc.KVCache]:
+                   branch: jax.Array | None = None, slot_buckets: tuple[int, ...] | None = None,
+                   keep: jax.Array | None = None) -> tuple[jax.Array, kvc.KVCache]:
     """Write a right-padded chunk into the cache at each row's length and attend over the whole cache.
 
     embeds [B, T, D]; positions int [B, T] (RoPE positions); token_valid bool [B, T] (False for padding and
@@ -104,7 +104,10 @@ def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: j
     `slot_buckets` (static, increasing, the last = the capacity): attend over the shortest prefix of the cache
     that holds every row's filled slots (`lax.switch`; slots past a row's length are never valid, so real tokens
     get the same result as over all slots; queries that attend nowhere, padding, differ).
-    Returns the final-normed hidden states [B, T, D] and the updated cache.
+    `keep` int [B] (optional): only token keep[b]'s hidden state is wanted. The last layer's K/V of every token
+    are written as always, but its attention, output projection and MLP run for that one token (nothing reads
+    the others'), as HF's logits_to_keep=1 would allow but does not do; the hidden states returned are [B, 1, D].
+    Returns the final-normed hidden states [B, T, D] (or [B, 1, D]) and the updated cache.
 
     The whole cache rides in the layer scan's carry and layer i's K/V are scattered into it in place (a while-loop
     buffer XLA updates without copying; scanning it as xs and rebuilding it as ys allocates a second cache). Only
@@ -156,14 +159,27 @@ def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: j
                 return pad(_finish(cfg, lp, x[:, :n], out, MLP_BLOCK_BYTES), x, n)
             return go
 
+        def attend_kept(x, q, k_i, v_i):  # the last layer with `keep`: one query per row, broadcast back to T
+            at = keep[:, None]
+            x1, m1 = jnp.take_along_axis(x, at[:, :, None], 1), jnp.take_along_axis(mask, at[:, :, None], 1)
+            out = attend_slots(jnp.take_along_axis(q, at[:, :, None, None], 1), k_i.astype(q.dtype),
+                               v_i.astype(q.dtype), m1)
+            return jnp.broadcast_to(_finish(cfg, lp, x1, out), x.shape)
+
         q, k, v = by_length(project)(x)
         k_all = kvc.write_layer_at(k_all, i, k, slots)
         v_all = kvc.write_layer_at(v_all, i, v, slots)
-        x = by_length(attend)(x, q, kvc.layer(k_all, i), kvc.layer(v_all, i))
+        layer_kv = (kvc.layer(k_all, i), kvc.layer(v_all, i))
+        if keep is None:
+            x = by_length(attend)(x, q, *layer_kv)
+        else:  # a constant predicate when the layers are unrolled: XLA keeps only the taken branch
+            x = jax.lax.cond(i == cfg.llm.num_layers - 1, attend_kept, by_length(attend), x, q, *layer_kv)
         return (x, k_all, v_all, i + 1), None
 
     x = embeds.astype(jnp.dtype(cfg.dtype))
     (x, k_new, v_new, _), _ = scan_layers(body, (x, cache.k, cache.v, jnp.int32(0)), params["llm"]["layers"])
     cache = kvc.KVCache(k=k_new, v=v_new, pos=cache.pos, valid=cache.valid, length=cache.length,
                         overflow=cache.overflow)
+    if keep is not None:
+        x = x[:, :1]  # every token holds keep's hidden state after the last layer
     return final_norm(cfg, params, x), cache
