@@ -90,3 +90,13 @@ def StreamingAgentStatic():
     from streamvln_jax.agent.core import AgentStatic
 
     return AgentStatic(model=CFG.model, agent=CFG.agent, layout=None, batch_size=1)
+
+
+def test_default_lanes():
+    assert [lanes.default_lanes(b) for b in (1, 2, 8, 32, 64)] == [(), (1, 2), (1, 2, 4), (1, 2, 4, 8),
+                                                                   (1, 2, 4, 8, 16)]
+    assert lanes.with_default_lanes(CFG, 32).agent.start_lanes == (1, 2, 4, 8)
+    explicit = dataclasses.replace(CFG, agent=dataclasses.replace(CFG.agent, start_lanes=(2,)))
+    assert lanes.with_default_lanes(explicit, 32).agent.start_lanes == (2,)
+    off = dataclasses.replace(CFG, agent=dataclasses.replace(CFG.agent, auto_lanes=False))
+    assert lanes.with_default_lanes(off, 32).agent.start_lanes == ()
