@@ -21,8 +21,9 @@ so greedy decoding never picks STOP (as streamvln_jax.testing.never_stop_head), 
       LLM context is what is recomputed).
 Greedy choice among the 4 action ids in all three (our agent's constrained decoding), so the three run the same
 token stream; the table reports how many actions (b) and (c) share with (a).
-  (a0) ours before the batch-1 profile (`make_agent(legacy=True)`: layers scanned over stacked weights, attention
-      over every cache slot), for old vs new in one run (--no-legacy skips it).
+  (a0) ours before the second batch-1 profile (`make_agent(legacy=True)`: per-layer weights and 4 slot buckets as
+      now, but the earlier one-shot attention over [B, KV, G, T, S] scores and every chunk token through the last
+      layer), for old vs new in one run (--no-legacy skips it).
 (a), (a0) and (b) run in lockstep, one turn of each in turn, so load drifts on a shared machine hit all three alike;
 the table gives p50 of all turns, of the window starts and of the later turns. torch gets as many threads as the
 process has cores (`taskset -c 1 python tools/bench_agent.py ...` pins both sides to one core).
@@ -147,31 +148,51 @@ class Dialogue:
 
 # ---------------------------------------------------------------------------------------------- (a) ours
 
+def einsum_5d_attention(q, k, v, mask):
+    """The one-shot attention before the second batch-1 profile: float32 scores [B, KV, G, T, S]."""
+    import jax
+    import jax.numpy as jnp
+
+    b, t, h, d = q.shape
+    qg = q.reshape(b, t, k.shape[2], h // k.shape[2], d)
+    s = jnp.einsum("btkgd,bskd->bkgts", qg, k, preferred_element_type=jnp.float32) * d**-0.5
+    if mask is not None:
+        s = jnp.where(mask[:, None, None], s, -1e30)
+    p = jax.nn.softmax(s, axis=-1).astype(v.dtype)
+    return jnp.einsum("bkgts,bskd->btkgd", p, v).reshape(b, t, h, d)
+
+
 def make_agent(cfg, params, tokenizer, batch: int, legacy: bool = False):
-    """Our agent; `legacy`: as before the batch-1 profile (tools/profile_agent.py): layers scanned over stacked
-    weights (a per-layer weight copy) and attention over every cache slot, for old-vs-new in one run."""
+    """Our agent; `legacy`: as before the second batch-1 profile (tools/profile_agent.py): `einsum_5d_attention`
+    and every chunk token through the last layer (cached_forward without `keep`), for old-vs-new in one run."""
     import contextlib
 
     import jax
+    import jax.numpy as jnp
 
     from streamvln_jax.agent import StreamingAgent, core
     from streamvln_jax.agent import turn as agent_turn
+    from streamvln_jax.model import layers, qwen2
 
     agent = StreamingAgent(cfg, params, tokenizer, batch_size=batch)
     if legacy:
+        def every_token(*args, keep=None, **kwargs):
+            hidden, cache = qwen2.cached_forward(*args, **kwargs)
+            return (hidden if keep is None else jnp.take_along_axis(hidden, keep[:, None, None], axis=1)), cache
+
         @contextlib.contextmanager
-        def one_bucket():
-            saved, agent_turn.SLOT_BUCKETS = agent_turn.SLOT_BUCKETS, 1
+        def before():
+            saved = layers.one_shot_attention, agent_turn.cached_forward
+            layers.one_shot_attention, agent_turn.cached_forward = einsum_5d_attention, every_token
             try:
                 yield
             finally:
-                agent_turn.SLOT_BUCKETS = saved
+                layers.one_shot_attention, agent_turn.cached_forward = saved
 
         def step(st, p, state, *inputs):
-            with one_bucket():  # read while tracing, so this executable keeps a single bucket
+            with before():  # read while tracing, so only this executable runs the old code
                 return core.agent_step(st, p, state, *inputs)
 
-        agent.params = params
         agent._step = jax.jit(step, static_argnums=0, donate_argnums=2)
     return agent
 
@@ -407,7 +428,7 @@ def cpu_mode(args) -> dict:
     frames = make_frames(cfg.model.vision.image_size, TIMED_TURNS)
     results = {}
 
-    print("(a) ours, (a0) ours before the profile, (b) official (torch): one turn each in turn ...", file=sys.stderr,
+    print("(a) ours, (a0) ours before the 2nd profile, (b) official (torch): one turn each in turn ...", file=sys.stderr,
           flush=True)
     ms, actions, phrases = lockstep(cfg, params, ref, tokenizer, frames, TIMED_TURNS, legacy=not args.no_legacy)
     ours_actions = actions["a"]
@@ -437,7 +458,7 @@ def cpu_mode(args) -> dict:
 
 
 def lockstep(cfg, params, ref, tokenizer, frames, turns: int, legacy: bool):
-    """Per-turn ms and actions of (a) ours, (a0) ours before the profile (`make_agent(legacy=True)`) and (b) the
+    """Per-turn ms and actions of (a) ours, (a0) ours before the 2nd profile (`make_agent(legacy=True)`) and (b) the
     official approach, one turn of each in turn, so load drifts on a shared machine hit all three alike."""
     agents = {"a": our_turns(make_agent(cfg, params, tokenizer, 1), frames, turns)}
     if legacy:
@@ -507,7 +528,7 @@ def print_cpu_table(res: dict) -> None:
     print(f"load average at the end of (a)/(a0)/(b): {r['load_avg'][0]:.1f}")
     print(f"{'implementation':<48}{'p50 ms':>8}{'p90 ms':>8}{'starts':>8}{'later':>8}{'same actions':>14}")
     names = {"a_ours": ("a", "(a) ours: StreamingAgent.act (jitted, KV cache)"),
-             "a0_ours_before": ("a0", "(a0) ours before the batch-1 profile"),
+             "a0_ours_before": ("a0", "(a0) ours before the 2nd batch-1 profile"),
              "b_official_torch": ("b", "(b) official: torch DynamicCache + re-embed"),
              "c_no_cache": (None, "(c) no cache reuse: 4 full forwards/turn")}
     for key, (kind, name) in names.items():
@@ -596,7 +617,7 @@ def main(argv=None) -> int:
     parser.add_argument("--image-size", type=int, default=224, help="SigLIP input px (14 px patches)")
     parser.add_argument("--bucket", type=int, default=256, help="(c): pad the context to multiples of this")
     parser.add_argument("--batch8", type=int, default=8, help="batch for our agent's turns/s (0: skip)")
-    parser.add_argument("--no-legacy", action="store_true", help="skip (a0), ours before the batch-1 profile")
+    parser.add_argument("--no-legacy", action="store_true", help="skip (a0), ours before the 2nd batch-1 profile")
     parser.add_argument("--skip-no-cache", action="store_true", help="skip (c), the no-cache-reuse baseline")
     parser.add_argument("--gpu-7b", action="store_true", help="7B shapes, random bf16 weights on the device")
     parser.add_argument("--batch", type=int, default=32, help="--gpu-7b: batch for turns/s")

@@ -11,13 +11,16 @@ alternating keeps load drifts out of the ratios), from copies of the same state 
 DynamicCache is cropped back after each call). Reported: p50 ms per piece, and ours / torch.
 
 Pieces (ours, each its own jitted executable): the vision tower + projector + pool on one uint8 frame; the
-later-turn prefill (`agent.turn.later_turn`, the fixed `turn_chunk` tokens) and `cached_forward` at exactly the
+later-turn prefill (`agent.turn.later_turn`, the fixed `turn_chunk` tokens, the last layer for the kept token
+only) and `cached_forward` with every token through every layer (as torch), at `turn_chunk` and at exactly the
 turn's real token count (the padding's cost); the decode (`decode_actions`: 3 cached one-token forwards + 4 action
 heads); the whole device step (`agent_step` jitted, inputs already on the device); `StreamingAgent.act` (host
-checks, transfer, dispatch, the state pytree, the actions back to the host). torch: the same vision, the tail
+checks, transfer, dispatch, the state pytree, the actions back to the host); `agent_step` as before the second
+profile (bench_agent.make_agent(legacy=True)). torch: the same vision, the tail
 prefill at its exact length with the growing cache, 3 one-token steps, and the whole turn.
 Kernels at the same shapes: the LLM's MLP matmul [T, 896] x [896, 4864] and attention of the turn's T queries
-(14 heads, 2 kv heads, head_dim 64) over the cache's valid length and over all cache_capacity slots.
+(14 heads, 2 kv heads, head_dim 64) over the cache's valid length and over all cache_capacity slots, now and
+before (5-D einsums). --candidates: attention formulations and the MLP with gate/up fused or not, vs torch.
 """
 
 from __future__ import annotations
@@ -169,6 +172,7 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
 
     import bench_agent as B
     legacy = B.make_agent(agent.config, params_stacked, agent.tokenizer, 1, legacy=True)
+    del params_stacked  # the legacy agent splits its own copy of the layers
 
     cache = state.cache
     return {
@@ -182,8 +186,8 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
         "agent_step on the device (inputs already there)": lambda: step(st, params, copy_state(state), pixels,
                                                                         rows)[1],
         "StreamingAgent.act (host + device)": act,
-        "agent_step before the profile (stacked weights, all slots)": lambda: legacy._step(
-            st, params_stacked, copy_state(state), pixels, rows)[1],
+        "agent_step before (5-D attention, every token in the last layer)": lambda: legacy._step(
+            st, legacy.params, copy_state(state), pixels, rows)[1],
     }, exact, {"step": step, "pixels": pixels, "rows": rows}
 
 
@@ -286,7 +290,8 @@ def kernel_pieces(t: int, length: int, capacity: int):
     import torch
     import torch.nn.functional as F
 
-    from streamvln_jax.model.layers import attention, one_shot_attention
+    import bench_agent as B
+    from streamvln_jax.model.layers import attention
 
     rng = np.random.default_rng(0)
     x = rng.standard_normal((t, 896), np.float32)
@@ -327,7 +332,7 @@ def kernel_pieces(t: int, length: int, capacity: int):
         mask = np.ones((1, t, s), bool)
         qj, kj, vj, mj = map(jnp.asarray, (q, k, v, mask))
         entry = jax.jit(attention)
-        one = jax.jit(one_shot_attention)
+        one = jax.jit(B.einsum_5d_attention)
         qt = torch.from_numpy(q).transpose(1, 2)
         kt = torch.from_numpy(k).transpose(1, 2)
         vt = torch.from_numpy(v).transpose(1, 2)
@@ -338,7 +343,8 @@ def kernel_pieces(t: int, length: int, capacity: int):
 
         out.append((f"attention {t} q over {s} slots (layers.attention)",
                     lambda e=entry, a=(qj, kj, vj, mj): e(*a), sdpa))
-        out.append((f"attention {t} q over {s} slots (one-shot)", lambda e=one, a=(qj, kj, vj, mj): e(*a), sdpa))
+        out.append((f"attention {t} q over {s} slots (before: 5-D einsums)", lambda e=one, a=(qj, kj, vj, mj): e(*a),
+                    sdpa))
     return out
 
 
@@ -353,16 +359,10 @@ def attention_candidates():
     import jax
     import jax.numpy as jnp
 
+    import bench_agent as B
     from streamvln_jax.model.layers import attention
 
     f32 = jnp.float32
-
-    def einsum_5d(q, k, v, mask):  # the one-shot path before this profile: scores [B, KV, G, T, S]
-        b, t, h, d = q.shape
-        qg = q.reshape(b, t, k.shape[2], h // k.shape[2], d)
-        s = jnp.einsum("btkgd,bskd->bkgts", qg, k, preferred_element_type=f32) * d**-0.5
-        p = jax.nn.softmax(jnp.where(mask[:, None, None], s, NEG_INF), axis=-1)
-        return jnp.einsum("bkgts,bskd->btkgd", p, v).reshape(b, t, h, d)
 
     def additive_bias(q, k, v, mask):  # the same with the mask as a float bias
         b, t, h, d = q.shape
@@ -398,7 +398,7 @@ def attention_candidates():
         return jnp.concatenate(outs, axis=2)
 
     return {
-        "einsum [B,KV,G,T,S] (one-shot before)": einsum_5d,
+        "einsum [B,KV,G,T,S] (one-shot before)": B.einsum_5d_attention,
         "einsum [B,KV,G,T,S], additive mask bias": additive_bias,
         "jax.nn.dot_product_attention (xla)": lambda q, k, v, m: jax.nn.dot_product_attention(
             q, k, v, mask=m[:, None], implementation="xla"),
