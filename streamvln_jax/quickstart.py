@@ -3,7 +3,8 @@
     streamvln-jax quickstart [--out DIR]
 
 1. GridWorld-CE scenes and R2R-CE episodes (train and val_unseen on disjoint scenes);
-2. oracle trajectories in the StreamVLN trajectory format;
+2. oracle trajectories in the StreamVLN trajectory format, and a second set in which random perturbations before
+   some turns put the agent off the path or facing a wall and the oracle recovers (collect --noise);
 3. the tiny config trained on them on this CPU (checkpoints, progress bar, loss plot);
 4. jitted evaluation on val_unseen: random, the untrained model, the trained model and the oracle;
 5. a video of one evaluated episode. Every stage resumes from what a previous run left in DIR.
@@ -17,10 +18,11 @@ SIZES = {
     # scenes, episodes per scene, training steps per round and batch, max steps per evaluated episode, DAgger
     # expert share. Round 0 trains on the oracle's trajectories; every later round first collects DAgger
     # trajectories on the train episodes with the previous round's model, then continues training it on all the
-    # trajectories so far. The default has no DAgger round: docs/quickstart_diagnosis.md measured one
-    # (--rounds 200,220) and it did not beat 420 oracle steps within the time budget.
-    "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5),
-    "small": dict(scenes=2, episodes=6, rounds=(2, 2), batch=8, max_steps=24, beta=0.5),  # the integration test
+    # trajectories so far. noise: the share of turns preceded by an unrecorded random perturbation in a second
+    # oracle collection (0: none). The default has neither: docs/quickstart_diagnosis.md measured two DAgger
+    # variants and 600 steps with noise 0.3, and none beat 420 oracle steps within the time budget.
+    "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0),
+    "small": dict(scenes=2, episodes=6, rounds=(2,), batch=8, max_steps=24, beta=0.5, noise=0.3),  # the test
 }
 
 
@@ -34,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training steps per round, comma-separated (default: the size's); every round after "
                              "the first is preceded by a DAgger collection with the previous round's model")
     parser.add_argument("--beta", type=float, default=None, help="DAgger: the expert's share of chunks")
+    parser.add_argument("--noise", type=float, default=None,
+                        help="a second oracle collection of the train episodes with an unrecorded random "
+                             "perturbation before this share of turns (collect --noise); 0: none")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                         help="config overrides, e.g. train.learning_rate=5e-4")
 
@@ -66,8 +71,12 @@ def run(args) -> int:
     train_eps, val_eps = _episodes(paths["data"])
     scenes_dir = os.path.join(paths["data"], "scenes")
     stage("2/5 oracle trajectories", lambda: _collect(train_eps, scenes_dir, paths["trajectories"], config))
-    stage("untrained checkpoint", lambda: _untrained(paths["untrained"], config, tokenizer))
     folders, previous = [paths["trajectories"]], None
+    if size["noise"] > 0:
+        folders.append(os.path.join(out, "noisy"))
+        stage("2/5 noise-injected oracle trajectories", functools.partial(
+            _collect, train_eps, scenes_dir, folders[-1], config, noise=size["noise"], seed=args.seed))
+    stage("untrained checkpoint", lambda: _untrained(paths["untrained"], config, tokenizer))
     for r, steps in enumerate(size["rounds"]):
         model_dir = paths["train"] if r == len(size["rounds"]) - 1 else os.path.join(out, f"train_round{r}")
         if r > 0:
@@ -87,6 +96,7 @@ def run(args) -> int:
     elapsed = time.perf_counter() - began
     peak_rss = _peak_rss_mib()
     report = {"rows": rows, "stage_seconds": stage_times, "rounds": list(size["rounds"]), "beta": size["beta"],
+              "noise": size["noise"],
               "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
               "video": video, "loss_plot": loss_png, "size": args.size, "train_episodes": len(train_eps),
               "val_episodes": len(val_eps)}
@@ -114,8 +124,9 @@ def _size(args) -> dict:
             raise UserError(f"--rounds {args.rounds!r}: expected comma-separated step counts, e.g. 300,150") from None
         if not all(v > 0 for v in size["rounds"]):
             raise UserError(f"--rounds {args.rounds!r}: every round needs at least one step")
-    if getattr(args, "beta", None) is not None:
-        size["beta"] = args.beta
+    for key in ("beta", "noise"):
+        if getattr(args, key, None) is not None:
+            size[key] = getattr(args, key)
     return size
 
 
@@ -185,7 +196,7 @@ def _episodes(data_dir: str):
 
 
 def _collect(episodes, scenes_dir: str, out: str, config, policy: str = "oracle", beta: float = 1.0,
-             seed: int = 0) -> None:
+             seed: int = 0, noise: float = 0.0) -> None:
     import os
 
     from streamvln_jax.eval.collect import collect
@@ -198,9 +209,9 @@ def _collect(episodes, scenes_dir: str, out: str, config, policy: str = "oracle"
     # The evaluation's shorter step limit must not cut the oracle's demonstrations
     # (docs/streamvln_facts.md, "Trajectory data": 498).
     config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, max_steps=500))
-    stats = collect(episodes, scenes_dir, out, config, policy=policy, beta=beta, seed=seed)
+    stats = collect(episodes, scenes_dir, out, config, policy=policy, beta=beta, seed=seed, noise=noise)
     print(f"wrote {stats.written} trajectories to {out} (skipped {stats.skipped_long}; chunks driven by the expert "
-          f"{stats.expert_chunks}, by the policy {stats.policy_chunks})")
+          f"{stats.expert_chunks}, by the policy {stats.policy_chunks}; {stats.noise_chunks} random perturbations)")
 
 
 def _untrained(out: str, config, tokenizer) -> None:

@@ -15,16 +15,13 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     args = argparse.Namespace(out=str(out), size="small", config=None, seed=0, overrides=[])
     assert quickstart.run(args) == 0
     for path in ("data/episodes/train/train.json.gz", "data/episodes/val_unseen/val_unseen.json.gz",
-                 "tokenizer/tokenizer.json", "trajectories/annotations.json", "untrained/model.yaml",
-                 "train_round0/model.yaml", "dagger1/annotations.json",  # the small size runs one DAgger round
-                 "train/model.yaml", "train/metrics.jsonl", "train/loss.png", "results.md", "quickstart.json"):
+                 "tokenizer/tokenizer.json", "trajectories/annotations.json", "noisy/annotations.json",
+                 "untrained/model.yaml", "train/model.yaml", "train/metrics.jsonl", "train/loss.png", "results.md",
+                 "quickstart.json"):
         assert (out / path).exists(), path
     report = json.loads((out / "quickstart.json").read_text())
-    # round 1 trains on the oracle's and the DAgger trajectories, starting from round 0's model
-    dagger = json.loads((out / "dagger1" / "annotations.json").read_text())
-    assert len(dagger) == len(json.loads((out / "trajectories" / "annotations.json").read_text()))
     metrics = [json.loads(line) for line in (out / "train" / "metrics.jsonl").read_text().splitlines() if line]
-    assert [m["step"] for m in metrics][-1] == quickstart.SIZES["small"]["rounds"][1]
+    assert [m["step"] for m in metrics][-1] == quickstart.SIZES["small"]["rounds"][-1]
     assert [r["policy"] for r in report["rows"]] == ["random", "untrained model", "trained model", "oracle"]
     assert all(r["episodes"] == report["val_episodes"] > 0 for r in report["rows"])
     assert report["video"] and os.path.exists(report["video"])
@@ -37,10 +34,36 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     assert again["rows"] == report["rows"]
 
 
-def test_rounds_and_beta_options():
-    args = argparse.Namespace(size="default", rounds="300,150", beta=0.25)
+def test_rounds_chain_models_and_trajectory_folders(tmp_path, monkeypatch):
+    """The stages of `--rounds 3,2 --noise 0.2`, each replaced by a recorder: round 1 collects DAgger
+    trajectories with round 0's model, then trains from it on all three folders; the final model is train/."""
+    calls = []
+    monkeypatch.setattr(quickstart, "_make_data", lambda *a: None)
+    monkeypatch.setattr(quickstart, "_tokenizer", lambda *a: None)
+    monkeypatch.setattr(quickstart, "_episodes", lambda d: (["train episode"], ["val episode"]))
+    monkeypatch.setattr(quickstart, "_untrained", lambda *a: None)
+    monkeypatch.setattr(quickstart, "_collect", lambda eps, scenes, out, config, **kw: calls.append(
+        ("collect", os.path.basename(out), kw.get("policy", "oracle"), kw.get("noise", 0.0))))
+    monkeypatch.setattr(quickstart, "_train", lambda config, folders, out, tok: calls.append(
+        ("train", config.train.steps, config.train.init_checkpoint, [os.path.basename(f) for f in folders], out)))
+    row = dict(distance_to_goal=1.0, success=0.5, oracle_success=0.5, spl=0.5, ndtw=0.5, episodes=1)
+    monkeypatch.setattr(quickstart, "_evaluate", lambda *a: [{"policy": "trained model", **row}])
+    args = argparse.Namespace(out=str(tmp_path), size="small", config=None, seed=0, overrides=[], rounds="3,2",
+                              beta=0.7, noise=0.2)
+    assert quickstart.run(args) == 0
+    round0 = str(tmp_path / "train_round0")
+    assert calls == [("collect", "trajectories", "oracle", 0.0), ("collect", "noisy", "oracle", 0.2),
+                     ("train", 3, "", ["trajectories", "noisy"], round0),
+                     ("collect", "dagger1", round0, 0.0),
+                     ("train", 2, round0, ["trajectories", "noisy", "dagger1"], str(tmp_path / "train"))]
+    report = json.loads((tmp_path / "quickstart.json").read_text())
+    assert report["rounds"] == [3, 2] and report["beta"] == 0.7 and report["noise"] == 0.2
+
+
+def test_rounds_beta_and_noise_options():
+    args = argparse.Namespace(size="default", rounds="300,150", beta=0.25, noise=0.1)
     size = quickstart._size(args)
-    assert size["rounds"] == (300, 150) and size["beta"] == 0.25
+    assert size["rounds"] == (300, 150) and size["beta"] == 0.25 and size["noise"] == 0.1
     assert quickstart._size(argparse.Namespace(size="small"))["rounds"] == quickstart.SIZES["small"]["rounds"]
     for bad in ("300,x", "300,0"):
         with pytest.raises(UserError, match="--rounds"):
