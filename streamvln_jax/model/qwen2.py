@@ -173,11 +173,13 @@ def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: j
         if keep is None:
             x = by_length(attend)(x, q, *layer_kv)
         else:  # a constant predicate when the layers are unrolled: XLA keeps only the taken branch
-            x = jax.lax.cond(i == cfg.llm.num_layers - 1, attend_kept, by_length(attend), x, q, *layer_kv)
+            x = jax.lax.cond(i == num_layers - 1, attend_kept, by_length(attend), x, q, *layer_kv)
         return (x, k_all, v_all, i + 1), None
 
+    layers = params["llm"]["layers"]
+    num_layers = len(layers) if isinstance(layers, tuple) else jax.tree.leaves(layers)[0].shape[0]
     x = embeds.astype(jnp.dtype(cfg.dtype))
-    (x, k_new, v_new, _), _ = scan_layers(body, (x, cache.k, cache.v, jnp.int32(0)), params["llm"]["layers"])
+    (x, k_new, v_new, _), _ = scan_layers(body, (x, cache.k, cache.v, jnp.int32(0)), layers)
     cache = kvc.KVCache(k=k_new, v=v_new, pos=cache.pos, valid=cache.valid, length=cache.length,
                         overflow=cache.overflow)
     if keep is not None:
