@@ -257,6 +257,37 @@ def gpu_7b_mode(args) -> dict:
     return {"mode": "gpu-7b", "max_steps": args.max_steps, "turns": turns, "init_s": init_s, "rows": rows}
 
 
+def lane_step_mode(args) -> None:
+    """The lane step alone, without and with prefix reuse: batch args.batch, lanes args.lanes, 40 turns with
+    rows joining two per turn (so window starts spread), seconds per turn over the last 24, XLA temp memory."""
+    from streamvln_jax.agent import StreamingAgent, lanes
+    from streamvln_jax.model import init_params
+    from streamvln_jax.testing import never_stop_head
+    from streamvln_jax.text.tokenizer import build_tiny_tokenizer
+
+    config = load_config(args.config)
+    b, size = args.batch, config.model.vision.image_size
+    instructions = ["walk past the red sofa and stop at the door."] * b
+    tokenizer = build_tiny_tokenizer(instructions[:1], vocab_size=config.model.llm.vocab_size)
+    params = never_stop_head(init_params(config.model, jax.random.key(0), scale=0.1), tokenizer)
+    pixels = jax.numpy.asarray(np.random.default_rng(0).integers(0, 256, (b, size, size, 3), dtype=np.uint8))
+    for reuse in (False, True):
+        agent = StreamingAgent(config, params, tokenizer, batch_size=b, start_lanes=tuple(args.lanes),
+                               reuse_instruction_prefix=reuse)
+        state = agent.reset(instructions)
+        step = jax.jit(lanes.lane_step, static_argnums=0, donate_argnums=2)
+        temp = step.lower(agent.static, agent.params, state, pixels, np.ones(b, bool)).compile().memory_analysis()
+        times = []
+        for k in range(40):
+            began = time.perf_counter()
+            state, actions, _ = step(agent.static, agent.params, state, pixels, np.arange(b) // 2 <= k)
+            actions.block_until_ready()
+            times.append(time.perf_counter() - began)
+        computed, needed = np.asarray(state.prefill_tokens)
+        print(f"reuse {reuse}: {np.mean(times[16:]):.3f} s per turn, prefill computed {computed} needed {needed}, "
+              f"temp {temp.temp_size_in_bytes / 1e6:.1f} MB")
+
+
 def print_table(result: dict) -> None:
     print(f"device: {jax.devices()[0].device_kind}   max_steps {result['max_steps']}")
     print(f"{'policy':<8}{'runner':<40}{'batch':>6}{'episodes/h':>12}{'ratio':>7}{'steps/ep':>9}{'util':>6}"
@@ -273,6 +304,8 @@ def print_table(result: dict) -> None:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--gpu-7b", action="store_true", help="7B shapes, random weights, one device")
+    parser.add_argument("--lane-step", action="store_true",
+                        help="time the lane step alone without and with prefix reuse (--batch, --lanes)")
     parser.add_argument("--max-steps", type=int, default=None, help="step limit (default 40 CPU, 64 GPU)")
     parser.add_argument("--batches", type=int, nargs="+", default=[8, 32], help="CPU mode batch sizes")
     parser.add_argument("--episodes-per-row", type=int, default=6, help="CPU mode: episodes timed = this x batch")
@@ -297,6 +330,8 @@ def main():
         args.max_steps = 64 if args.gpu_7b else 500
     if args.config is None:
         args.config = os.path.join(ROOT, "configs", "streamvln_7b.yaml" if args.gpu_7b else "tiny.yaml")
+    if args.lane_step:
+        return lane_step_mode(args)
     result = gpu_7b_mode(args) if args.gpu_7b else cpu_mode(args)
     result["device"] = jax.devices()[0].device_kind
     print_table(result)
