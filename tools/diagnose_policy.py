@@ -10,9 +10,9 @@ Prints one JSON report (also written to DIR/diagnosis.json, DIR defaulting to RU
 * stop: how often STOP appears among the supervised action tokens and the windows;
 * teacher_forced: per checkpoint (step 0 = the untrained model, orbax steps under RUN/train/checkpoints, "final" =
   RUN/train) and per trajectory set (training trajectories; held-out oracle trajectories on val_unseen, collected
-  into DIR/val_trajectories once): the 4-way greedy action choice against the label at every supervised action
-  token (confusion matrix, per-action recall, the first action of a turn apart), and the cross-entropy of the
-  action tokens and of the other supervised tokens;
+  into DIR/val_trajectories once; RUN/noisy, the noise-injected set, when the run has one): the 4-way greedy
+  action choice against the label at every supervised action token (confusion matrix, per-action recall, the
+  first action of a turn apart), and the cross-entropy of the action tokens and of the other supervised tokens;
 * wall_probe: can the frame show that FORWARD is blocked? Random poses in the train / val scenes, label = a
   forward step would collide; a ridge classifier on 4x4-pooled RGB (the token grid) and on the model's 16 visual
   tokens, fitted on train scenes and scored on val scenes (balanced accuracy; 0.5 = blind);
@@ -473,6 +473,8 @@ def main(argv=None) -> int:
                 progress=False)
     sets = {"train": load_trajectories([os.path.join(run, "trajectories")]).episodes,
             "val_unseen": load_trajectories([val_dir]).episodes}
+    if os.path.exists(os.path.join(run, "noisy", "annotations.json")):  # quickstart --noise: recovery turns
+        sets["noisy"] = load_trajectories([os.path.join(run, "noisy")]).episodes
     geometry = geometry_from_config(config)
     report = {"alignment": label_alignment(sets["train"]),
               "stop": {name: stop_frequency(eps, geometry) for name, eps in sets.items()},
