@@ -72,9 +72,12 @@ def test_eval_cli_with_memory_pruning_equals_imperative(tmp_path):
     for r in jitted:
         p = r["pruning"]
         assert p["visual_tokens"] - p["visual_kept"] == p["memory_tokens"] - p["memory_kept"]
+    from streamvln_jax.agent.lanes import with_default_lanes
     from streamvln_jax.eval import refill
 
-    program = refill.RefillRollout(env, bundle.jitted, bundle.params, batch_size=2)  # the CLI's (episode refill)
+    # the CLI's program: episode refill, with the default window-start lanes
+    cli_bundle = runner.build_policy(checkpoint(True), with_default_lanes(tiny_config(*overrides), 2), 2)
+    program = refill.RefillRollout(env, cli_bundle.jitted, cli_bundle.params, batch_size=2)
     assert program.compiles == 1
 
 
