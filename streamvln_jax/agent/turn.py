@@ -145,14 +145,14 @@ def sub_chunk(st: AgentStatic, out_len: int) -> int:
 
 def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Array, text: jax.Array,
             text_len: jax.Array, visual: jax.Array, out_len: int, visual_keep: jax.Array | None = None,
-            lengths: tuple[int, ...] | None = None) -> Chunk:
+            lengths: tuple[int, ...] | None = None, compact: bool | None = None) -> Chunk:
     """Prefill a chunk for the rows with text_len > 0.
 
     visual_keep [B, M] (optional) masks visual tokens: a pruned token is never attended to, exactly as if
-    removed with the positions of the rest kept (the cache masks by position and validity only). With several
-    `lengths`, the kept tokens are gathered to the front with their own RoPE positions and the chunk runs at the
-    shortest of those static lengths that holds every row, so pruned and absent tokens cost neither compute nor
-    slots; otherwise a pruned token keeps its slot, masked.
+    removed with the positions of the rest kept (the cache masks by position and validity only). The chunk runs
+    at the shortest of the static `lengths` that holds every row; with `compact` (default: several lengths) the
+    kept tokens are first gathered to the front with their own RoPE positions, so pruned and absent tokens cost
+    neither compute nor slots; otherwise a pruned token keeps its slot, masked.
 
     When the chunk is too big for one pass (`sub_chunk`), it runs as consecutive sub-chunks of static length in
     a while loop, as many as the longest row needs (this also skips pruned and absent tokens); each sub-chunk is
@@ -164,7 +164,7 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
         kept = jnp.take_along_axis(visual_keep, jnp.maximum(vidx, 0), axis=1)
         real = real & jnp.where(vidx >= 0, kept, True)
     lengths = lengths or (out_len,)
-    compact = len(lengths) > 1
+    compact = len(lengths) > 1 if compact is None else compact
     c = sub_chunk(st, out_len)
     if c == out_len:  # one pass: splice all embeddings at once
         embeds = splice_visual(embed_tokens(st.model, params, ids), visual, vidx)
@@ -267,19 +267,21 @@ def window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Arr
     unsaved = jnp.where(rows & (has_memory > 0), instruction_prefix_len(state), 0).sum() - prefix.sum()
     visual = jnp.concatenate([memory_tokens(st, state), frame.astype(state.store_tokens.dtype)], axis=1)
     lengths = start_lengths(st)
+    compact = st.agent.prefill_buckets > 1  # prefill_buckets=1: pruned tokens stay in their slots, masked
 
     def done(chunk: Chunk, window: Window) -> Prefilled:
         return Prefilled(window, chunk.last, chunk.tokens - jnp.stack([0, unsaved]).astype(jnp.int32))
 
     if st.agent.pruning == "none":
-        chunk = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk, lengths=lengths)
+        chunk = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk, lengths=lengths,
+                        compact=compact)
         return done(chunk, Window(chunk.cache, chunk.next_pos, state.context_voxels, state.context_slots))
     empty = jnp.full((b, w - 1, tpf), -1, jnp.int32)
     ctx_vox = jnp.concatenate([memory_voxels(st, state), frame_vox[:, None], empty], axis=1)
     ctx_vox = jnp.where(rows[:, None, None], ctx_vox, state.context_voxels)
     keep = context_keep(st, ctx_vox)
     chunk = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk,
-                    chunk_keep(st, keep, jnp.full((b,), m, jnp.int32)), lengths)
+                    chunk_keep(st, keep, jnp.full((b,), m, jnp.int32)), lengths, compact)
     vslots = chunk.visual_slots
     ctx_slots = jnp.concatenate([vslots[:, :st.memory_tokens].reshape(b, m, tpf), vslots[:, None, st.memory_tokens:],
                                  empty], axis=1)
