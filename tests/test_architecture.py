@@ -188,6 +188,9 @@ def distribution_modules() -> dict:
     return by_dist
 
 
+PLUGINS_USED_BY_CI = {"pytest-xdist": "pytest -q -n 2"}  # distribution -> the flag .ci/run passes it
+
+
 def test_every_declared_dependency_is_imported_somewhere():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     declared = list(project["dependencies"])
@@ -205,6 +208,10 @@ def test_every_declared_dependency_is_imported_somewhere():
             elif (isinstance(node, ast.Call) and getattr(node.func, "attr", None) in ("importorskip", "import_module")
                   and node.args and isinstance(node.args[0], ast.Constant)):
                 imported.add(node.args[0].value.split(".")[0])
+    ci = (ROOT / ".ci" / "run").read_text()
+    for plugin, flag in PLUGINS_USED_BY_CI.items():  # used through a pytest flag, never imported
+        if plugin in names and flag in ci:
+            names.discard(plugin)
     provides = distribution_modules()
     unused = []
     for name in sorted(names):
