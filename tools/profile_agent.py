@@ -448,6 +448,7 @@ def candidate_rows(t: int, lengths) -> list:
     def fused(x, gu, d):
         h = x @ gu
         return (jax.nn.silu(h[:, :4864]) * h[:, 4864:]) @ d
+
     for n in (t, 1):
         x = rng.standard_normal((n, 896), np.float32)
         xj, xt = jnp.asarray(x), torch.from_numpy(x)
