@@ -4,7 +4,6 @@ executable serves every call, a resumed shorter list and a list with a padding t
 
 import math
 
-import numpy as np
 import pytest
 
 from eval_helpers import all_episodes, checkpoint, scenes_dir, tiny_config

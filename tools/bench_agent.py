@@ -413,7 +413,6 @@ def agreement(ours: list, other: list) -> float:
 
 
 def cpu_mode(args) -> dict:
-    import jax
     import torch
 
     from streamvln_jax.text.tokenizer import build_tiny_tokenizer

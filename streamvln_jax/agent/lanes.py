@@ -21,7 +21,6 @@ Rows that wait are reported in aux["waiting"].
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp

@@ -163,7 +163,6 @@ def load(env: core.EnvParams, policy, carry: Carry, scenes, episodes, table: Tab
     """Rows without an episode take the next ones of the table: their scene and episode arrays (written in place,
     the inputs are donated), the simulator's reset and the policy's per-row reset. Returns (carry, scenes,
     episodes); rows left without an episode (the table is used up) stay done."""
-    b = carry.episode.shape[0]
     quiet = dataclasses.replace(env, render=False)
     need = carry.episode < 0
     new = carry.next_episode + jnp.cumsum(need) - 1
