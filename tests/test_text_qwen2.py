@@ -255,3 +255,20 @@ def test_tokenizer_and_dialogue_do_not_import_each_other():
             "print('streamvln_jax.text.dialogue' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
+
+
+@pytest.mark.parametrize("style", ["train", "official_eval"])
+def test_every_real_instruction_keeps_a_reusable_prefix(tok, style):
+    """agent.reuse_instruction_prefix keeps the system + instruction KV across windows: with the real tokenizer,
+    every window-start variant of every real val_seen instruction begins with exactly those ids (start_variants
+    raises otherwise), and what follows fits the layout's suffix budget."""
+    from streamvln_jax.agent.prompts import instruction_prefix
+
+    layout = make_layout(tok, style, AgentConfig().max_instruction_tokens)
+    for instruction in _val_seen_instructions():
+        prefix = instruction_prefix(tok, instruction)
+        assert tok.decode(prefix).endswith(instruction + " Devise an action sequence to follow the instruction "
+                                           "using the four actions: TURN LEFT (←) or TURN RIGHT (→) by 15 degrees, "
+                                           "MOVE FORWARD (↑) by 25 centimeters, or STOP.")
+        suffixes = [len(v) - len(prefix) for row in start_variants(tok, instruction, style) for v in row]
+        assert max(suffixes) <= layout.start_suffix, (instruction, max(suffixes), layout.start_suffix)
