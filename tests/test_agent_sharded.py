@@ -59,3 +59,21 @@ def test_per_device_memory_shrinks_on_the_mesh():
     cache_share = sharded["cache"] / 8
     assert sharded["args"] < 0.5 * one["args"] + cache_share, (one, sharded)
     assert sharded["args"] + sharded["temp"] < 0.5 * (one["args"] + one["temp"]), (one, sharded)
+
+
+def test_the_server_and_eval_shard_a_checkpoints_agent_by_mesh(tmp_path):
+    # `serve --mesh` (serve.cli.load_agent) and `eval --mesh` (runner.build_policy) hand the mesh to the agent, so
+    # its params and state follow the same rules as above (the actions were compared there).
+    from streamvln_jax.eval import runner
+    from streamvln_jax.serve.cli import load_agent
+    from streamvln_jax.testing import write_tiny_checkpoint
+
+    checkpoint = write_tiny_checkpoint(str(tmp_path / "ckpt"), CFG.model)
+    overrides = [f"mesh.data={MESH.data}", f"mesh.fsdp={MESH.fsdp}", f"mesh.tensor={MESH.tensor}"]
+    served = load_agent(checkpoint, "configs/tiny.yaml", overrides, 4, mesh=True)
+    policy = runner.build_policy(checkpoint, load_config("configs/tiny.yaml", overrides), 4, mesh=make_mesh(MESH))
+    for agent in (served, policy.jitted.agent):
+        assert dict(agent.mesh.shape) == {"data": 4, "fsdp": 1, "tensor": 2}
+        assert agent.params["llm"]["layers"]["gate_kernel"].sharding.spec == P(None, None, "tensor")
+        assert agent.initial_state().cache.k.sharding.spec == P(None, "data", None, "tensor", None)
+    assert policy.params is policy.jitted.agent.params  # what the jitted rollout is given
