@@ -6,6 +6,7 @@ probabilities and of the output; measured 2.0e-3 blocked, 2.4e-3 one-shot)."""
 
 import dataclasses
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -231,3 +232,41 @@ def test_decoder_hidden_declares_its_causal_mask(monkeypatch):
         got = decoder_hidden(cfg, params, embeds, attention_mask)
     real = np.asarray(attention_mask)[:, :, None]
     assert rel(np.asarray(got) * real, np.asarray(want) * real) < F32_TOL
+
+
+# ------------------------------------------------------------------------------------------------ on the hardware
+
+
+def _device(platform: str):
+    try:
+        return jax.devices(platform)[0]
+    except RuntimeError:  # conftest.py sets JAX_PLATFORMS=cpu unless the caller set it
+        return None
+
+
+@pytest.mark.parametrize("platform", ["gpu", "tpu"])
+def test_the_fused_kernels_on_their_hardware(platform):
+    # The real cuDNN / Pallas TPU kernels, where that hardware is: run with JAX_PLATFORMS=cuda,cpu (or tpu,cpu)
+    # `-k hardware`. Skipped elsewhere; the tests above run the same calls through XLA and the Pallas interpreter.
+    # bf16 inputs, tolerance BF16_TOL against the float64 reference of the bf16-rounded inputs.
+    device = _device(platform)
+    if device is None:
+        pytest.skip(f"no {platform} device here (JAX_PLATFORMS={os.environ.get('JAX_PLATFORMS')})")
+    bf16 = lambda xs: [jax.device_put(x.astype(jnp.bfloat16), device) for x in xs]  # noqa: E731
+    f32 = lambda xs: [np.asarray(x.astype(jnp.float32)) for x in xs]  # noqa: E731
+    q, k, v, mask, lens, real = causal_length_case(9)  # T = S = 256, head_dim 128, lengths 256 and 200
+    q, k, v = bf16([q, k, v])
+    expected = reference_attention(*f32([q, k, v]), mask) * real
+    if platform == "gpu":
+        got = L.cudnn_attention(q, k, v, jax.device_put(mask, device), jax.device_put(lens, device))
+        assert rel(np.asarray(got.astype(jnp.float32)) * real, expected) < BF16_TOL
+        cq, ck, cv, cmask = random_case(4, 2, 64, 300, 4, 2, 64, "cache")  # a cache mask, padded query rows
+        cq, ck, cv = bf16([cq, ck, cv])
+        got = L.cudnn_attention(cq, ck, cv, jax.device_put(cmask, device))
+        assert rel(got.astype(jnp.float32), reference_attention(*f32([cq, ck, cv]), cmask)) < BF16_TOL
+    else:
+        got = L.tpu_flash_attention(q, k, v, jax.device_put(lens, device))
+        assert rel(np.asarray(got.astype(jnp.float32)) * real, expected) < BF16_TOL
+    if jax.default_backend() == platform:  # the entry point picks the kernel on its own backend
+        impl = L.attention_impl(*q.shape[:2], k.shape[1], q.shape[2], q.shape[3], q.dtype, causal_lengths=True)[0]
+        assert impl == ("cudnn" if platform == "gpu" else "tpu_flash")
