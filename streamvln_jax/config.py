@@ -164,6 +164,9 @@ class TrainConfig:
     warmup_ratio: float = 0.075
     weight_decay: float = 0.0
     grad_clip: float = 1.0
+    # CE weight of the STOP action token against 1 for every other supervised token (the loss is the weighted
+    # mean). STOP is one action per trajectory; 1.0 is the official objective.
+    stop_loss_weight: float = 1.0
     b1: float = 0.9
     b2: float = 0.999
     eps: float = 1e-8

@@ -12,9 +12,10 @@ from streamvln_jax.train.synthetic import SyntheticWindows
 from train_helpers import tiny_config
 
 
-def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray) -> tuple[float, int]:
-    """HF causal-LM loss written out: position j predicts labels[j+1]; -100 ignored; mean over the batch."""
-    total, count = 0.0, 0
+def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray, weights: dict | None = None) -> tuple[float, float]:
+    """HF causal-LM loss written out: position j predicts labels[j+1]; -100 ignored; mean over the batch, each
+    target weighted by weights.get(target, 1)."""
+    total, count = 0.0, 0.0
     b, t, _ = hidden_logits.shape
     for row in range(b):
         for j in range(t - 1):
@@ -23,8 +24,9 @@ def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray) -> tuple[float
                 continue
             logits = hidden_logits[row, j].astype(np.float64)
             log_z = np.log(np.sum(np.exp(logits - logits.max()))) + logits.max()
-            total += log_z - logits[target]
-            count += 1
+            w = (weights or {}).get(int(target), 1.0)
+            total += w * (log_z - logits[target])
+            count += w
     return total / count, count
 
 
@@ -47,6 +49,40 @@ def test_chunked_loss_matches_full_logits_reference():
     assert step_lib.chunk_size(batch["labels"].shape[1], 8) < batch["labels"].shape[1]  # several chunks ran
     assert int(count) == want_count
     assert float(chunked) / float(count) == pytest.approx(want, rel=1e-5)  # float32 logsumexp vs float64
+
+
+def test_weighted_tokens_give_the_weighted_mean_and_the_step_reports_the_plain_count():
+    """train.stop_loss_weight's mechanism: one token id's CE counts w times in the sum and in the denominator."""
+    config = tiny_config("train.batch_size=2")
+    batch = next(SyntheticWindows(config, batch_size=2, num_windows=2, frames=2))
+    params = step_lib.host_init_params(config.model, 0, "float32")
+    targets = batch["labels"][:, 1:]
+    token = int(np.bincount(targets[targets >= 0]).argmax())  # the most frequent supervised token
+    weighted = ((token, 4.0),)
+
+    @jax.jit
+    def both(params, batch):
+        hidden = step_lib.forward_hidden(config.model, params, batch)
+        from streamvln_jax.model import logits_from_hidden
+
+        return (logits_from_hidden(config.model, params, hidden),
+                step_lib.loss_sum(config.model, params, batch, chunk=8, weighted_tokens=weighted),
+                step_lib.supervised_count(batch["labels"], weighted))
+
+    full, total, count = jax.device_get(both(params, step_lib.select_batch(batch)))
+    want, want_count = reference_loss(np.asarray(full), batch["labels"], {token: 4.0})
+    plain, plain_count = reference_loss(np.asarray(full), batch["labels"])
+    assert float(count) == pytest.approx(want_count) and want_count > plain_count
+    assert float(total) / float(count) == pytest.approx(want, rel=1e-5)
+    assert abs(want - plain) > 1e-3  # the weight changed the loss
+
+    mesh = shd.make_mesh(config.mesh, jax.devices()[:1])
+    optimizer = opt_lib.make_optimizer(config.train, 10, config.model)
+    step = step_lib.make_train_step(config, mesh, optimizer, 10, weighted_tokens=weighted)
+    state = step_lib.init_state(config, mesh, optimizer, params=params)
+    _, metrics = jax.device_get(step(state, shd.global_batch(mesh, step_lib.select_batch(batch))))
+    assert metrics["loss"] == pytest.approx(want, rel=1e-5)
+    assert metrics["supervised_tokens"] == plain_count
 
 
 def _one_step(config, devices, batch):
@@ -77,3 +113,14 @@ def test_mesh_222_with_accumulation_equals_single_device_step():
     moved = max(float(np.abs(a - b).max()) for a, b in
                 zip(jax.tree.leaves(p1), jax.tree.leaves(step_lib.host_init_params(single.model, 42, "float32"))))
     assert moved > 0.5 * lr  # the step really updated the params
+
+
+def test_stop_loss_weight_names_the_key_when_it_cannot_apply():
+    from streamvln_jax.errors import UserError
+    from streamvln_jax.train.trainer import weighted_tokens
+
+    assert weighted_tokens(tiny_config(), None) == ()  # the default weight needs nothing
+    with pytest.raises(UserError, match="train.stop_loss_weight needs the tokenizer"):
+        weighted_tokens(tiny_config("train.stop_loss_weight=3"), None)
+    with pytest.raises(UserError, match="train.stop_loss_weight must be > 0"):
+        weighted_tokens(tiny_config("train.stop_loss_weight=0"), None)

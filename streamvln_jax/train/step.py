@@ -84,9 +84,10 @@ def chunk_size(length: int, limit: int = LOGITS_CHUNK) -> int:
 
 
 def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
-                      chunk: int = LOGITS_CHUNK) -> jax.Array:
-    """Summed float32 token CE over targets != IGNORE_INDEX, logits built one sequence chunk at a time and
-    recomputed in the backward pass, so the [B, T, vocab] logits never exist at once."""
+                      chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()) -> jax.Array:
+    """Summed float32 token CE over targets != IGNORE_INDEX (each weighted by `token_weights`), logits built one
+    sequence chunk at a time and recomputed in the backward pass, so the [B, T, vocab] logits never exist at
+    once."""
     b, t, d = hidden.shape
     c = chunk_size(t, chunk)
     hidden_chunks = hidden.reshape(b, t // c, c, d).swapaxes(0, 1)
@@ -97,7 +98,7 @@ def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets
         logits = logits_from_hidden(cfg, params, h)  # float32
         picked = jnp.take_along_axis(logits, jnp.maximum(tgt, 0)[..., None], axis=-1)[..., 0]
         per_token = jax.nn.logsumexp(logits, axis=-1) - picked
-        return jnp.sum(jnp.where(tgt != IGNORE_INDEX, per_token, 0.0))
+        return jnp.sum(token_weights(tgt, weighted_tokens) * per_token)
 
     def body(total, xs):
         return total + chunk_loss(*xs), None
@@ -106,14 +107,24 @@ def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets
     return total
 
 
+def token_weights(targets: jax.Array, weighted_tokens: tuple = ()) -> jax.Array:
+    """float32 loss weight per target: 0 for IGNORE_INDEX, `w` for a target in `weighted_tokens` ((id, w)
+    pairs, e.g. the STOP action token's), 1 otherwise."""
+    weights = (targets != IGNORE_INDEX).astype(jnp.float32)
+    for token_id, weight in weighted_tokens:
+        weights = jnp.where(targets == token_id, jnp.float32(weight), weights)
+    return weights
+
+
 def loss_sum(cfg: ModelConfig, params: dict, batch: dict, chunk: int = LOGITS_CHUNK,
-             constrain=_no_constraint) -> jax.Array:
+             constrain=_no_constraint, weighted_tokens: tuple = ()) -> jax.Array:
     hidden = forward_hidden(cfg, params, batch, constrain)
-    return cross_entropy_sum(cfg, params, hidden, shift_labels(batch["labels"]), chunk)
+    return cross_entropy_sum(cfg, params, hidden, shift_labels(batch["labels"]), chunk, weighted_tokens)
 
 
-def supervised_count(labels: jax.Array) -> jax.Array:
-    return jnp.sum(shift_labels(labels) != IGNORE_INDEX).astype(jnp.float32)
+def supervised_count(labels: jax.Array, weighted_tokens: tuple = ()) -> jax.Array:
+    """The loss's denominator: the summed weights of the supervised targets (their count when unweighted)."""
+    return jnp.sum(token_weights(shift_labels(labels), weighted_tokens))
 
 
 # ------------------------------------------------------------------------------------------------ the step
@@ -137,16 +148,18 @@ def split_micro_batches(batch: dict, accum: int, mesh: Mesh | None) -> dict:
 
 
 def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: optax.GradientTransformation,
-               total_steps: int, mesh: Mesh | None = None, chunk: int = LOGITS_CHUNK):
+               total_steps: int, mesh: Mesh | None = None, chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()):
+    """One update. weighted_tokens: (token id, loss weight) pairs (train.stop_loss_weight); the loss is the
+    weighted mean over the global batch's supervised tokens."""
     cfg, tc = config.model, config.train
     trainable = opt_lib.trainable_parts(tc)
     frozen = {k: cast_tree(v, cfg.dtype) for k, v in state.params.items() if k not in trainable}
-    count = jnp.maximum(supervised_count(batch["labels"]), 1.0)
+    count = jnp.maximum(supervised_count(batch["labels"], weighted_tokens), 1.0)
     constrain = batch_constraint(mesh)
 
     def micro_loss(train_params, micro):
         params = {**cast_tree(train_params, cfg.dtype), **frozen}  # bf16 compute, float32 grads
-        return loss_sum(cfg, params, micro, chunk, constrain) / count
+        return loss_sum(cfg, params, micro, chunk, constrain, weighted_tokens) / count
 
     grad_fn = jax.value_and_grad(micro_loss)
     train_params = {k: state.params[k] for k in trainable}
@@ -168,7 +181,7 @@ def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: opt
     params = optax.apply_updates(state.params, updates)
     lrs = opt_lib.learning_rates_at(tc, total_steps, state.step)
     metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "lr": lrs["llm"], "lr_vision": lrs["vision"],
-               "supervised_tokens": count, "tokens": jnp.sum(batch["attention_mask"]).astype(jnp.float32)}
+               "supervised_tokens": supervised_count(batch["labels"]), "tokens": jnp.sum(batch["attention_mask"]).astype(jnp.float32)}
     return TrainState(state.step + 1, params, opt_state), metrics
 
 
@@ -225,12 +238,12 @@ def check_batch_size(config: Config, mesh: Mesh) -> None:
 
 
 def make_train_step(config: Config, mesh: Mesh, optimizer: optax.GradientTransformation, total_steps: int,
-                    shardings: TrainState | None = None, chunk: int = LOGITS_CHUNK):
+                    shardings: TrainState | None = None, chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()):
     """jit(train_step) with explicit in/out shardings; the state argument is donated."""
     check_batch_size(config, mesh)
     shardings = shardings or state_shardings(config, mesh, optimizer)
     fn = functools.partial(train_step, config=config, optimizer=optimizer, total_steps=total_steps, mesh=mesh,
-                           chunk=chunk)
+                           chunk=chunk, weighted_tokens=tuple(weighted_tokens))
     return jax.jit(fn, in_shardings=(shardings, batch_shardings(mesh)),
                    out_shardings=(shardings, shd.replicated(mesh)), donate_argnums=0)
 

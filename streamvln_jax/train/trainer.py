@@ -90,6 +90,20 @@ def _step_metrics(config: Config, device_metrics: dict, host_batch: dict, second
     return m
 
 
+def weighted_tokens(config: Config, tokenizer: Any) -> tuple:
+    """The (token id, loss weight) pairs of the train step: the STOP action token's under train.stop_loss_weight."""
+    weight = config.train.stop_loss_weight
+    if weight == 1.0:
+        return ()
+    if not weight > 0:
+        raise UserError(f"train.stop_loss_weight must be > 0, got {weight}")
+    if tokenizer is None:
+        raise UserError("train.stop_loss_weight needs the tokenizer (its STOP token id); this run was given none")
+    from streamvln_jax.text.tokenizer import action_token_ids
+
+    return ((action_token_ids(tokenizer)[0], float(weight)),)
+
+
 def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], out_dir: str | Path,
                  options: RunOptions, tokenizer: Any = None) -> RunResult:
     """Train from `make_iterator()` (this process's numpy batches) under config.mesh; resumes from out_dir."""
@@ -99,7 +113,8 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
     mesh = shd.make_mesh(config.mesh, devices)
     optimizer = opt_lib.make_optimizer(config.train, options.total_steps, config.model)
     shardings = step_lib.state_shardings(config, mesh, optimizer)
-    step_fn = step_lib.make_train_step(config, mesh, optimizer, options.total_steps, shardings)
+    step_fn = step_lib.make_train_step(config, mesh, optimizer, options.total_steps, shardings,
+                                       weighted_tokens=weighted_tokens(config, tokenizer))
     if primary:
         out_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, out_dir / "config.yaml")
