@@ -21,8 +21,10 @@ SIZES = {
     # trajectories so far. noise: the share of turns preceded by an unrecorded random perturbation in a second
     # oracle collection (0: none). The default has neither: docs/quickstart_diagnosis.md measured two DAgger
     # variants and 600 steps with noise 0.3, and none beat 420 oracle steps within the time budget.
-    "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0),
-    "small": dict(scenes=2, episodes=6, rounds=(2,), batch=8, max_steps=24, beta=0.5, noise=0.3),  # the test
+    "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0,
+                    continue_lr=1.0),
+    "small": dict(scenes=2, episodes=6, rounds=(2,), batch=8, max_steps=24, beta=0.5, noise=0.3,
+                  continue_lr=1.0),  # the test
 }
 
 
@@ -36,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training steps per round, comma-separated (default: the size's); every round after "
                              "the first is preceded by a DAgger collection with the previous round's model")
     parser.add_argument("--beta", type=float, default=None, help="DAgger: the expert's share of chunks")
+    parser.add_argument("--continue-lr", type=float, default=None,
+                        help="rounds after the first: peak and minimum learning rates times this, no warm-up "
+                             "(default 1: every round starts a fresh warm-up + cosine at the full rates)")
     parser.add_argument("--noise", type=float, default=None,
                         help="a second oracle collection of the train episodes with an unrecorded random "
                              "perturbation before this share of turns (collect --noise); 0: none")
@@ -84,7 +89,8 @@ def run(args) -> int:
             stage(f"3/5 DAgger trajectories, round {r}", functools.partial(
                 _collect, train_eps, scenes_dir, folders[-1], config, policy=previous, beta=size["beta"], seed=r))
         stage(f"3/5 training, round {r}", functools.partial(
-            _train, _round_config(config, steps, previous), list(folders), model_dir, tokenizer))
+            _train, _round_config(config, steps, previous, size["continue_lr"] if r else 1.0), list(folders),
+            model_dir, tokenizer))
         previous = model_dir
     rows = stage("4/5 evaluation on val_unseen", lambda: _evaluate(
         config, val_eps, scenes_dir, paths, {"random": "random", "untrained model": paths["untrained"],
@@ -96,7 +102,7 @@ def run(args) -> int:
     elapsed = time.perf_counter() - began
     peak_rss = _peak_rss_mib()
     report = {"rows": rows, "stage_seconds": stage_times, "rounds": list(size["rounds"]), "beta": size["beta"],
-              "noise": size["noise"],
+              "noise": size["noise"], "continue_lr": size["continue_lr"],
               "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
               "video": video, "loss_plot": loss_png, "size": args.size, "train_episodes": len(train_eps),
               "val_episodes": len(val_eps)}
@@ -124,7 +130,7 @@ def _size(args) -> dict:
             raise UserError(f"--rounds {args.rounds!r}: expected comma-separated step counts, e.g. 300,150") from None
         if not all(v > 0 for v in size["rounds"]):
             raise UserError(f"--rounds {args.rounds!r}: every round needs at least one step")
-    for key in ("beta", "noise"):
+    for key in ("beta", "noise", "continue_lr"):
         if getattr(args, key, None) is not None:
             size[key] = getattr(args, key)
     return size
@@ -139,12 +145,19 @@ def _config(args, size):
     return load_config(path, overrides)
 
 
-def _round_config(config, steps: int, init: str | None):
+def _round_config(config, steps: int, init: str | None, lr_scale: float = 1.0):
     """A training round: its step count, and the previous round's model as the starting point (fresh AdamW
-    state and a fresh warm-up + cosine schedule)."""
+    state and a fresh cosine schedule). lr_scale != 1: the rates are scaled and the warm-up dropped, so a later
+    round continues from the previous model instead of restarting at the full peak rate."""
     import dataclasses
 
     train = dataclasses.replace(config.train, steps=steps, init_checkpoint=init or config.train.init_checkpoint)
+    if lr_scale != 1.0:
+        t = config.train
+        train = dataclasses.replace(train, warmup_ratio=0.0, learning_rate=t.learning_rate * lr_scale,
+                                    vision_learning_rate=t.vision_learning_rate * lr_scale,
+                                    projector_learning_rate=t.projector_learning_rate * lr_scale,
+                                    min_learning_rate=t.min_learning_rate * lr_scale)
     return dataclasses.replace(config, train=train)
 
 

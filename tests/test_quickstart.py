@@ -46,11 +46,24 @@ def test_rounds_chain_models_and_trajectory_folders(tmp_path, monkeypatch):
         ("collect", os.path.basename(out), kw.get("policy", "oracle"), kw.get("noise", 0.0))))
     monkeypatch.setattr(quickstart, "_train", lambda config, folders, out, tok: calls.append(
         ("train", config.train.steps, config.train.init_checkpoint, [os.path.basename(f) for f in folders], out)))
+    rates, real_round_config = [], quickstart._round_config
+
+    def recording_round_config(*a):
+        config = real_round_config(*a)
+        rates.append(config.train)
+        return config
+
+    monkeypatch.setattr(quickstart, "_round_config", recording_round_config)
     row = dict(distance_to_goal=1.0, success=0.5, oracle_success=0.5, spl=0.5, ndtw=0.5, episodes=1)
     monkeypatch.setattr(quickstart, "_evaluate", lambda *a: [{"policy": "trained model", **row}])
     args = argparse.Namespace(out=str(tmp_path), size="small", config=None, seed=0, overrides=[], rounds="3,2",
-                              beta=0.7, noise=0.2)
+                              beta=0.7, noise=0.2, continue_lr=0.25)
     assert quickstart.run(args) == 0
+    # round 0 at the config's rates with its warm-up; round 1 continues at a quarter of them, no warm-up
+    first, second = rates
+    assert first.warmup_ratio > 0 and second.warmup_ratio == 0
+    for key in ("learning_rate", "vision_learning_rate", "projector_learning_rate", "min_learning_rate"):
+        assert getattr(second, key) == pytest.approx(0.25 * getattr(first, key))
     round0 = str(tmp_path / "train_round0")
     assert calls == [("collect", "trajectories", "oracle", 0.0), ("collect", "noisy", "oracle", 0.2),
                      ("train", 3, "", ["trajectories", "noisy"], round0),
@@ -58,6 +71,7 @@ def test_rounds_chain_models_and_trajectory_folders(tmp_path, monkeypatch):
                      ("train", 2, round0, ["trajectories", "noisy", "dagger1"], str(tmp_path / "train"))]
     report = json.loads((tmp_path / "quickstart.json").read_text())
     assert report["rounds"] == [3, 2] and report["beta"] == 0.7 and report["noise"] == 0.2
+    assert report["continue_lr"] == 0.25
 
 
 def test_rounds_beta_and_noise_options():
