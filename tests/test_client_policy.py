@@ -1,5 +1,6 @@
 """PolicyClient against a small in-test websocket server that speaks the protocol (the real server is elsewhere)."""
 
+import importlib.util
 import threading
 import time
 
@@ -99,7 +100,8 @@ def test_open_step_reset_close_info(server):
 
 
 def test_server_errors_raise_with_code_and_field(server):
-    with PolicyClient(server.url, timeout=5.0, rgb_encoding="png") as client:
+    encoding = "raw" if importlib.util.find_spec("PIL") is None else "png"  # Pillow is optional ('[images]')
+    with PolicyClient(server.url, timeout=5.0, rgb_encoding=encoding) as client:
         client.open("go", image_size=(8, 8), intrinsics=np.diag([5.0, 5.0, 1.0]))
         with pytest.raises(ServerError) as err:
             client.step(np.zeros((4, 4, 3), np.uint8))

@@ -1,5 +1,6 @@
 """Policy-server wire format: round trips of every message, arrays/images/depth, and the error cases."""
 
+import importlib.util
 import subprocess
 import sys
 
@@ -149,7 +150,10 @@ def test_array_content_errors():
     with pytest.raises(ProtocolError) as err:
         protocol.decode_image(protocol.encode_image(frame(4, 4)), image_size=[6, 8])
     assert err.value.code == protocol.WRONG_IMAGE_SIZE and err.value.field == "rgb.shape"
-    with pytest.raises(ProtocolError, match="rgb.data: cannot decode jpeg"):
+    # Pillow is optional in the client distribution ('[images]'): without it JPEG/PNG is a clear error too
+    no_pillow = importlib.util.find_spec("PIL") is None
+    with pytest.raises(ProtocolError, match="rgb.encoding: JPEG/PNG needs Pillow" if no_pillow else
+                       "rgb.data: cannot decode jpeg"):
         protocol.decode_image({"encoding": "jpeg", "data": b"not a jpeg"})
     with pytest.raises(ProtocolError, match="depth encoding must be 'raw' or 'png'"):
         protocol.decode_depth({"encoding": "jpeg", "data": b"x"})

@@ -2,6 +2,7 @@
 absurd image_size is bad_field, and JPEG/PNG sizes are read from the file header and refused before any pixel
 is decoded (a decompression bomb). Also the helpers the end-to-end tests in test_serve.py send."""
 
+import importlib.util
 import struct
 import time
 import zlib
@@ -55,21 +56,29 @@ def test_the_pixel_limit_fits_a_raw_rgbd_frame_in_one_message():
     assert OVER[0] * OVER[1] > protocol.MAX_IMAGE_PIXELS > 640 * 480 * 40
 
 
-@pytest.mark.parametrize("data, encoding", [(png_claiming(*OVER), "png"), (jpeg_claiming(*OVER), "jpeg"),
-                                            (jpeg_claiming(60000, 60000), "jpeg"),
-                                            (png_claiming(100000, 100000), "png")])
-def test_oversize_images_are_refused_from_the_header(data, encoding):
+# Decoding JPEG/PNG needs Pillow, optional in the client distribution ('[images]'; .ci/run installs it).
+needs_pillow = pytest.mark.skipif(importlib.util.find_spec("PIL") is None,
+                                  reason="JPEG/PNG decoding needs Pillow (the client's '[images]' extra)")
+
+
+@needs_pillow
+@pytest.mark.parametrize("size, encoding", [(OVER, "png"), (OVER, "jpeg"), ((60000, 60000), "jpeg"),
+                                            ((100000, 100000), "png")])
+def test_oversize_images_are_refused_from_the_header(size, encoding):
+    data = (png_claiming if encoding == "png" else jpeg_claiming)(*size)
     started = time.perf_counter()
     raises(protocol.TOO_LARGE, "step.rgb.data", protocol.decode_image, packed(data, encoding), "step.rgb", (96, 128))
     raises(protocol.TOO_LARGE, "rgb.data", protocol.decode_image, packed(data, encoding))  # no session size
     assert time.perf_counter() - started < 1.0  # nothing was decoded (a 4000 x 4000 decode alone takes longer)
 
 
+@needs_pillow
 def test_oversize_depth_is_refused_from_the_header():
     raises(protocol.TOO_LARGE, "step.depth.data", protocol.decode_depth, packed(png_claiming(*OVER, depth=True),
                                                                                  "png"), "step.depth", (96, 128))
 
 
+@needs_pillow
 def test_a_header_of_the_wrong_size_is_refused_before_decoding():
     # The pixel data is 64 bytes: a decode would fail with bad_field; wrong_image_size means the header decided.
     raises(protocol.WRONG_IMAGE_SIZE, "step.rgb.shape", protocol.decode_image, packed(png_claiming(200, 300), "png"),
@@ -81,6 +90,7 @@ def test_a_header_of_the_wrong_size_is_refused_before_decoding():
            "step.rgb", (96, 128))
 
 
+@needs_pillow
 def test_good_files_still_decode():
     rgb = np.random.default_rng(1).integers(0, 256, (96, 128, 3), dtype=np.uint8)
     np.testing.assert_array_equal(protocol.decode_image(protocol.encode_image(rgb, "png"), "rgb", (96, 128)), rgb)
