@@ -30,6 +30,7 @@ from streamvln_jax.convert.converter import _set_path, _spec_shapes, convert, pl
 from streamvln_jax.convert.mapping import LAYOUTS, PREFIXES, detect_layout
 from streamvln_jax.convert.reference import rel_err
 from streamvln_jax.convert.source import infer_model_config, open_source
+from streamvln_jax.convert.tiny_writer import write_tiny_checkpoint
 from streamvln_jax.errors import UserError
 from streamvln_jax.text.tokenizer import build_qwen2_tokenizer
 
@@ -190,6 +191,20 @@ def test_make_tiny_writes_transformers_names_and_the_same_weights(layout, tmp_pa
         assert names == {info.name for info in open_source(tmp_path / "resaved").tensors.values()}
     ours, llava = M.load_pretrained(tmp_path / f"{layout}-jax")[1], M.load_pretrained(tmp_path / "llava-jax")[1]
     assert jax.tree.all(jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), np.asarray(y)), ours, llava))
+
+
+@pytest.mark.parametrize("layout, fixtures", [("hf_legacy", ("4.57.1/save_pretrained", "4.45.2/save_pretrained")),
+                                              ("hf4_state_dict", ("4.57.1/state_dict",))])
+def test_make_tiny_transformers_4_layouts_have_the_names_transformers_4_wrote(layout, fixtures, tmp_path):
+    """transformers 5 cannot write these two, so make-tiny writes them with numpy: its tensor names, layer
+    indices aside, are exactly the ones those transformers 4 versions wrote (tests/data)."""
+    def names(folder: Path) -> set[str]:
+        return {re.sub(r"\.\d+\.", ".N.", info.name) for info in open_source(folder).tensors.values()}
+
+    write_tiny_checkpoint(tmp_path / layout, layout=layout, tokenizer=False)
+    for case in fixtures:
+        version, sub = case.split("/")
+        assert names(tmp_path / layout) == names(DATA / f"transformers_{version}" / sub), case
 
 
 # ------------------------------------------------------------------------------------------------------
