@@ -3,6 +3,7 @@ runner's imperative loop over the same agent in-process; it resumes; it shards l
 JAX-free and Python 3.9 compatible."""
 
 import ast
+import dataclasses
 import json
 import os
 import subprocess
@@ -47,7 +48,7 @@ def worker_args(dataset, out, *extra):
     return ["--episodes", os.path.join(dataset, "episodes", "{split}", "{split}.json.gz"), "--split", "val_unseen",
             "--sim", "gridworld", "--scenes", os.path.join(dataset, "scenes"), "--sim-config",
             "configs/sim/tiny.yaml", *[a for o in SIM_OVERRIDES for a in ("--set", o)], "--out", out, "--quiet",
-            *extra]
+            "--timeout", "600", *extra]  # the first step compiles the server's batch: over 120 s on a loaded machine
 
 
 class RowZeroPolicy:
@@ -157,10 +158,10 @@ REAL_VAL_SEEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "
                              "r2r_vlnce_v1-3", "val_seen")
 
 
-def test_habitat_adapter_through_the_real_server_on_real_r2r_episodes(agent, monkeypatch):
+def test_habitat_adapter_through_the_real_server_on_real_r2r_episodes(agent, monkeypatch, tmp_path):
     """The real HabitatAdapter (over tests/fake_habitat) and the real server: actions applied as habitat
-    applies them, our metrics equal habitat's measures; an instruction over agent.max_instruction_tokens is
-    cut and flagged, never refused."""
+    applies them, our metrics equal habitat's measures, the worker's main writes the same record; an instruction
+    over agent.max_instruction_tokens is cut, flagged in its results line, never refused."""
     if not os.path.isdir(REAL_VAL_SEEN):
         pytest.skip(f"the real R2R-CE val_seen split is not at {REAL_VAL_SEEN} (see shared/real/README.md)")
     monkeypatch.syspath_prepend(os.path.join(os.path.dirname(os.path.abspath(__file__)), "fake_habitat"))
@@ -169,9 +170,11 @@ def test_habitat_adapter_through_the_real_server_on_real_r2r_episodes(agent, mon
     sim = worker.HabitatAdapter(episodes, path, "val_seen", None, None, "R2RVLN-v1", True, max_steps=24)
     from streamvln_jax.client.policy_client import PolicyClient
 
+    records = []
     with BackgroundServer(PolicyServer(agent, "tiny")) as server, PolicyClient(server.url, timeout=300) as client:
         for episode in episodes:
             record = worker.run_episode(client, sim, episode)
+            records.append(record)
             assert record["steps"] == 24 and set(record["actions"]) <= {1, 2, 3}  # never_stop: the step limit
             start = np.asarray(episode.start_position)
             end = np.asarray(sim.env.sim.get_agent_state().position, np.float64)
@@ -182,10 +185,19 @@ def test_habitat_adapter_through_the_real_server_on_real_r2r_episodes(agent, mon
             for key in ("distance_to_goal", "success", "spl"):
                 assert record["metrics"][key] == pytest.approx(measures[key], abs=1e-5), key
             assert record["metrics"]["success"] == 0.0  # no STOP, no success
+        # The worker's main end to end (fake habitat, this server) gives the same record (its resume after a
+        # kill: the first test here with this server, test_worker_habitat with a SIGKILL).
+        out = str(tmp_path / "results")
+        assert worker.main(["--episodes", os.path.join(REAL_VAL_SEEN, "{split}.json.gz"), "--split", "val_seen",
+                            "--server", server.url, "--out", out, "--max-episodes", "1", "--max-steps", "24",
+                            "--reconnect", "0", "--quiet"]) == 0
+        assert_same_records(worker.read_results(out), records[:1])
         long_text = " ".join(["walk past the red sofa and stop at the door."] * 60)  # ~600 words
-        client.reset(long_text)
-        assert client.instruction_truncated
-        assert len(client.step(np.zeros((480, 640, 3), np.uint8))["actions"]) >= 1
+        short = worker.HabitatAdapter(episodes[:1], path, "val_seen", None, None, "R2RVLN-v1", True, max_steps=4)
+        record = worker.run_episode(client, short, dataclasses.replace(episodes[0], instruction=long_text))
+        short.close()
+        assert client.instruction_truncated and record["steps"] == 4
+        assert record["instruction_truncated"] and "instruction_truncated" not in records[0]  # the results line
         client.reset(episodes[0].instruction)
         cut, truncated = agent.fit_instruction(episodes[0].instruction)
         assert client.instruction_truncated == truncated
