@@ -6,7 +6,7 @@ import functools
 
 import numpy as np
 
-from streamvln_jax.config import load_config
+from streamvln_jax import testing
 from streamvln_jax.data import trajectories
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 
@@ -34,7 +34,8 @@ def tiny_tokenizer():
 
 
 def tiny_config(*overrides: str):
-    return load_config(None, [*TINY_OVERRIDES, *overrides])
+    """The one tiny config (streamvln_jax.testing) with the short windows and small frames above."""
+    return testing.tiny_config(*TINY_OVERRIDES, *overrides)
 
 
 def solid_frames(num: int, height: int = 24, width: int = 32, seed: int = 0) -> list[np.ndarray]:
