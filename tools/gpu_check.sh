@@ -16,7 +16,7 @@
 #                                              (only with time left in the 8 minutes)
 # Then tools/gpu_report.py merges the step JSONs. Put the table in docs/benchmarks_gpu.md with the device named.
 set -u
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/.." || exit 2
 OUT=${1:-runs/gpu_check}
 mkdir -p "$OUT"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # each step is its own process; let XLA take what it needs
