@@ -17,6 +17,37 @@ except ModuleNotFoundError:  # the client distribution's Python 3.9 venv (.ci/ru
 if jax is not None:
     jax.config.update("jax_default_matmul_precision", "highest")
 
+# One persistent compilation cache per test session, shared by the pytest-xdist workers and every subprocess that
+# inherits the environment (the CLIs, the launch scripts' and multi-process training's processes): a program that
+# several test modules or processes compile (the same HLO, jaxlib, XLA flags, devices and compile options: JAX's
+# cache key) is compiled once and loaded after. The folder is new per session and removed at its end, so nothing
+# is carried between sessions. A hit still counts in the no-recompile tests: JAX times the cache lookup as
+# "/jax/core/compile/backend_compile_duration" (jax/_src/interpreters/pxla.py, _cached_compilation).
+_OWN_CACHE = []  # the folder this process made (the controller, or a run without workers)
+
+
+def pytest_configure(config):
+    if jax is None or os.environ.get("STREAMVLN_TEST_JAX_CACHE") == "off":  # "off": every program compiles
+        return
+    if "STREAMVLN_TEST_JAX_CACHE" not in os.environ:  # pytest-xdist's workers inherit the controller's folder
+        import tempfile
+
+        folder = tempfile.mkdtemp(prefix="streamvln_jax_cache_")
+        _OWN_CACHE.append(folder)
+        os.environ.update(STREAMVLN_TEST_JAX_CACHE=folder, JAX_COMPILATION_CACHE_DIR=folder,
+                          JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                          JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
+    jax.config.update("jax_compilation_cache_dir", os.environ["STREAMVLN_TEST_JAX_CACHE"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+
+def pytest_unconfigure(config):
+    import shutil
+
+    for folder in _OWN_CACHE:
+        shutil.rmtree(folder, ignore_errors=True)
+
 
 if jax is not None:
     import gc

@@ -1,6 +1,7 @@
 """Shared by the multi-process training tests: real GridWorld-CE trajectories (made once per session with the
 CLI, as a user would), the tiny config of those runs, and a JAX compilation cache shared by every run of the
-session (the runs compile the same programs; only the first pays)."""
+session (tests/conftest.py's folder, shared with the other workers; the runs compile the same programs; only the
+first pays)."""
 
 from __future__ import annotations
 
@@ -49,7 +50,8 @@ def gridworld_data(tmp_path_factory) -> tuple[str, str]:
 def run_env(tmp_path_factory, **extra: str) -> dict:
     """The caller's environment without the test process's device flags, with the session's compilation cache."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
-    env.update(JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.getbasetemp() / "jax_cache"),
+    cache = os.environ.get("STREAMVLN_TEST_JAX_CACHE", str(tmp_path_factory.getbasetemp() / "jax_cache"))
+    env.update(JAX_COMPILATION_CACHE_DIR=cache,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1",
                TOKENIZERS_PARALLELISM="false")
     env.update(extra)
