@@ -1,7 +1,9 @@
 """Window-start lanes (agent.lanes.lane_step): with at most P window starts per turn, every row takes exactly
 the actions (and action logits) it takes with agent_step's whole-batch window starts, when each row sees the same
 frame at the same turn of its own episode (a row that waits sees its frame again next turn); pruning none,
-memory and all; one executable."""
+memory and all; one executable. The agent is test_agent_prefix.py's small one (1 layer, 2-turn windows, 2 memory
+frames, 2 prefill buckets): window starts at turns 0, 2 and 4, the later two with memory, and its lane runs are
+the same programs as that file's reuse runs (one compile per session with the shared compilation cache)."""
 
 import dataclasses
 
@@ -15,21 +17,21 @@ from streamvln_jax.agent import lanes
 from streamvln_jax.config import load_config
 from streamvln_jax.testing import never_stop_head
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
+from test_agent_prefix import CFG as SMALL
+from test_agent_prefix import INSTRUCTIONS
 from test_agent_pruning import K, PRUNE, geometry_for
 
 CFG = load_config("configs/tiny.yaml")
-S = CFG.model.vision.image_size
-INSTRUCTIONS = ["walk past the red sofa and stop at the door.", "turn left into the kitchen and stop.",
-                "go up the stairs and wait by the plant."]
+S = SMALL.model.vision.image_size
 B = len(INSTRUCTIONS)
-TURNS = 10  # window starts at turns 0 and 8 (the second with memory)
+TURNS = 5  # window starts at turns 0, 2 and 4 (the later two with memory)
 LOGIT_TOL = 1e-4  # float32; a P-row prefill vs the B-row one: the same sums, other batch shapes
 
 
 @pytest.fixture(scope="module")
 def setup():
-    tokenizer = build_tiny_tokenizer(INSTRUCTIONS, vocab_size=CFG.model.llm.vocab_size)
-    params = never_stop_head(M.init_params(CFG.model, jax.random.key(0), scale=0.1), tokenizer)
+    tokenizer = build_tiny_tokenizer(INSTRUCTIONS, vocab_size=SMALL.model.llm.vocab_size)
+    params = never_stop_head(M.init_params(SMALL.model, jax.random.key(0), scale=0.1), tokenizer)
     return tokenizer, params
 
 
@@ -37,7 +39,7 @@ def play(setup, start_lanes, pruning):
     """Each row's (actions, action logits) per turn of its episode, waits per row, and the step's compile count."""
     tokenizer, params = setup
     options = dict(PRUNE) if pruning != "none" else {}
-    agent = StreamingAgent(CFG, params, tokenizer, batch_size=B, start_lanes=start_lanes, pruning=pruning,
+    agent = StreamingAgent(SMALL, params, tokenizer, batch_size=B, start_lanes=start_lanes, pruning=pruning,
                            **options)
     state = agent.reset(INSTRUCTIONS)
     step = jax.jit(lanes.lane_step, static_argnums=0, donate_argnums=2)
