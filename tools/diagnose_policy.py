@@ -31,7 +31,9 @@ import sys
 
 import numpy as np
 
-ACTION_NAMES = ("STOP", "FORWARD", "LEFT", "RIGHT")
+from streamvln_jax.vlnce import actions
+
+ACTION_NAMES = tuple(name.removeprefix("TURN ") for name in actions.ACTION_NAMES)  # STOP FORWARD LEFT RIGHT
 MOTION_NAMES = ("none", "forward", "left", "right")
 
 
