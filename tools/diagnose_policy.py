@@ -149,6 +149,7 @@ def teacher_forced(forward, params, samples, tokenizer, config, batch_size: int 
     import jax.numpy as jnp
 
     from streamvln_jax.data.windows import collate
+    from streamvln_jax.text.dialogue import IGNORE_INDEX
     from streamvln_jax.text.tokenizer import action_token_ids, special_ids
 
     action_ids = np.asarray(action_token_ids(tokenizer), np.int32)
@@ -169,7 +170,7 @@ def teacher_forced(forward, params, samples, tokenizer, config, batch_size: int 
                                                       jnp.asarray(action_ids)))
         ce, targets, choice = ce[:real], targets[:real], choice[:real]
         is_action = np.isin(targets, action_ids)
-        supervised = targets != -100
+        supervised = targets != IGNORE_INDEX
         ce_action += float(ce[is_action].sum())
         n_action += int(is_action.sum())
         ce_other += float(ce[supervised & ~is_action].sum())
