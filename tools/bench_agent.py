@@ -335,8 +335,7 @@ class NoCacheJax:
         return hidden[0, length - 1] @ self.head
 
     def encode(self, pixels_u8: np.ndarray) -> np.ndarray:
-        x = (pixels_u8.astype(np.float32) / 255.0 - 0.5) / 0.5
-        return np.asarray(self._encode(self.params, x))
+        return np.asarray(self._encode(self.params, pixels_u8))  # normalised inside encode_frames
 
     def padded(self, n: int) -> int:
         return -(-n // self.bucket) * self.bucket

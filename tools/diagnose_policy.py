@@ -328,7 +328,7 @@ def wall_probe(config, run: str, model_cfg, params, train_scenes, val_scenes, sc
         n, h, w, _ = rgb.shape
         return rgb.reshape(n, g, h // g, g, w // g, 3).mean((2, 4)).reshape(n, -1).astype(np.float64)
 
-    encode = jax.jit(lambda p, x: encode_frames(model_cfg, p, x.astype(jnp.float32) * (2 / 255) - 1))
+    encode = jax.jit(lambda p, x: encode_frames(model_cfg, p, x))  # uint8 frames: normalised inside, as in training
 
     def tokens(rgb):
         return np.concatenate([np.asarray(encode(params, jnp.asarray(rgb[i:i + 64])))
