@@ -5,6 +5,7 @@ first pays)."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import random
@@ -28,8 +29,18 @@ VENV_BIN = os.path.dirname(sys.executable)
 
 
 def gridworld_data(tmp_path_factory) -> tuple[str, str]:
-    """(trajectory folder, tokenizer folder): make-episodes --scenes 3 --episodes-per-scene 3, then collect."""
-    root = tmp_path_factory.getbasetemp() / "gridworld_ce"
+    """(trajectory folder, tokenizer folder): make-episodes --scenes 3 --episodes-per-scene 3, then collect. Made
+    once per session: pytest-xdist's workers share it (their temp folders are subfolders of the session's), the
+    first one to need it builds it under a lock while the other waits."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent
+    with open(base / "gridworld_ce.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        return _build_gridworld_data(base / "gridworld_ce")
+
+
+def _build_gridworld_data(root: Path) -> tuple[str, str]:
     traj, tok = root / "trajectories", root / "tokenizer"
     if (traj / "annotations.json").exists() and (tok / "tokenizer.json").exists():
         return str(traj), str(tok)
