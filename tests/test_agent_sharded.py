@@ -15,6 +15,7 @@ from streamvln_jax.agent.sharding import make_mesh
 from streamvln_jax.config import MeshConfig, load_config
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 from test_agent import count_compilations, frames_for, never_stop
+from test_agent_prefix import CFG as SMALL  # 1 layer, 2-turn windows, 2 memory frames, 2 prefill buckets
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import aot_memory  # noqa: E402
@@ -28,16 +29,16 @@ TOL = 1e-4  # relative L2 of the decision hidden states; float32, only the reduc
 
 def test_sharded_agent_equals_one_device_and_keeps_its_layout():
     assert len(jax.devices()) == 8, "conftest.py provides 8 fake CPU devices"
-    tokenizer = build_tiny_tokenizer(INSTRUCTIONS, vocab_size=CFG.model.llm.vocab_size)
-    params = never_stop(M.init_params(CFG.model, jax.random.key(0), scale=0.1), tokenizer)
+    tokenizer = build_tiny_tokenizer(INSTRUCTIONS, vocab_size=SMALL.model.llm.vocab_size)
+    params = never_stop(M.init_params(SMALL.model, jax.random.key(0), scale=0.1), tokenizer)
     mesh = make_mesh(MESH)
-    one = StreamingAgent(CFG, params, tokenizer, batch_size=4)
-    sharded = StreamingAgent(CFG, params, tokenizer, batch_size=4, mesh=mesh)
+    one = StreamingAgent(SMALL, params, tokenizer, batch_size=4)
+    sharded = StreamingAgent(SMALL, params, tokenizer, batch_size=4, mesh=mesh)
     assert sharded.params["llm"]["layers"]["gate_kernel"].sharding.spec == P(None, None, "tensor")
     s1, s8 = one.reset(INSTRUCTIONS), sharded.reset(INSTRUCTIONS)
     worst = 0.0
     with count_compilations() as compiles:
-        for t in range(10):  # window starts at turns 0 and 8 (the second with memory), later turns between
+        for t in range(4):  # window starts at turns 0 and 2 (the second with memory), later turns 1 and 3
             if t == 2:
                 compiles.clear()  # warm: a window start and a later turn compiled
             s1, a1, aux1 = one.act_with_aux(s1, frames_for(t, 4))
