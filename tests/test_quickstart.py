@@ -22,6 +22,9 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     report = json.loads((out / "quickstart.json").read_text())
     metrics = [json.loads(line) for line in (out / "train" / "metrics.jsonl").read_text().splitlines() if line]
     assert [m["step"] for m in metrics][-1] == quickstart.SIZES["small"]["rounds"][-1]
+    from streamvln_jax.config import load_config
+
+    assert load_config(str(out / "train" / "config.yaml")).train.stop_loss_weight == 5  # the weighted-STOP loss ran
     assert [r["policy"] for r in report["rows"]] == ["random", "untrained model", "trained model", "oracle"]
     assert all(r["episodes"] == report["val_episodes"] > 0 for r in report["rows"])
     assert report["video"] and os.path.exists(report["video"])
