@@ -25,6 +25,10 @@ INSTRUCTIONS = ["walk past the red sofa and stop at the door.", "turn left into 
                 "go up to the table then turn right.", "exit the bedroom and wait by the plant."]
 
 
+# Seconds a client waits for one reply: the first turn compiles, which took over 120 s on a loaded 2-core machine.
+REPLY_TIMEOUT = 600
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     return write_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt")), CFG.model, never_stop=True)
@@ -73,7 +77,7 @@ def run_session(url, index, instruction, turns, results, encoding="raw", latenci
     size = (S, S) if light else IMAGE_SIZE
     cycle = [frame(index, t, size) for t in range(4)] if light else None
     try:
-        with PolicyClient(url, timeout=120, rgb_encoding=encoding) as client:
+        with PolicyClient(url, timeout=REPLY_TIMEOUT, rgb_encoding=encoding) as client:
             client.open(instruction, image_size=size, hfov=79.0)
             got = []
             for turn in range(turns):
@@ -152,7 +156,7 @@ def step_message(session, step, rgb=None, **extra):
 
 
 def test_bad_requests_are_answered_and_other_sessions_keep_working(server):
-    with PolicyClient(server.url, timeout=120) as bystander:
+    with PolicyClient(server.url, timeout=REPLY_TIMEOUT) as bystander:
         bystander.open(INSTRUCTIONS[1], image_size=IMAGE_SIZE)
         bystander_turn = [0]
 
@@ -208,7 +212,7 @@ def test_bad_requests_are_answered_and_other_sessions_keep_working(server):
 
 
 def test_sessions_are_private_to_their_connection(server):
-    with PolicyClient(server.url, timeout=120) as owner:
+    with PolicyClient(server.url, timeout=REPLY_TIMEOUT) as owner:
         session = owner.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
         raw = Raw(server.url)
         expect_error(raw.send(step_message(session, 0)), protocol.UNKNOWN_SESSION, "step.session")
@@ -227,16 +231,16 @@ def wait_for(condition, timeout=10.0):
 
 def test_a_dropped_connection_frees_its_session_and_the_row_is_reused(server):
     sessions = server.server.sessions
-    with PolicyClient(server.url, timeout=120) as keeper:
+    with PolicyClient(server.url, timeout=REPLY_TIMEOUT) as keeper:
         keeper.open(INSTRUCTIONS[1], image_size=IMAGE_SIZE)
         before = sessions.in_use
-        quitter = PolicyClient(server.url, timeout=120)
+        quitter = PolicyClient(server.url, timeout=REPLY_TIMEOUT)
         quitter.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
         quitter.step(frame(0, 0))
         row = next(s.row for s in sessions.open_sessions() if s.id == quitter.session)
         quitter._connection.socket.close()  # mid-episode, no close message, no websocket close handshake
         assert wait_for(lambda: sessions.in_use == before)
-        again = PolicyClient(server.url, timeout=120)
+        again = PolicyClient(server.url, timeout=REPLY_TIMEOUT)
         again.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
         assert next(s.row for s in sessions.open_sessions() if s.id == again.session) == row
         # The reused row starts a fresh episode: the same actions as the dropped session's first turn.
@@ -247,7 +251,7 @@ def test_a_dropped_connection_frees_its_session_and_the_row_is_reused(server):
 
 def test_idle_sessions_time_out(agent):
     with BackgroundServer(PolicyServer(agent, "tiny", idle_timeout_s=0.3)) as background:
-        with PolicyClient(background.url, timeout=120) as client:
+        with PolicyClient(background.url, timeout=REPLY_TIMEOUT) as client:
             client.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
             assert wait_for(lambda: background.server.sessions.in_use == 0, timeout=5.0)
             with pytest.raises(ServerError) as err:
@@ -257,7 +261,7 @@ def test_idle_sessions_time_out(agent):
 
 def test_stop_ends_the_episode_until_reset(server):
     session_table = server.server.sessions
-    with PolicyClient(server.url, timeout=120) as client:
+    with PolicyClient(server.url, timeout=REPLY_TIMEOUT) as client:
         client.open(INSTRUCTIONS[0], image_size=IMAGE_SIZE)
         client.step(frame(0, 0))
         next(s for s in session_table.open_sessions() if s.id == client.session).stopped_at = 0  # as if STOP came
@@ -305,7 +309,7 @@ def test_hostile_inputs_are_answered_and_the_server_keeps_serving(server):
     field, on a connection that stays open, while another session keeps stepping."""
     from test_serve_limits import jpeg_claiming, png_claiming
 
-    with PolicyClient(server.url, timeout=120) as bystander:
+    with PolicyClient(server.url, timeout=REPLY_TIMEOUT) as bystander:
         bystander.open(INSTRUCTIONS[1], image_size=IMAGE_SIZE)
         raw = Raw(server.url)
         huge = msgpack.packb({"type": "info", "id": 11, "pad": b"\0" * protocol.MAX_MESSAGE_BYTES})
@@ -348,7 +352,7 @@ def test_warm_up_leaves_zero_compilations(checkpoint):
         with BackgroundServer(policy_server) as background:
             results = run_concurrently(background.url, 2, 10)  # two rows batched, past the window start at turn 8
             assert all(len(r) == 10 for r in results)
-            with PolicyClient(background.url, timeout=120) as client:
+            with PolicyClient(background.url, timeout=REPLY_TIMEOUT) as client:
                 client.open(INSTRUCTIONS[2], image_size=IMAGE_SIZE)
                 for turn in range(3):
                     client.step(frame(5, turn))
