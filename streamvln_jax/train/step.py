@@ -3,7 +3,8 @@ logits_from_hidden), a chunked float32 cross-entropy, gradient accumulation, Ada
 shardings and a donated state.
 
 Loss normalisation: the summed token cross-entropy over the supervised tokens of the GLOBAL batch (all
-micro-batches, all devices) divided by their count. The official run
+micro-batches, all devices) divided by their count (with train.stop_loss_weight: the weighted sum over the summed
+weights). The official run
 (docs/streamvln_facts.md, "Training hyper-parameters") averaged per micro-batch of 2 windows, divided by the
 accumulation steps and averaged over 32 ranks, which weights a token in a short window more than one in a long window.
 The global token mean is independent of how the batch is split (devices, accumulation), which is what makes the mesh and
@@ -181,7 +182,8 @@ def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: opt
     params = optax.apply_updates(state.params, updates)
     lrs = opt_lib.learning_rates_at(tc, total_steps, state.step)
     metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "lr": lrs["llm"], "lr_vision": lrs["vision"],
-               "supervised_tokens": supervised_count(batch["labels"]), "tokens": jnp.sum(batch["attention_mask"]).astype(jnp.float32)}
+               "supervised_tokens": supervised_count(batch["labels"]),  # the plain count, whatever the weights
+               "tokens": jnp.sum(batch["attention_mask"]).astype(jnp.float32)}
     return TrainState(state.step + 1, params, opt_state), metrics
 
 
