@@ -46,7 +46,9 @@ def load_model_config(path: str | os.PathLike) -> ModelConfig:
 
 def load_pretrained(path: str | os.PathLike, dtype: str | None = None, shardings=None) -> tuple[ModelConfig, dict]:
     """(config, params) of a converted checkpoint; params cast to `dtype` (default the config's param_dtype)
-    and placed with `shardings` (a pytree like params) when given."""
+    and placed with `shardings` (a pytree like params) when given, else on the default device. Not the sharding
+    the checkpoint was saved with: that would tie the arrays to the writer's mesh (a trained and an untrained
+    checkpoint of one model would then compile separate executables of the same program)."""
     import orbax.checkpoint as ocp
 
     cfg = load_model_config(path)
@@ -54,8 +56,9 @@ def load_pretrained(path: str | os.PathLike, dtype: str | None = None, shardings
     if not params_dir.is_dir():
         raise UserError(f"{path}: no {PARAMS_DIR}/ folder in the checkpoint")
     target = abstract_params(cfg, dtype)
-    if shardings is not None:
-        target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), target, shardings)
+    if shardings is None:
+        shardings = jax.tree.map(lambda _: jax.sharding.SingleDeviceSharding(jax.devices()[0]), target)
+    target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), target, shardings)
     with ocp.StandardCheckpointer() as ckpt:
         params = ckpt.restore(params_dir, target)
     if dtype is not None:
