@@ -49,8 +49,8 @@ def test_loss_falls_and_outputs_load(uninterrupted):
     model_cfg, params = load_pretrained(out)  # what eval loads
     assert model_cfg == tiny_config().model
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(params))
-    # on the default device, not the training mesh: eval's programs then serve trained and untrained alike
-    assert {x.sharding for x in jax.tree.leaves(params)} == {jax.sharding.SingleDeviceSharding(jax.devices()[0])}
+    # host arrays, not the training mesh's: eval's programs then serve trained and untrained checkpoints alike
+    assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(params))
     load_tokenizer(out)  # the tokenizer travels with the model
 
 

@@ -37,8 +37,6 @@ class StreamingAgent:
         self.config = dataclasses.replace(config, agent=agent_cfg)
         self.mesh = mesh
         self.params = self._place_params(params)
-        if mesh is None and jax.default_backend() == "cpu":  # measured on CPU only (tools/profile_agent.py)
-            self.params = unstack_layers(self.params)
         self.tokenizer = tokenizer
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -77,9 +75,15 @@ class StreamingAgent:
     # ------------------------------------------------------------------------------------------ sharding
 
     def _place_params(self, params: dict) -> dict:
-        if self.mesh is None or any(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(params)):
-            return params
-        return jax.device_put(params, sharding.param_shardings(self.config.model, self.mesh))
+        """Host or device params -> device arrays: laid out over the mesh, or on the default device (uncommitted,
+        as jnp.asarray places them) with every layer its own array on CPU. Abstract params stay abstract."""
+        abstract = any(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(params))
+        if self.mesh is not None:
+            return params if abstract else jax.device_put(params, sharding.param_shardings(self.config.model,
+                                                                                          self.mesh))
+        if jax.default_backend() == "cpu":  # measured on CPU only (tools/profile_agent.py); sliced on the host
+            params = unstack_layers(params)
+        return params if abstract else jax.device_put(params)
 
     def step_shardings(self) -> dict:
         """jax.jit keyword arguments of the turn: the state's layout kept, actions and aux replicated."""

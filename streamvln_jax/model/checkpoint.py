@@ -7,6 +7,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import yaml
 
 from streamvln_jax.config import ConfigError, ModelConfig, model_config_from_dict, to_dict
@@ -45,10 +46,11 @@ def load_model_config(path: str | os.PathLike) -> ModelConfig:
 
 
 def load_pretrained(path: str | os.PathLike, dtype: str | None = None, shardings=None) -> tuple[ModelConfig, dict]:
-    """(config, params) of a converted checkpoint; params cast to `dtype` (default the config's param_dtype)
-    and placed with `shardings` (a pytree like params) when given, else on the default device. Not the sharding
-    the checkpoint was saved with: that would tie the arrays to the writer's mesh (a trained and an untrained
-    checkpoint of one model would then compile separate executables of the same program)."""
+    """(config, params) of a converted checkpoint; params cast to `dtype` (default the config's param_dtype):
+    global arrays laid out by `shardings` (a pytree like params) when given, else host NumPy arrays for the
+    caller to place (StreamingAgent puts them on its device or mesh). Never the layout the checkpoint was saved
+    with: that ties the arrays to the writer's mesh, which this machine may not have, and a trained and an
+    untrained checkpoint of one model would compile separate executables of the same program."""
     import orbax.checkpoint as ocp
 
     cfg = load_model_config(path)
@@ -57,8 +59,9 @@ def load_pretrained(path: str | os.PathLike, dtype: str | None = None, shardings
         raise UserError(f"{path}: no {PARAMS_DIR}/ folder in the checkpoint")
     target = abstract_params(cfg, dtype)
     if shardings is None:
-        shardings = jax.tree.map(lambda _: jax.sharding.SingleDeviceSharding(jax.devices()[0]), target)
-    target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), target, shardings)
+        target = jax.tree.map(lambda a: np.empty(a.shape, a.dtype), target)  # restores as NumPy
+    else:
+        target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), target, shardings)
     with ocp.StandardCheckpointer() as ckpt:
         params = ckpt.restore(params_dir, target)
     if dtype is not None:
