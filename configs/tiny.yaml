@@ -17,6 +17,12 @@ agent:
   cache_capacity: 1024
   frame_store_capacity: 64
   max_instruction_tokens: 96
+  # One prefill length and one cache prefix (the 7B defaults are 4 and 4): at this size every bucket is a branch
+  # that costs compile time and saves no measurable run time on a CPU (the tiny agent's turn compiles in 4.7 s
+  # instead of 11.5 s). tests/test_agent.py and tests/test_agent_pruning.py run the buckets and check them
+  # against the full computation.
+  prefill_buckets: 1
+  slot_buckets: 1
 sim:
   height: 112
   width: 112

@@ -120,6 +120,10 @@ class AgentConfig:
     # The window-start prefill runs at the shortest of this many fixed chunk lengths that holds its kept tokens
     # (pruned and absent memory tokens compacted away); 1 = always the full length. docs/pruning.md
     prefill_buckets: int = 4
+    # Attention over the cache runs over the shortest of 1/n, 2/n, ..., n/n of agent.cache_capacity that holds
+    # every row's filled slots (n = slot_buckets; 1 = always the whole cache): a turn early in a window does not
+    # attend over the empty rest. Each bucket is a branch XLA compiles (docs/benchmarks_agent.md).
+    slot_buckets: int = 4
     # Window-start lanes (agent/lanes.py): at most max(start_lanes) rows prefill a window start per turn, into a
     # small fresh cache inserted into their rows, at the smallest of these counts that holds the turn's starters;
     # the other starters wait a turn. () = every starter at once over the whole batch (agent_step as is).

@@ -95,7 +95,9 @@ _full_hidden = jax.jit(lambda p, e, m: M.decoder_hidden(CFG.model, p, e, m))
 def test_cached_turns_equal_full_recomputation_across_windows(params, tokenizer, passes, monkeypatch):
     if passes:  # 32-token prefill passes (agent.turn.sub_chunk), as a large batch runs its window starts
         monkeypatch.setattr(agent_turn, "PREFILL_TOKENS", 64)
-    agent = StreamingAgent(CFG, params, tokenizer, batch_size=2)
+    # the 7B defaults' bucketed window-start prefill and cache prefixes (configs/tiny.yaml has one of each)
+    agent = StreamingAgent(CFG, params, tokenizer, batch_size=2, prefill_buckets=4, slot_buckets=4)
+    assert agent_turn.slot_buckets(agent.static) == (256, 512, 768, 1024)
     assert (agent_turn.sub_chunk(agent.static, agent.static.start_chunk) < agent.static.start_chunk) == passes
     state = agent.reset(INSTRUCTIONS)
     turns = 20  # windows start at turns 0, 8 and 16: two boundaries
@@ -229,6 +231,9 @@ def test_bad_inputs_give_clear_errors(params, tokenizer):
         StreamingAgent(CFG, params, tokenizer, batch_size=1, windows=3)
     with pytest.raises(ValueError, match="agent.cache_capacity=256 is too small"):
         StreamingAgent(CFG, params, tokenizer, batch_size=1, cache_capacity=256)
+    for key in ("prefill_buckets", "slot_buckets"):
+        with pytest.raises(ValueError, match=f"agent.{key} must be in"):
+            StreamingAgent(CFG, params, tokenizer, batch_size=1, **{key: 0})
 
 
 def test_rows_not_stepped_keep_their_state(params, tokenizer):

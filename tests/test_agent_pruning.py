@@ -27,7 +27,9 @@ INSTRUCTION = "walk past the red sofa and stop at the door."
 TOL = 1e-4  # relative L2 of decision hidden states, float32
 FX, FY, CX, CY = intrinsics_values(S, S, 79.0)
 K = np.array([[FX, 0, CX, 0], [0, FY, CY, 0], [0, 0, 1, 0], [0, 0, 0, 1]], np.float32)
-PRUNE = dict(voxel_size=0.5, prune_threshold=0.25)
+# pruned memory tokens compacted away at the window start (prefill_buckets=4, the 7B default; configs/tiny.yaml
+# has one full-length chunk, where they are masked in place: see the next test)
+PRUNE = dict(voxel_size=0.5, prune_threshold=0.25, prefill_buckets=4)
 
 
 @pytest.fixture(scope="module")
@@ -192,9 +194,9 @@ def test_compacted_window_start_equals_the_full_length_chunk(tokenizer):
     short chunks are covered by test_agent.py's comparison with full recomputation.)"""
     model_cfg = model_with_layers(2)
     params = never_stop(M.init_params(model_cfg, jax.random.key(3), scale=0.1), tokenizer)
-    options = dict(pruning="memory", prune_stride=4, **PRUNE)
-    _, short = run_agent(params, tokenizer, model_cfg, 10, prefill_buckets=4, **options)
-    _, full = run_agent(params, tokenizer, model_cfg, 10, prefill_buckets=1, **options)
+    options = dict(PRUNE, pruning="memory", prune_stride=4)
+    _, short = run_agent(params, tokenizer, model_cfg, 10, **options)
+    _, full = run_agent(params, tokenizer, model_cfg, 10, **{**options, "prefill_buckets": 1})
     for a, b in zip(short, full):
         assert a["actions"] == b["actions"]
         assert relative_error(a["hidden"], b["hidden"]) < TOL

@@ -11,7 +11,7 @@ from streamvln_jax.eval import refill, rollout, runner
 from streamvln_jax.sim.gridenv import GridEnv
 from test_eval_rollout import assert_same
 
-PRUNE = ["agent.voxel_size=0.5", "agent.prefill_buckets=1"]  # as tests/test_eval_rollout_pruning.py
+PRUNE = ["agent.voxel_size=0.5"]  # as tests/test_eval_rollout_pruning.py
 
 
 def setup(spec, overrides, batch_size, records_per_call):

@@ -14,9 +14,9 @@ from streamvln_jax.eval import policies, rollout, runner
 from streamvln_jax.sim.gridenv import GridEnv
 
 TURNS = 9  # turn 8 starts the second window, with 8 memory frames
-# 0.5 m voxels prune at the tiny 112 px frames; one prefill length (no compaction buckets) keeps the compile short
-# (compaction is the agent's own tests' business: tests/test_agent_pruning.py)
-PRUNE = ["sim.max_steps=36", "agent.voxel_size=0.5", "agent.prefill_buckets=1"]
+# 0.5 m voxels prune at the tiny 112 px frames (configs/tiny.yaml runs one prefill length: compaction is the
+# agent's own tests' business, tests/test_agent_pruning.py)
+PRUNE = ["sim.max_steps=36", "agent.voxel_size=0.5"]
 DEPTH_TOL = 2e-6  # relative: the same float32 render, in the rollout's program or in GridEnv's step
 
 

@@ -14,7 +14,8 @@ from test_agent_pruning import CFG, INSTRUCTION, K, MEM, S, frame_for, geometry_
 from streamvln_jax.testing import write_tiny_checkpoint
 
 TURNS = 10  # the window start at turn 8 prunes its memory frames
-OVERRIDES = ["agent.pruning=memory", "agent.voxel_size=0.5", "agent.prune_threshold=0.25"]
+# prefill_buckets=4 (the 7B default; configs/tiny.yaml has 1): pruned memory tokens get no cache slot
+OVERRIDES = ["agent.pruning=memory", "agent.voxel_size=0.5", "agent.prune_threshold=0.25", "agent.prefill_buckets=4"]
 
 
 @pytest.fixture(scope="module")

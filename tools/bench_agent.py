@@ -67,7 +67,8 @@ def mid_config(layers: int, image_size: int):
     llm = ["hidden_size=896", "intermediate_size=4864", f"num_layers={layers}", "num_heads=14", "num_kv_heads=2",
            "head_dim=64", "vocab_size=1024", "rope_theta=1000000.0", "rms_norm_eps=1e-6"]
     overrides = [f"model.vision.{x}" for x in v] + [f"model.llm.{x}" for x in llm]
-    overrides += ["agent.frame_store_capacity=64", "agent.max_instruction_tokens=64"]
+    overrides += ["agent.frame_store_capacity=64", "agent.max_instruction_tokens=64",
+                  "agent.prefill_buckets=4", "agent.slot_buckets=4"]  # the 7B defaults (tiny.yaml has 1 and 1)
     cfg = load_config(ROOT / "configs" / "tiny.yaml", overrides)
     return load_config(ROOT / "configs" / "tiny.yaml", overrides + [f"agent.cache_capacity={cache_slots(cfg)}"])
 

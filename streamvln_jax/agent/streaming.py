@@ -227,8 +227,9 @@ def _agent_config(base: AgentConfig, options: dict) -> AgentConfig:
         raise ValueError(f"agent.depth_reduce must be one of {REDUCTIONS}, got {cfg.depth_reduce!r}")
     if cfg.pruning != "none" and not (cfg.voxel_size > 0 and cfg.prune_stride >= 1 and 0 <= cfg.prune_threshold <= 1):
         raise ValueError("agent.voxel_size must be > 0, agent.prune_stride >= 1 and agent.prune_threshold in [0, 1]")
-    if not 1 <= cfg.prefill_buckets <= 16:
-        raise ValueError(f"agent.prefill_buckets must be in [1, 16], got {cfg.prefill_buckets}")
+    for key in ("prefill_buckets", "slot_buckets"):
+        if not 1 <= getattr(cfg, key) <= 16:
+            raise ValueError(f"agent.{key} must be in [1, 16], got {getattr(cfg, key)}")
     return cfg
 
 

@@ -116,14 +116,11 @@ def visual_slots(st: AgentStatic, vidx: jax.Array, base: jax.Array, num_visual: 
     return jnp.full((b, num_visual), -1, jnp.int32).at[jnp.arange(b)[:, None], where].set(slot, mode="drop")
 
 
-SLOT_BUCKETS = 4
-
-
 def slot_buckets(st: AgentStatic) -> tuple[int, ...]:
-    """The cache prefixes attention may run over: 1/n, 2/n, ..., n/n of the capacity (n = SLOT_BUCKETS), so a turn
-    early in a window does not attend over the empty rest of the cache."""
-    cap = st.agent.cache_capacity
-    return tuple(sorted({-(-k * cap // SLOT_BUCKETS) for k in range(1, SLOT_BUCKETS + 1)}))
+    """The cache prefixes attention may run over: 1/n, 2/n, ..., n/n of the capacity (n = agent.slot_buckets), so
+    a turn early in a window does not attend over the empty rest of the cache."""
+    cap, n = st.agent.cache_capacity, st.agent.slot_buckets
+    return tuple(sorted({-(-k * cap // n) for k in range(1, n + 1)}))
 
 
 def chunk_lengths(st: AgentStatic, out_len: int) -> tuple[int, ...]:
