@@ -232,14 +232,13 @@ def _collect(episodes, scenes_dir: str, out: str, config, policy: str = "oracle"
 def _untrained(out: str, config, tokenizer) -> None:
     import os
 
-    import jax
-
-    from streamvln_jax.model import init_params, save_pretrained
+    from streamvln_jax.model import save_pretrained
+    from streamvln_jax.train.step import host_init_params
 
     if os.path.exists(os.path.join(out, "model.yaml")):
         return
-    # The same initialisation the trainer starts from (train.seed), so "untrained" is the run's step 0.
-    save_pretrained(out, config.model, init_params(config.model, jax.random.key(config.train.seed)))
+    # The trainer's own initialisation (train.seed), so "untrained" is the run's step 0.
+    save_pretrained(out, config.model, host_init_params(config.model, config.train.seed, config.model.param_dtype))
     tokenizer.save_pretrained(out)
 
 

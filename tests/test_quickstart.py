@@ -4,6 +4,8 @@ import argparse
 import json
 import os
 
+import jax
+import numpy as np
 import pytest
 
 from streamvln_jax import quickstart
@@ -24,7 +26,15 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     assert [m["step"] for m in metrics][-1] == quickstart.SIZES["small"]["rounds"][-1]
     from streamvln_jax.config import load_config
 
-    assert load_config(str(out / "train" / "config.yaml")).train.stop_loss_weight == 5  # the weighted-STOP loss ran
+    config = load_config(str(out / "train" / "config.yaml"))
+    assert config.train.stop_loss_weight == 5  # the weighted-STOP loss ran
+    # "untrained model" is the weights training started from
+    from streamvln_jax.model import load_pretrained
+    from streamvln_jax.train.step import host_init_params
+
+    _, untrained = load_pretrained(out / "untrained")
+    start = host_init_params(config.model, config.train.seed, config.train.master_dtype)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(untrained), jax.tree.leaves(start)))
     assert [r["policy"] for r in report["rows"]] == ["random", "untrained model", "trained model", "oracle"]
     assert all(r["episodes"] == report["val_episodes"] > 0 for r in report["rows"])
     assert report["video"] and os.path.exists(report["video"])
