@@ -31,7 +31,7 @@ SIZES = {
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
     parser.add_argument("--size", choices=sorted(SIZES), default="default",
-                        help="default: the README run (~15 min on 2 cores); small: a smoke run")
+                        help="default: the README run (~10 min on 2 cores); small: a smoke run")
     parser.add_argument("--config", default=None, help="model/training config (default: configs/tiny.yaml values)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rounds", default=None,
