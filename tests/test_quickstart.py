@@ -9,7 +9,10 @@ import numpy as np
 import pytest
 
 from streamvln_jax import quickstart
+from streamvln_jax.config import load_config
 from streamvln_jax.errors import UserError
+from streamvln_jax.model import load_pretrained
+from streamvln_jax.train.step import host_init_params
 
 
 def test_quickstart_small_end_to_end(tmp_path, capsys):
@@ -24,14 +27,9 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     report = json.loads((out / "quickstart.json").read_text())
     metrics = [json.loads(line) for line in (out / "train" / "metrics.jsonl").read_text().splitlines() if line]
     assert [m["step"] for m in metrics][-1] == quickstart.SIZES["small"]["rounds"][-1]
-    from streamvln_jax.config import load_config
-
     config = load_config(str(out / "train" / "config.yaml"))
     assert config.train.stop_loss_weight == 5  # the weighted-STOP loss ran
     # "untrained model" is the weights training started from
-    from streamvln_jax.model import load_pretrained
-    from streamvln_jax.train.step import host_init_params
-
     _, untrained = load_pretrained(out / "untrained")
     start = host_init_params(config.model, config.train.seed, config.train.master_dtype)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(untrained), jax.tree.leaves(start)))
@@ -110,8 +108,6 @@ def _diagnose_module():
 def test_diagnose_reads_actions_back_from_simulator_poses():
     """The label-alignment check of tools/diagnose_policy.py classifies the camera motion between the poses the
     simulator gives for a known action sequence, a blocked FORWARD (no motion) included."""
-    import numpy as np
-
     from streamvln_jax.sim import geometry
 
     diagnose = _diagnose_module()
