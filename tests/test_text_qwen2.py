@@ -272,3 +272,44 @@ def test_every_real_instruction_keeps_a_reusable_prefix(tok, style):
                                            "MOVE FORWARD (↑) by 25 centimeters, or STOP.")
         suffixes = [len(v) - len(prefix) for row in start_variants(tok, instruction, style) for v in row]
         assert max(suffixes) <= layout.start_suffix, (instruction, max(suffixes), layout.start_suffix)
+
+
+def _transformers4_folder(folder: Path) -> Path:
+    """vocab.json + merges.txt + the tokenizer_config.json transformers 4 writes for Qwen2Tokenizer (no
+    tokenizer.json), with the five added tokens of docs/streamvln_facts.md, "Special tokens"."""
+    folder.mkdir()
+    for name in ("vocab.json", "merges.txt"):
+        (folder / name).write_bytes((FILES / name).read_bytes())
+    added = {str(i): {"content": t, "lstrip": False, "normalized": False, "rstrip": False, "single_word": False,
+                      "special": True} for t, i in SPECIALS.items()}
+    config = {"tokenizer_class": "Qwen2Tokenizer", "added_tokens_decoder": added, "bos_token": None,
+              "eos_token": "<|im_end|>", "pad_token": "<|endoftext|>", "unk_token": None, "errors": "replace",
+              "additional_special_tokens": ["<|im_start|>", "<|im_end|>"], "clean_up_tokenization_spaces": False,
+              "model_max_length": 32768, "split_special_tokens": False}
+    (folder / "tokenizer_config.json").write_text(json.dumps(config))
+    return folder
+
+
+def test_both_loaders_read_the_same_tokenizer(tok, tmp_path):
+    """load_tokenizer reads a tokenizer.json itself (TokenizerFile, no transformers import) and hands a folder
+    without one (vocab.json + merges.txt + a transformers 4 tokenizer_config.json) to transformers' AutoTokenizer.
+    Both equal transformers' own load of the folder with tokenizer.json: ids of every real val_seen instruction
+    and of a whole dialogue, decoded text, special ids, vocabulary size."""
+    from transformers import AutoTokenizer
+
+    from streamvln_jax.text.tokenizer import TokenizerFile
+
+    assert isinstance(tok, TokenizerFile)
+    hf = AutoTokenizer.from_pretrained(tok.folder, local_files_only=True)
+    legacy = load_tokenizer(_transformers4_folder(tmp_path / "hf4"))
+    assert not isinstance(legacy, TokenizerFile)
+    dialogue = ("<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\nWalk past the sofa , "
+                "then don't stop ! <memory> you can see <image>.<|im_end|>\n<|im_start|>assistant\n↑↑←STOP<|im_end|>\n")
+    texts = [*_val_seen_instructions(), dialogue, "  Café\u0301 2nd →→ \n\n", ""]
+    for other in (hf, legacy):
+        assert [other.encode(t, add_special_tokens=False) for t in texts] == \
+            [tok.encode(t, add_special_tokens=False) for t in texts]
+        assert special_ids(other) == special_ids(tok) and len(other) == len(tok)
+        ids = tok.encode(dialogue, add_special_tokens=False)
+        assert other.decode(ids) == tok.decode(ids) == dialogue
+        assert other.convert_ids_to_tokens(ids) == tok.convert_ids_to_tokens(ids)

@@ -59,3 +59,41 @@ def test_load_tokenizer_errors_name_the_folder(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(UserError, match="empty"):
         load_tokenizer(tmp_path / "empty")
+
+
+def test_tokenizer_file_equals_transformers_and_names_bad_files(tmp_path):
+    """load_tokenizer's own reader of tokenizer.json against transformers' AutoTokenizer on the same folder (the
+    real Qwen2 tokenizer: tests/test_text_qwen2.py), with clean_up_tokenization_spaces on and off (transformers 5
+    ignores it for BPE tokenizers, and so do we); its
+    save_pretrained copies the folder's files; bad files are named."""
+    import json
+
+    from transformers import AutoTokenizer
+
+    folder = tmp_path / "tok"
+    build_tiny_tokenizer(INSTRUCTIONS, vocab_size=600, out_dir=folder)
+    texts = [*INSTRUCTIONS, "Go past the chair , then don't stop ! ok ? it's <image> <|im_end|>\n↑↑STOP", "zq#\t"]
+    config = json.loads((folder / "tokenizer_config.json").read_text())
+    for clean_up in (False, True):
+        (folder / "tokenizer_config.json").write_text(json.dumps({**config, "clean_up_tokenization_spaces": clean_up}))
+        ours, hf = load_tokenizer(folder), AutoTokenizer.from_pretrained(folder, local_files_only=True)
+        for text in texts:
+            ids = ours.encode(text, add_special_tokens=False)
+            assert ids == hf.encode(text, add_special_tokens=False)
+            assert ours.decode(ids) == hf.decode(ids), (clean_up, text)
+        assert (ours.pad_token_id, ours.eos_token_id, ours.unk_token_id, len(ours)) == \
+            (hf.pad_token_id, hf.eos_token_id, hf.unk_token_id, len(hf))
+        assert ours.convert_tokens_to_ids(["<image>", "not-a-token"]) == hf.convert_tokens_to_ids(["<image>", "not-a-token"])
+    ours.save_pretrained(tmp_path / "copy")
+    assert sorted(p.name for p in (tmp_path / "copy").iterdir()) == sorted(p.name for p in folder.iterdir())
+    assert load_tokenizer(tmp_path / "copy").encode(texts[0]) == ours.encode(texts[0])
+
+    (folder / "tokenizer_config.json").write_text(json.dumps({**config, "pad_token": "<pad>"}))
+    with pytest.raises(UserError, match="pad_token '<pad>' is not in"):
+        load_tokenizer(folder)
+    (folder / "tokenizer_config.json").write_text("{")
+    with pytest.raises(UserError, match="tokenizer_config.json: not readable JSON"):
+        load_tokenizer(folder)
+    (folder / "tokenizer.json").write_text("{}")
+    with pytest.raises(UserError, match="tokenizer.json: not a tokenizers file"):
+        load_tokenizer(folder)

@@ -22,9 +22,8 @@ from streamvln_jax.config import ModelConfig
 from streamvln_jax.convert.mapping import Target, targets
 from streamvln_jax.convert.source import CONFIG_FILE, Source, infer_model_config, open_source
 from streamvln_jax.errors import UserError
+from streamvln_jax.text.tokenizer import TOKENIZER_FILES
 
-TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "merges.txt", "special_tokens_map.json",
-                   "added_tokens.json", "chat_template.jinja", "chat_template.json", "generation_config.json")
 # rows beyond the config vocab are sliced off (docs/streamvln_facts.md, "Checkpoint layouts")
 VOCAB_PATHS = (("llm", "embed"), ("llm", "lm_head"))
 DTYPES = ("bfloat16", "float32")

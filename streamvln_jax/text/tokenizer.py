@@ -44,21 +44,110 @@ class SpecialIds(NamedTuple):
     eos: int
 
 
-def load_tokenizer(path: str | os.PathLike):
-    """A transformers fast tokenizer from a local folder (tokenizer.json + tokenizer_config.json); no hub access."""
-    from transformers import AutoTokenizer
+# The files of a checkpoint's tokenizer (a folder may hold any subset; `convert` and `save_pretrained` copy these).
+TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "merges.txt", "special_tokens_map.json",
+                   "added_tokens.json", "chat_template.jinja", "chat_template.json", "generation_config.json")
 
+
+def load_tokenizer(path: str | os.PathLike):
+    """The tokenizer of a local folder; no hub access. With a tokenizer.json (what transformers' fast tokenizers
+    save): a `TokenizerFile`; without one (vocab.json + merges.txt only): transformers' AutoTokenizer."""
     path = os.fspath(path)
     if not os.path.isdir(path):
         raise UserError(f"tokenizer folder not found: {path}")
-    try:
-        tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True, use_fast=True)
-    except (OSError, ValueError) as e:
-        raise UserError(f"{path}: cannot load a tokenizer ({type(e).__name__}: {e})") from None
+    if os.path.isfile(os.path.join(path, "tokenizer.json")):
+        tokenizer = TokenizerFile(path)
+    else:
+        from transformers import AutoTokenizer
+
+        try:
+            tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True, use_fast=True)
+        except (OSError, ValueError) as e:
+            raise UserError(f"{path}: cannot load a tokenizer ({type(e).__name__}: {e})") from None
     for token in (IM_START, IM_END):
         if tokenizer.convert_tokens_to_ids(token) in (None, tokenizer.unk_token_id):
             raise UserError(f"{path}: the tokenizer lacks the Qwen2 special token {token}")
     return tokenizer
+
+
+class TokenizerFile:
+    """A folder's tokenizer.json read with the `tokenizers` library, with the part of transformers' tokenizer
+    interface this project uses: encode, decode, convert_tokens_to_ids / convert_ids_to_tokens, the pad, eos and
+    unk ids (named in tokenizer_config.json or special_tokens_map.json), len() and save_pretrained (copies the
+    folder's tokenizer files). transformers itself loads the same tokenizer.json, but importing it (and torch,
+    when installed) takes ~3 s of every training, eval or serve process; this takes milliseconds.
+    tests/test_text_tokenizer.py checks both give the same ids, text and special ids on the tiny and the real
+    Qwen2 tokenizer."""
+
+    def __init__(self, folder: str):
+        from tokenizers import Tokenizer
+
+        self.folder = folder
+        file = os.path.join(folder, "tokenizer.json")
+        try:
+            self.backend = Tokenizer.from_file(file)
+        except Exception as e:  # tokenizers raises plain Exceptions for malformed files
+            raise UserError(f"{file}: not a tokenizers file ({e})") from None
+        named = {**_read_json(os.path.join(folder, "special_tokens_map.json")),
+                 **_read_json(os.path.join(folder, "tokenizer_config.json"))}
+        self.pad_token_id, self.eos_token_id, self.unk_token_id = (
+            self._named_id(named, key, file) for key in ("pad_token", "eos_token", "unk_token"))
+
+    def _named_id(self, named: dict, key: str, file: str) -> int | None:
+        token = named.get(key)
+        if isinstance(token, dict):  # transformers 4 writes {"content": ..., "lstrip": ...}
+            token = token.get("content")
+        if token is None:
+            return None
+        token_id = self.backend.token_to_id(token)
+        if token_id is None:
+            raise UserError(f"{self.folder}: {key} {token!r} is not in {file}")
+        return token_id
+
+    def __len__(self) -> int:
+        return self.backend.get_vocab_size(with_added_tokens=True)
+
+    def encode(self, text: str, add_special_tokens: bool = True) -> list[int]:
+        return self.backend.encode(text, add_special_tokens=add_special_tokens).ids
+
+    def decode(self, ids, skip_special_tokens: bool = False) -> str:
+        # no clean_up_tokenization_spaces: transformers 5 skips it for BPE, and Qwen2's config turns it off
+        return self.backend.decode(list(ids), skip_special_tokens=skip_special_tokens)
+
+    def convert_tokens_to_ids(self, tokens):
+        if isinstance(tokens, str):
+            token_id = self.backend.token_to_id(tokens)
+            return self.unk_token_id if token_id is None else token_id
+        return [self.convert_tokens_to_ids(t) for t in tokens]
+
+    def convert_ids_to_tokens(self, ids):
+        if isinstance(ids, int):
+            return self.backend.id_to_token(ids)
+        return [self.backend.id_to_token(int(i)) for i in ids]
+
+    def save_pretrained(self, out_dir: str) -> None:
+        import shutil
+
+        os.makedirs(out_dir, exist_ok=True)
+        for name in TOKENIZER_FILES:
+            src, dst = os.path.join(self.folder, name), os.path.join(out_dir, name)
+            if os.path.isfile(src) and not (os.path.exists(dst) and os.path.samefile(src, dst)):
+                shutil.copyfile(src, dst)
+
+
+def _read_json(path: str) -> dict:
+    if not os.path.isfile(path):
+        return {}
+    import json
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path}: not readable JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a JSON object")
+    return data
 
 
 def single_token_id(tokenizer, text: str) -> int:
