@@ -335,10 +335,15 @@ def test_hostile_inputs_are_answered_and_the_server_keeps_serving(server):
 
 def test_warm_up_leaves_zero_compilations(checkpoint):
     """After PolicyServer.warm_up, serving compiles nothing: sessions opening, stepping through a window start,
-    resetting, closing and reopening a row, with and without depth and pose, and a full in-process reset."""
+    resetting, closing and reopening a row, with and without depth and pose, and a full in-process reset.
+    The agent has the module server's shape; clearing JAX's in-memory caches first makes warm_up build every
+    program again (from the session's compilation cache where it holds them: a load, which the listener below
+    would count like a compilation) instead of finding them in memory."""
+    import jax
     from jax import monitoring
 
-    agent = load_agent(checkpoint, "configs/tiny.yaml", [], 3)  # a batch size no other test compiles
+    jax.clear_caches()
+    agent = load_agent(checkpoint, "configs/tiny.yaml", [], MAX_SESSIONS)
     policy_server = PolicyServer(agent, "tiny", batch_window_ms=5.0)
     policy_server.warm_up()
     compiled = []
@@ -358,8 +363,8 @@ def test_warm_up_leaves_zero_compilations(checkpoint):
                     client.step(frame(5, turn))
                 client.reset(INSTRUCTIONS[3])
                 client.step(frame(5, 0), pose=np.eye(4))
-        state = agent.reset(INSTRUCTIONS[:3])
-        agent.act(state, np.zeros((3, S, S, 3), np.uint8))
+        state = agent.reset([INSTRUCTIONS[r % len(INSTRUCTIONS)] for r in range(MAX_SESSIONS)])
+        agent.act(state, np.zeros((MAX_SESSIONS, S, S, 3), np.uint8))
     finally:
         monitoring.unregister_event_duration_listener(listen)
     assert compiled == [], compiled
