@@ -23,6 +23,11 @@ agent:
   # against the full computation.
   prefill_buckets: 1
   slot_buckets: 1
+  # No automatic window-start lanes in `eval` and `serve` (the 7B default is on) for the same reason: each lane
+  # count is another window-start prefill in the program. `eval` of the quickstart's trained model on its 72
+  # val_unseen episodes at batch 8 took 31.3 s with the lanes and 24.1 s without, the same metrics.
+  # agent.start_lanes still turns them on; tests/test_agent_lanes.py and tests/test_eval_refill.py run them.
+  auto_lanes: false
 sim:
   height: 112
   width: 112

@@ -96,8 +96,11 @@ def StreamingAgentStatic():
 def test_default_lanes():
     assert [lanes.default_lanes(b) for b in (1, 2, 8, 32, 64)] == [(), (1, 2), (1, 2, 4), (1, 2, 4, 8),
                                                                    (1, 2, 4, 8, 16)]
-    assert lanes.with_default_lanes(CFG, 32).agent.start_lanes == (1, 2, 4, 8)
-    explicit = dataclasses.replace(CFG, agent=dataclasses.replace(CFG.agent, start_lanes=(2,)))
+    on = load_config("configs/streamvln_7b.yaml")  # the default: automatic lanes
+    assert lanes.with_default_lanes(on, 32).agent.start_lanes == (1, 2, 4, 8)
+    explicit = dataclasses.replace(on, agent=dataclasses.replace(on.agent, start_lanes=(2,)))
     assert lanes.with_default_lanes(explicit, 32).agent.start_lanes == (2,)
-    off = dataclasses.replace(CFG, agent=dataclasses.replace(CFG.agent, auto_lanes=False))
-    assert lanes.with_default_lanes(off, 32).agent.start_lanes == ()
+    assert not CFG.agent.auto_lanes  # configs/tiny.yaml turns them off (each lane count is a prefill to compile)
+    assert lanes.with_default_lanes(CFG, 32).agent.start_lanes == ()
+    tiny_explicit = dataclasses.replace(CFG, agent=dataclasses.replace(CFG.agent, start_lanes=(1, 2)))
+    assert lanes.with_default_lanes(tiny_explicit, 32).agent.start_lanes == (1, 2)

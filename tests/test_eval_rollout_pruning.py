@@ -75,7 +75,8 @@ def test_eval_cli_with_memory_pruning_equals_imperative(tmp_path):
     from streamvln_jax.agent.lanes import with_default_lanes
     from streamvln_jax.eval import refill
 
-    # the CLI's program: episode refill, with the default window-start lanes
+    # the CLI's program: episode refill (configs/tiny.yaml has no default lanes; tests/test_eval_refill.py runs
+    # refill with lanes)
     cli_bundle = runner.build_policy(checkpoint(True), with_default_lanes(tiny_config(*overrides), 2), 2)
     program = refill.RefillRollout(env, cli_bundle.jitted, cli_bundle.params, batch_size=2)
     assert program.compiles == 1
