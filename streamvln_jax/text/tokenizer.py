@@ -75,9 +75,8 @@ class TokenizerFile:
     interface this project uses: encode, decode, convert_tokens_to_ids / convert_ids_to_tokens, the pad, eos and
     unk ids (named in tokenizer_config.json or special_tokens_map.json), len() and save_pretrained (copies the
     folder's tokenizer files). transformers itself loads the same tokenizer.json, but importing it (and torch,
-    when installed) takes ~3 s of every training, eval or serve process; this takes milliseconds.
-    tests/test_text_tokenizer.py checks both give the same ids, text and special ids on the tiny and the real
-    Qwen2 tokenizer."""
+    when installed) took ~3 s of each process here; this takes milliseconds. tests/test_text_tokenizer.py (tiny)
+    and tests/test_text_qwen2.py (the real Qwen2 tokenizer) check both give the same ids, text and special ids."""
 
     def __init__(self, folder: str):
         from tokenizers import Tokenizer
