@@ -53,7 +53,9 @@ def test_sharded_agent_equals_one_device_and_keeps_its_layout():
 
 
 def test_per_device_memory_shrinks_on_the_mesh():
-    cfg = aot_memory.probe_config("configs/tiny.yaml", "float32", ["agent.cache_capacity=4096"])
+    # One layer each: the same turn program with fewer layer bodies to compile.
+    cfg = aot_memory.probe_config("configs/tiny.yaml", "float32", ["agent.cache_capacity=4096", "model.llm.num_layers=1",
+                                                                   "model.vision.num_layers=1"])
     one = aot_memory.agent_turn(cfg, 8)
     sharded = aot_memory.agent_turn(cfg, 8, make_mesh(MESH))
     # Per device: the cache is split 8 ways (rows over data=4, kv heads over tensor=2), the params about 2 ways.

@@ -73,10 +73,14 @@ def test_random_chunk_masks_after_stop_and_is_uniform():
 
 
 def test_tiny_agent_jitted_equals_imperative():
-    """9 turns (36 steps): the window start with memory at turn 8 is included; one batch, one episode per scene."""
+    """12 turns of 3 actions (agent.actions_per_turn other than 4; 36 steps): the window start with memory at turn 8
+    is included; one batch, one episode per scene. (At 4 actions per turn the agent's fixed scan is compared with
+    the imperative loop in tests/test_eval_rollout_pruning.py, and its refill in tests/test_eval_refill.py.)"""
     episodes = [all_episodes()[i] for i in (0, 5)]
-    jitted, reference, _ = run_both(checkpoint(True), ["sim.max_steps=36"], episodes, batch_size=2)
+    jitted, reference, (program, _) = run_both(checkpoint(True), ["sim.max_steps=36", "agent.actions_per_turn=3"],
+                                               episodes, batch_size=2)
     assert_same(jitted, reference)
+    assert program.policy.chunk == 3 and program.turns == rollout.num_turns(36, 3) == 12
     assert all(r["steps"] == 36 for r in jitted)  # never_stop: runs to the step limit
 
 
@@ -93,15 +97,12 @@ def test_num_turns(max_steps, turns):
     assert rollout.num_turns(max_steps) == turns
 
 
-@pytest.mark.parametrize("spec,actions_per_turn,max_steps", [("oracle", 2, 60), ("agent", 3, 30)])
-def test_actions_per_turn_from_the_config(spec, actions_per_turn, max_steps):
-    """agent.actions_per_turn other than 4: turns of that many actions, jitted equal to imperative."""
+def test_oracle_actions_per_turn_from_the_config():
+    """agent.actions_per_turn other than 4 for the oracle (the agent: test_tiny_agent_jitted_equals_imperative):
+    turns of that many actions, jitted equal to imperative."""
     episodes = [all_episodes()[i] for i in (0, 5)]
-    overrides = [f"sim.max_steps={max_steps}", f"agent.actions_per_turn={actions_per_turn}"]
-    jitted, reference, (program, _) = run_both(checkpoint(True) if spec == "agent" else spec, overrides, episodes,
+    jitted, reference, (program, _) = run_both("oracle", ["sim.max_steps=60", "agent.actions_per_turn=2"], episodes,
                                                batch_size=2)
     assert_same(jitted, reference)
-    assert program.policy.chunk == actions_per_turn
-    assert program.turns == rollout.num_turns(max_steps, actions_per_turn) == -(-max_steps // actions_per_turn)
-    if spec == "agent":
-        assert all(r["steps"] == max_steps for r in jitted)  # never_stop: runs to the step limit
+    assert program.policy.chunk == 2
+    assert program.turns == rollout.num_turns(60, 2) == 30
