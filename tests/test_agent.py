@@ -180,16 +180,17 @@ def test_memory_is_bounded_and_store_keeps_uniform_coverage(params, tokenizer):
 
 
 def test_actions_are_valid_with_a_random_model(tokenizer):
-    # An unmodified random model: it emits STOP sometimes; -1 must follow a STOP and nothing else.
+    # An unmodified random model: it emits STOP sometimes; -1 must follow a STOP and nothing else. Batch 2, as
+    # test_no_recompiles_across_episodes_windows_and_row_resets: the same program.
     params = random_params(CFG.model, 1, 0.5)
-    agent = StreamingAgent(CFG, params, tokenizer, batch_size=4)
-    state = agent.reset(INSTRUCTIONS * 2)
-    stopped = np.zeros(4, bool)
+    agent = StreamingAgent(CFG, params, tokenizer, batch_size=2)
+    state = agent.reset(INSTRUCTIONS)
+    stopped = np.zeros(2, bool)
     for t in range(12):
-        state, actions = agent.act(state, frames_for(t, 4))
-        assert actions.shape == (4, 4) and actions.dtype == np.int32
+        state, actions = agent.act(state, frames_for(t, 2))
+        assert actions.shape == (2, 4) and actions.dtype == np.int32
         assert np.isin(actions, [-1, 0, 1, 2, 3]).all()
-        for r in range(4):
+        for r in range(2):
             row = actions[r].tolist()
             if stopped[r]:
                 assert row == [-1] * 4
