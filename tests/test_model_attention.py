@@ -227,10 +227,13 @@ def test_decoder_hidden_declares_its_causal_mask(monkeypatch):
     params = random_params(cfg, 0, 0.1)
     embeds = jax.random.normal(jax.random.key(1), (2, 128, cfg.llm.hidden_size))
     attention_mask = jnp.arange(128)[None, :] < jnp.asarray([[128], [90]])
-    want = decoder_hidden(cfg, params, embeds, attention_mask)
+    def hidden():  # a new function per call: each is traced (and reads the attention choice) anew
+        return jax.jit(lambda p, e, m: decoder_hidden(cfg, p, e, m))(params, embeds, attention_mask)
+
+    want = hidden()
     monkeypatch.setenv(L.ATTENTION_ENV, "tpu_flash")
     with pltpu.force_tpu_interpret_mode():
-        got = decoder_hidden(cfg, params, embeds, attention_mask)
+        got = hidden()
     real = np.asarray(attention_mask)[:, :, None]
     assert rel(np.asarray(got) * real, np.asarray(want) * real) < F32_TOL
 
