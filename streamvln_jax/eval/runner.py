@@ -194,7 +194,7 @@ def write_video(out_dir: str, env, store, episode, record: dict) -> str:
     arrays = core.to_device(store.episode_arrays(episode))
     dev_scene = core.to_device(scene)
     step = jax.jit(core.step, static_argnums=0)
-    state, obs = core.reset(frames_env, dev_scene, arrays)
+    state, obs = jax.jit(core.reset, static_argnums=0)(frames_env, dev_scene, arrays)  # op by op: ~13 s on a CPU
     frames, positions, headings = [np.asarray(obs["rgb"])], [np.asarray(state.position)], [float(state.yaw)]
     for action in record["actions"]:
         state, obs, _ = step(frames_env, dev_scene, arrays, state, action)
