@@ -340,3 +340,24 @@ def save_config(cfg: Config, path: str | os.PathLike) -> None:
 
 def model_config_from_dict(data: dict, where: str = "model config") -> ModelConfig:
     return from_dict(ModelConfig, data, where)
+
+
+def read_json_object(path: str | os.PathLike) -> dict:
+    """A JSON file whose top level is an object (checkpoint and tokenizer configs); a UserError naming the file
+    when it is missing, unreadable, not JSON or not an object."""
+    import json
+
+    from streamvln_jax.errors import UserError
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise UserError(f"{path}: not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"{path}: unreadable ({e})") from None
+    except json.JSONDecodeError as e:
+        raise UserError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a JSON object at the top level")
+    return data

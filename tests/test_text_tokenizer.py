@@ -92,7 +92,7 @@ def test_tokenizer_file_equals_transformers_and_names_bad_files(tmp_path):
     with pytest.raises(UserError, match="pad_token '<pad>' is not in"):
         load_tokenizer(folder)
     (folder / "tokenizer_config.json").write_text("{")
-    with pytest.raises(UserError, match="tokenizer_config.json: not readable JSON"):
+    with pytest.raises(UserError, match="tokenizer_config.json: not valid JSON"):
         load_tokenizer(folder)
     (folder / "tokenizer.json").write_text("{}")
     with pytest.raises(UserError, match="tokenizer.json: not a tokenizers file"):

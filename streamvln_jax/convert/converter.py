@@ -22,7 +22,7 @@ from streamvln_jax.config import ModelConfig
 from streamvln_jax.convert.mapping import Target, targets
 from streamvln_jax.convert.source import CONFIG_FILE, Source, infer_model_config, open_source
 from streamvln_jax.errors import UserError
-from streamvln_jax.text.tokenizer import TOKENIZER_FILES
+from streamvln_jax.text.tokenizer import copy_tokenizer_files
 
 # rows beyond the config vocab are sliced off (docs/streamvln_facts.md, "Checkpoint layouts")
 VOCAB_PATHS = (("llm", "embed"), ("llm", "lm_head"))
@@ -192,14 +192,6 @@ def save_checkpoint(folder: Path, cfg: ModelConfig, params: dict) -> None:
         ckpt.save((folder / PARAMS_DIR).absolute(), args=ocp.args.StandardSave(params))
 
 
-def _copy_tokenizer(src_dir: Path, dst_dir: Path) -> list[str]:
-    copied = []
-    for name in TOKENIZER_FILES:
-        if (src_dir / name).is_file():
-            shutil.copy2(src_dir / name, dst_dir / name)
-            copied.append(name)
-    return copied
-
 
 def _check_destination(src_dir: Path, dst: Path, overwrite: bool) -> None:
     if dst.resolve() == src_dir.resolve():
@@ -255,7 +247,7 @@ def convert(src_dir: str | os.PathLike, dst: str | os.PathLike, dtype: str = "bf
         params = read_params(src, cfg, plan, reads, dtype, progress)
         save_checkpoint(tmp, cfg, params)
         del params
-        copied = _copy_tokenizer(src_dir, tmp)
+        copied = copy_tokenizer_files(src_dir, tmp)
         replace_dir(tmp, dst)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -7,12 +7,11 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import re
 from pathlib import Path
 
-from streamvln_jax.config import LLMConfig, ModelConfig, VisionConfig
+from streamvln_jax.config import LLMConfig, ModelConfig, VisionConfig, read_json_object
 from streamvln_jax.convert.mapping import (
     VISION_PREFIX,
     closest_prefixes,
@@ -55,25 +54,11 @@ class Source:
         return self.tensors[llava_name].shape
 
 
-def _read_json(path: Path) -> dict:
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except FileNotFoundError:
-        raise UserError(f"{path}: not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: unreadable ({e})") from None
-    except json.JSONDecodeError as e:
-        raise UserError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"{path}: expected a JSON object at the top level")
-    return data
-
 
 def _safetensors_files(folder: Path) -> list[Path]:
     index = folder / INDEX_FILE
     if index.exists():
-        weight_map = _read_json(index).get("weight_map")
+        weight_map = read_json_object(index).get("weight_map")
         if not isinstance(weight_map, dict) or not weight_map:
             raise UserError(f"{index}: no 'weight_map' object")
         return [folder / name for name in dict.fromkeys(weight_map.values())]
@@ -108,7 +93,7 @@ def open_source(folder: str | Path) -> Source:
     folder = Path(folder)
     if not folder.is_dir():
         raise UserError(f"{folder}: source checkpoint folder not found")
-    config = _read_json(folder / CONFIG_FILE)
+    config = read_json_object(folder / CONFIG_FILE)
     files = _safetensors_files(folder)
     raw: dict[str, TensorInfo] = {}
     for path in files:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 from typing import Iterable, NamedTuple
 
+from streamvln_jax.config import read_json_object
 from streamvln_jax.errors import UserError
 from streamvln_jax.text import strings
 
@@ -87,8 +88,10 @@ class TokenizerFile:
             self.backend = Tokenizer.from_file(file)
         except Exception as e:  # tokenizers raises plain Exceptions for malformed files
             raise UserError(f"{file}: not a tokenizers file ({e})") from None
-        named = {**_read_json(os.path.join(folder, "special_tokens_map.json")),
-                 **_read_json(os.path.join(folder, "tokenizer_config.json"))}
+        named = {}
+        for name in ("special_tokens_map.json", "tokenizer_config.json"):  # the config's names win
+            if os.path.isfile(os.path.join(folder, name)):
+                named.update(read_json_object(os.path.join(folder, name)))
         self.pad_token_id, self.eos_token_id, self.unk_token_id = (
             self._named_id(named, key, file) for key in ("pad_token", "eos_token", "unk_token"))
 
@@ -125,28 +128,22 @@ class TokenizerFile:
         return [self.backend.id_to_token(int(i)) for i in ids]
 
     def save_pretrained(self, out_dir: str) -> None:
-        import shutil
-
         os.makedirs(out_dir, exist_ok=True)
-        for name in TOKENIZER_FILES:
-            src, dst = os.path.join(self.folder, name), os.path.join(out_dir, name)
-            if os.path.isfile(src) and not (os.path.exists(dst) and os.path.samefile(src, dst)):
-                shutil.copyfile(src, dst)
+        copy_tokenizer_files(self.folder, out_dir)
 
 
-def _read_json(path: str) -> dict:
-    if not os.path.isfile(path):
-        return {}
-    import json
+def copy_tokenizer_files(src_dir: str | os.PathLike, dst_dir: str | os.PathLike) -> list[str]:
+    """Copies the TOKENIZER_FILES that src_dir has into dst_dir; returns their names."""
+    import shutil
 
-    try:
-        with open(path, encoding="utf-8") as f:
-            data = json.load(f)
-    except (OSError, ValueError) as e:
-        raise UserError(f"{path}: not readable JSON ({e})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"{path}: expected a JSON object")
-    return data
+    copied = []
+    for name in TOKENIZER_FILES:
+        src, dst = os.path.join(src_dir, name), os.path.join(dst_dir, name)
+        if os.path.isfile(src):
+            if not (os.path.exists(dst) and os.path.samefile(src, dst)):
+                shutil.copy2(src, dst)
+            copied.append(name)
+    return copied
 
 
 def single_token_id(tokenizer, text: str) -> int:
