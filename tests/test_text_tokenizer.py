@@ -97,3 +97,37 @@ def test_tokenizer_file_equals_transformers_and_names_bad_files(tmp_path):
     (folder / "tokenizer.json").write_text("{}")
     with pytest.raises(UserError, match="tokenizer.json: not a tokenizers file"):
         load_tokenizer(folder)
+
+
+# The ids transformers 4.57.1 itself gave for this text with tests/data/transformers_4.57.1/tokenizer, the folder
+# its Qwen2TokenizerFast(vocab.json, merges.txt, eos <|im_end|>, pad <|endoftext|>, unk and bos None, specials
+# <|im_start|> <|im_end|> <image> <memory>).save_pretrained wrote (the vocab and merges are a tiny tokenizer's).
+HF4_TEXT = "<|im_start|>user\nwalk past the sofa ↑↑STOP<image><|im_end|>"
+HF4_IDS = [394, 84, 296, 198, 86, 276, 74, 220, 386, 262, 316, 78, 69, 64, 220, 158, 228, 239, 158, 228, 239, 353, 350,
+           395, 392]
+
+
+def test_a_folder_transformers_4_saved_loads_with_its_ids_and_special_tokens(tmp_path):
+    """transformers 4 names pad and eos as {"content": ...} objects in special_tokens_map.json and as strings in
+    tokenizer_config.json; both are read."""
+    from pathlib import Path
+
+    from transformers import AutoTokenizer
+
+    from streamvln_jax.text.tokenizer import TokenizerFile
+
+    folder = Path(__file__).parent / "data" / "transformers_4.57.1" / "tokenizer"
+    ours = load_tokenizer(folder)
+    assert isinstance(ours, TokenizerFile)
+    assert ours.encode(HF4_TEXT, add_special_tokens=False) == HF4_IDS
+    assert (ours.pad_token_id, ours.eos_token_id, ours.unk_token_id) == (393, 392, None)
+    hf = AutoTokenizer.from_pretrained(folder, local_files_only=True)  # transformers 5 on the same folder
+    assert (hf.pad_token_id, hf.eos_token_id, len(hf)) == (ours.pad_token_id, ours.eos_token_id, len(ours))
+    assert ours.decode(HF4_IDS) == hf.decode(HF4_IDS) == HF4_TEXT
+    # special_tokens_map.json alone (its {"content": ...} objects) names the same ids
+    import shutil
+
+    shutil.copytree(folder, tmp_path / "map_only")
+    (tmp_path / "map_only" / "tokenizer_config.json").unlink()
+    alone = load_tokenizer(tmp_path / "map_only")
+    assert (alone.pad_token_id, alone.eos_token_id) == (393, 392)
