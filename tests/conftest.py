@@ -49,6 +49,25 @@ def pytest_unconfigure(config):
         shutil.rmtree(folder, ignore_errors=True)
 
 
+# pytest-xdist's unit of work (README: `--dist loadgroup`) is a test file, so a file's module fixtures are built
+# once, except that the files of one entry here share a worker, the later after the earlier:
+# - lanes/prefix and refill/rollout_pruning compile the same programs (one compilation-cache key: config, batch,
+#   shapes); in one worker the later file loads them instead of compiling them at the same time in the other worker.
+#   Found by logging the cache keys of a whole run: these were the only keys compiled twice (51 s of compiles).
+# - launch_scripts/train_multiprocess both train on the session's GridWorld-CE data (multihost_helpers): in two
+#   workers, one waited about 20 s, idle, while the other built it.
+SAME_WORKER = [("test_agent_lanes.py", "test_agent_prefix.py"), ("test_eval_refill.py", "test_eval_rollout_pruning.py"),
+               ("test_launch_scripts.py", "test_train_multiprocess.py")]
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group(next((files[0] for files in SAME_WORKER if name in files), name)))
+
+
 if jax is not None:
     import gc
 
