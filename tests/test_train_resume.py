@@ -19,8 +19,11 @@ from streamvln_jax.train.trainer import RunOptions, run_training
 from train_helpers import ROOT, SMALL_WINDOWS, TINY, tiny_config, write_dataset, write_tokenizer
 
 STEPS = 24
-OVERRIDES = ["train.batch_size=4", f"train.steps={STEPS}", "train.checkpoint_every=6", "train.keep_checkpoints=0",
-             "train.warmup_ratio=0.1", "mesh.fsdp=1", "train.log_every=100"]
+# One layer each: the run and the CLI's resume compile the same step in two processes (the worker's 8 fake devices
+# and the CLI's 1 give two compilation-cache keys).
+OVERRIDES = ["model.llm.num_layers=1", "model.vision.num_layers=1", "train.batch_size=4", f"train.steps={STEPS}",
+             "train.checkpoint_every=6", "train.keep_checkpoints=0", "train.warmup_ratio=0.1", "mesh.fsdp=1",
+             "train.log_every=100"]
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +50,7 @@ def test_loss_falls_and_outputs_load(uninterrupted):
     assert all(r["tokens_per_s"] > 0 and r["grad_norm"] > 0 for r in records)
     assert (out / "loss.png").stat().st_size > 0 and any((out / "tb").iterdir())
     model_cfg, params = load_pretrained(out)  # what eval loads
-    assert model_cfg == tiny_config().model
+    assert model_cfg == tiny_config(*OVERRIDES).model
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(params))
     # host arrays, not the training mesh's: eval's programs then serve trained and untrained checkpoints alike
     assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(params))
