@@ -35,6 +35,12 @@ def all_episodes() -> list:
     return load_episodes(episodes_path("train")) + load_episodes(episodes_path("val_unseen"))
 
 
+# The checkpoints' model: tiny with one layer each. Their programs (rollout, refill, agent turn) compile about a
+# third faster; the eval tests compare two paths through the same layers, so depth adds nothing there
+# (tests/test_agent.py checks the cached turns of the 2-layer model against a full recomputation).
+CHECKPOINT_MODEL = tiny_config("model.llm.num_layers=1", "model.vision.num_layers=1").model
+
+
 @functools.lru_cache(maxsize=None)
 def checkpoint(never_stop: bool = True) -> str:
-    return write_tiny_checkpoint(tempfile.mkdtemp(prefix="eval_ckpt_"), tiny_config().model, never_stop=never_stop)
+    return write_tiny_checkpoint(tempfile.mkdtemp(prefix="eval_ckpt_"), CHECKPOINT_MODEL, never_stop=never_stop)

@@ -78,7 +78,8 @@ def test_dagger_collection_trains_through_the_pipeline(tmp_path, oracle_data):
     assert any(r["actions"] != o["actions"] for r, o in zip(records, oracle_records))  # the policy drove
 
     config = tiny_config(*SMALL_WINDOWS, "train.batch_size=2", "train.steps=3", "mesh.fsdp=1",
-                         "train.checkpoint_every=100", "train.log_every=100")
+                         "train.checkpoint_every=100", "train.log_every=100", "model.llm.num_layers=1",
+                         "model.vision.num_layers=1")  # one layer each: a shorter compile
     tokenizer = load_tokenizer(checkpoint(True))
     pipeline = make_train_pipeline(config, tokenizer, [out], batch_size=2, shard_index=0, shard_count=1)
     assert pipeline.num_windows >= 2 and not pipeline.episodes_skipped
