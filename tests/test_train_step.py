@@ -11,6 +11,10 @@ from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.synthetic import SyntheticWindows
 from train_helpers import tiny_config
 
+# The compiled train steps below use one layer each (a shorter compile; the stacked layer axis is still scanned
+# and sharded like the 2-layer model's).
+ONE_LAYER = ("model.llm.num_layers=1", "model.vision.num_layers=1")
+
 
 def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray, weights: dict | None = None) -> tuple[float, float]:
     """HF causal-LM loss written out: position j predicts labels[j+1]; -100 ignored; mean over the batch, each
@@ -53,7 +57,7 @@ def test_chunked_loss_matches_full_logits_reference():
 
 def test_weighted_tokens_give_the_weighted_mean_and_the_step_reports_the_plain_count():
     """train.stop_loss_weight's mechanism: one token id's CE counts w times in the sum and in the denominator."""
-    config = tiny_config("train.batch_size=2")
+    config = tiny_config("train.batch_size=2", *ONE_LAYER)
     batch = next(SyntheticWindows(config, batch_size=2, num_windows=2, frames=2))
     params = step_lib.host_init_params(config.model, 0, "float32")
     targets = batch["labels"][:, 1:]
@@ -95,7 +99,7 @@ def _one_step(config, devices, batch):
 
 
 def test_mesh_222_with_accumulation_equals_single_device_step():
-    common = ["train.batch_size=8", "train.warmup_ratio=0", "train.eps=1e-3"]
+    common = ["train.batch_size=8", "train.warmup_ratio=0", "train.eps=1e-3", *ONE_LAYER]
     single = tiny_config(*common, "mesh.data=1", "mesh.fsdp=1", "mesh.tensor=1")
     sharded = tiny_config(*common, "mesh.data=2", "mesh.fsdp=2", "mesh.tensor=2", "train.grad_accum=2")
     batch = next(SyntheticWindows(single, batch_size=8, num_windows=8, frames=2))
