@@ -14,6 +14,9 @@ import numpy as np
 from streamvln_jax.config import Config, ModelConfig, load_config
 
 TINY_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+# Overrides for tests where depth adds nothing (two paths through the same layers, or the machinery around the
+# model): every program compiles about a third faster. The layer axis is still stacked, scanned and sharded.
+ONE_LAYER = ("model.llm.num_layers=1", "model.vision.num_layers=1")
 
 
 def tiny_config(*overrides: str) -> Config:

@@ -7,7 +7,7 @@ import functools
 import os
 import tempfile
 
-from streamvln_jax.testing import tiny_config, write_tiny_checkpoint
+from streamvln_jax.testing import ONE_LAYER, tiny_config, write_tiny_checkpoint
 from streamvln_jax.vlnce.episodes import load_episodes
 
 
@@ -35,10 +35,9 @@ def all_episodes() -> list:
     return load_episodes(episodes_path("train")) + load_episodes(episodes_path("val_unseen"))
 
 
-# The checkpoints' model: tiny with one layer each. Their programs (rollout, refill, agent turn) compile about a
-# third faster; the eval tests compare two paths through the same layers, so depth adds nothing there
-# (tests/test_agent.py checks the cached turns of the 2-layer model against a full recomputation).
-CHECKPOINT_MODEL = tiny_config("model.llm.num_layers=1", "model.vision.num_layers=1").model
+# The checkpoints' model has one layer each (tests/test_agent.py checks the 2-layer model's cached turns against a
+# full recomputation).
+CHECKPOINT_MODEL = tiny_config(*ONE_LAYER).model
 
 
 @functools.lru_cache(maxsize=None)

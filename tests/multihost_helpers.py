@@ -16,6 +16,8 @@ from pathlib import Path
 
 from train_helpers import ROOT, TINY
 
+from streamvln_jax.testing import ONE_LAYER
+
 STEPS = 4
 # Short windows (8 steps, 2 memory frames, 4 frame slots): 176-248 tokens on the collected data, so two buckets
 # split them. With data.seed=0 the two shards pick different buckets at steps 1-3 (see the first test) while every
@@ -23,7 +25,7 @@ STEPS = 4
 # shard the params over both processes. One layer each: process 0's programs come from the session's compilation
 # cache, but JAX keys them by each process's view of the devices and writes the cache from process 0 only, so
 # process 1 compiles the step in every run while process 0 waits (7.3 s instead of 9.4 s with the 2 layers).
-OVERRIDES = ["model.llm.num_layers=1", "model.vision.num_layers=1", "data.seed=0", "data.num_frames=8",
+OVERRIDES = [*ONE_LAYER, "data.seed=0", "data.num_frames=8",
              "agent.memory_frames=2", "data.max_frames_per_sample=4", "data.length_buckets=[232,256]",
              "data.augment=false", "train.batch_size=4", "train.warmup_ratio=0", "train.min_learning_rate=1e-3",
              "train.log_every=1", "mesh.data=1", "mesh.fsdp=2", "mesh.tensor=2", f"train.steps={STEPS}",

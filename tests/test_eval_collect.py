@@ -17,6 +17,7 @@ from eval_helpers import all_episodes, checkpoint, dataset, scenes_dir, tiny_con
 from streamvln_jax.data import trajectories
 from streamvln_jax.eval.collect import collect
 from streamvln_jax.sim.gridenv import GridEnv
+from streamvln_jax.testing import ONE_LAYER
 
 SMALL_WINDOWS = ["data.num_frames=8", "agent.memory_frames=2", "data.max_frames_per_sample=4",
                  "data.length_buckets=[256]", "data.augment=false"]
@@ -78,8 +79,7 @@ def test_dagger_collection_trains_through_the_pipeline(tmp_path, oracle_data):
     assert any(r["actions"] != o["actions"] for r, o in zip(records, oracle_records))  # the policy drove
 
     config = tiny_config(*SMALL_WINDOWS, "train.batch_size=2", "train.steps=3", "mesh.fsdp=1",
-                         "train.checkpoint_every=100", "train.log_every=100", "model.llm.num_layers=1",
-                         "model.vision.num_layers=1")  # one layer each: a shorter compile
+                         "train.checkpoint_every=100", "train.log_every=100", *ONE_LAYER)
     tokenizer = load_tokenizer(checkpoint(True))
     pipeline = make_train_pipeline(config, tokenizer, [out], batch_size=2, shard_index=0, shard_count=1)
     assert pipeline.num_windows >= 2 and not pipeline.episodes_skipped

@@ -15,7 +15,7 @@ from streamvln_jax.config import load_config
 from streamvln_jax.serve import observations
 from streamvln_jax.serve.cli import load_agent
 from streamvln_jax.serve.server import BackgroundServer, PolicyServer
-from streamvln_jax.testing import write_tiny_checkpoint
+from streamvln_jax.testing import ONE_LAYER, tiny_config, write_tiny_checkpoint
 
 CFG = load_config("configs/tiny.yaml")
 S = CFG.model.vision.image_size
@@ -27,11 +27,12 @@ INSTRUCTIONS = ["walk past the red sofa and stop at the door.", "turn left into 
 
 # Seconds a client waits for one reply: the first turn compiles, which took over 120 s on a loaded 2-core machine.
 REPLY_TIMEOUT = 600
+SERVED_MODEL = tiny_config(*ONE_LAYER).model  # the served checkpoints' model (also test_serve_lanes, test_worker)
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    return write_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt")), CFG.model, never_stop=True)
+    return write_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt")), SERVED_MODEL, never_stop=True)
 
 
 @pytest.fixture(scope="module")

@@ -11,14 +11,14 @@ from streamvln_jax.agent import StreamingAgent
 from streamvln_jax.client import PolicyClient
 from streamvln_jax.serve.cli import load_agent
 from streamvln_jax.serve.server import BackgroundServer, PolicyServer
-from test_serve import CFG, IMAGE_SIZE, INSTRUCTIONS, frame, in_process_actions
+from test_serve import IMAGE_SIZE, INSTRUCTIONS, SERVED_MODEL, frame, in_process_actions
 from streamvln_jax.testing import write_tiny_checkpoint
 
 SESSIONS, TURNS = 3, 10  # 10 turns: the window start at turn 8 too
 
 
 def test_lanes_replay_waiting_steps_and_keep_the_actions(tmp_path):
-    checkpoint = write_tiny_checkpoint(str(tmp_path / "ckpt"), CFG.model, never_stop=True)
+    checkpoint = write_tiny_checkpoint(str(tmp_path / "ckpt"), SERVED_MODEL, never_stop=True)
     agent = load_agent(checkpoint, "configs/tiny.yaml", ["agent.start_lanes=[1]"], 4)
     plain = StreamingAgent(dataclasses.replace(agent.config, agent=dataclasses.replace(agent.config.agent,
                                                                                          start_lanes=())),

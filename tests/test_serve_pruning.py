@@ -10,8 +10,8 @@ from streamvln_jax.client import PolicyClient, ServerError
 from streamvln_jax.serve import observations
 from streamvln_jax.serve.cli import load_agent
 from streamvln_jax.serve.server import BackgroundServer, PolicyServer
-from test_agent_pruning import CFG, INSTRUCTION, K, MEM, S, frame_for, geometry_for
-from streamvln_jax.testing import write_tiny_checkpoint
+from test_agent_pruning import INSTRUCTION, K, MEM, S, frame_for, geometry_for
+from streamvln_jax.testing import ONE_LAYER, tiny_config, write_tiny_checkpoint
 
 TURNS = 10  # the window start at turn 8 prunes its memory frames
 # prefill_buckets=4 (the 7B default; configs/tiny.yaml has 1): pruned memory tokens get no cache slot
@@ -20,7 +20,8 @@ OVERRIDES = ["agent.pruning=memory", "agent.voxel_size=0.5", "agent.prune_thresh
 
 @pytest.fixture(scope="module")
 def agent(tmp_path_factory):
-    checkpoint = write_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt")), CFG.model, never_stop=True)
+    checkpoint = write_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt")), tiny_config(*ONE_LAYER).model,
+                                       never_stop=True)
     return load_agent(checkpoint, "configs/tiny.yaml", OVERRIDES, max_sessions=2)
 
 

@@ -13,6 +13,7 @@ import pytest
 
 from streamvln_jax.data.pipeline import make_train_pipeline
 from streamvln_jax.model import load_pretrained
+from streamvln_jax.testing import ONE_LAYER
 from streamvln_jax.text.tokenizer import load_tokenizer
 from streamvln_jax.train.monitor import read_metrics
 from streamvln_jax.train.trainer import RunOptions, run_training
@@ -21,7 +22,7 @@ from train_helpers import ROOT, SMALL_WINDOWS, TINY, tiny_config, write_dataset,
 STEPS = 24
 # One layer each: the run and the CLI's resume compile the same step in two processes (the worker's 8 fake devices
 # and the CLI's 1 give two compilation-cache keys).
-OVERRIDES = ["model.llm.num_layers=1", "model.vision.num_layers=1", "train.batch_size=4", f"train.steps={STEPS}",
+OVERRIDES = [*ONE_LAYER, "train.batch_size=4", f"train.steps={STEPS}",
              "train.checkpoint_every=6", "train.keep_checkpoints=0", "train.warmup_ratio=0.1", "mesh.fsdp=1",
              "train.log_every=100"]
 

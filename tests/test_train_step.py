@@ -9,11 +9,8 @@ from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
 from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.synthetic import SyntheticWindows
+from streamvln_jax.testing import ONE_LAYER
 from train_helpers import tiny_config
-
-# The compiled train steps below use one layer each (a shorter compile; the stacked layer axis is still scanned
-# and sharded like the 2-layer model's).
-ONE_LAYER = ("model.llm.num_layers=1", "model.vision.num_layers=1")
 
 
 def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray, weights: dict | None = None) -> tuple[float, float]:

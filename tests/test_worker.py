@@ -26,6 +26,7 @@ from streamvln_jax.sim import GridEnv, core, geometry
 from streamvln_jax.sim import worker as gridworld_worker
 from streamvln_jax.sim.episodes_gen import make_dataset
 from streamvln_jax.testing import write_tiny_checkpoint
+from test_serve import SERVED_MODEL
 
 CFG = load_config("configs/tiny.yaml")
 SIM_OVERRIDES = ["sim.max_steps=12"]  # 3 turns an episode: never_stop runs every episode to the limit
@@ -40,7 +41,7 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def agent(tmp_path_factory):
-    checkpoint = write_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt")), CFG.model, never_stop=True)
+    checkpoint = write_tiny_checkpoint(str(tmp_path_factory.mktemp("ckpt")), SERVED_MODEL, never_stop=True)
     return load_agent(checkpoint, "configs/tiny.yaml", [], 16)  # B = 16 as in test_serve: one compile
 
 
