@@ -1,7 +1,7 @@
 """Shared by the multi-process training tests: real GridWorld-CE trajectories (made once per session with the
-CLI, as a user would), the tiny config of those runs, and a JAX compilation cache shared by every run of the
-session (tests/conftest.py's folder, shared with the other workers; the runs compile the same programs; only the
-first pays)."""
+CLI, as a user would), the tiny config of those runs (one layer each), and a JAX compilation cache shared by every
+run of the session (tests/conftest.py's folder, shared with the other workers: process 0 of a run loads the programs
+an earlier run compiled; process 1 compiles its own, see OVERRIDES)."""
 
 from __future__ import annotations
 

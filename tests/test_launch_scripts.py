@@ -1,9 +1,9 @@
 """The launch scripts, unmodified, with stand-ins for the cluster tools (tests/fakes): a fake `srun` that starts the
 job step's tasks locally with SLURM's task environment, and a fake `gcloud` whose `tpu-vm ssh --worker=all` runs the
 command once per worker (a folder standing in for each worker's home). Each launches a short CPU training of the
-tiny config on real GridWorld-CE trajectories: 2 processes of 2 fake devices each. The TPU run also does the
-SETUP=1 install into a fresh virtual environment per worker. Both scripts pass shellcheck and refuse bad runs
-before training, with a message naming what is wrong."""
+tiny config (one layer each) on real GridWorld-CE trajectories: 2 processes of 2 fake devices each. The TPU run
+also does the SETUP=1 install into a fresh virtual environment per worker. Both scripts pass shellcheck and refuse
+bad runs before training, with a message naming what is wrong."""
 
 import os
 import shutil
