@@ -63,6 +63,8 @@ SAME_WORKER = [("test_agent_lanes.py", "test_agent_prefix.py"), ("test_eval_refi
 def pytest_collection_modifyitems(config, items):
     import pytest
 
+    if not config.pluginmanager.hasplugin("xdist"):  # the Python 3.9 client venv (.ci/run) has no pytest-xdist
+        return
     for item in items:
         name = item.path.name
         item.add_marker(pytest.mark.xdist_group(next((files[0] for files in SAME_WORKER if name in files), name)))
