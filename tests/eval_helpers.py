@@ -11,7 +11,6 @@ from streamvln_jax.testing import ONE_LAYER, tiny_config, write_tiny_checkpoint
 from streamvln_jax.vlnce.episodes import load_episodes
 
 
-
 @functools.lru_cache(maxsize=None)
 def dataset() -> str:
     """2 scenes x 4 episodes: train (scene 0) and val_unseen (scene 1)."""

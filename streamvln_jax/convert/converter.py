@@ -192,7 +192,6 @@ def save_checkpoint(folder: Path, cfg: ModelConfig, params: dict) -> None:
         ckpt.save((folder / PARAMS_DIR).absolute(), args=ocp.args.StandardSave(params))
 
 
-
 def _check_destination(src_dir: Path, dst: Path, overwrite: bool) -> None:
     if dst.resolve() == src_dir.resolve():
         raise UserError(f"{dst}: the destination is the source folder")

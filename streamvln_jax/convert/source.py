@@ -54,7 +54,6 @@ class Source:
         return self.tensors[llava_name].shape
 
 
-
 def _safetensors_files(folder: Path) -> list[Path]:
     index = folder / INDEX_FILE
     if index.exists():
