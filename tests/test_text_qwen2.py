@@ -29,6 +29,7 @@ from streamvln_jax.config import AgentConfig, load_config
 from streamvln_jax.text import dialogue as D
 from streamvln_jax.text.tokenizer import (
     QWEN2_SPLIT_PATTERN,
+    TokenizerFile,
     action_token_ids,
     build_qwen2_tokenizer,
     load_tokenizer,
@@ -296,8 +297,6 @@ def test_both_loaders_read_the_same_tokenizer(tok, tmp_path):
     Both equal transformers' own load of the folder with tokenizer.json: ids of every real val_seen instruction
     and of a whole dialogue, decoded text, special ids, vocabulary size."""
     from transformers import AutoTokenizer
-
-    from streamvln_jax.text.tokenizer import TokenizerFile
 
     assert isinstance(tok, TokenizerFile)
     hf = AutoTokenizer.from_pretrained(tok.folder, local_files_only=True)

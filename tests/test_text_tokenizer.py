@@ -1,11 +1,16 @@
 """The tiny byte-level BPE and the tokenizer helpers (action ids, special ids, save/load)."""
 
+import json
+import shutil
+from pathlib import Path
+
 import pytest
 from data_helpers import INSTRUCTIONS, tiny_tokenizer
 
 from streamvln_jax.errors import UserError
 from streamvln_jax.text.tokenizer import (
     ACTION_STRINGS,
+    TokenizerFile,
     action_token_ids,
     build_tiny_tokenizer,
     load_tokenizer,
@@ -64,10 +69,8 @@ def test_load_tokenizer_errors_name_the_folder(tmp_path):
 def test_tokenizer_file_equals_transformers_and_names_bad_files(tmp_path):
     """load_tokenizer's own reader of tokenizer.json against transformers' AutoTokenizer on the same folder (the
     real Qwen2 tokenizer: tests/test_text_qwen2.py), with clean_up_tokenization_spaces on and off (transformers 5
-    ignores it for BPE tokenizers, and so do we); its
-    save_pretrained copies the folder's files; bad files are named."""
-    import json
-
+    ignores it for BPE tokenizers, and so do we); its save_pretrained copies the folder's files; bad files are
+    named."""
     from transformers import AutoTokenizer
 
     folder = tmp_path / "tok"
@@ -83,7 +86,8 @@ def test_tokenizer_file_equals_transformers_and_names_bad_files(tmp_path):
             assert ours.decode(ids) == hf.decode(ids), (clean_up, text)
         assert (ours.pad_token_id, ours.eos_token_id, ours.unk_token_id, len(ours)) == \
             (hf.pad_token_id, hf.eos_token_id, hf.unk_token_id, len(hf))
-        assert ours.convert_tokens_to_ids(["<image>", "not-a-token"]) == hf.convert_tokens_to_ids(["<image>", "not-a-token"])
+        tokens = ["<image>", "not-a-token"]
+        assert ours.convert_tokens_to_ids(tokens) == hf.convert_tokens_to_ids(tokens)
     ours.save_pretrained(tmp_path / "copy")
     assert sorted(p.name for p in (tmp_path / "copy").iterdir()) == sorted(p.name for p in folder.iterdir())
     assert load_tokenizer(tmp_path / "copy").encode(texts[0]) == ours.encode(texts[0])
@@ -110,11 +114,7 @@ HF4_IDS = [394, 84, 296, 198, 86, 276, 74, 220, 386, 262, 316, 78, 69, 64, 220, 
 def test_a_folder_transformers_4_saved_loads_with_its_ids_and_special_tokens(tmp_path):
     """transformers 4 names pad and eos as {"content": ...} objects in special_tokens_map.json and as strings in
     tokenizer_config.json; both are read."""
-    from pathlib import Path
-
     from transformers import AutoTokenizer
-
-    from streamvln_jax.text.tokenizer import TokenizerFile
 
     folder = Path(__file__).parent / "data" / "transformers_4.57.1" / "tokenizer"
     ours = load_tokenizer(folder)
@@ -125,8 +125,6 @@ def test_a_folder_transformers_4_saved_loads_with_its_ids_and_special_tokens(tmp
     assert (hf.pad_token_id, hf.eos_token_id, len(hf)) == (ours.pad_token_id, ours.eos_token_id, len(ours))
     assert ours.decode(HF4_IDS) == hf.decode(HF4_IDS) == HF4_TEXT
     # special_tokens_map.json alone (its {"content": ...} objects) names the same ids
-    import shutil
-
     shutil.copytree(folder, tmp_path / "map_only")
     (tmp_path / "map_only" / "tokenizer_config.json").unlink()
     alone = load_tokenizer(tmp_path / "map_only")
