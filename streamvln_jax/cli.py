@@ -17,6 +17,7 @@ from streamvln_jax.errors import UserError
 SUBCOMMANDS = {
     "quickstart": ("streamvln_jax.quickstart", "the whole job on the embedded simulator: data, training, evaluation"),
     "convert": ("streamvln_jax.convert.cli", "convert a PyTorch (safetensors) checkpoint to an orbax checkpoint"),
+    "export": ("streamvln_jax.convert.export_cli", "export a checkpoint to the StreamVLN or transformers layout"),
     "make-tiny": ("streamvln_jax.convert.tiny", "write a tiny random checkpoint in a PyTorch layout (for trying things)"),
     "parity": ("streamvln_jax.convert.parity", "compare a converted checkpoint with transformers' PyTorch modules"),
     "train": ("streamvln_jax.train.cli", "train or fine-tune from a YAML config with key=value overrides"),

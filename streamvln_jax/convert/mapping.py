@@ -106,38 +106,53 @@ def to_llava_name(name: str, layout: str) -> str:
 
 
 @dataclasses.dataclass(frozen=True)
+class Rearrange:
+    """torch's layout -> ours: permute the axes, then reshape (one axis may be -1). Only moves elements, so
+    `inverse` gives back the torch tensor bit for bit; the exporter uses it, the converter calls the forward."""
+    axes: tuple[int, ...] | None = None  # None: keep the order
+    shape: tuple[int, ...] | None = None  # None: the permuted shape
+
+    def __call__(self, w: np.ndarray) -> np.ndarray:
+        x = w if self.axes is None else np.ascontiguousarray(w.transpose(self.axes))
+        return x if self.shape is None else x.reshape(self.shape)
+
+    def inverse(self, x: np.ndarray, torch_shape: tuple[int, ...]) -> np.ndarray:
+        if self.axes is None:
+            return x.reshape(torch_shape)
+        x = x.reshape([torch_shape[a] for a in self.axes])
+        return np.ascontiguousarray(x.transpose(np.argsort(self.axes)))
+
+
+@dataclasses.dataclass(frozen=True)
 class Target:
     path: tuple[str, ...]  # path in the params tree
     sources: tuple[str, ...]  # LLaVA-layout names, one per stacked layer (or one)
-    transform: Callable[[np.ndarray], np.ndarray]
+    transform: Rearrange
     source_shape: tuple[int, ...]  # expected torch shape of each source
     stacked: bool
+
+    def to_torch(self, value: np.ndarray) -> np.ndarray:
+        """One source tensor (a layer of a stacked param, or the param) back in torch's layout."""
+        return self.transform.inverse(value, self.source_shape)
 
 
 def _linear(*out_shape):
     """torch Linear weight [out, in] -> kernel [in, *out_shape]."""
-    return lambda w: np.ascontiguousarray(w.T).reshape(w.shape[1], *out_shape)
+    return Rearrange((1, 0), (-1, *out_shape))
 
 
 def _linear_in(*in_shape):
     """torch Linear weight [out, in] -> kernel [*in_shape, out] (output projections over heads)."""
-    return lambda w: np.ascontiguousarray(w.T).reshape(*in_shape, w.shape[0])
+    return Rearrange((1, 0), (*in_shape, -1))
 
 
 def _reshape(*shape):
-    return lambda b: b.reshape(*shape)
+    return Rearrange(None, shape)
 
 
-def _same(x):
-    return x
-
-
-def _transpose(x):
-    return np.ascontiguousarray(x.T)
-
-
-def _oihw_to_hwio(w):
-    return np.ascontiguousarray(w.transpose(2, 3, 1, 0))
+_same = Rearrange()
+_transpose = Rearrange((1, 0))
+_oihw_to_hwio = Rearrange((2, 3, 1, 0))
 
 
 def targets(cfg: ModelConfig) -> list[Target]:

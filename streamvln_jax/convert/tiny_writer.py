@@ -149,9 +149,15 @@ def write_tokenizer(dst: Path, vocab_size: int) -> dict:
     tok = build_tiny_tokenizer(SAMPLE_TEXTS, vocab_size=min(vocab_size, 1024), out_dir=dst)
     ids = {"bos_token_id": tok.pad_token_id, "eos_token_id": tok.eos_token_id, "pad_token_id": tok.pad_token_id,
            "image_token_id": tok.convert_tokens_to_ids(IMAGE_TOKEN)}
-    generation = {"eos_token_id": ids["eos_token_id"], "pad_token_id": ids["pad_token_id"], "do_sample": False}
-    (dst / "generation_config.json").write_text(json.dumps(generation, indent=2))
+    write_generation_config(dst, ids)
     return ids
+
+
+def write_generation_config(dst: Path, token_ids: dict) -> None:
+    """generation_config.json: greedy decoding, the tokenizer's eos and pad."""
+    generation = {"eos_token_id": token_ids["eos_token_id"], "pad_token_id": token_ids["pad_token_id"],
+                  "do_sample": False}
+    (dst / "generation_config.json").write_text(json.dumps(generation, indent=2))
 
 
 def write_weights(dst: Path, shapes: dict[str, tuple[int, ...]], layout: str, seed: int, dtype: str,

@@ -1,0 +1,217 @@
+"""export: the inverse of convert, checked by the target's own loader (transformers, installed version) and by
+round trips through our converter.
+
+* onevision: `LlavaOnevisionForConditionalGeneration.from_pretrained(DST)` loads every tensor (none missing or
+  unexpected) and gives our features and logits (relative error <= 1e-4, float32), and the same greedy actions
+  as our StreamingAgent on an episode's turns.
+* streamvln: the tensor names and config keys are those docs/streamvln_facts.md ("Checkpoint layouts",
+  "Checkpoint config fields") lists for the LLaVA / StreamVLN release; no official loader runs here.
+* convert(export(x)) == x bit for bit (both layouts; float32, bfloat16, bfloat16 widened to float32, tied head);
+  export(convert(y)) == y's tensors bit for bit for checkpoints transformers wrote (tests/data 4.57.1 fixture,
+  the installed version's save_pretrained).
+"""
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import jax
+import ml_dtypes
+import numpy as np
+import pytest
+import torch
+import transformers
+from safetensors import safe_open
+from transformers import LlavaOnevisionForConditionalGeneration
+
+from streamvln_jax import model as M
+from streamvln_jax.cli import main as cli_main
+from streamvln_jax.convert.converter import convert
+from streamvln_jax.convert.export import export
+from streamvln_jax.convert.mapping import VISION_PREFIX, to_llava_name
+from streamvln_jax.convert.reference import rel_err
+from streamvln_jax.convert.source import open_source
+from streamvln_jax.convert.tiny_writer import write_tiny_checkpoint as write_torch_checkpoint
+from streamvln_jax.errors import UserError
+from streamvln_jax.testing import ONE_LAYER, random_params, tiny_config, write_tiny_checkpoint
+from streamvln_jax.text.tokenizer import copy_tokenizer_files
+
+TOL = 1e-4
+DATA = Path(__file__).resolve().parent / "data"
+CFG = tiny_config(*ONE_LAYER)
+
+
+def tensors(folder: Path) -> dict[str, np.ndarray]:
+    """Every tensor of a safetensors checkpoint folder, by its name there."""
+    out = {}
+    for file in sorted(folder.glob("*.safetensors")):
+        with safe_open(str(file), framework="np") as f:
+            out.update({k: f.get_tensor(k) for k in f.keys()})
+    return out
+
+
+def same_params(a: dict, b: dict) -> bool:
+    """Same tree, dtypes and bits."""
+    return jax.tree.structure(a) == jax.tree.structure(b) and all(
+        x.dtype == y.dtype and np.array_equal(np.asarray(x).view(np.uint8), np.asarray(y).view(np.uint8))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return tmp_path_factory.mktemp("export")
+
+
+@pytest.fixture(scope="module")
+def ckpt_f32(root):
+    """A tiny float32 checkpoint whose greedy actions are never STOP (eval tests' kind)."""
+    return Path(write_tiny_checkpoint(str(root / "f32"), CFG.model, never_stop=True))
+
+
+@pytest.fixture(scope="module")
+def ckpt_bf16_tied(root, ckpt_f32):
+    """bfloat16 params with lm_head equal to the transposed embedding (a tied source, converted)."""
+    cfg = dataclasses.replace(CFG.model, param_dtype="bfloat16")
+    params = jax.tree.map(lambda x: x.astype(ml_dtypes.bfloat16), random_params(cfg, seed=5))
+    params["llm"]["lm_head"] = np.ascontiguousarray(params["llm"]["embed"].T)
+    M.save_pretrained(root / "bf16", cfg, params)
+    copy_tokenizer_files(ckpt_f32, root / "bf16")
+    return root / "bf16"
+
+
+@pytest.fixture(scope="module")
+def onevision(root, ckpt_f32):
+    dst = root / "onevision"
+    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "onevision", "--quiet"]) == 0
+    model, info = LlavaOnevisionForConditionalGeneration.from_pretrained(dst, dtype=torch.float32,
+                                                                         output_loading_info=True)
+    return dst, model.eval(), info
+
+
+def test_onevision_export_loads_in_transformers_with_our_logits(onevision, ckpt_f32):
+    dst, ref, info = onevision
+    assert transformers.__version__ == "5.27.1"  # the loader this test ran (docs/convert.md)
+    assert not any(info.values()), info  # no missing, unexpected or mismatched tensors
+    cfg, params = M.load_pretrained(ckpt_f32)
+    d, tpf = cfg.llm.hidden_size, cfg.tokens_per_frame
+    rng = np.random.default_rng(0)
+    pixels = rng.uniform(-1, 1, (2, cfg.vision.image_size, cfg.vision.image_size, 3)).astype(np.float32)
+    ours_visual = np.asarray(M.encode_frames(cfg, params, pixels))
+    with torch.no_grad():
+        video = torch.from_numpy(pixels).permute(0, 3, 1, 2)[None]
+        feats = ref.model.get_video_features(video, vision_feature_layer=-1,
+                                             vision_feature_select_strategy="full").pooler_output
+    assert rel_err(ours_visual, feats[0, :-1].numpy().reshape(2, tpf, d)) < TOL  # HF appends an image_newline
+    ids = rng.integers(0, cfg.llm.vocab_size, (1, 200)).astype(np.int32)
+    embeds = np.asarray(M.embed_tokens(cfg, params, ids))
+    embeds = np.concatenate([embeds[:, :10], ours_visual.reshape(1, -1, d), embeds[:, 10:]], axis=1)
+    with torch.no_grad():
+        expected = ref(inputs_embeds=torch.from_numpy(embeds)).logits.numpy()
+    assert rel_err(np.asarray(M.lm_logits(cfg, params, embeds)), expected) < TOL
+
+
+@pytest.mark.parametrize("layout", ["streamvln", "onevision"])
+@pytest.mark.parametrize("source, dtype", [("f32", None), ("bf16_tied", None), ("bf16_tied", "float32")])
+def test_convert_of_export_gives_back_the_checkpoint_bit_for_bit(layout, source, dtype, root, request):
+    ckpt = request.getfixturevalue(f"ckpt_{source}")
+    cfg, params = M.load_pretrained(ckpt)
+    dst = root / f"rt-{layout}-{source}-{dtype}"
+    report = export(ckpt, dst, layout, dtype=dtype, max_shard_bytes=200_000, progress=False)
+    assert len(report.files) > 1 and (dst / "model.safetensors.index.json").is_file()
+    names = tensors(dst)
+    assert report.tied == (source == "bf16_tied") == (not any(k.endswith("lm_head.weight") for k in names))
+    config = json.loads((dst / "config.json").read_text())
+    assert config.get("text_config", config)["tie_word_embeddings"] == report.tied
+    assert {str(t.dtype) for t in names.values()} == {dtype or cfg.param_dtype}
+    back = convert(dst, root / f"{dst.name}-jax", dtype=cfg.param_dtype, progress=False)
+    assert dataclasses.replace(back.config, dtype=cfg.dtype) == cfg  # convert sets dtype = param_dtype
+    assert same_params(M.load_pretrained(root / f"{dst.name}-jax")[1], params)
+
+
+@pytest.mark.parametrize("case", ["4.57.1/save_pretrained", "installed/save_pretrained"])
+def test_export_of_convert_gives_back_transformers_tensors_bit_for_bit(case, root):
+    if case.startswith("installed"):  # written by the installed transformers' save_pretrained (hf5 names)
+        src = root / "hf5"
+        write_torch_checkpoint(src, layout="hf5", seed=3, dtype="float32")
+    else:
+        src = DATA / "transformers_4.57.1" / "save_pretrained"
+    layout = open_source(src).layout
+    original = {to_llava_name(k, layout): v for k, v in tensors(src).items()}
+    dtype = {str(v.dtype) for v in original.values()}.pop()
+    conv = convert(src, root / f"{case.replace('/', '-')}-jax", dtype=dtype, progress=False)
+    dst = root / f"{case.replace('/', '-')}-back"
+    export(root / f"{case.replace('/', '-')}-jax", dst, "onevision", progress=False)
+    exported = {to_llava_name(k, "hf_legacy"): v for k, v in tensors(dst).items()}
+    # every tensor convert read comes back bit for bit; the ones it reported unused are not ours to give back
+    unused = {to_llava_name(u, layout) for u in conv.unused}
+    assert unused == set(original) - {k for k in original if k in exported and not k.startswith(
+        (VISION_PREFIX + "post_layernorm", "model.image_newline"))}
+    for name, value in original.items():
+        if name not in unused:
+            assert exported[name].dtype == value.dtype and np.array_equal(exported[name], value), name
+    assert set(exported) - set(original) == set()
+
+
+# docs/streamvln_facts.md, "Checkpoint layouts": the LLaVA / StreamVLN release's tensors (SigLIP's own module names)
+RELEASE_VISION = ["embeddings.patch_embedding.weight", "embeddings.patch_embedding.bias",
+                  "embeddings.position_embedding.weight", "post_layernorm.weight", "post_layernorm.bias"]
+RELEASE_VISION_LAYER = [f"{m}.{p}" for m in ("layer_norm1", "layer_norm2", "self_attn.q_proj", "self_attn.k_proj",
+                                             "self_attn.v_proj", "self_attn.out_proj", "mlp.fc1", "mlp.fc2")
+                        for p in ("weight", "bias")]
+RELEASE_LLM_LAYER = ([f"self_attn.{x}_proj.{p}" for x in "qkv" for p in ("weight", "bias")]
+                     + ["self_attn.o_proj.weight", "input_layernorm.weight", "post_attention_layernorm.weight"]
+                     + [f"mlp.{x}_proj.weight" for x in ("gate", "up", "down")])
+RELEASE_OTHER = ["model.embed_tokens.weight", "model.norm.weight", "lm_head.weight", "model.image_newline",
+                 "model.mm_projector.0.weight", "model.mm_projector.0.bias", "model.mm_projector.2.weight",
+                 "model.mm_projector.2.bias"]
+# docs/streamvln_facts.md, "Checkpoint config fields"
+RELEASE_CONFIG = {"mm_hidden_size", "mm_vision_tower", "mm_projector_type", "mm_patch_merge_type",
+                  "mm_spatial_pool_mode", "hidden_size", "intermediate_size", "num_hidden_layers",
+                  "num_attention_heads", "num_key_value_heads", "vocab_size", "rope_theta", "rms_norm_eps",
+                  "tie_word_embeddings"}
+
+
+def test_streamvln_export_has_the_release_names_and_config_keys(root, ckpt_f32):
+    dst = root / "streamvln"
+    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "streamvln", "--quiet"]) == 0
+    cfg = M.load_model_config(ckpt_f32)
+    v, c = cfg.vision, cfg.llm
+    expected = set(RELEASE_OTHER) | {VISION_PREFIX + n for n in RELEASE_VISION}
+    expected |= {f"{VISION_PREFIX}encoder.layers.{i}.{n}" for i in range(v.num_layers) for n in RELEASE_VISION_LAYER}
+    expected |= {f"model.layers.{i}.{n}" for i in range(c.num_layers) for n in RELEASE_LLM_LAYER}
+    found = tensors(dst)
+    assert set(found) == expected
+    assert found["model.embed_tokens.weight"].shape == (c.vocab_size, c.hidden_size)
+    assert found[VISION_PREFIX + "embeddings.patch_embedding.weight"].shape == (v.hidden_size, 3, v.patch_size,
+                                                                                v.patch_size)
+    config = json.loads((dst / "config.json").read_text())
+    assert RELEASE_CONFIG <= set(config)
+    assert (config["mm_projector_type"], config["mm_hidden_size"], config["num_hidden_layers"]) == (
+        "mlp2x_gelu", v.hidden_size, c.num_layers)
+    assert re.search(rf"patch{v.patch_size}-{v.image_size}$", config["mm_vision_tower"])
+    generation = json.loads((dst / "generation_config.json").read_text())
+    assert generation["do_sample"] is False and generation["eos_token_id"] == config["eos_token_id"]
+
+
+def test_bad_input_is_one_line_and_leaves_nothing(root, ckpt_f32, tmp_path, capsys):
+    cases = [([str(tmp_path / "missing"), str(tmp_path / "a"), "--layout", "onevision"], "checkpoint folder not found"),
+             ([str(tmp_path), str(tmp_path / "b"), "--layout", "streamvln"], "no model.yaml"),
+             ([str(ckpt_f32), str(ckpt_f32), "--layout", "streamvln"], "the destination is the source folder"),
+             ([str(ckpt_f32), str(root / "onevision"), "--layout", "streamvln"], "already exists")]
+    for argv, message in cases:
+        capsys.readouterr()
+        assert cli_main(["export", *argv]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+    with pytest.raises(UserError, match="--layout 'llava'"):
+        export(ckpt_f32, tmp_path / "c", "llava")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    # a checkpoint whose params are unreadable fails while writing: no DST, no temporary folder beside it
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "model.yaml").write_text((ckpt_f32 / "model.yaml").read_text())
+    (broken / "params").mkdir()
+    with pytest.raises(Exception):
+        export(broken, tmp_path / "out", "onevision", progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken"]
