@@ -26,7 +26,7 @@ LAYERS = [
     {"data", "sim", "convert"},
     {"agent"},
     {"train", "eval", "serve"},
-    {"quickstart", "testing"},
+    {"quickstart", "testing", "nnx"},  # nnx: StreamVLN as a Flax NNX module, the only importer of flax
     {"cli"},
 ]
 # Upward arrows known and not yet removed, (from, to) -> where and why. The layer test fails on any other upward
@@ -174,6 +174,15 @@ except ImportError:
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "blocked"  # the blocker was live while the modules imported
     assert "streamvln_jax.vlnce.metrics" in modules and "streamvln_jax.client.habitat_worker" in modules
+
+
+def test_flax_is_imported_only_by_the_nnx_module():
+    importers = set()
+    for module, (path, is_package) in module_files().items():
+        names = imported_names(ast.parse(path.read_text(), str(path)), module, is_package, module_files())
+        if any(name == "flax" or name.startswith("flax.") for name, _ in names):
+            importers.add(module)
+    assert importers == {"streamvln_jax.nnx"}
 
 
 def distribution_modules() -> dict:

@@ -213,8 +213,10 @@ def test_bad_input_is_one_line_and_leaves_nothing(root, ckpt_f32, tmp_path, caps
     broken.mkdir()
     (broken / "model.yaml").write_text((ckpt_f32 / "model.yaml").read_text())
     (broken / "params").mkdir()
-    with pytest.raises(Exception):
-        export(broken, tmp_path / "out", "onevision", progress=False)
+    capsys.readouterr()
+    assert cli_main(["export", str(broken), str(tmp_path / "out"), "--layout", "onevision"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read param" in err and err.count("\n") == 1, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["broken"]
 
 

@@ -74,9 +74,13 @@ def _read_leaf(params_dir: Path, path: tuple[str, ...], shape, dtype) -> np.ndar
     for key in path[:-1]:
         node = node.setdefault(key, {})
     node[path[-1]] = np.empty(shape, dtype)
-    with ocp.PyTreeCheckpointer() as ckpt:
-        restored = ckpt.restore(params_dir, args=ocp.args.PyTreeRestore(
-            item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True))
+    try:
+        with ocp.PyTreeCheckpointer() as ckpt:
+            restored = ckpt.restore(params_dir, args=ocp.args.PyTreeRestore(
+                item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True))
+    except Exception as e:  # orbax and tensorstore raise their own types: name the folder and the param
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise UserError(f"{params_dir}: cannot read param {'.'.join(path)} ({type(e).__name__}: {first})") from None
     for key in path:
         restored = restored[key]
     return np.asarray(restored)
@@ -112,7 +116,8 @@ def plan_tensors(cfg: ModelConfig, layout: str, tied: bool) -> list[_Tensor]:
             continue
         out += [_Tensor(from_llava_name(name, layout), t.source_shape, t, i) for i, name in enumerate(t.sources)]
     dv = cfg.vision.hidden_size
-    unused = [(VISION_PREFIX + "post_layernorm.weight", (dv,), 1.0), (VISION_PREFIX + "post_layernorm.bias", (dv,), 0.0),
+    unused = [(VISION_PREFIX + "post_layernorm.weight", (dv,), 1.0),
+              (VISION_PREFIX + "post_layernorm.bias", (dv,), 0.0),
               ("model.image_newline", (cfg.llm.hidden_size,), 0.0)]
     return out + [_Tensor(from_llava_name(name, layout), shape, None, fill=fill) for name, shape, fill in unused]
 
@@ -231,7 +236,8 @@ def export(checkpoint: str | os.PathLike, dst: str | os.PathLike, layout: str, d
     itemsize = numpy_dtype(dtype).itemsize
     shards = assign_shards(tensors, itemsize, max_shard_bytes)
     files = shard_names(len(shards))
-    notes = [f"rounded from {cfg.param_dtype} to {dtype}"] if (cfg.param_dtype, dtype) == ("float32", "bfloat16") else []
+    rounded = (cfg.param_dtype, dtype) == ("float32", "bfloat16")
+    notes = [f"rounded from {cfg.param_dtype} to {dtype}"] if rounded else []
     token_ids = _token_ids(checkpoint)
     if not token_ids:
         notes.append("no tokenizer files in the checkpoint: none written, no token ids in config.json")
