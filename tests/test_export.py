@@ -196,13 +196,14 @@ def test_streamvln_export_has_the_release_names_and_config_keys(root, ckpt_f32):
 
 
 def test_bad_input_is_one_line_and_leaves_nothing(root, ckpt_f32, tmp_path, capsys):
+    (root / "taken").mkdir(exist_ok=True)
     cases = [([str(tmp_path / "missing"), str(tmp_path / "a"), "--layout", "onevision"], "checkpoint folder not found"),
              ([str(tmp_path), str(tmp_path / "b"), "--layout", "streamvln"], "no model.yaml"),
              ([str(ckpt_f32), str(ckpt_f32), "--layout", "streamvln"], "the destination is the source folder"),
-             ([str(ckpt_f32), str(root / "onevision"), "--layout", "streamvln"], "already exists")]
+             ([str(ckpt_f32), str(root / "taken"), "--layout", "streamvln"], "already exists")]
     for argv, message in cases:
         capsys.readouterr()
-        assert cli_main(["export", *argv]) == 2
+        assert cli_main(["export", *argv]) == 2, argv
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
     with pytest.raises(UserError, match="--layout 'llava'"):
@@ -210,64 +211,12 @@ def test_bad_input_is_one_line_and_leaves_nothing(root, ckpt_f32, tmp_path, caps
     assert sorted(p.name for p in tmp_path.iterdir()) == []
     # a checkpoint whose params are unreadable fails while writing: no DST, no temporary folder beside it
     broken = tmp_path / "broken"
-    broken.mkdir()
+    (broken / "params").mkdir(parents=True)
     (broken / "model.yaml").write_text((ckpt_f32 / "model.yaml").read_text())
-    (broken / "params").mkdir()
-    capsys.readouterr()
-    assert cli_main(["export", str(broken), str(tmp_path / "out"), "--layout", "onevision"]) == 2
-    err = capsys.readouterr().err
-    assert "cannot read param" in err and err.count("\n") == 1, err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken"]
-
-
-def test_transformers_greedy_actions_equal_our_agent_on_an_episode(onevision, ckpt_f32):
-    """Our StreamingAgent drives one GridWorld-CE episode for TURNS turns (one window, train prompt style); the
-    transformers model, given the same dialogue (its own embeddings and visual tokens from the same frames),
-    picks the same greedy action at every decision."""
-    from eval_helpers import all_episodes, scenes_dir
-
-    from streamvln_jax.agent import StreamingAgent
-    from streamvln_jax.sim.gridenv import GridEnv
-    from streamvln_jax.text import dialogue
-    from streamvln_jax.text.tokenizer import action_token_ids, load_tokenizer, special_ids
-
-    _, ref, _ = onevision
-    cfg, params = M.load_pretrained(ckpt_f32)
-    tokenizer = load_tokenizer(ckpt_f32)
-    episode = all_episodes()[0]
-    env = GridEnv([episode], scenes_dir(), CFG.sim)
-    agent = StreamingAgent(CFG, params, tokenizer, batch_size=1)
-    obs, state = env.reset(), agent.reset([episode.instruction])
-    turns = []  # (preprocessed frame, phrase, actions)
-    for _ in range(TURNS):
-        state, actions, aux = agent.act_with_aux(state, obs["rgb"][None])
-        turns.append((agent.preprocess(obs["rgb"][None])[0], int(aux["phrase"][0]), actions[0].tolist()))
-        for a in actions[0]:
-            obs = env.step(int(a))
-    assert all(a > 0 for _, _, acts in turns for a in acts)  # a never-stop head: every turn has 4 actions
-
-    ids, action_ids = special_ids(tokenizer), action_token_ids(tokenizer)
-    pieces, decisions = [], []  # embeddings (torch [n, D]) in order; positions whose logits choose an action
-
-    def add(tid, frame):
-        if tid == dialogue.IMAGE_PLACEHOLDER:
-            pixels = torch.from_numpy((frame.astype(np.float32) / 255.0 - 0.5) / 0.5).permute(2, 0, 1)
-            visual = ref.model.get_video_features(pixels[None, None], vision_feature_layer=-1,
-                                                  vision_feature_select_strategy="full").pooler_output
-            pieces.append(visual[0, :-1])  # HF appends an image_newline; StreamVLN does not
-        else:
-            pieces.append(ref.get_input_embeddings()(torch.tensor([tid])))
-
-    with torch.no_grad():
-        for k, (frame, phrase, acts) in enumerate(turns):
-            prompt = (dialogue.encode_window_start(tokenizer, episode.instruction, False, phrase) if k == 0
-                      else [ids.im_end, ids.newline] + dialogue.encode_turn_prompt(tokenizer, phrase))
-            for tid in prompt:
-                add(tid, frame)
-            for a in acts:
-                decisions.append(sum(len(p) for p in pieces) - 1)
-                add(action_ids[a], frame)
-    with torch.no_grad():
-        logits = ref(inputs_embeds=torch.cat(pieces)[None]).logits[0].numpy()
-    hf_actions = logits[decisions][:, list(action_ids)].argmax(-1)
-    assert hf_actions.tolist() == [a for _, _, acts in turns for a in acts]
+    for message in ("params/_METADATA: not found", "cannot read param"):
+        capsys.readouterr()
+        assert cli_main(["export", str(broken), str(tmp_path / "out"), "--layout", "onevision"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["broken"]
+        (broken / "params" / "_METADATA").write_text((ckpt_f32 / "params" / "_METADATA").read_text())

@@ -5,9 +5,10 @@ Layouts: `streamvln` writes the LLaVA / StreamVLN release names and config (what
 `LlavaOnevisionForConditionalGeneration.from_pretrained` loads). Names and tensor transforms are the converter's
 (`mapping.targets`, `mapping.PREFIXES`), run backwards.
 
-Memory: params are restored one leaf at a time (a stacked leaf holds every layer of one weight), and each tensor
-is written into its shard as soon as it is made, behind a header computed up front, so the peak is about one
-leaf plus one tensor. The destination is written into a temporary folder beside it and renamed at the end.
+Memory: each tensor (one layer of a stacked param) is read by itself from the orbax checkpoint's TensorStore
+array and written into its shard as soon as it is made, behind a header computed up front, so the peak is
+about one tensor and its transposed copy, whatever the shard size. The destination is written into a
+temporary folder beside it and renamed at the end.
 """
 
 from __future__ import annotations
@@ -65,45 +66,48 @@ class ExportReport:
     notes: list[str]
 
 
-def _read_leaf(params_dir: Path, path: tuple[str, ...], shape, dtype) -> np.ndarray:
-    """One param leaf of the orbax checkpoint (partial restore: the other leaves are not read)."""
-    import orbax.checkpoint as ocp
-
-    item: dict = {}
-    node = item
-    for key in path[:-1]:
-        node = node.setdefault(key, {})
-    node[path[-1]] = np.empty(shape, dtype)
-    try:
-        with ocp.PyTreeCheckpointer() as ckpt:
-            restored = ckpt.restore(params_dir, args=ocp.args.PyTreeRestore(
-                item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True))
-    except Exception as e:  # orbax and tensorstore raise their own types: name the folder and the param
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise UserError(f"{params_dir}: cannot read param {'.'.join(path)} ({type(e).__name__}: {first})") from None
-    for key in path:
-        restored = restored[key]
-    return np.asarray(restored)
-
-
-class _Leaves:
-    """Reads each param leaf when first asked for and keeps only the latest one (tensors come leaf by leaf)."""
+class ParamReader:
+    """Reads one layer of a param (or a whole unstacked param) of our orbax checkpoint at a time, through the
+    TensorStore array orbax wrote for that leaf (orbax's own read spec), cast as `load_pretrained` casts."""
 
     def __init__(self, params_dir: Path, cfg: ModelConfig):
+        import orbax.checkpoint as ocp
+
+        from streamvln_jax.config import read_json_object
         from streamvln_jax.model.params import abstract_params
 
         self.params_dir, self.abstract = params_dir, abstract_params(cfg)
-        self.path: tuple[str, ...] | None = None
-        self.value: np.ndarray | None = None
+        meta = read_json_object(params_dir / "_METADATA")
+        self.context = ocp.type_handlers.get_ts_context(use_ocdbt=bool(meta.get("use_ocdbt", True)))
+        self.info = dict(parent_dir=params_dir, is_ocdbt_checkpoint=bool(meta.get("use_ocdbt", True)),
+                         use_zarr3=bool(meta.get("use_zarr3", False)), ts_context=self.context)
+        self.arrays: dict[tuple[str, ...], object] = {}
 
-    def get(self, path: tuple[str, ...]) -> np.ndarray:
-        if path != self.path:
-            self.value = None  # freed before the next leaf is read
-            spec = self.abstract
-            for key in path:
-                spec = spec[key]
-            self.value, self.path = _read_leaf(self.params_dir, path, spec.shape, spec.dtype), path
-        return self.value
+    def _array(self, path: tuple[str, ...]):
+        if path not in self.arrays:
+            import orbax.checkpoint as ocp
+            import tensorstore as ts
+
+            info = ocp.type_handlers.ParamInfo(name=".".join(path), **self.info)
+            spec = ocp.type_handlers.get_json_tspec_read(info, use_ocdbt=self.info["is_ocdbt_checkpoint"])
+            try:
+                self.arrays[path] = ts.open(spec, context=self.context).result()
+            except Exception as e:  # tensorstore's own error types: name the folder and the param
+                first = (str(e).strip().splitlines() or [""])[0]
+                raise UserError(f"{self.params_dir}: cannot read param {'.'.join(path)} "
+                                f"({type(e).__name__}: {first})") from None
+        return self.arrays[path]
+
+    def read(self, path: tuple[str, ...], index=()) -> np.ndarray:
+        """params[path][index] as `load_pretrained` gives it (the config's param dtype)."""
+        spec = self.abstract
+        for key in path:
+            spec = spec[key]
+        array = self._array(path)
+        if tuple(array.shape) != tuple(spec.shape):
+            raise UserError(f"{self.params_dir}: param {'.'.join(path)} has shape {list(array.shape)}, model.yaml "
+                            f"expects {list(spec.shape)}")
+        return np.asarray(array[index].read().result()).astype(spec.dtype, copy=False)
 
 
 def plan_tensors(cfg: ModelConfig, layout: str, tied: bool) -> list[_Tensor]:
@@ -200,11 +204,13 @@ def _write_onevision_config(folder: Path, cfg: ModelConfig, dtype: str, token_id
 CONFIG_WRITERS = {"streamvln": _write_streamvln_config, "onevision": _write_onevision_config}
 
 
-def _is_tied(leaves: _Leaves) -> bool:
-    """lm_head equals the transposed embedding bit for bit (a tied source checkpoint, converted): written as
-    tie_word_embeddings, as the source was."""
-    embed = leaves.get(("llm", "embed"))
-    return bool(np.array_equal(leaves.get(("llm", "lm_head")).T, embed))
+def _is_tied(reader: ParamReader, rows: int = 8192) -> bool:
+    """lm_head equals the transposed embedding bit for bit (a tied source, converted): written as
+    tie_word_embeddings, as the source was. Compared in blocks of rows, never two whole copies."""
+    vocab = reader.abstract["llm"]["embed"].shape[0]
+    blocks = [np.s_[i:min(i + rows, vocab)] for i in range(0, vocab, rows)]  # TensorStore does not clip
+    return all(np.array_equal(reader.read(("llm", "embed"), (block,)),
+                              reader.read(("llm", "lm_head"), (slice(None), block)).T) for block in blocks)
 
 
 def export(checkpoint: str | os.PathLike, dst: str | os.PathLike, layout: str, dtype: str | None = None,
@@ -230,8 +236,8 @@ def export(checkpoint: str | os.PathLike, dst: str | os.PathLike, layout: str, d
         raise UserError(f"{checkpoint}: no {PARAMS_DIR}/ folder in the checkpoint")
     _check_destination(checkpoint, dst, overwrite)
     dtype = dtype or cfg.param_dtype
-    leaves = _Leaves(params_dir, cfg)
-    tied = _is_tied(leaves)
+    reader = ParamReader(params_dir, cfg)
+    tied = _is_tied(reader)
     tensors = plan_tensors(cfg, EXPORT_LAYOUTS[layout], tied)
     itemsize = numpy_dtype(dtype).itemsize
     shards = assign_shards(tensors, itemsize, max_shard_bytes)
@@ -248,15 +254,13 @@ def export(checkpoint: str | os.PathLike, dst: str | os.PathLike, layout: str, d
         bar.update()
         if t.target is None:
             return np.full(t.shape, t.fill, np.float32)
-        leaf = leaves.get(t.target.path)
-        return t.target.to_torch(leaf[t.layer] if t.target.stacked else leaf)
+        return t.target.to_torch(reader.read(t.target.path, t.layer if t.target.stacked else ()))
 
     tmp = make_temp_dir(dst)
     try:
         with bar:
             for file, group in zip(files, shards):
                 write_safetensors(tmp / file, group, dtype, make)
-        leaves.value = None
         if len(files) > 1:
             index = {"metadata": {"total_size": sum(itemsize * int(np.prod(t.shape)) for t in tensors)},
                      "weight_map": {t.name: file for file, group in zip(files, shards) for t in group}}
