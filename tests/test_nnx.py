@@ -6,7 +6,6 @@ import functools
 
 import jax
 import numpy as np
-import optax
 import orbax.checkpoint as ocp
 import pytest
 import yaml

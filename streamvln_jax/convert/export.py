@@ -196,6 +196,7 @@ def _write_onevision_config(folder: Path, cfg: ModelConfig, dtype: str, token_id
     from streamvln_jax.convert.tiny_writer import onevision_config
 
     hf = onevision_config(cfg, token_ids)
+    hf.architectures = ["LlavaOnevisionForConditionalGeneration"]
     hf.tie_word_embeddings = hf.text_config.tie_word_embeddings = tied
     hf.dtype = dtype
     hf.save_pretrained(folder)
