@@ -92,26 +92,24 @@ def test_one_nnx_optimizer_step_is_our_trainers_update(params, batches):
     tx = make_optimizer(CONFIG.train, TOTAL_STEPS, CFG)
     frozen = tuple(p for p in PARTS if p not in trainable_parts(CONFIG.train))
     assert frozen == ("vision",)
-    train = jax.jit(functools.partial(step_lib.train_step, config=CONFIG, optimizer=tx, total_steps=TOTAL_STEPS))
-    state, metrics = train(step_lib.TrainState(jax.numpy.zeros((), jax.numpy.int32), params, tx.init(params)),
-                           batches[0])
 
-    model = StreamVLN(CFG, params)
-    optimizer = nnx.Optimizer(model, over_state(tx), wrt=nnx.Param)
-
-    @nnx.jit
-    def nnx_step(model, optimizer, batch):
+    @jax.jit  # one program for both updates of the same inputs (one compile, not two)
+    def both_updates(params, batch):
+        start = step_lib.TrainState(jax.numpy.zeros((), jax.numpy.int32), params, tx.init(params))
+        trained, metrics = step_lib.train_step(start, batch, config=CONFIG, optimizer=tx, total_steps=TOTAL_STEPS)
+        model = StreamVLN(CFG, params)
+        optimizer = nnx.Optimizer(model, over_state(tx), wrt=nnx.Param)
         loss, grads = nnx.value_and_grad(lambda m: m.loss(batch, frozen))(model)
         optimizer.update(model, grads)
-        return loss
+        return trained.params, metrics["loss"], model.params(), loss
 
-    loss = nnx_step(model, optimizer, batches[0])
-    assert float(loss) == pytest.approx(float(metrics["loss"]), rel=1e-6)
+    expected, expected_loss, got, loss = both_updates(params, batches[0])
+    assert float(loss) == pytest.approx(float(expected_loss), rel=1e-6)
     worst = max(float(np.max(np.abs(a - b))) / max(float(np.max(np.abs(b))), 1e-12)
-                for a, b in zip(jax.tree.leaves(model.params()), jax.tree.leaves(state.params)))
-    assert worst < 1e-6, worst  # seen: 0.0 (the same program)
-    assert jax.tree.all(jax.tree.map(np.array_equal, model.params()["vision"], params["vision"]))  # frozen
-    assert not np.array_equal(model.params()["llm"]["embed"], params["llm"]["embed"])
+                for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(expected)))
+    assert worst < 1e-6, worst
+    assert jax.tree.all(jax.tree.map(np.array_equal, got["vision"], params["vision"]))  # frozen
+    assert not np.array_equal(got["llm"]["embed"], params["llm"]["embed"])  # trained: the step moved it
 
 
 def test_nnx_state_saved_with_orbax_loads_with_load_pretrained(params, tmp_path):
