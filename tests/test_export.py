@@ -124,6 +124,7 @@ def test_convert_of_export_gives_back_the_checkpoint_bit_for_bit(layout, source,
     assert report.tied == (source == "bf16_tied") == (not any(k.endswith("lm_head.weight") for k in names))
     config = json.loads((dst / "config.json").read_text())
     assert config.get("text_config", config)["tie_word_embeddings"] == report.tied
+    assert config.get("text_config", config)["rope_theta"] == cfg.llm.rope_theta  # what transformers 4 reads
     assert {str(t.dtype) for t in names.values()} == {dtype or cfg.param_dtype}
     back = convert(dst, root / f"{dst.name}-jax", dtype=cfg.param_dtype, progress=False)
     assert dataclasses.replace(back.config, dtype=cfg.dtype) == cfg  # convert sets dtype = param_dtype

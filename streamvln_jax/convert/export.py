@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from streamvln_jax.config import ModelConfig
+from streamvln_jax.config import ModelConfig, read_json_object
 from streamvln_jax.convert.converter import (
     DTYPES,
     _check_destination,
@@ -33,7 +33,7 @@ from streamvln_jax.convert.converter import (
 )
 from streamvln_jax.convert.mapping import VISION_PREFIX, Target, from_llava_name, targets
 from streamvln_jax.convert.source import CONFIG_FILE, INDEX_FILE, SINGLE_FILE, SO400M_HEADS
-from streamvln_jax.convert.tiny_writer import write_generation_config
+from streamvln_jax.convert.tiny_writer import config_json, onevision_config, write_generation_config
 from streamvln_jax.errors import UserError
 
 # --layout -> the converter's layout whose names it writes (docs/convert.md, "export")
@@ -45,7 +45,7 @@ SO400M_TOWER = "google/siglip-so400m-patch14-384"
 
 
 @dataclasses.dataclass(frozen=True)
-class _Tensor:
+class PlannedTensor:
     """One tensor of the export: its name in the layout, torch shape, and where its values come from."""
     name: str
     shape: tuple[int, ...]
@@ -73,7 +73,6 @@ class ParamReader:
     def __init__(self, params_dir: Path, cfg: ModelConfig):
         import orbax.checkpoint as ocp
 
-        from streamvln_jax.config import read_json_object
         from streamvln_jax.model.params import abstract_params
 
         self.params_dir, self.abstract = params_dir, abstract_params(cfg)
@@ -110,7 +109,7 @@ class ParamReader:
         return np.asarray(array[index].read().result()).astype(spec.dtype, copy=False)
 
 
-def plan_tensors(cfg: ModelConfig, layout: str, tied: bool) -> list[_Tensor]:
+def plan_tensors(cfg: ModelConfig, layout: str, tied: bool) -> list[PlannedTensor]:
     """Every tensor the export writes, leaf by leaf, under `layout`'s names: the converter's targets, plus the
     tensors the loaders expect that our model never uses (SigLIP's post_layernorm: identity; image_newline:
     zeros); no lm_head.weight when tied."""
@@ -118,18 +117,20 @@ def plan_tensors(cfg: ModelConfig, layout: str, tied: bool) -> list[_Tensor]:
     for t in targets(cfg):
         if tied and t.path == ("llm", "lm_head"):
             continue
-        out += [_Tensor(from_llava_name(name, layout), t.source_shape, t, i) for i, name in enumerate(t.sources)]
+        out += [PlannedTensor(from_llava_name(name, layout), t.source_shape, t, i)
+                for i, name in enumerate(t.sources)]
     dv = cfg.vision.hidden_size
     unused = [(VISION_PREFIX + "post_layernorm.weight", (dv,), 1.0),
               (VISION_PREFIX + "post_layernorm.bias", (dv,), 0.0),
               ("model.image_newline", (cfg.llm.hidden_size,), 0.0)]
-    return out + [_Tensor(from_llava_name(name, layout), shape, None, fill=fill) for name, shape, fill in unused]
+    return out + [PlannedTensor(from_llava_name(name, layout), shape, None, fill=fill)
+                  for name, shape, fill in unused]
 
 
-def assign_shards(tensors: list[_Tensor], itemsize: int, max_bytes: int) -> list[list[_Tensor]]:
+def assign_shards(tensors: list[PlannedTensor], itemsize: int, max_bytes: int) -> list[list[PlannedTensor]]:
     """Consecutive groups of at most max_bytes each (a bigger tensor gets a shard of its own), as
     transformers' save_pretrained splits."""
-    shards: list[list[_Tensor]] = [[]]
+    shards: list[list[PlannedTensor]] = [[]]
     size = 0
     for t in tensors:
         nbytes = itemsize * int(np.prod(t.shape))
@@ -145,7 +146,8 @@ def shard_names(count: int) -> list[str]:
     return [SINGLE_FILE] if count == 1 else [f"model-{i + 1:05d}-of-{count:05d}.safetensors" for i in range(count)]
 
 
-def write_safetensors(path: Path, tensors: list[_Tensor], dtype: str, make: Callable[[_Tensor], np.ndarray]) -> None:
+def write_safetensors(path: Path, tensors: list[PlannedTensor], dtype: str,
+                      make: Callable[[PlannedTensor], np.ndarray]) -> None:
     """A safetensors file written tensor by tensor: the header (names, shapes, offsets) first, then each
     tensor's bytes as `make` returns it, so only one tensor is in memory."""
     itemsize = numpy_dtype(dtype).itemsize
@@ -182,8 +184,6 @@ def _token_ids(folder: Path) -> dict:
 
 
 def _write_streamvln_config(folder: Path, cfg: ModelConfig, dtype: str, token_ids: dict, tied: bool) -> None:
-    from streamvln_jax.convert.tiny_writer import config_json
-
     config = {**config_json(cfg, "llava", dtype, token_ids), "tie_word_embeddings": tied}
     v = cfg.vision
     if (v.hidden_size, v.patch_size, v.image_size, v.num_heads) == (1152, 14, 384, SO400M_HEADS):
@@ -192,14 +192,16 @@ def _write_streamvln_config(folder: Path, cfg: ModelConfig, dtype: str, token_id
 
 
 def _write_onevision_config(folder: Path, cfg: ModelConfig, dtype: str, token_ids: dict, tied: bool) -> None:
-    """transformers' LlavaOnevisionConfig, saved by transformers."""
-    from streamvln_jax.convert.tiny_writer import onevision_config
-
+    """transformers' LlavaOnevisionConfig, saved by transformers; plus text_config.rope_theta, which
+    transformers 4 reads (5 reads rope_parameters, and would leave a 4.x loader at Qwen2's default 10000)."""
     hf = onevision_config(cfg, token_ids)
     hf.architectures = ["LlavaOnevisionForConditionalGeneration"]
     hf.tie_word_embeddings = hf.text_config.tie_word_embeddings = tied
     hf.dtype = dtype
     hf.save_pretrained(folder)
+    config = json.loads((folder / CONFIG_FILE).read_text())
+    config["text_config"]["rope_theta"] = cfg.llm.rope_theta
+    (folder / CONFIG_FILE).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
 
 
 CONFIG_WRITERS = {"streamvln": _write_streamvln_config, "onevision": _write_onevision_config}
@@ -251,7 +253,7 @@ def export(checkpoint: str | os.PathLike, dst: str | os.PathLike, layout: str, d
 
     bar = tqdm(total=len(tensors), desc="export", unit="tensor", disable=not progress)
 
-    def make(t: _Tensor) -> np.ndarray:
+    def make(t: PlannedTensor) -> np.ndarray:
         bar.update()
         if t.target is None:
             return np.full(t.shape, t.fill, np.float32)
