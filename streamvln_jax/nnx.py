@@ -2,7 +2,8 @@
 
 The path map is the identity: the `nnx.Param` at attribute path `vision.layers.q_kernel` holds the array
 `params["vision"]["layers"]["q_kernel"]`, for every leaf of `model.param_specs` (attribute names are the dict's
-keys; nothing is renamed, reshaped or copied). `StreamVLN.params()` gives the dict back. Every call runs our
+keys; nothing is renamed or reshaped; JAX arrays are held as they are, NumPy ones, as `load_pretrained` returns,
+are put on the default device). `StreamVLN.params()` gives the dict back. Every call runs our
 functional model (`streamvln_jax.model`, and the training forward and loss of `streamvln_jax.train.step`), so
 the sharding rules, the converter, the exporter and the optimizer's part labels all apply to it unchanged.
 This is the only module that imports flax (docs/architecture.md, "Flax NNX").
