@@ -176,15 +176,6 @@ except ImportError:
     assert "streamvln_jax.vlnce.metrics" in modules and "streamvln_jax.client.habitat_worker" in modules
 
 
-def test_flax_is_imported_only_by_the_nnx_module():
-    importers = set()
-    for module, (path, is_package) in module_files().items():
-        names = imported_names(ast.parse(path.read_text(), str(path)), module, is_package, module_files())
-        if any(name == "flax" or name.startswith("flax.") for name, _ in names):
-            importers.add(module)
-    assert importers == {"streamvln_jax.nnx"}
-
-
 def distribution_modules() -> dict:
     """Declared distribution name -> the top-level import names it provides (from the installed metadata)."""
     from importlib import metadata

@@ -38,6 +38,8 @@ from streamvln_jax.testing import ONE_LAYER, random_params, tiny_config, write_t
 from streamvln_jax.text.tokenizer import copy_tokenizer_files
 
 TOL = 1e-4
+encode = jax.jit(M.encode_frames, static_argnums=0)
+logits_fn = jax.jit(M.lm_logits, static_argnums=0)
 TURNS = 4  # inside the first window (8 turns)
 DATA = Path(__file__).resolve().parent / "data"
 CFG = tiny_config(*ONE_LAYER)
@@ -98,7 +100,7 @@ def test_onevision_export_loads_in_transformers_with_our_logits(onevision, ckpt_
     d, tpf = cfg.llm.hidden_size, cfg.tokens_per_frame
     rng = np.random.default_rng(0)
     pixels = rng.uniform(-1, 1, (2, cfg.vision.image_size, cfg.vision.image_size, 3)).astype(np.float32)
-    ours_visual = np.asarray(M.encode_frames(cfg, params, pixels))
+    ours_visual = np.asarray(encode(cfg, params, pixels))
     with torch.no_grad():
         video = torch.from_numpy(pixels).permute(0, 3, 1, 2)[None]
         feats = ref.model.get_video_features(video, vision_feature_layer=-1,
@@ -109,7 +111,7 @@ def test_onevision_export_loads_in_transformers_with_our_logits(onevision, ckpt_
     embeds = np.concatenate([embeds[:, :10], ours_visual.reshape(1, -1, d), embeds[:, 10:]], axis=1)
     with torch.no_grad():
         expected = ref(inputs_embeds=torch.from_numpy(embeds)).logits.numpy()
-    assert rel_err(np.asarray(M.lm_logits(cfg, params, embeds)), expected) < TOL
+    assert rel_err(np.asarray(logits_fn(cfg, params, embeds)), expected) < TOL
 
 
 @pytest.mark.parametrize("layout", ["streamvln", "onevision"])

@@ -2,6 +2,7 @@
 the functional model's, one nnx.Optimizer step is our trainer's update, its state saved with orbax is a
 checkpoint `load_pretrained` reads, and nnx.jit of its forward compiles once."""
 
+import ast
 import functools
 
 import jax
@@ -19,6 +20,7 @@ from streamvln_jax.testing import ONE_LAYER, random_params, tiny_config
 from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.optimizer import PARTS, make_optimizer, trainable_parts
 from streamvln_jax.train.synthetic import SyntheticWindows
+from test_architecture import imported_names, module_files
 
 # the vision tower frozen (both of the trainer's paths: trained and frozen parts); no warmup, so the first step moves
 CONFIG = tiny_config(*ONE_LAYER, "train.tunable_parts=[mm_mlp_adapter,mm_language_model]", "train.warmup_ratio=0")
@@ -122,3 +124,12 @@ def test_nnx_state_saved_with_orbax_loads_with_load_pretrained(params, tmp_path)
     assert jax.tree.all(jax.tree.map(np.array_equal, loaded, params))
     again = StreamVLN.from_pretrained(tmp_path)
     assert jax.tree.all(jax.tree.map(np.array_equal, again.params(), params))
+
+
+def test_flax_is_imported_only_by_the_nnx_module():
+    modules = module_files()
+    mentions = {m: entry for m, entry in modules.items() if "flax" in entry[0].read_text()}  # only these can
+    importers = {module for module, (path, is_package) in mentions.items()
+                 if any(name.split(".")[0] == "flax"
+                        for name, _ in imported_names(ast.parse(path.read_text()), module, is_package, modules))}
+    assert importers == {"streamvln_jax.nnx"}
