@@ -13,12 +13,14 @@ MAX_SHARD_GB = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from streamvln_jax.convert.export import DTYPES, EXPORT_LAYOUTS
+
     parser.add_argument("checkpoint", metavar="CHECKPOINT", help="our checkpoint folder (model.yaml + params/)")
     parser.add_argument("dst", metavar="DST", help="output folder (written atomically)")
-    parser.add_argument("--layout", choices=("streamvln", "onevision"), required=True,
+    parser.add_argument("--layout", choices=tuple(EXPORT_LAYOUTS), required=True,
                         help="streamvln: the LLaVA/StreamVLN release layout; onevision: transformers' "
                              "LlavaOnevisionForConditionalGeneration (llava-hf names)")
-    parser.add_argument("--dtype", choices=("bfloat16", "float32"), default=None,
+    parser.add_argument("--dtype", choices=DTYPES, default=None,
                         help="dtype of the written tensors (default: the checkpoint's)")
     parser.add_argument("--max-shard-gb", type=float, default=MAX_SHARD_GB,
                         help=f"largest safetensors file, in GB (default {MAX_SHARD_GB:g})")
