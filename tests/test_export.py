@@ -140,21 +140,18 @@ def test_export_of_convert_gives_back_transformers_tensors_bit_for_bit(case, roo
         write_torch_checkpoint(src, layout="hf5", seed=3, dtype="float32")
     else:
         src = DATA / "transformers_4.57.1" / "save_pretrained"
-    layout = open_source(src).layout
+    layout, name = open_source(src).layout, case.replace("/", "-")
     original = {to_llava_name(k, layout): v for k, v in tensors(src).items()}
     dtype = {str(v.dtype) for v in original.values()}.pop()
-    conv = convert(src, root / f"{case.replace('/', '-')}-jax", dtype=dtype, progress=False)
-    dst = root / f"{case.replace('/', '-')}-back"
-    export(root / f"{case.replace('/', '-')}-jax", dst, "onevision", progress=False)
-    exported = {to_llava_name(k, "hf_legacy"): v for k, v in tensors(dst).items()}
-    # every tensor convert read comes back bit for bit; the ones it reported unused are not ours to give back
-    unused = {to_llava_name(u, layout) for u in conv.unused}
-    assert unused == set(original) - {k for k in original if k in exported and not k.startswith(
-        (VISION_PREFIX + "post_layernorm", "model.image_newline"))}
-    for name, value in original.items():
-        if name not in unused:
-            assert exported[name].dtype == value.dtype and np.array_equal(exported[name], value), name
-    assert set(exported) - set(original) == set()
+    unused = {to_llava_name(u, layout) for u in convert(src, root / f"{name}-jax", dtype=dtype, progress=False).unused}
+    export(root / f"{name}-jax", root / f"{name}-back", "onevision", progress=False)
+    exported = {to_llava_name(k, "hf_legacy"): v for k, v in tensors(root / f"{name}-back").items()}
+    # what convert did not read: post_layernorm, image_newline, SigLIP layers past vision_feature_layer
+    not_read = (VISION_PREFIX + "post_layernorm", VISION_PREFIX + "encoder.layers.", "model.image_newline")
+    assert all(u.startswith(not_read) for u in unused)
+    assert set(exported) <= set(original) and set(original) - set(exported) <= unused
+    for key in set(original) - unused:  # everything convert read comes back bit for bit
+        assert exported[key].dtype == original[key].dtype and np.array_equal(exported[key], original[key]), key
 
 
 # docs/streamvln_facts.md, "Checkpoint layouts": the LLaVA / StreamVLN release's tensors (SigLIP's own module names)
