@@ -1,8 +1,11 @@
-"""The Habitat worker's real HabitatAdapter through a fake `habitat` (tests/fake_habitat: the habitat-lab 0.2.4
-surface the adapter calls, over a flat floor) on real R2R-CE val_seen episodes, against a scripted policy server
-that speaks the real protocol: actions applied, STOP ends the episode, our metrics equal habitat's own measures,
-failures recorded while the rank goes on, a killed worker resumes without repeating or losing an episode, the
-test split gives the leaderboard submission. JAX-free: .ci/run runs this file under Python 3.9 too."""
+"""The Habitat worker against real habitat-lab 0.2.4: its habitat.Env, the VLN-v0 task, the R2RVLN-v1 reader on
+the real R2R-CE val_seen split, the benchmark config and StreamVLN's, the DistanceToGoal / Success / SPL measures,
+with tests/habitat_stub standing in for habitat-sim (import-time placeholders for habitat_sim and magnum, and a
+flat-floor simulator registered as the config's Sim-v0). A scripted policy server speaks the real protocol. Our
+metrics equal habitat's measures, no placeholder is used at run time, only the run's scenes load, failures are
+recorded while the rank goes on, a killed worker resumes without repeating or losing an episode, the test split
+gives the leaderboard file, an unreachable goal gives strict JSON. .ci/run runs this file in its Python 3.9 venv
+with habitat-lab installed; elsewhere it skips."""
 
 import gzip
 import json
@@ -19,8 +22,14 @@ import pytest
 from websockets.sync.server import serve
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-FAKE_HABITAT = os.path.join(HERE, "fake_habitat")
-sys.path.insert(0, FAKE_HABITAT)
+STUB = os.path.join(HERE, "habitat_stub")
+sys.path.insert(0, STUB)
+pytest.importorskip("habitat.core.env", reason="habitat-lab 0.2.4 is not installed in this Python (.ci/run "
+                    "installs it in its Python 3.9 venv: pip install habitat-lab==0.2.420230405)")
+
+import habitat_placeholders  # noqa: E402
+import stub_simulator  # noqa: E402  (registers the flat-floor simulator as Sim-v0)
+from omegaconf.errors import ReadonlyConfigError  # noqa: E402
 
 from streamvln_jax.client import habitat_worker as worker  # noqa: E402
 from streamvln_jax.client import protocol  # noqa: E402
@@ -29,15 +38,17 @@ from streamvln_jax.errors import UserError  # noqa: E402
 from streamvln_jax.vlnce import results as results_mod  # noqa: E402
 from streamvln_jax.vlnce.camera import pinhole  # noqa: E402
 from streamvln_jax.vlnce.episodes import load_episodes, write_r2r  # noqa: E402
-from streamvln_jax.vlnce.submission import SUBMISSION, heading  # noqa: E402
+from streamvln_jax.vlnce.submission import R2R_PREDICTIONS, RXR_PREDICTIONS, heading  # noqa: E402
 
 REAL = os.path.join(HERE, "..", "..", "shared", "real", "r2r_vlnce_v1-3", "val_seen")
 VAL_SEEN = os.path.join(REAL, "val_seen.json.gz")
+STREAMVLN_CONFIG = os.path.join(STUB, "configs", "streamvln_vln_r2r.yaml")
 pytestmark = pytest.mark.skipif(not os.path.isfile(VAL_SEEN),
                                 reason=f"the real R2R-CE val_seen split is not at {REAL} (see shared/real/README.md)")
 
 SCRIPT = [[1, 1, 2, 1], [3, 1, 1], [1, 0]]  # the chunks of each episode: 9 actions, 6 forwards, the last STOP
 FORWARDS_BEFORE_STOP = 6
+MEASURES = ("distance_to_goal", "success", "spl", "oracle_success", "oracle_navigation_error")
 
 
 class ScriptedServer:
@@ -102,8 +113,8 @@ def first_episodes(n):
     return worker.shard_episodes(load_episodes(VAL_SEEN), 0, 1)[:n]
 
 
-def make_adapter(episodes, max_steps=None, path=VAL_SEEN, scored=True):
-    return worker.HabitatAdapter(episodes, path, "val_seen", None, None, "R2RVLN-v1", scored, max_steps)
+def make_adapter(episodes, max_steps=None, path=VAL_SEEN, scored=True, config=None, settings="streamvln"):
+    return worker.HabitatAdapter(episodes, path, "val_seen", None, config, "R2RVLN-v1", scored, max_steps, settings)
 
 
 def args_for(out, server_url, *extra):
@@ -111,8 +122,8 @@ def args_for(out, server_url, *extra):
             "--out", out, "--reconnect", "0", *extra]
 
 
-def expected_end(episode):
-    """Where SCRIPT leaves the agent on a flat floor: turns of +-15 degrees about +y, forwards of 0.25 m."""
+def expected_end(episode, turn_degrees=15.0):
+    """Where SCRIPT leaves the agent on a flat floor: turns about +y, forwards of 0.25 m."""
     x, y, z, w = episode.start_rotation
     yaw = 2.0 * math.atan2(y, w)  # start rotations are yaw-only
     position = np.array(episode.start_position, np.float64)
@@ -120,53 +131,134 @@ def expected_end(episode):
         if action == 1:
             position += 0.25 * np.array([-math.sin(yaw), 0.0, -math.cos(yaw)])
         elif action in (2, 3):
-            yaw += math.radians(15.0 if action == 2 else -15.0)
+            yaw += math.radians(turn_degrees if action == 2 else -turn_degrees)
     return position, yaw
 
 
-def test_adapter_configures_habitat_as_streamvln_does():
-    episodes = first_episodes(2)
+def strict_json(text):
+    """json.loads that refuses NaN and Infinity, as a strict JSON reader does."""
+    def refuse(constant):
+        raise ValueError(f"non-standard JSON constant {constant}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_the_real_config_gets_streamvlns_settings_and_only_the_runs_scenes_load():
+    split_scenes = [e.scene_id for e in load_episodes(VAL_SEEN)]
+    episodes = [e for e in first_episodes(40) if e.scene_id != split_scenes[0]][:2]
+    assert episodes[0].scene_id != split_scenes[0]  # habitat.Env would load the split's first scene at build
+    del stub_simulator.LOADED_SCENES[:]
     sim = make_adapter(episodes)
-    hab = sim.env._config.habitat
+    hab = sim.env._config  # habitat.Env keeps the config's `habitat` node
     assert (hab.simulator.turn_angle, hab.simulator.forward_step_size, hab.environment.max_episode_steps) == \
         (15, 0.25, 500)
     for name in ("rgb_sensor", "depth_sensor"):
         sensor = hab.simulator.agents.main_agent.sim_sensors[name]
-        assert (sensor.height, sensor.width, sensor.hfov, list(sensor.position)) == (480, 640, 79.0, [0, 1.25, 0])
+        assert (sensor.height, sensor.width, sensor.hfov, list(sensor.position)) == (480, 640, 79, [0, 1.25, 0])
     assert hab.task.measurements.success.success_distance == 3.0
-    assert hab.environment.iterator_options.shuffle is False
-    with pytest.raises(AttributeError, match="read-only"):
-        hab.simulator.turn_angle = 30  # outside read_write, as omegaconf
+    assert hab.environment.iterator_options.shuffle is False and hab.simulator.habitat_sim_v0.allow_sliding
+    with pytest.raises(ReadonlyConfigError):
+        hab.simulator.turn_angle = 30  # omegaconf: read-only outside read_write
+    for episode in episodes:
+        sim.reset(episode)
+    sim.close()
+    assert {os.path.basename(s) for s in stub_simulator.LOADED_SCENES} == {os.path.basename(episodes[0].scene_id)}
+
+
+def test_the_rxr_habitat_preset_is_the_challenges_camera_and_motion():
+    episode = first_episodes(1)[0]
+    sim = make_adapter([episode], settings="rxr-habitat")
+    hab = sim.env._config
+    agent = hab.simulator.agents.main_agent
+    assert (hab.simulator.turn_angle, hab.simulator.habitat_sim_v0.allow_sliding, agent.height, agent.radius) == \
+        (30, False, 0.88, 0.18)
+    depth = agent.sim_sensors.depth_sensor
+    assert (depth.min_depth, depth.max_depth, list(depth.position), depth.hfov) == (0.5, 5.0, [0, 0.88, 0], 79)
+    obs = sim.reset(episode)
+    for action in [a for chunk in SCRIPT for a in chunk]:
+        obs = sim.step(action)
+    end, yaw = expected_end(episode, turn_degrees=30.0)
+    np.testing.assert_allclose(sim.env.sim.get_agent_state().position, end, atol=1e-4)
+    _, metres, _ = sim.frame(obs)
+    focal = pinhole(480, 640, 79)[0, 0]
+    assert metres[-1, 320] == pytest.approx(0.88 * focal / 239.5, abs=1e-5)  # the floor, 0.88 m below
+    assert metres[0, 320] == pytest.approx(5.0, abs=1e-6)  # the sky, clipped at max_depth
     sim.close()
 
 
-def test_episodes_run_stop_ends_them_and_metrics_equal_habitats_measures(server):
+def test_metrics_equal_habitats_measures_with_streamvlns_config_and_no_placeholder_runs(server):
+    """StreamVLN's config names OracleSuccess and OracleNavigationError, which the worker registers."""
     episodes = first_episodes(3)
-    sim = make_adapter(episodes)
+    before = len(habitat_placeholders.TOUCHED)
+    sim = make_adapter(episodes, config=STREAMVLN_CONFIG)
+    assert list(sim.env._config.task.measurements) == list(MEASURES)
     with PolicyClient(server.url, timeout=10) as client:
         for episode in episodes:
             record = worker.run_episode(client, sim, episode)
             assert record["actions"] == [a for chunk in SCRIPT for a in chunk]  # STOP ended it
             assert record["steps"] == 9 and sim.env.episode_over
-            end, yaw = expected_end(episode)
-            state = sim.env.sim.get_agent_state()
-            np.testing.assert_allclose(state.position, end, atol=1e-4)
+            end, _ = expected_end(episode)
+            np.testing.assert_allclose(sim.env.sim.get_agent_state().position, end, atol=1e-4)
             habitat_metrics = sim.env.get_metrics()
-            for key in ("distance_to_goal", "success", "spl"):
-                assert record["metrics"][key] == pytest.approx(habitat_metrics[key], abs=1e-5), key
+            for key in MEASURES:
+                assert record["metrics"][key] == pytest.approx(habitat_metrics[key], abs=1e-6), key
             assert record["metrics"]["path_length"] == pytest.approx(0.25 * FORWARDS_BEFORE_STOP, abs=1e-4)
-            assert not math.isnan(record["metrics"]["ndtw"])  # the _gt file beside the split was found
+            assert record["metrics"]["ndtw"] is not None  # the _gt file beside the split was found
     sim.close()
+    assert habitat_placeholders.TOUCHED[before:] == []  # habitat-sim's names are never used at run time
     opens = [m for m in server.received if m["type"] == "open"]
     assert len(opens) == 1 and opens[0]["image_size"] == [480, 640]
-    np.testing.assert_allclose(protocol.decode_intrinsics(opens[0]["intrinsics"]), pinhole(480, 640, 79.0))
+    np.testing.assert_allclose(protocol.decode_intrinsics(opens[0]["intrinsics"]), pinhole(480, 640, 79))
     steps = [m for m in server.received if m["type"] == "step"]
     first_pose = protocol.decode_pose(steps[0]["pose"])  # camera 1.25 m above the start, OpenCV axes
     np.testing.assert_allclose(first_pose[:3, 3], np.add(episodes[0].start_position, [0, 1.25, 0]), atol=1e-5)
     depth = protocol.decode_depth(steps[0]["depth"])  # uint16 mm; the floor 1.25 m below, the sky at max_depth
-    focal = pinhole(480, 640, 79.0)[0, 0]
+    focal = pinhole(480, 640, 79)[0, 0]
     assert depth.shape == (480, 640) and abs(int(depth[-1, 320]) - 1250 * focal / 239.5) <= 1
     assert (depth[:240] == 10000).all()
+
+
+def test_a_measure_no_module_registers_stops_the_worker_before_the_first_episode(tmp_path):
+    text = open(STREAMVLN_CONFIG).read().replace("      oracle_navigation_error:\n        type: OracleNavigationError",
+                                                 "      ndtw:\n        type: NDTW")
+    config = tmp_path / "vln_r2r_ndtw.yaml"
+    config.write_text(text)
+    with pytest.raises(SystemExit) as raised:
+        make_adapter(first_episodes(1), config=str(config))
+    message = str(raised.value)
+    assert "\n" not in message and "habitat.task.measurements.ndtw.type is the measure 'NDTW'" in message
+    assert "--habitat-import" in message
+
+
+def test_an_unreachable_goal_scores_zero_counts_apart_and_every_file_stays_strict_json(server, tmp_path,
+                                                                                       monkeypatch):
+    episodes = first_episodes(2)
+    episodes = [episodes[0], next(e for e in first_episodes(10) if e.goal_position != episodes[0].goal_position)]
+    goal = np.asarray(episodes[0].goal_position)
+    # the first episode's goal alone on its own navmesh island
+    monkeypatch.setattr(stub_simulator, "island_of", lambda p: int(np.linalg.norm(np.asarray(p) - goal) < 1e-3))
+    sim = make_adapter(episodes[:1], config=STREAMVLN_CONFIG)
+    with PolicyClient(server.url, timeout=10) as client:
+        record = worker.run_episode(client, sim, episodes[0])
+    measures = sim.env.get_metrics()
+    sim.close()
+    assert math.isinf(measures["distance_to_goal"]) and math.isnan(measures["spl"])  # habitat's SPL: 0 * inf / inf
+    m = record["metrics"]
+    assert m["distance_to_goal"] is None and m["oracle_navigation_error"] is None
+    assert (m["success"], m["oracle_success"], m["spl"], m["sdtw"]) == (0.0, 0.0, 0.0, 0.0)
+    assert 0.0 < m["ndtw"] <= 1.0
+    out = str(tmp_path / "out")
+    ids = ",".join(e.episode_id for e in episodes)
+    assert worker.main(args_for(out, server.url, "--episode-ids", ids, "--habitat-config", STREAMVLN_CONFIG,
+                                "--quiet")) == 0
+    for name in os.listdir(out):
+        if name.endswith(".jsonl"):
+            records = [strict_json(line) for line in open(os.path.join(out, name))]
+    assert [r["metrics"]["distance_to_goal"] is None for r in records] == [True, False]
+    summary = worker.merge_results(out)
+    assert summary["unreachable_episodes"] == 1 and summary["episodes"] == 2
+    assert summary["distance_to_goal"] == pytest.approx(records[1]["metrics"]["distance_to_goal"], abs=1e-12)
+    assert summary["spl"] == pytest.approx(records[1]["metrics"]["spl"] / 2, abs=1e-12)
+    assert "unreachable goal 1 (not in NE)" in worker.format_summary(summary)
 
 
 def test_failures_are_recorded_the_rank_goes_on_and_reruns_never_crash(server, tmp_path, capsys):
@@ -195,6 +287,16 @@ def test_failures_are_recorded_the_rank_goes_on_and_reruns_never_crash(server, t
         r.get("error") for r in merged)
 
 
+def test_scene_names_restrict_what_the_simulator_loads(server, tmp_path):
+    scenes = sorted({e.scene_name for e in load_episodes(VAL_SEEN)})
+    wanted = scenes[-1]
+    del stub_simulator.LOADED_SCENES[:]
+    assert worker.main(args_for(str(tmp_path / "out"), server.url, "--scene-names", wanted, "--max-episodes", "2",
+                                "--quiet")) == 0
+    assert stub_simulator.LOADED_SCENES and {os.path.basename(os.path.dirname(s))
+                                             for s in stub_simulator.LOADED_SCENES} == {wanted}
+
+
 def test_merge_refuses_while_a_rank_is_writing_and_fsyncs(tmp_path, monkeypatch):
     out = str(tmp_path)
     writer = results_mod.ResultWriter(results_mod.results_path(out, 0, 2))
@@ -214,14 +316,14 @@ def test_merge_refuses_while_a_rank_is_writing_and_fsyncs(tmp_path, monkeypatch)
 
 
 def run_worker_subprocess(out, url, *extra):
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([FAKE_HABITAT, os.path.dirname(HERE)]))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([STUB, os.path.dirname(HERE)]))
     return subprocess.Popen([sys.executable, "-m", "streamvln_jax.client.habitat_worker",
-                             *args_for(out, url, "--quiet", *extra)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                             *args_for(out, url, "--quiet", "--habitat-import", "stub_simulator", *extra)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def test_a_killed_worker_resumes_without_repeating_or_losing_an_episode(tmp_path):
-    server = ScriptedServer(delay=0.05)  # ~0.15 s per episode: the kill lands mid-run
+    server = ScriptedServer(delay=0.05)
     out = str(tmp_path / "out")
     path = os.path.join(out, worker.RESULTS)
     try:
@@ -260,7 +362,7 @@ def write_test_split(tmp_path, n):
     return path, episodes
 
 
-def test_the_test_split_loads_without_goals_and_runs_to_a_leaderboard_submission(server, tmp_path):
+def test_the_test_split_loads_without_goals_and_runs_to_the_leaderboard_file(server, tmp_path):
     path, episodes = write_test_split(tmp_path, 3)
     with gzip.open(path, "rt") as handle:
         raw = json.load(handle)["episodes"]
@@ -276,10 +378,11 @@ def test_the_test_split_loads_without_goals_and_runs_to_a_leaderboard_submission
     assert worker.main(args) == 0
     records = worker.read_results(out)
     assert [r["metrics"] for r in records] == [None] * 3
-    submission = json.load(open(os.path.join(out, SUBMISSION)))
-    assert sorted(submission) == sorted(e.episode_id for e in episodes)
+    predictions = strict_json(open(os.path.join(out, R2R_PREDICTIONS)).read())
+    assert sorted(predictions) == sorted(e.episode_id for e in episodes)
+    assert not os.path.exists(os.path.join(out, RXR_PREDICTIONS))  # R2R episodes have no RxR instruction_id
     for episode in episodes:
-        entries = submission[episode.episode_id]
+        entries = predictions[episode.episode_id]
         assert len(entries) == 9 + 1  # the start pose, then one entry per step
         assert [e["stop"] for e in entries] == [False] * 9 + [True]
         np.testing.assert_allclose(entries[0]["position"], episode.start_position, atol=1e-5)

@@ -26,46 +26,97 @@ import numpy as np
 
 from streamvln_jax.vlnce.actions import STOP
 from streamvln_jax.vlnce.camera import camera_to_world, pinhole
-from streamvln_jax.vlnce.episodes import filter_episodes, load_episodes
-from streamvln_jax.vlnce.metrics import episode_metrics, format_summary, summarize
+from streamvln_jax.vlnce.episodes import DEFAULT_RXR_ROLES, filter_episodes, load_episodes
+from streamvln_jax.vlnce.metrics import episode_metrics, format_summary, json_metrics, summarize
 from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, done_keys, episode_key,  # noqa: F401
                                         merge_results, read_results, results_path, shard_episodes)
-from streamvln_jax.vlnce.submission import SUBMISSION, path_entry, write_submission  # noqa: F401
+from streamvln_jax.vlnce.submission import path_entry, write_leaderboard_files
 
 
-# docs/streamvln_facts.md, "Habitat settings": StreamVLN's R2R-CE settings (config/vln_r2r.yaml on habitat-lab 0.2.4).
-HABITAT_SETTINGS = {
-    "width": 640, "height": 480, "hfov": 79.0, "forward_step_size": 0.25, "turn_angle": 15,
-    "max_episode_steps": 500, "success_distance": 3.0, "allow_sliding": True, "camera_height": 1.25,
-    "min_depth": 0.0, "max_depth": 10.0,
+# docs/streamvln_facts.md, "Habitat settings" and "RxR-CE settings": the simulator settings of the two ways the
+# benchmarks are run. StreamVLN scores R2R-CE and RxR-CE alike with its R2R settings (config/vln_r2r.yaml on
+# habitat-lab 0.2.4); the RxR-Habitat challenge ranks only runs with its own camera and motion.
+SETTINGS = {
+    "streamvln": {
+        "width": 640, "height": 480, "hfov": 79, "forward_step_size": 0.25, "turn_angle": 15,
+        "max_episode_steps": 500, "success_distance": 3.0, "allow_sliding": True, "camera_height": 1.25,
+        "agent_height": 1.5, "agent_radius": 0.1, "min_depth": 0.0, "max_depth": 10.0,
+    },
+    "rxr-habitat": {
+        "width": 640, "height": 480, "hfov": 79, "forward_step_size": 0.25, "turn_angle": 30,
+        "max_episode_steps": 500, "success_distance": 3.0, "allow_sliding": False, "camera_height": 0.88,
+        "agent_height": 0.88, "agent_radius": 0.18, "min_depth": 0.5, "max_depth": 5.0,
+    },
 }
+HABITAT_SETTINGS = SETTINGS["streamvln"]
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Simulators: reset(episode) -> obs, step(action) -> obs, episode_over, frame(obs), finish(actions) -> metrics
+# Simulators: reset(episode) -> obs, step(action) -> obs, episode_over, frame(obs), finish(actions) -> metrics,
+# path() -> the pose log or None, close()
 
 
 DEFAULT_HABITAT_CONFIG = "benchmark/nav/vln_r2r.yaml"
 
 
+def _import_habitat(extensions: Sequence[str]):
+    """habitat, then each `--habitat-import` module (they register datasets, measures or simulators with
+    habitat's registry), then our own measures for the names StreamVLN's config uses."""
+    import importlib
+
+    try:
+        import habitat
+    except ImportError as err:
+        raise SystemExit(f"error: --sim habitat needs habitat-lab 0.2.4 and habitat-sim 0.2.4 in this Python "
+                         f"({err}); see docs/habitat_evaluation.md") from None
+    for name in extensions:
+        try:
+            importlib.import_module(name)
+        except ImportError as err:
+            raise SystemExit(f"error: --habitat-import {name}: {err}") from None
+    from streamvln_jax.client.habitat_measures import register_measures
+
+    register_measures()
+    return habitat
+
+
+def _require_registered(hab, config_path: str) -> None:
+    """One line naming what the config asks for and no imported module registered (habitat itself would fail
+    later, with an assertion, after loading the dataset)."""
+    from habitat.core.registry import registry
+
+    def missing(kind: str, key: str, type_name: str) -> SystemExit:
+        return SystemExit(f"error: {config_path}: {key} is {kind} {type_name!r}, which habitat-lab 0.2.4 does not "
+                          f"register; pass --habitat-import MODULE naming the module that registers it (StreamVLN: "
+                          f"streamvln.habitat_extensions; VLN-CE: habitat_extensions)")
+
+    if registry.get_dataset(hab.dataset.type) is None:
+        raise missing("the dataset type", "habitat.dataset.type", hab.dataset.type)
+    if registry.get_simulator(hab.simulator.type) is None:
+        raise missing("the simulator", "habitat.simulator.type", hab.simulator.type)
+    for name, measure in hab.task.measurements.items():
+        if registry.get_measure(measure.type) is None:
+            raise missing("the measure", f"habitat.task.measurements.{name}.type", measure.type)
+
+
 class HabitatAdapter:
-    """habitat.Env with StreamVLN's settings (written against habitat-lab 0.2.4; docs/habitat_evaluation.md lists
-    every call). Positions and distance_to_goal are logged after reset and every step and scored with
-    streamvln_jax.vlnce.metrics (the same code as the JAX runner). With `scored=False` (a split without goals)
-    habitat's measurements are switched off and the logged path is the leaderboard submission instead."""
+    """habitat.Env with one of SETTINGS (written against habitat-lab 0.2.4 and tested with it; docs/
+    habitat_evaluation.md lists every call). habitat loads only the scenes of `episodes`. Positions and
+    distance_to_goal are logged after reset and every step and scored with streamvln_jax.vlnce.metrics (the same
+    code as the JAX runner); with `log_poses` (always when `scored=False`: a split without goals, whose
+    measurements are switched off) the per-step pose log goes into the record, for the leaderboard files."""
 
     def __init__(self, episodes, episodes_path: str, split: str, scenes_dir: Optional[str],
                  config_path: Optional[str], dataset_type: str, scored: bool = True,
-                 max_steps: Optional[int] = None):
-        try:
-            import habitat  # noqa: F401  (only here: the worker's other paths never need it)
-            from habitat.config import read_write
-            from habitat.config.default import get_config
-        except ImportError as err:
-            raise SystemExit(f"error: --sim habitat needs habitat-lab 0.2.4 and habitat-sim 0.2.4 in this Python "
-                             f"({err}); see docs/habitat_evaluation.md") from None
-        config = get_config(config_path or DEFAULT_HABITAT_CONFIG)
-        s = HABITAT_SETTINGS
+                 max_steps: Optional[int] = None, settings: str = "streamvln", extensions: Sequence[str] = (),
+                 log_poses: bool = False):
+        habitat = _import_habitat(extensions)
+        from habitat.config import read_write
+        from habitat.config.default import get_config
+
+        config_path = config_path or DEFAULT_HABITAT_CONFIG
+        config = get_config(config_path)
+        self.settings = s = SETTINGS[settings]
         with read_write(config):
             hab = config.habitat
             hab.environment.max_episode_steps = max_steps or s["max_episode_steps"]
@@ -74,14 +125,15 @@ class HabitatAdapter:
             hab.simulator.forward_step_size = s["forward_step_size"]
             hab.simulator.turn_angle = s["turn_angle"]
             hab.simulator.habitat_sim_v0.allow_sliding = s["allow_sliding"]
-            sensors = hab.simulator.agents.main_agent.sim_sensors
+            agent = hab.simulator.agents.main_agent
+            agent.height, agent.radius = s["agent_height"], s["agent_radius"]
             for name in ("rgb_sensor", "depth_sensor"):
-                sensor = sensors[name]
+                sensor = agent.sim_sensors[name]
                 sensor.width, sensor.height, sensor.hfov = s["width"], s["height"], s["hfov"]
                 sensor.position = [0.0, s["camera_height"], 0.0]
-            sensors.depth_sensor.min_depth = s["min_depth"]
-            sensors.depth_sensor.max_depth = s["max_depth"]
-            sensors.depth_sensor.normalize_depth = True
+            agent.sim_sensors.depth_sensor.min_depth = s["min_depth"]
+            agent.sim_sensors.depth_sensor.max_depth = s["max_depth"]
+            agent.sim_sensors.depth_sensor.normalize_depth = True
             if scored:
                 hab.task.measurements.success.success_distance = s["success_distance"]
             else:
@@ -89,10 +141,14 @@ class HabitatAdapter:
             hab.dataset.type = dataset_type
             hab.dataset.split = split
             hab.dataset.data_path = episodes_path
+            # habitat.Env loads the first episode's scene when it is built: only this run's scenes may be it
+            hab.dataset.content_scenes = sorted({e.scene_name for e in episodes})
             if scenes_dir:
                 hab.dataset.scenes_dir = scenes_dir
+        _require_registered(config.habitat, config_path)
         self.env = habitat.Env(config=config)
         self.scored = scored
+        self.log_poses = log_poses or not scored
         self._by_id = {str(e.episode_id): e for e in self.env.episodes}
         missing = [e.episode_id for e in episodes if e.episode_id not in self._by_id]
         if missing:
@@ -109,7 +165,8 @@ class HabitatAdapter:
         state = self.env.sim.get_agent_state()
         q = state.rotation
         self._positions.append(np.asarray(state.position, np.float64))
-        self._path.append(path_entry(state.position, (q.x, q.y, q.z, q.w), stopped))
+        if self.log_poses:
+            self._path.append(path_entry(state.position, (q.x, q.y, q.z, q.w), stopped))
         if self.scored:
             self._distances.append(float(self.env.get_metrics()["distance_to_goal"]))
 
@@ -130,7 +187,7 @@ class HabitatAdapter:
         return self.env.episode_over
 
     def frame(self, obs: dict):
-        s = HABITAT_SETTINGS
+        s = self.settings
         depth = np.asarray(obs["depth"], np.float64)[..., 0] * (s["max_depth"] - s["min_depth"]) + s["min_depth"]
         state = self.env.sim.get_agent_state()
         q = state.rotation
@@ -142,11 +199,11 @@ class HabitatAdapter:
             return None
         stopped = bool(actions) and actions[-1] == STOP
         return episode_metrics(np.stack(self._positions), np.asarray(self._distances), stopped,
-                               episode.gt_locations, HABITAT_SETTINGS["success_distance"])
+                               episode.gt_locations, self.settings["success_distance"])
 
     def path(self) -> Optional[List[dict]]:
-        """The submission entries of the episode (start pose, then one per step); None when scored."""
-        return None if self.scored else list(self._path)
+        """The pose log of the episode (start pose, then one entry per step), or None without `log_poses`."""
+        return list(self._path) if self.log_poses else None
 
     def close(self) -> None:
         self.env.close()
@@ -177,13 +234,17 @@ def run_episode(client, sim, episode) -> dict:
         action = queue.pop(0)
         obs = sim.step(action)
         actions.append(int(action))
+    metrics = sim.finish(actions, episode)
+    timed = [ms for ms in server_ms if math.isfinite(ms)]
     record = {"scene_id": episode.scene_id, "episode_id": episode.episode_id,
-              "trajectory_id": episode.trajectory_id, "metrics": sim.finish(actions, episode),
+              "trajectory_id": episode.trajectory_id, "metrics": None if metrics is None else json_metrics(metrics),
               "steps": len(actions), "actions": actions,
-              "server_ms_mean": float(np.mean(server_ms)) if server_ms else math.nan}
+              "server_ms_mean": float(np.mean(timed)) if timed else None}
+    if episode.instruction_id is not None:  # RxR: the key of its leaderboard file
+        record["instruction_id"] = episode.instruction_id
     if getattr(client, "instruction_truncated", False):
         record["instruction_truncated"] = True
-    path = getattr(sim, "path", lambda: None)()
+    path = sim.path()
     if path is not None:
         record["path"] = path
     return record
@@ -203,8 +264,9 @@ def _progress_line(rank: int, index: int, total: int, record: dict, seconds: flo
     flags = " (instruction truncated)" if record.get("instruction_truncated") else ""
     if m is None:
         return f"{head}: steps {record['steps']}{flags} ({seconds:.0f} s)"
+    ne = "unreachable goal" if m["distance_to_goal"] is None else f"{m['distance_to_goal']:.2f}"
     return (f"{head}: steps {record['steps']} success {m['success']:.0f} spl {m['spl']:.3f} "
-            f"ne {m['distance_to_goal']:.2f}{flags} ({seconds:.0f} s)")
+            f"ne {ne}{flags} ({seconds:.0f} s)")
 
 
 def evaluate(client, sim, episodes: Sequence, out_dir: str, rank: int = 0, world_size: int = 1,
@@ -247,8 +309,9 @@ def build_parser(simulators: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser.add_argument("--world-size", type=int, default=1, help="number of workers (default 1)")
     parser.add_argument("--split", default="val_unseen", help="split name, substituted for {split} (default val_unseen)")
     parser.add_argument("--gt", help="the _gt file for nDTW (default: found beside --episodes)")
-    parser.add_argument("--roles", help="RxR roles, comma-separated (default: all in the file)")
-    parser.add_argument("--languages", help="RxR languages to keep, comma-separated (e.g. en-US,en-IN)")
+    parser.add_argument("--roles", help="RxR roles to keep, comma-separated: guide, follower (default guide)")
+    parser.add_argument("--languages", help="RxR languages to keep, comma-separated, of en-US, en-IN, hi-IN, te-IN "
+                        "(default all)")
     parser.add_argument("--max-episodes", type=int, help="only the first N episodes of this rank (smoke tests)")
     parser.add_argument("--episode-ids", help="only these episode ids, comma-separated")
     parser.add_argument("--scene-names", help="only these scenes (scan names or scene_ids), comma-separated")
@@ -260,6 +323,15 @@ def build_parser(simulators: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser.add_argument("--sim", choices=("habitat", *simulators), default="habitat", help="simulator (default habitat)")
     parser.add_argument("--scenes", help="gridworld: the scenes folder; habitat: scenes_dir (data/scene_datasets)")
     parser.add_argument("--habitat-config", help="habitat config to start from (default benchmark/nav/vln_r2r.yaml)")
+    parser.add_argument("--habitat-import", action="append", default=[], metavar="MODULE",
+                        help="habitat: import MODULE after habitat, to register its datasets, measures or "
+                        "simulators (repeatable; e.g. VLN-CE's habitat_extensions for RxR-VLN-CE-v1)")
+    parser.add_argument("--settings", choices=tuple(SETTINGS), default="streamvln",
+                        help="habitat: simulator settings (default streamvln: StreamVLN's R2R settings, used for "
+                        "RxR too; rxr-habitat: the RxR-Habitat challenge's camera and motion)")
+    parser.add_argument("--log-poses", action="store_true",
+                        help="habitat: keep each episode's pose log and write the leaderboard files (always on "
+                        "for a split without goals)")
     parser.add_argument("--max-steps", type=int, help="habitat: the step limit (default 500, StreamVLN's)")
     parser.add_argument("--dataset-type", default="R2RVLN-v1", help="habitat dataset type (default R2RVLN-v1)")
     parser.add_argument("--sim-config", help="gridworld: YAML with a sim: section (e.g. configs/sim/tiny.yaml)")
@@ -280,6 +352,8 @@ def _csv(value: Optional[str]) -> Optional[List[str]]:
 def _load_episodes(args) -> list:
     path = args.episodes.replace("{split}", args.split)
     episodes = load_episodes(path, gt_path=args.gt, languages=_csv(args.languages), roles=_csv(args.roles))
+    if args.roles is None:  # RxR's guide annotations only, as VLN-CE's RxR loader by default
+        episodes = [e for e in episodes if e.role is None or e.role in DEFAULT_RXR_ROLES]
     episodes = filter_episodes(episodes, _csv(args.episode_ids), _csv(args.scene_names))
     if not episodes:
         raise SystemExit(f"error: {path}: no episodes (after the --roles / --languages filters)")
@@ -316,12 +390,12 @@ def make_sim(args, episodes, simulators: Optional[dict] = None):
     if not scored:
         path = habitat_loadable_copy(path, args.out)
     return HabitatAdapter(episodes, path, args.split, args.scenes, args.habitat_config, args.dataset_type, scored,
-                          args.max_steps)
+                          args.max_steps, args.settings, args.habitat_import, args.log_poses)
 
 
 def _finish_outputs(out_dir: str) -> None:
-    if any("path" in r for r in read_results(out_dir)):
-        print(f"leaderboard submission: {write_submission(out_dir)}")
+    for path in write_leaderboard_files(out_dir):
+        print(f"leaderboard file: {path}")
 
 
 def _run_with_reconnects(args, sim, episodes) -> List[dict]:

@@ -24,7 +24,7 @@ from streamvln_jax.vlnce.episodes import require_goals
 
 class GridWorldAdapter:
     """GridWorld-CE's imperative env behind the worker's simulator interface: reset(episode) -> obs,
-    step(action) -> obs, episode_over, frame(obs), finish(actions) -> metrics, close()."""
+    step(action) -> obs, episode_over, frame(obs), finish(actions) -> metrics, path(), close()."""
 
     def __init__(self, episodes, scenes_dir: str, sim_config: Optional[str], overrides: Sequence[str]):
         config = load_config(sim_config, list(overrides))
@@ -53,6 +53,10 @@ class GridWorldAdapter:
 
     def finish(self, actions: List[int], episode) -> dict:
         return self.env.get_metrics()  # streamvln_jax.vlnce.metrics.episode_metrics over the logged path
+
+    def path(self) -> None:
+        """No pose log: GridWorld-CE episodes are scored, never submitted to a leaderboard."""
+        return None
 
     def close(self) -> None:
         self.env.close()

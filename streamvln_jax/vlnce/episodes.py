@@ -16,6 +16,8 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence
 from streamvln_jax.errors import UserError
 
 RXR_ROLES = ("guide", "follower")
+DEFAULT_RXR_ROLES = ("guide",)  # VLN-CE's RxR loader reads the guide annotations unless told otherwise
+RXR_LANGUAGES = ("en-US", "en-IN", "hi-IN", "te-IN")
 
 
 @dataclass
@@ -280,10 +282,14 @@ def load_episodes(
 
     `path` may contain a literal `{role}` (RxR), expanded over `roles` (default guide). The gt file is found
     beside each file when `gt_path` is None; its absence is fine (gt fields stay None, nDTW is NaN).
-    `languages` / `roles` keep only episodes whose instruction language / `info.role` is listed; episodes with no
-    language (R2R) or no role never match a given filter.
+    `languages` / `roles` keep only episodes whose instruction language / `info.role` is listed (RXR_LANGUAGES,
+    RXR_ROLES; another value is an error); episodes with no language (R2R) or no role never match a given filter.
     """
     path = os.fspath(path)
+    for kind, given, known in (("language", languages, RXR_LANGUAGES), ("role", roles, RXR_ROLES)):
+        unknown = sorted(set(given or ()) - set(known))
+        if unknown:
+            raise UserError(f"unknown RxR {kind}(s) {', '.join(unknown)}: choose from {', '.join(known)}")
     episodes: List[Episode] = []
     for file_path in _expand_role_paths(path, roles):
         file_episodes = _episodes_from_file(file_path)

@@ -7,7 +7,7 @@ No JAX here: the Habitat worker runs under another Python and scores episodes wi
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -119,12 +119,30 @@ def episode_metrics(
     }
 
 
+# Undefined for an episode whose goal is unreachable (its start and goal on disconnected navmesh islands: an
+# infinite geodesic). Such an episode scores success, oracle success, SPL and SDTW 0 (nothing can reach the goal;
+# habitat's SPL would be 0 * inf / inf = NaN) and nDTW as usual (it needs no geodesic); its NE and oracle NE are
+# left out of the means and the summary counts it in `unreachable_episodes`.
+_GEODESIC_KEYS = ("distance_to_goal", "oracle_navigation_error")
+
+
+def json_metrics(metrics: Dict[str, float]) -> Dict[str, Optional[float]]:
+    """`metrics` for a strict JSON file: an undefined value (NaN nDTW without a reference path, infinite NE of
+    an unreachable goal) becomes None (null)."""
+    return {k: v if isinstance(v, int) or math.isfinite(v) else None for k, v in metrics.items()}
+
+
+def _defined(value) -> bool:
+    return value is not None and math.isfinite(float(value))
+
+
 def summarize(results: Sequence[dict]) -> Dict[str, float]:
     """Means over episodes. Accepts metric dicts or result records with a `metrics` dict.
 
-    `episodes` counts the scored ones; ndtw / sdtw average the episodes where they are defined (`ndtw_episodes`).
-    Records of failed episodes (an `error` field) and unscored ones (`metrics` None: a split without goals) are
-    left out of the means and counted in `failed_episodes` / `unscored_episodes` when there are any.
+    `episodes` counts the scored ones; ndtw / sdtw average the episodes where they are defined (`ndtw_episodes`),
+    NE and oracle NE those whose goal is reachable (`unreachable_episodes` counts the others). Records of failed
+    episodes (an `error` field) and unscored ones (`metrics` None: a split without goals) are left out of the
+    means and counted in `failed_episodes` / `unscored_episodes` when there are any.
     """
     failed = sum(1 for r in results if r.get("error"))
     unscored = sum(1 for r in results if not r.get("error") and "metrics" in r and r["metrics"] is None)
@@ -135,10 +153,14 @@ def summarize(results: Sequence[dict]) -> Dict[str, float]:
         summary["failed_episodes"] = failed
     if unscored:
         summary["unscored_episodes"] = unscored
+    unreachable = sum(1 for r in rows if "distance_to_goal" in r and not _defined(r["distance_to_goal"]))
+    if unreachable:
+        summary["unreachable_episodes"] = unreachable
     for key in METRIC_KEYS:
-        values = np.array([float(r[key]) for r in rows if key in r], dtype=np.float64)
+        values = np.array([math.nan if r[key] is None else float(r[key]) for r in rows if key in r], np.float64)
+        if key in _NAN_IGNORED or key in _GEODESIC_KEYS:
+            values = values[np.isfinite(values)]
         if key in _NAN_IGNORED:
-            values = values[~np.isnan(values)]
             summary[f"{key}_episodes"] = int(len(values))
         summary[key] = float(values.mean()) if len(values) else math.nan
     return summary
@@ -155,5 +177,7 @@ def format_summary(summary: Dict[str, float]) -> str:
         f"episodes {summary.get('episodes', 0)}  NE {ne:.2f}  OS {pct('oracle_success')}  SR {pct('success')}  "
         f"SPL {pct('spl')}  nDTW {pct('ndtw')}  SDTW {pct('sdtw')}"
     ) + (f"  FAILED {summary['failed_episodes']} (not in the means)" if summary.get("failed_episodes") else "") + (
-        f"  unscored {summary['unscored_episodes']}" if summary.get("unscored_episodes") else "")
+        f"  unscored {summary['unscored_episodes']}" if summary.get("unscored_episodes") else "") + (
+        f"  unreachable goal {summary['unreachable_episodes']} (not in NE)" if summary.get("unreachable_episodes")
+        else "")
 
