@@ -33,8 +33,8 @@ from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, done_ke
 from streamvln_jax.vlnce.submission import path_entry, write_leaderboard_files
 
 
-# docs/streamvln_facts.md, "Habitat settings" and "RxR-CE settings": the simulator settings of the two ways the
-# benchmarks are run. StreamVLN scores R2R-CE and RxR-CE alike with its R2R settings (config/vln_r2r.yaml on
+# docs/streamvln_facts.md, "Habitat settings", "RxR-CE settings": the simulator settings of the two ways the
+# benchmarks are run (hfov and turn_angle are ints: habitat-lab's structured config rejects 79.0). StreamVLN scores R2R-CE and RxR-CE alike with its R2R settings (config/vln_r2r.yaml on
 # habitat-lab 0.2.4); the RxR-Habitat challenge ranks only runs with its own camera and motion.
 SETTINGS = {
     "streamvln": {
@@ -82,7 +82,8 @@ def _import_habitat(extensions: Sequence[str]):
 
 def _require_registered(hab, config_path: str) -> None:
     """One line naming what the config asks for and no imported module registered (habitat itself would fail
-    later, with an assertion, after loading the dataset)."""
+    later, with an assertion, after loading the dataset; docs/streamvln_facts.md, "habitat-lab 0.2.4 without
+    habitat-sim")."""
     from habitat.core.registry import registry
 
     def missing(kind: str, key: str, type_name: str) -> SystemExit:
@@ -356,7 +357,8 @@ def _load_episodes(args) -> list:
         episodes = [e for e in episodes if e.role is None or e.role in DEFAULT_RXR_ROLES]
     episodes = filter_episodes(episodes, _csv(args.episode_ids), _csv(args.scene_names))
     if not episodes:
-        raise SystemExit(f"error: {path}: no episodes (after the --roles / --languages filters)")
+        raise SystemExit(f"error: {path}: no episodes (after the --roles / --languages filters; RxR: the guide "
+                         "role only unless --roles says otherwise)")
     if len({e.has_goal for e in episodes}) > 1:
         raise SystemExit(f"error: {path}: some episodes have goals and some have none; split the file")
     return episodes

@@ -1,4 +1,10 @@
-"""Fake habitat-lab 0.2.4 for tests (see ../README.md): `habitat.Env` over a flat, wall-free world.
+"""Fake habitat-lab 0.2.4 for the tests that run under Python 3.11, where the real habitat-lab cannot run.
+
+habitat-lab 0.2.4 does not import on Python 3.11 (a dataclass with a mutable default in its structured
+configs), and the policy server's JAX stack needs Python >= 3.11, so tests/test_worker.py, which runs the worker
+against the real server in one process, goes through this package. Everything else about the worker is tested
+against the real habitat-lab under Python 3.9 (tests/test_worker_habitat.py with tests/habitat_stub); what this
+fake implements was checked there: a flat, wall-free world.
 
 Implemented: Env(config=...), .episodes, .current_episode (get/set), .reset(), .step(int | {"action": int}),
 .episode_over, .get_metrics(), .sim.get_agent_state() -> (.position float32[3], .rotation quaternion with
@@ -131,11 +137,12 @@ class Observations(dict):
 
 class Env:
     def __init__(self, config, dataset=None):
-        self._config = config
-        hab = config.habitat
+        hab = self._config = config.habitat  # habitat.Env keeps the `habitat` node
         loader = DATASETS.get(hab.dataset.type)
         assert loader is not None, f"Could not find dataset {hab.dataset.type}"
-        self._episodes = loader(hab.dataset)
+        scenes = set(hab.dataset.content_scenes)
+        self._episodes = [e for e in loader(hab.dataset)
+                          if "*" in scenes or os.path.splitext(os.path.basename(e.scene_id))[0] in scenes]
         self._current_episode = None
         self._episode_over = True
         self._closed = False
@@ -183,7 +190,7 @@ class Env:
         if isinstance(action, dict):
             action = action["action"]
         action = int(action)
-        sim = self._config.habitat.simulator
+        sim = self._config.simulator
         state = self.sim.state
         if action == STOP:
             self._stop_called = True
@@ -196,7 +203,7 @@ class Env:
             raise KeyError(f"unknown action {action}")
         self._elapsed_steps += 1
         self._episode_over = self._stop_called or (
-            self._config.habitat.environment.max_episode_steps <= self._elapsed_steps)
+            self._config.environment.max_episode_steps <= self._elapsed_steps)
         self._update_metrics()
         return self._observations()
 
@@ -209,7 +216,7 @@ class Env:
     # ------------------------------------------------------------------ measures and sensors
 
     def _update_metrics(self) -> None:
-        measurements = self._config.habitat.task.measurements
+        measurements = self._config.task.measurements
         position = np.asarray(self.sim.state.position, np.float64)
         self._path_length += float(np.linalg.norm(position - self._last))
         self._last = position
@@ -232,7 +239,7 @@ class Env:
     def _render(self, state: AgentState) -> dict:
         """A pinhole view of a checkerboard floor 1.25 m below the camera: rgb uint8 [H, W, 3] and depth
         float32 [H, W, 1] (planar z-depth normalised over [min_depth, max_depth], the far sky at 1)."""
-        sensors = self._config.habitat.simulator.agents.main_agent.sim_sensors
+        sensors = self._config.simulator.agents.main_agent.sim_sensors
         rgb_cfg, depth_cfg = sensors.rgb_sensor, sensors.depth_sensor
         height, width = rgb_cfg.height, rgb_cfg.width
         focal = (width / 2.0) / math.tan(math.radians(rgb_cfg.hfov) / 2.0)

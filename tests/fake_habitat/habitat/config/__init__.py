@@ -50,6 +50,9 @@ class Node:
     def keys(self):
         return self._values.keys()
 
+    def items(self):
+        return self._values.items()
+
     def _set_readonly(self, flag: bool) -> None:
         object.__setattr__(self, "_readonly", flag)
         for value in self._values.values():

@@ -25,6 +25,7 @@ def get_config(config_path: str, overrides=None) -> Node:
         "simulator": {
             "forward_step_size": 0.25, "turn_angle": 10,
             "habitat_sim_v0": {"allow_sliding": True, "gpu_device_id": 0},
+            "type": "Sim-v0",
             "agents": {"main_agent": {"height": 1.5, "radius": 0.1,
                                       "sim_sensors": {"rgb_sensor": _sensor("RGB"),
                                                       "depth_sensor": _sensor("Depth")}}},
@@ -34,6 +35,6 @@ def get_config(config_path: str, overrides=None) -> Node:
             "success": {"type": "Success", "success_distance": 0.2},
             "spl": {"type": "SPL"},
         }, open_keys=True)},
-        "dataset": {"type": "R2RVLN-v1", "split": "train", "scenes_dir": "data/scene_datasets",
+        "dataset": {"type": "R2RVLN-v1", "split": "train", "scenes_dir": "data/scene_datasets", "content_scenes": ["*"],
                     "data_path": "data/datasets/vln/mp3d/r2r/v1/{split}/{split}.json.gz"},
     }})
