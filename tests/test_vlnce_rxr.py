@@ -13,7 +13,7 @@ from streamvln_jax.client import habitat_worker as worker
 from streamvln_jax.config import AgentConfig, load_config
 from streamvln_jax.errors import UserError
 from streamvln_jax.vlnce.episodes import RXR_LANGUAGES, Episode, write_rxr
-from streamvln_jax.text.tokenizer import build_qwen2_tokenizer, load_tokenizer
+from streamvln_jax.text.tokenizer import build_qwen2_tokenizer
 
 REPO = Path(__file__).resolve().parents[1]
 # Written for this test (not RxR's own text): "You are in a bedroom. Turn left and leave through the door. Walk
@@ -63,11 +63,9 @@ def test_the_gridworld_presets_are_the_workers_settings():
 
 
 @pytest.fixture(scope="module")
-def qwen2(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("qwen2_tokenizer")
-    build_qwen2_tokenizer(REPO / "tests/data/qwen2_tokenizer/vocab.json",
-                          REPO / "tests/data/qwen2_tokenizer/merges.txt", folder)
-    return load_tokenizer(folder)
+def qwen2():
+    return build_qwen2_tokenizer(REPO / "tests/data/qwen2_tokenizer/vocab.json",
+                                 REPO / "tests/data/qwen2_tokenizer/merges.txt")
 
 
 def fit(tokenizer, text, config=AgentConfig()):

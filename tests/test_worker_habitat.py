@@ -108,6 +108,16 @@ def server():
     s.close()
 
 
+@pytest.fixture(scope="module")
+def small_split(tmp_path_factory):
+    """The first 10 episodes of the real split (with their _gt entries) as a split of their own: the tests
+    that run the worker's main several times load this instead of all 778 episodes each time."""
+    with gzip.open(VAL_SEEN, "rt") as handle:
+        words = json.load(handle)["instruction_vocab"]["word_list"]
+    path, _ = write_r2r(str(tmp_path_factory.mktemp("small")), "val_seen", first_episodes(10), words)
+    return os.path.dirname(path)
+
+
 def first_episodes(n):
     """The first n episodes of the real split in the worker's order (scenes sorted)."""
     return worker.shard_episodes(load_episodes(VAL_SEEN), 0, 1)[:n]
@@ -117,8 +127,8 @@ def make_adapter(episodes, max_steps=None, path=VAL_SEEN, scored=True, config=No
     return worker.HabitatAdapter(episodes, path, "val_seen", None, config, "R2RVLN-v1", scored, max_steps, settings)
 
 
-def args_for(out, server_url, *extra):
-    return ["--episodes", os.path.join(REAL, "{split}.json.gz"), "--split", "val_seen", "--server", server_url,
+def args_for(out, server_url, *extra, split_dir=REAL):
+    return ["--episodes", os.path.join(split_dir, "{split}.json.gz"), "--split", "val_seen", "--server", server_url,
             "--out", out, "--reconnect", "0", *extra]
 
 
@@ -230,7 +240,7 @@ def test_a_measure_no_module_registers_stops_the_worker_before_the_first_episode
 
 
 def test_an_unreachable_goal_scores_zero_counts_apart_and_every_file_stays_strict_json(server, tmp_path,
-                                                                                       monkeypatch):
+                                                                                       monkeypatch, small_split):
     episodes = first_episodes(2)
     episodes = [episodes[0], next(e for e in first_episodes(10) if e.goal_position != episodes[0].goal_position)]
     goal = np.asarray(episodes[0].goal_position)
@@ -249,7 +259,7 @@ def test_an_unreachable_goal_scores_zero_counts_apart_and_every_file_stays_stric
     out = str(tmp_path / "out")
     ids = ",".join(e.episode_id for e in episodes)
     assert worker.main(args_for(out, server.url, "--episode-ids", ids, "--habitat-config", STREAMVLN_CONFIG,
-                                "--quiet")) == 0
+                                "--quiet", split_dir=small_split)) == 0
     for name in os.listdir(out):
         if name.endswith(".jsonl"):
             records = [strict_json(line) for line in open(os.path.join(out, name))]
@@ -261,11 +271,11 @@ def test_an_unreachable_goal_scores_zero_counts_apart_and_every_file_stays_stric
     assert "unreachable goal 1 (not in NE)" in worker.format_summary(summary)
 
 
-def test_failures_are_recorded_the_rank_goes_on_and_reruns_never_crash(server, tmp_path, capsys):
+def test_failures_are_recorded_the_rank_goes_on_and_reruns_never_crash(server, tmp_path, capsys, small_split):
     out = str(tmp_path / "out")
     episodes = first_episodes(3)
     server.fail_text = episodes[1].instruction
-    assert worker.main(args_for(out, server.url, "--max-episodes", "3")) == 0
+    assert worker.main(args_for(out, server.url, "--max-episodes", "3", split_dir=small_split)) == 0
     records = worker.read_results(out)
     assert [r["episode_id"] for r in records] == [e.episode_id for e in episodes]
     assert records[1]["metrics"] is None and "ServerError" in records[1]["error"] and "scripted failure" in \
@@ -274,11 +284,12 @@ def test_failures_are_recorded_the_rank_goes_on_and_reruns_never_crash(server, t
     err = capsys.readouterr().err
     assert err.count("[rank 0] ") == 4 and "2/3 episode" in err and "FAILED" in err  # a line per episode
     # A rerun of the finished rank: nothing to do, no crash; --retry-failed runs only the failed one.
-    assert worker.main(args_for(out, server.url, "--max-episodes", "3")) == 0
+    assert worker.main(args_for(out, server.url, "--max-episodes", "3", split_dir=small_split)) == 0
     assert len(worker.read_results(out)) == 3
     assert "0 to run" in capsys.readouterr().err
     server.fail_text = None
-    assert worker.main(args_for(out, server.url, "--max-episodes", "3", "--retry-failed")) == 0
+    assert worker.main(args_for(out, server.url, "--max-episodes", "3", "--retry-failed",
+                                split_dir=small_split)) == 0
     assert len(worker.read_results(out)) == 4
     summary = worker.merge_results(out)
     assert summary["episodes"] == 3 and "failed_episodes" not in summary
@@ -315,19 +326,20 @@ def test_merge_refuses_while_a_rank_is_writing_and_fsyncs(tmp_path, monkeypatch)
     assert sorted(os.listdir(out)) == ["results.jsonl", "summary.json"]
 
 
-def run_worker_subprocess(out, url, *extra):
+def run_worker_subprocess(out, url, split_dir, *extra):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([STUB, os.path.dirname(HERE)]))
     return subprocess.Popen([sys.executable, "-m", "streamvln_jax.client.habitat_worker",
-                             *args_for(out, url, "--quiet", "--habitat-import", "stub_simulator", *extra)], env=env,
+                             *args_for(out, url, "--quiet", "--habitat-import", "stub_simulator", *extra,
+                                       split_dir=split_dir)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def test_a_killed_worker_resumes_without_repeating_or_losing_an_episode(tmp_path):
+def test_a_killed_worker_resumes_without_repeating_or_losing_an_episode(tmp_path, small_split):
     server = ScriptedServer(delay=0.05)
     out = str(tmp_path / "out")
     path = os.path.join(out, worker.RESULTS)
     try:
-        process = run_worker_subprocess(out, server.url, "--max-episodes", "8")
+        process = run_worker_subprocess(out, server.url, small_split, "--max-episodes", "6")
         deadline = time.time() + 120
         while time.time() < deadline and process.poll() is None:
             if os.path.isfile(path) and open(path).read().count("\n") >= 2:
@@ -337,17 +349,17 @@ def test_a_killed_worker_resumes_without_repeating_or_losing_an_episode(tmp_path
         process.send_signal(signal.SIGKILL)
         process.wait()
         killed_with = [r["episode_id"] for r in worker.read_results(out)]
-        assert 2 <= len(killed_with) < 8
-        process = run_worker_subprocess(out, server.url, "--max-episodes", "8")
+        assert 2 <= len(killed_with) < 6
+        process = run_worker_subprocess(out, server.url, small_split, "--max-episodes", "6")
         stdout, stderr = process.communicate(timeout=120)
         assert process.returncode == 0, stderr
     finally:
         server.close()
     ids = [r["episode_id"] for r in worker.read_results(out)]
     assert ids[: len(killed_with)] == killed_with  # the rerun appended, kept what was there
-    assert sorted(ids) == sorted(e.episode_id for e in first_episodes(8))  # none lost, none twice
+    assert sorted(ids) == sorted(e.episode_id for e in first_episodes(6))  # none lost, none twice
     assert all(r["steps"] == 9 for r in worker.read_results(out))
-    assert worker.merge_results(out)["episodes"] == 8  # the killed worker's lock is not held any more
+    assert worker.merge_results(out)["episodes"] == 6  # the killed worker's lock is not held any more
 
 
 def write_test_split(tmp_path, n):
@@ -408,15 +420,15 @@ def test_heading_is_the_left_positive_yaw_from_minus_z():
         assert heading([-q for q in quat]) == pytest.approx(yaw, abs=1e-9)  # q and -q are one rotation
 
 
-def test_a_lost_connection_reconnects_and_resumes(server, tmp_path, capsys):
+def test_a_lost_connection_reconnects_and_resumes(server, tmp_path, capsys, small_split):
     out = str(tmp_path / "out")
     server.drop_at_step = 5  # in the second episode (3 model calls per episode)
     assert worker.main(args_for(out, server.url, "--max-episodes", "3", "--reconnect", "1", "--reconnect-wait",
-                                "0")) == 0
+                                "0", split_dir=small_split)) == 0
     assert "lost the server" in capsys.readouterr().err
     records = worker.read_results(out)
     assert [r["episode_id"] for r in records] == [e.episode_id for e in first_episodes(3)]  # none twice
     assert all(r["steps"] == 9 and not r.get("error") for r in records)
     server.close()
     with pytest.raises(SystemExit, match="unreachable.*rerun the same command to resume"):
-        worker.main(args_for(str(tmp_path / "other"), server.url, "--max-episodes", "1"))
+        worker.main(args_for(str(tmp_path / "other"), server.url, "--max-episodes", "1", split_dir=small_split))

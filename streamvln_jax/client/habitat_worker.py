@@ -34,8 +34,9 @@ from streamvln_jax.vlnce.submission import path_entry, write_leaderboard_files
 
 
 # docs/streamvln_facts.md, "Habitat settings", "RxR-CE settings": the simulator settings of the two ways the
-# benchmarks are run (hfov and turn_angle are ints: habitat-lab's structured config rejects 79.0). StreamVLN scores R2R-CE and RxR-CE alike with its R2R settings (config/vln_r2r.yaml on
-# habitat-lab 0.2.4); the RxR-Habitat challenge ranks only runs with its own camera and motion.
+# benchmarks are run. StreamVLN scores R2R-CE and RxR-CE alike with its R2R settings (config/vln_r2r.yaml on
+# habitat-lab 0.2.4); the RxR-Habitat challenge ranks only runs with its own camera and motion. hfov and
+# turn_angle are ints: habitat-lab's structured config rejects 79.0.
 SETTINGS = {
     "streamvln": {
         "width": 640, "height": 480, "hfov": 79, "forward_step_size": 0.25, "turn_angle": 15,
@@ -48,7 +49,6 @@ SETTINGS = {
         "agent_height": 0.88, "agent_radius": 0.18, "min_depth": 0.5, "max_depth": 5.0,
     },
 }
-HABITAT_SETTINGS = SETTINGS["streamvln"]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -88,8 +88,8 @@ def _require_registered(hab, config_path: str) -> None:
 
     def missing(kind: str, key: str, type_name: str) -> SystemExit:
         return SystemExit(f"error: {config_path}: {key} is {kind} {type_name!r}, which habitat-lab 0.2.4 does not "
-                          f"register; pass --habitat-import MODULE naming the module that registers it (StreamVLN: "
-                          f"streamvln.habitat_extensions; VLN-CE: habitat_extensions)")
+                          f"register; pass --habitat-import MODULE naming the module that registers it (StreamVLN's and "
+                          f"VLN-CE's habitat_extensions register theirs)")
 
     if registry.get_dataset(hab.dataset.type) is None:
         raise missing("the dataset type", "habitat.dataset.type", hab.dataset.type)
@@ -101,8 +101,8 @@ def _require_registered(hab, config_path: str) -> None:
 
 
 class HabitatAdapter:
-    """habitat.Env with one of SETTINGS (written against habitat-lab 0.2.4 and tested with it; docs/
-    habitat_evaluation.md lists every call). habitat loads only the scenes of `episodes`. Positions and
+    """habitat.Env with one of SETTINGS (written against habitat-lab 0.2.4 and tested with it;
+    docs/habitat_evaluation.md lists every call). habitat loads only the scenes of `episodes`. Positions and
     distance_to_goal are logged after reset and every step and scored with streamvln_jax.vlnce.metrics (the same
     code as the JAX runner); with `log_poses` (always when `scored=False`: a split without goals, whose
     measurements are switched off) the per-step pose log goes into the record, for the leaderboard files."""
