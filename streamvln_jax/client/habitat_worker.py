@@ -9,8 +9,10 @@ Habitat env factory. Each episode streams as the official loop does (docs/stream
 the instruction at open/reset, then RGB + depth + pose each time the action queue is empty, the returned actions
 executed one by one until STOP or the step limit. Metrics come from streamvln_jax.vlnce.metrics (nDTW from the `_gt`
 files); the results JSONL has the records and file names of `streamvln-jax eval`, and a rerun skips the episodes done.
-`python -m streamvln_jax.sim.worker --scenes DIR` runs this loop over GridWorld-CE instead (that path imports JAX and
-lives in `sim`, above this package), which is how it is tested; `main(simulators=...)` takes such back-ends.
+A split without goals gives the leaderboard files instead (streamvln_jax.vlnce.submission). Tested against the real
+habitat-lab 0.2.4 (tests/test_worker_habitat.py). `python -m streamvln_jax.sim.worker --scenes DIR` runs this loop
+over GridWorld-CE instead (that path imports JAX and lives in `sim`, above this package); `main(simulators=...)`
+takes such back-ends.
 """
 
 from __future__ import annotations
