@@ -32,13 +32,13 @@ FULL_INSTALL_MODULES = {"jax", "jaxlib", "optax", "orbax", "grain", "transformer
                         "safetensors", "PIL", "yaml", "tqdm", "imageio", "matplotlib", "scipy", "tensorboardX"}
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+def build_parser() -> tuple[argparse.ArgumentParser, dict, dict]:
     parser = argparse.ArgumentParser(
         prog="streamvln-jax",
         description="StreamVLN in JAX: convert, train, evaluate and serve streaming VLN agents.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    modules = {}
+    modules, parsers = {}, {}
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         try:
             module = importlib.import_module(module_name)
@@ -48,13 +48,18 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
             raise
         p = sub.add_parser(name, help=help_text, description=(module.__doc__ or help_text).strip().splitlines()[0])
         module.add_arguments(p)
-        modules[name] = module
-    return parser, modules
+        modules[name], parsers[name] = module, p
+    return parser, modules, parsers
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser, modules = build_parser()
-    args = parser.parse_args(argv)
+    parser, modules, parsers = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in parsers:
+        # the subcommand's own parser: key=value overrides anywhere among the options, its usage in errors
+        args = parsers[argv[0]].parse_intermixed_args(argv[1:], argparse.Namespace(command=argv[0]))
+    else:
+        args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0

@@ -1,10 +1,11 @@
 """Evaluate a policy (a checkpoint folder, the oracle or random) on R2R-CE / RxR-CE episodes in GridWorld-CE.
 
     streamvln-jax eval --policy CHECKPOINT|oracle|random --episodes PATH [--scenes DIR] [--batch B] [--out DIR]
-                       [--config YAML] [key=value ...] [--rank R --world-size W] [--video N]
+                       [--config YAML] [key=value ...] [--rank R --world-size W] [--video N] [--overwrite]
 
-Writes DIR/results.jsonl (one line per episode: scene, episode id, metrics, steps, actions; resumable) and
-DIR/summary.json, and prints the summary table. See docs/evaluation.md.
+Writes DIR/results.jsonl (one line per episode: scene, episode id, metrics, steps, actions; resumable),
+DIR/provenance.json (what produced the results: a rerun by another producer is refused) and DIR/summary.json,
+and prints the summary table. See docs/evaluation.md.
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-refill", action="store_true",
                         help="fixed batches, each scanned to the step limit (the old path; default: a finished row "
                              "pulls the next episode at once)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="--out holds another policy's (or config's, or episode file's) results: move them "
+                             "aside to DIR.old-N and start afresh (default: refuse)")
     parser.add_argument("--records-per-call", type=int, default=None,
                         help="refill: episodes recorded per device call, the most a crash loses (default 4 x batch)")
 
@@ -74,6 +78,17 @@ def select_episodes(args) -> list:
     return episodes
 
 
+def without_lanes(config):
+    """The fixed scan gives every row one turn per scan step: a row waiting for a window-start lane would end its
+    episode short of the step limit. Lanes change the speed, never the actions, so the scan runs without them."""
+    import dataclasses
+    import sys
+
+    print(f"--no-refill: agent.start_lanes={list(config.agent.start_lanes)} ignored (a fixed scan has no "
+          "window-start lanes; the actions are the same)", file=sys.stderr)
+    return dataclasses.replace(config, agent=dataclasses.replace(config.agent, start_lanes=()))
+
+
 def run(args) -> int:
     from streamvln_jax.config import load_config
     from streamvln_jax.errors import UserError
@@ -96,10 +111,13 @@ def run(args) -> int:
         from streamvln_jax.agent.lanes import with_default_lanes
 
         config = with_default_lanes(config, args.batch)
+    elif config.agent.start_lanes:
+        config = without_lanes(config)
     bundle = runner.build_policy(args.policy, config, args.batch, mesh=mesh)
     options = runner.EvalOptions(out_dir=args.out, batch_size=args.batch, rank=rank, world_size=world_size,
                                  videos=args.video, seed=args.seed, progress=not args.no_progress,
-                                 refill=not args.no_refill, records_per_call=args.records_per_call)
+                                 refill=not args.no_refill, records_per_call=args.records_per_call,
+                                 episodes_file=args.episodes, overwrite=args.overwrite)
     summary = runner.run_eval(bundle, episodes, scenes_dir, options)
     runner.print_summary(summary)
     return 0

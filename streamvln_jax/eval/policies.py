@@ -67,6 +67,7 @@ class OraclePolicy:
     chunk: int = DEFAULT_CHUNK
     needs_rgb = False
     needs_depth = False
+    waits = False  # every row acts every turn
 
     def initial_state(self, episodes: core.EpisodeArrays, seeds: np.ndarray, instructions: Sequence[str]):
         return jax.vmap(oracle.init_oracle_state)(episodes)
@@ -106,6 +107,7 @@ class RandomPolicy:
     chunk: int = DEFAULT_CHUNK
     needs_rgb = False
     needs_depth = False
+    waits = False
 
     def initial_state(self, episodes, seeds: np.ndarray, instructions: Sequence[str]):
         return jnp.asarray(seeds, jnp.uint32)
@@ -137,6 +139,11 @@ class AgentPolicy:
     @property
     def needs_depth(self) -> bool:
         return self.agent.static.agent.pruning != "none"
+
+    @property
+    def waits(self) -> bool:
+        """With window-start lanes (agent.start_lanes) a row can wait a turn without acting (agent.lanes)."""
+        return bool(self.agent.static.agent.start_lanes)
 
     @property
     def chunk(self) -> int:

@@ -197,6 +197,10 @@ class Rollout:
     `compiles` counts executables (1 in steady state, whatever the scenes, episodes or a short last batch)."""
 
     def __init__(self, env: core.EnvParams, policy, policy_params=None, max_steps: int | None = None):
+        if policy.waits:
+            raise ValueError("the fixed-scan rollout gives each row one turn per scan step, and a policy with "
+                             "window-start lanes makes rows wait (its episodes would end short of their step "
+                             "limit): use eval.refill.RefillRollout, or agent.start_lanes=[]")
         self.env = env
         self.policy = policy
         self.policy_params = policy_params

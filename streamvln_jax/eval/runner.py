@@ -8,17 +8,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
 from typing import Iterable, Sequence
 
 import numpy as np
 
 from streamvln_jax.errors import UserError
+from streamvln_jax.vlnce.provenance import checkpoint_hash, file_hash, json_hash
 from streamvln_jax.vlnce.metrics import format_summary, summarize
-from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, episode_key, read_results,  # noqa: F401
-                                        results_path, shard_episodes)
-
+from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, claim_results, episode_key,  # noqa: F401
+                                        read_results, results_path, shard_episodes, summary_of, write_summary)
 
 
 # ------------------------------------------------------------------------------------------------ policies
@@ -27,13 +26,16 @@ from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, episode
 @dataclasses.dataclass
 class PolicyBundle:
     """A policy in both forms plus what it needs: `jitted` (for eval.rollout), its `params`, an `imperative`
-    factory (batch 1) and the config (with the model section of a checkpoint)."""
+    factory (batch 1), the config (with the model section of a checkpoint), its identity for provenance (the
+    checkpoint's params manifest hash) and whether it cuts an instruction (agent.max_instruction_tokens)."""
 
     name: str
     jitted: object
     params: object
     config: object
     make_imperative: object
+    identity: dict = dataclasses.field(default_factory=dict)
+    truncates: object = lambda instruction: False  # noqa: E731
 
 
 def env_params_for(config, policy_name: str, needs_rgb: bool):
@@ -77,7 +79,36 @@ def _checkpoint_policy(path: str, config, batch_size: int, mesh=None) -> PolicyB
     config = dataclasses.replace(config, model=model_cfg)
     agent = StreamingAgent(config, params, tokenizer, batch_size=batch_size, mesh=mesh)
     make_imperative = lambda: policies.ImperativeAgent(StreamingAgent(config, params, tokenizer, 1))  # noqa: E731
-    return PolicyBundle(path, policies.AgentPolicy(agent), agent.params, config, make_imperative)
+    return PolicyBundle(path, policies.AgentPolicy(agent), agent.params, config, make_imperative,
+                        {"params": checkpoint_hash(path)}, lambda text: agent.fit_instruction(text)[1])
+
+
+# Agent settings that change how fast a result is computed, never the result (each is checked exact by its tests):
+# a rerun that changes them (or --batch, which picks the default lanes) resumes the same results.
+SPEED_ONLY_AGENT_KEYS = ("start_lanes", "auto_lanes", "prefill_buckets", "slot_buckets", "reuse_instruction_prefix")
+
+
+def result_config(bundle: PolicyBundle) -> dict:
+    """The config sections a policy's results depend on: the simulator's, and the agent's and model's for a
+    checkpoint (the oracle and random read only agent.actions_per_turn)."""
+    from streamvln_jax.config import to_dict
+
+    config = to_dict(bundle.config)
+    if bundle.jitted.needs_rgb:  # a model that looks: the agent and model sections matter
+        agent = {k: v for k, v in config["agent"].items() if k not in SPEED_ONLY_AGENT_KEYS}
+        return {"sim": config["sim"], "agent": agent, "model": config["model"]}
+    return {"sim": config["sim"], "agent": {"actions_per_turn": config["agent"]["actions_per_turn"]}}
+
+
+def eval_producer(bundle: PolicyBundle, options: "EvalOptions") -> dict:
+    """What the results of this run depend on (vlnce.provenance): the policy, its params, the config, the episode
+    file, the seed of the random policy."""
+    producer = {"policy": bundle.name if bundle.name in ("oracle", "random") else os.path.abspath(bundle.name),
+                **bundle.identity, "config": json_hash(result_config(bundle)),
+                "episodes": file_hash(options.episodes_file) if options.episodes_file else None}
+    if bundle.name == "random":
+        producer["seed"] = options.seed
+    return producer
 
 
 # ------------------------------------------------------------------------------------------------ episodes
@@ -102,6 +133,8 @@ class EvalOptions:
     fail_after: int | None = None  # raise after writing this many records (tests of resuming)
     refill: bool = True  # continuous batching (eval.refill); False: fixed batches of a whole scan each
     records_per_call: int | None = None  # refill: records per device call (default 4 x batch): what a crash can lose
+    episodes_file: str | None = None  # hashed into the folder's provenance
+    overwrite: bool = False  # a folder of another producer is moved aside (else refused)
 
 
 def _batches(items: list, size: int) -> Iterable[list]:
@@ -116,6 +149,7 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     from streamvln_jax.eval.rollout import SceneStore
 
     mine = shard_episodes(episodes, options.rank, options.world_size)
+    claim_results(options.out_dir, eval_producer(bundle, options), options.overwrite)
     done = {episode_key(r["scene_id"], r["episode_id"]) for r in read_results(options.out_dir)}
     todo = [e for e in mine if episode_key(e.scene_id, e.episode_id) not in done]
     video_keys = {episode_key(e.scene_id, e.episode_id) for e in mine[: options.videos]}
@@ -131,6 +165,8 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
             for records in _record_chunks(bundle, env, store, todo, options):
                 for record in records:
                     episode = by_key[episode_key(record["scene_id"], record["episode_id"])]
+                    if bundle.truncates(episode.instruction):
+                        record["instruction_truncated"] = True
                     writer.write(public_record(record))
                     written.append(record)
                     if episode_key(episode.scene_id, episode.episode_id) in video_keys:
@@ -144,12 +180,12 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     finally:
         writer.close()
     records = read_results(options.out_dir)
-    summary = summarize(records)
-    summary.update(pruning_summary(records))
-    summary.update({"policy": bundle.name, "rank_episodes": len(mine), "evaluated_now": len(written)})
-    name = SUMMARY if options.world_size == 1 else f"summary.rank{options.rank}.json"
-    with open(os.path.join(options.out_dir, name), "w", encoding="utf-8") as f:
-        json.dump(summary, f, indent=1)
+    summary = summary_of(records, options.out_dir, **pruning_summary(records), policy=bundle.name,
+                         rank_episodes=len(mine), evaluated_now=len(written))
+    if not written:
+        summary["note"] = (f"no new episodes: all {len(mine)} of this run's episodes were already in "
+                           f"{options.out_dir}; the means are of the {len(records)} records there")
+    write_summary(options.out_dir, summary, SUMMARY if options.world_size == 1 else f"summary.rank{options.rank}.json")
     return summary
 
 
@@ -264,6 +300,8 @@ class _RecordingEnv:
 
 
 def print_summary(summary: dict) -> None:
+    if "note" in summary:
+        print(summary["note"])
     line = format_summary(summary)
     if "memory_pruned" in summary:
         line += (f"  pruned: memory {100 * summary['memory_pruned']:.1f}%  "

@@ -147,10 +147,11 @@ def summarize(results: Sequence[dict]) -> Dict[str, float]:
 def format_summary(summary: Dict[str, float]) -> str:
     """One line in the papers' units: NE in metres, rates in percent."""
     def pct(key: str) -> str:
-        value = summary.get(key, math.nan)
-        return "nan" if value != value else f"{100.0 * value:.1f}"
+        value = summary.get(key)
+        return "nan" if value is None or value != value else f"{100.0 * value:.1f}"
 
-    ne = summary.get("distance_to_goal", math.nan)
+    ne = summary.get("distance_to_goal")
+    ne = math.nan if ne is None else ne  # summary.json writes an undefined mean as null
     return (
         f"episodes {summary.get('episodes', 0)}  NE {ne:.2f}  OS {pct('oracle_success')}  SR {pct('success')}  "
         f"SPL {pct('spl')}  nDTW {pct('ndtw')}  SDTW {pct('sdtw')}"

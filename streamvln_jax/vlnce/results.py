@@ -2,20 +2,20 @@
 
 One JSON line per episode in `results.jsonl` (or `results.rank<R>.jsonl` with several workers), flushed and
 fsynced per record so a kill loses nothing already written; a rerun skips the episodes already there.
-A writer holds an exclusive lock (`<results file>.lock`, POSIX `flock`, released by the kernel when the process
-dies) for as long as it writes, so a second writer of the same rank and `merge_results` both refuse to run
-beside it. A record with an `error` field is an episode that failed (its reason); it counts as done on a rerun
+A writer holds an exclusive lock (`<results file>.lock`, vlnce.files.FolderLock) for as long as it writes, so a
+second writer of the same rank and `merge_results` both refuse to run beside it, naming its pid and host. The
+folder's producer is in `provenance.json` (vlnce.provenance, `claim_results`); summaries name it. A record with an `error` field is an episode that failed (its reason); it counts as done on a rerun
 unless failures are retried, and the summary counts it apart.
 """
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 from typing import Dict, Iterable, List, Sequence, Set
 
 from streamvln_jax.errors import UserError
+from streamvln_jax.vlnce.files import FolderLock, fsync_dir, strict_json, write_json_atomic
 from streamvln_jax.vlnce.metrics import summarize
 
 RESULTS = "results.jsonl"
@@ -60,6 +60,18 @@ def read_results(out_dir: str) -> List[dict]:
     return records
 
 
+def _holds_results(folder: str) -> bool:
+    return any(_is_results_file(n) or n.startswith("summary") for n in os.listdir(folder))
+
+
+def claim_results(out_dir: str, producer: dict, overwrite: bool = False) -> dict:
+    """Claims a results folder for `producer` (vlnce.provenance.claim): another producer's folder is refused,
+    or moved aside with `overwrite`."""
+    from streamvln_jax.vlnce.provenance import claim
+
+    return claim(out_dir, producer, _holds_results, overwrite)
+
+
 def is_failed(record: dict) -> bool:
     return bool(record.get("error"))
 
@@ -69,37 +81,8 @@ def done_keys(records: Iterable[dict], retry_failed: bool = False) -> Set[str]:
     return {episode_key(r["scene_id"], r["episode_id"]) for r in records if not (retry_failed and is_failed(r))}
 
 
-def _lock_path(path: str) -> str:
-    return path + ".lock"
-
-
-def _try_lock(path: str):
-    """An open lock file held with an exclusive flock, or None if another process holds it."""
-    while True:
-        handle = open(path, "a+")
-        try:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.close()
-            return None
-        try:
-            same = os.path.samestat(os.fstat(handle.fileno()), os.stat(path))
-        except FileNotFoundError:
-            same = False
-        if same:
-            handle.seek(0)
-            handle.truncate()
-            handle.write(f"{os.getpid()}\n")
-            handle.flush()
-            return handle
-        handle.close()  # the holder removed the file between our open and flock: lock the new one
-
-
-def _unlock(path: str, handle) -> None:
-    try:
-        os.remove(path)
-    finally:
-        handle.close()
+def _lock(path: str) -> FolderLock:
+    return FolderLock(path + ".lock")
 
 
 class ResultWriter:
@@ -107,10 +90,10 @@ class ResultWriter:
 
     def __init__(self, path: str):
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        self._lock = _try_lock(_lock_path(path))
-        if self._lock is None:
-            raise UserError(f"{path} is being written by another process (it holds {_lock_path(path)}): "
-                            "two workers with the same --rank and --out?")
+        self._lock = _lock(path)
+        if not self._lock.acquire():
+            raise UserError(f"{path} is being written by {self._lock.holder()} (it holds {self._lock.path}): "
+                            "two runs with the same --rank and --out?")
         _end_partial_line(path)
         self._file = open(path, "a", encoding="utf-8")
         self.path = path
@@ -124,7 +107,7 @@ class ResultWriter:
         if self._file.closed:
             return
         self._file.close()
-        _unlock(_lock_path(self.path), self._lock)
+        self._lock.release()
 
     def __enter__(self) -> "ResultWriter":
         return self
@@ -144,26 +127,6 @@ def _end_partial_line(path: str) -> None:
                 handle.write(b"\n")
 
 
-def write_json_atomic(path: str, payload, indent=None) -> None:
-    """Writes `path` through a temporary file that is fsynced before it replaces `path` (and the folder after),
-    so a crash leaves either the old file or the new one, never a part."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as handle:
-        json.dump(payload, handle, indent=indent)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(os.path.dirname(path) or ".")
-
-
-def _fsync_dir(folder: str) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def merge_records(records: Iterable[dict]) -> Dict[str, dict]:
     """One record per episode: the first scored one, else the first failed one."""
     merged: Dict[str, dict] = {}
@@ -172,6 +135,23 @@ def merge_records(records: Iterable[dict]) -> Dict[str, dict]:
         if key not in merged or (is_failed(merged[key]) and not is_failed(record)):
             merged[key] = record
     return merged
+
+
+def summary_of(records: Sequence[dict], folder: str, **extra) -> dict:
+    """summarize(records) with the folder's producer (provenance.json) and `extra`, as strict JSON: undefined
+    means (NaN) are null, counted in `undefined_values`."""
+    from streamvln_jax.vlnce.provenance import read_provenance
+
+    summary = summarize(list(records))
+    provenance = read_provenance(folder)
+    summary.update(extra, producer=provenance["producer"] if provenance else None)
+    summary, undefined = strict_json(summary)
+    summary["undefined_values"] = undefined
+    return summary
+
+
+def write_summary(folder: str, summary: dict, name: str = SUMMARY) -> None:
+    write_json_atomic(os.path.join(folder, name), summary, indent=1)
 
 
 def merge_results(out_dir: str) -> dict:
@@ -183,12 +163,11 @@ def merge_results(out_dir: str) -> dict:
     locks = []
     try:
         for name in names:
-            lock_path = _lock_path(os.path.join(out_dir, name))
-            handle = _try_lock(lock_path)
-            if handle is None:
-                raise UserError(f"{os.path.join(out_dir, name)} is still being written (its worker holds "
-                                f"{lock_path}); merge once every rank has finished")
-            locks.append((lock_path, handle))
+            lock = _lock(os.path.join(out_dir, name))
+            if not lock.acquire():
+                raise UserError(f"{os.path.join(out_dir, name)} is still being written by {lock.holder()} (it "
+                                f"holds {lock.path}); merge once every rank has finished")
+            locks.append(lock)
         merged = merge_records(read_results(out_dir))
         tmp = os.path.join(out_dir, f"{RESULTS}.tmp{os.getpid()}")
         with open(tmp, "w", encoding="utf-8") as handle:
@@ -197,13 +176,13 @@ def merge_results(out_dir: str) -> dict:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, os.path.join(out_dir, RESULTS))
-        _fsync_dir(out_dir)
+        fsync_dir(out_dir)
         for name in names:
             if name != RESULTS:
                 os.remove(os.path.join(out_dir, name))
-        summary = summarize(list(merged.values()))
-        write_json_atomic(os.path.join(out_dir, SUMMARY), summary, indent=1)
+        summary = summary_of(merged.values(), out_dir, rank_files=len(names))
+        write_summary(out_dir, summary)
     finally:
-        for lock_path, handle in locks:
-            _unlock(lock_path, handle)
+        for lock in locks:
+            lock.release()
     return summary

@@ -15,7 +15,8 @@ from typing import Dict, Iterable, List, Sequence
 import numpy as np
 
 from streamvln_jax.vlnce.camera import quaternion_matrix
-from streamvln_jax.vlnce.results import is_failed, merge_records, read_results, write_json_atomic
+from streamvln_jax.vlnce.files import write_json_atomic
+from streamvln_jax.vlnce.results import is_failed, merge_records, read_results
 
 SUBMISSION = "submission.json"
 

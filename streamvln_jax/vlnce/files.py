@@ -1,0 +1,115 @@
+"""Durable writes and writer locks, shared by every command that writes a folder (stdlib only, Python >= 3.9).
+
+A lock is a file held with an exclusive POSIX `flock` (released by the kernel when its process dies, so a killed
+writer never leaves a stale lock) that names its holder as `pid@host`; a second writer is refused with that name.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import os
+import socket
+from typing import Any, Tuple
+
+from streamvln_jax.errors import UserError
+
+
+def fsync_dir(folder: str) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def strict_json(value: Any) -> Tuple[Any, int]:
+    """(value with every NaN / infinity replaced by None, how many were replaced): JSON has no NaN."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None, 1
+    if isinstance(value, dict):
+        pairs = [(k, strict_json(v)) for k, v in value.items()]
+        return {k: v for k, (v, _) in pairs}, sum(n for _, (_, n) in pairs)
+    if isinstance(value, (list, tuple)):
+        items = [strict_json(v) for v in value]
+        return [v for v, _ in items], sum(n for _, n in items)
+    return value, 0
+
+
+def write_json_atomic(path: str, payload, indent=None) -> None:
+    """Writes `path` as strict JSON (a NaN is an error: convert with `strict_json` first) through a temporary
+    file that is fsynced before it replaces `path` (and the folder after), so a crash leaves either the old file
+    or the new one, never a part."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8") as handle:
+        json.dump(payload, handle, indent=indent, allow_nan=False)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    fsync_dir(os.path.dirname(path) or ".")
+
+
+def holder_name() -> str:
+    return f"pid {os.getpid()} on {socket.gethostname()}"
+
+
+class FolderLock:
+    """An exclusive writer lock on `path` (a lock file); `acquire()` returns False when another process holds it,
+    and `holder()` then names that process. `blocking=True` waits for it instead (a short critical section)."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self._handle = None
+
+    def acquire(self, blocking: bool = False) -> bool:
+        os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
+        while True:
+            handle = open(self.path, "a+")
+            try:
+                fcntl.flock(handle.fileno(), fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+            except BlockingIOError:
+                handle.close()
+                return False
+            try:
+                same = os.path.samestat(os.fstat(handle.fileno()), os.stat(self.path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                handle.seek(0)
+                handle.truncate()
+                handle.write(holder_name() + "\n")
+                handle.flush()
+                self._handle = handle
+                return True
+            handle.close()  # the holder removed the file between our open and flock: lock the new one
+
+    def holder(self) -> str:
+        """Who holds the lock, as its holder wrote it ('an unknown process' if it has not written yet)."""
+        try:
+            with open(self.path, encoding="utf-8") as handle:
+                return handle.read().strip() or "an unknown process"
+        except FileNotFoundError:
+            return "an unknown process"
+
+    def acquire_or_raise(self, what: str) -> "FolderLock":
+        """Acquires the lock, or a UserError: `what` is being written by the holder (pid, host)."""
+        if not self.acquire():
+            raise UserError(f"{what} is being written by {self.holder()} (it holds {self.path}); wait for it to "
+                            "finish, or write to another folder")
+        return self
+
+    def release(self) -> None:
+        if self._handle is None:
+            return
+        try:
+            os.remove(self.path)
+        finally:
+            self._handle.close()
+            self._handle = None
+
+    def __enter__(self) -> "FolderLock":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()

@@ -1,0 +1,137 @@
+"""What produced a results folder (stdlib only, Python >= 3.9): `provenance.json` beside the results.
+
+A producer is a flat dict of identities: the policy (a checkpoint path, `oracle`, `random`, or a server's model),
+the hash of a checkpoint's params manifest, the hash of the run's result-relevant config, the hash of the episode
+file, ... Every run into a folder claims it with its producer first: a folder claimed by another producer (or one
+holding results that no provenance file explains) is refused, naming both, unless the run was asked to
+`overwrite`, which moves the old contents aside to `<folder>.old-<n>` (never deletes them). The code version is
+recorded with every run that wrote to the folder (`code_versions`), not compared: resuming after an update of the
+code is allowed, and visible.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+from typing import Dict, Optional
+
+from streamvln_jax.errors import UserError
+from streamvln_jax.vlnce.files import FolderLock, write_json_atomic
+
+PROVENANCE = "provenance.json"
+HASH_CHARS = 16  # hex digits kept of a sha256: enough to tell runs apart, short enough to read in a message
+CHUNK = 1 << 20
+
+
+def file_hash(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(CHUNK), b""):
+            digest.update(block)
+    return digest.hexdigest()[:HASH_CHARS]
+
+
+def json_hash(value) -> str:
+    """A hash of a JSON-able value, independent of key order."""
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:HASH_CHARS]
+
+
+def checkpoint_hash(folder: str) -> str:
+    """A hash of a checkpoint's identity without reading its weights: model.yaml and every file of params/ except
+    the data blobs under `d/` folders (orbax's manifests name those blobs, so another save changes the hash)."""
+    digest = hashlib.sha256()
+    paths = [os.path.join(folder, "model.yaml")]
+    for root, dirs, files in os.walk(os.path.join(folder, "params")):
+        dirs[:] = sorted(d for d in dirs if d != "d")
+        paths += [os.path.join(root, name) for name in sorted(files)]
+    for path in paths:
+        if os.path.isfile(path):
+            digest.update(os.path.relpath(path, folder).encode() + b"\0")
+            with open(path, "rb") as handle:
+                digest.update(handle.read())
+    return digest.hexdigest()[:HASH_CHARS]
+
+
+def code_version() -> str:
+    """The package version, plus the git commit when the package runs from a git checkout."""
+    from streamvln_jax import __version__
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        commit = subprocess.run(["git", "-C", here, "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"{__version__}+g{commit}" if commit else __version__
+
+
+def describe(producer: Dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in producer.items())
+
+
+def _differences(old: Dict, new: Dict) -> str:
+    keys = list(dict.fromkeys([*old, *new]))
+    return ", ".join(f"{k} ({old.get(k)} there, {new.get(k)} now)" for k in keys if old.get(k) != new.get(k))
+
+
+def read_provenance(folder: str) -> Optional[Dict]:
+    path = os.path.join(folder, PROVENANCE)
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path, encoding="utf-8") as handle:
+            data = json.load(handle)
+        if isinstance(data, dict) and isinstance(data.get("producer"), dict):
+            return data
+    except (OSError, ValueError):
+        pass
+    raise UserError(f"{path}: unreadable provenance file; move the folder aside or pass --overwrite")
+
+
+def move_aside(folder: str) -> str:
+    """Renames `folder` to the first free `<folder>.old-<n>` and returns that name."""
+    n = 1
+    while os.path.exists(f"{folder.rstrip(os.sep)}.old-{n}"):
+        n += 1
+    target = f"{folder.rstrip(os.sep)}.old-{n}"
+    os.rename(folder, target)
+    return target
+
+
+def claim(folder: str, producer: Dict, holds_results, overwrite: bool = False, flag: str = "--overwrite") -> Dict:
+    """Claims `folder` for `producer` (see the module docstring) and returns its provenance record.
+    `holds_results(folder)` says whether the folder already has results (a folder without provenance but with
+    results is another producer's). With `overwrite`, a folder of another producer is moved aside first."""
+    lock = FolderLock(os.path.join(folder.rstrip(os.sep) + ".provenance.lock"))
+    lock.acquire(blocking=True)  # ranks starting together: one checks and writes at a time
+    try:
+        record = read_provenance(folder) if os.path.isdir(folder) else None
+        theirs = record["producer"] if record else None
+        if theirs != producer and (record is not None or (os.path.isdir(folder) and holds_results(folder))):
+            if not overwrite:
+                what = (f"the results of {describe(theirs)}; this run differs in {_differences(theirs, producer)}"
+                        if theirs else f"results without a provenance file (an unknown producer); this run is "
+                        f"{describe(producer)}")
+                raise UserError(f"{folder} holds {what}. Write to another --out, or pass {flag} to move the old "
+                                f"results aside (to {folder.rstrip(os.sep)}.old-N)")
+            _refuse_if_written(folder)
+            print(f"{flag}: moved the old results of {folder} to {move_aside(folder)}")
+            record = None
+        record = record or {"producer": producer, "code_versions": []}
+        version = code_version()
+        if version not in record["code_versions"]:
+            record["code_versions"].append(version)
+            os.makedirs(folder, exist_ok=True)
+            write_json_atomic(os.path.join(folder, PROVENANCE), record, indent=1)
+        return record
+    finally:
+        lock.release()
+
+
+def _refuse_if_written(folder: str) -> None:
+    """A UserError if a writer holds a lock of `folder` (its files must not move under it)."""
+    for name in sorted(os.listdir(folder)):
+        if name.endswith(".lock"):
+            FolderLock(os.path.join(folder, name)).acquire_or_raise(folder).release()
