@@ -168,7 +168,7 @@ def test_a_killed_collection_resumes_to_the_uninterrupted_folder(killed, oracle_
     stats = collect(episodes, scenes_dir(), killed, tiny_config(), "oracle", beta=1.0, progress=False)
     assert (stats.written, stats.already_done) == (1, 1)
     assert tree(killed) == tree(reference)  # same index, same frames, depth and poses, no leftovers
-    assert sorted(os.listdir(killed)) == ["annotations.json", "collect_log.jsonl", "images"]
+    assert sorted(os.listdir(killed)) == ["annotations.json", "collect_log.jsonl", "images", "provenance.json"]
     assert trajectories.load_trajectories([killed]).num_skipped == 0
 
     again = collect(episodes, scenes_dir(), killed, tiny_config(), "oracle", beta=1.0, progress=False)
@@ -195,7 +195,7 @@ def test_a_rerun_extends_the_folder_and_never_rewrites_it(tmp_path, oracle_data)
 
     from streamvln_jax.errors import UserError
 
-    with pytest.raises(UserError, match=r"collected with sim\.max_steps=.*now 7"):  # other settings, same videos
+    with pytest.raises(UserError, match=r"differs in settings\.sim\.max_steps \(100 there, 7 now\)"):
         collect(more, scenes_dir(), out, tiny_config("sim.max_steps=7"), "oracle", beta=1.0, progress=False)
     assert tree(out)["annotations.json"] == json.dumps(records, ensure_ascii=False).encode()
 

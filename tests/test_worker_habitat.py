@@ -9,6 +9,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -74,6 +75,9 @@ class ScriptedServer:
             session = f"s{len(self.sessions)}"
             self.sessions[session] = {"instruction": request["instruction"], "turn": 0}
             return {"type": "open_reply", "id": rid, "session": session, "image_size": request["image_size"]}
+        if kind == "info":
+            return {"type": "info_reply", "id": rid, "model": "scripted", "sessions_in_use": len(self.sessions),
+                    "max_sessions": 64}
         state = self.sessions[request["session"]]
         if kind == "reset":
             state.update(instruction=request["instruction"], turn=0)
@@ -199,9 +203,10 @@ def test_merge_refuses_while_a_rank_is_writing_and_fsyncs(tmp_path, monkeypatch)
     out = str(tmp_path)
     writer = results_mod.ResultWriter(results_mod.results_path(out, 0, 2))
     writer.write({"scene_id": "a", "episode_id": "1", "metrics": {"success": 1.0}})
-    with pytest.raises(UserError, match="still being written"):
+    holder = f"pid {os.getpid()} on {socket.gethostname()}"
+    with pytest.raises(UserError, match=f"still being written by {holder}"):
         results_mod.merge_results(out)
-    with pytest.raises(UserError, match="being written by another process"):
+    with pytest.raises(UserError, match=f"being written by {holder}"):
         results_mod.ResultWriter(results_mod.results_path(out, 0, 2))  # the same rank twice
     writer.close()
     synced = []

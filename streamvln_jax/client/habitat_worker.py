@@ -28,8 +28,9 @@ from streamvln_jax.vlnce.actions import STOP
 from streamvln_jax.vlnce.camera import camera_to_world, pinhole
 from streamvln_jax.vlnce.episodes import filter_episodes, load_episodes
 from streamvln_jax.vlnce.metrics import episode_metrics, format_summary, summarize
-from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, done_keys, episode_key,  # noqa: F401
-                                        merge_results, read_results, results_path, shard_episodes)
+from streamvln_jax.vlnce.provenance import file_hash
+from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, claim_results, done_keys,  # noqa: F401
+                                        episode_key, merge_results, read_results, results_path, shard_episodes)
 from streamvln_jax.vlnce.submission import SUBMISSION, path_entry, write_submission  # noqa: F401
 
 
@@ -208,12 +209,16 @@ def _progress_line(rank: int, index: int, total: int, record: dict, seconds: flo
 
 
 def evaluate(client, sim, episodes: Sequence, out_dir: str, rank: int = 0, world_size: int = 1,
-             max_episodes: Optional[int] = None, progress: bool = True, retry_failed: bool = False) -> List[dict]:
+             max_episodes: Optional[int] = None, progress: bool = True, retry_failed: bool = False,
+             producer: Optional[dict] = None, overwrite: bool = False) -> List[dict]:
     """This rank's share of `episodes` (its first `max_episodes`), skipping those already in the results files
     (resume; failed ones too unless `retry_failed`); appends to the rank's results file and returns the new
     records. An episode that fails (a server error reply, a timeout, a simulator exception) is recorded with its
-    reason and the rank goes on; a lost connection propagates (nothing recorded: the rerun redoes it)."""
+    reason and the rank goes on; a lost connection propagates (nothing recorded: the rerun redoes it).
+    With a `producer` (worker_producer), the folder is claimed for it first (vlnce.provenance)."""
     mine = shard_episodes(episodes, rank, world_size)[:max_episodes]
+    if producer is not None:
+        claim_results(out_dir, producer, overwrite)
     done = done_keys(read_results(out_dir), retry_failed)
     todo = [e for e in mine if episode_key(e.scene_id, e.episode_id) not in done]
     if progress:
@@ -269,6 +274,9 @@ def build_parser(simulators: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser.add_argument("--rgb-encoding", choices=("raw", "jpeg", "png"), default="raw",
                         help="how frames travel (default raw: lossless, no Pillow needed)")
     parser.add_argument("--merge", action="store_true", help="merge the rank files in --out and write summary.json")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="--out holds results of another server model, config, episode file or simulator: "
+                             "move them aside to OUT.old-N and start afresh (default: refuse)")
     parser.add_argument("--quiet", action="store_true", help="no per-episode lines")
     return parser
 
@@ -324,6 +332,16 @@ def _finish_outputs(out_dir: str) -> None:
         print(f"leaderboard submission: {write_submission(out_dir)}")
 
 
+def worker_producer(args, info: dict) -> dict:
+    """What this worker's results depend on (vlnce.provenance): the server's model and config (its info reply),
+    the episode file, the simulator and its settings."""
+    settings = {"max_steps": args.max_steps, "habitat_config": args.habitat_config, "sim_config": args.sim_config,
+                "set": args.set, "dataset_type": args.dataset_type}
+    return {"policy": info.get("model"), "config": info.get("config"),
+            "episodes": file_hash(args.episodes.replace("{split}", args.split)), "simulator": args.sim,
+            "settings": settings}
+
+
 def _run_with_reconnects(args, sim, episodes) -> List[dict]:
     """evaluate() again after a lost connection (it resumes from the results files), up to --reconnect times."""
     from streamvln_jax.client.policy_client import PolicyClient
@@ -333,7 +351,8 @@ def _run_with_reconnects(args, sim, episodes) -> List[dict]:
         try:
             with PolicyClient(args.server, timeout=args.timeout, rgb_encoding=args.rgb_encoding) as client:
                 records += evaluate(client, sim, episodes, args.out, args.rank, args.world_size, args.max_episodes,
-                                    not args.quiet, args.retry_failed)
+                                    not args.quiet, args.retry_failed, worker_producer(args, client.info()),
+                                    args.overwrite)
             return records
         except ConnectionError as err:
             left = args.reconnect - attempt

@@ -13,7 +13,9 @@ and the recorded chunk is the expert's recovery from it.
 Collection is incremental: each finished trajectory is indexed at once in DIR/collect_log.jsonl, and
 annotations.json is rewritten from it atomically (see INDEX_COST), so a killed run loses only the episode in
 progress, and rerunning the same command continues where it stopped. A rerun into an existing folder extends
-it and never rewrites what is there (CollectionLog).
+it and never rewrites what is there (CollectionLog). DIR/provenance.json names what produced the folder: a run
+with another policy, settings or episode file is refused (--overwrite moves the old folder aside), and so is a
+second collection into a folder being written (collect.lock).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import dataclasses
 import os
 
 from streamvln_jax.eval.cli import DEFAULT_CONFIG, default_scenes_dir
+from streamvln_jax.vlnce.files import fsync_dir
 
 # annotations.json is rewritten after a trajectory unless the last rewrite took over 1/INDEX_COST of the time
 # since: every trajectory for small folders, rewrites at most ~5% of the run for large ones (about 0.3 s for
@@ -46,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, help=f"YAML config (default {DEFAULT_CONFIG})")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
     parser.add_argument("--limit", type=int, default=None, help="only the first N episodes")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="--out holds another policy's or settings' (or episode file's) trajectories: move "
+                             "them aside to OUT.old-N and start afresh (default: refuse)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -156,13 +162,45 @@ def agent_geometry(agent, env, depth: list, poses: list) -> tuple:
 
 
 def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "oracle", beta: float = 0.5,
-            seed: int = 0, dataset: str = "gridworld", progress: bool = True, noise: float = 0.0) -> CollectStats:
+            seed: int = 0, dataset: str = "gridworld", progress: bool = True, noise: float = 0.0,
+            episodes_file: str | None = None, overwrite: bool = False) -> CollectStats:
     """Writes the trajectories of `episodes` to out_dir, each indexed as soon as it is finished; returns counts.
 
     Resumable: episodes the folder's collection log already holds (written or skipped) are not collected again,
     so a rerun after a crash continues where it stopped, and a rerun with more episodes extends the folder.
-    Nothing indexed is ever rewritten: an episode logged with other settings, or a video folder that no index
-    knows and no log of this folder explains, is a UserError."""
+    Nothing indexed is ever rewritten: a folder of another producer (provenance.json: policy, params, settings,
+    episode file; moved aside with `overwrite`), an episode logged with other settings, or a video folder that
+    no index knows and no log of this folder explains, is a UserError. One collection writes a folder at a time
+    (collect.lock: a second is refused, naming the first's pid and host)."""
+    from streamvln_jax.vlnce.files import FolderLock
+    from streamvln_jax.vlnce.provenance import claim
+
+    settings = collection_settings(config, policy, beta, seed, noise)
+    claim(out_dir, collection_producer(policy, settings, episodes_file), _holds_collection, overwrite)
+    with FolderLock(os.path.join(out_dir, LOCK)).acquire_or_raise(out_dir):
+        return _collect(episodes, scenes_dir, out_dir, config, policy, beta, seed, dataset, progress, noise)
+
+
+LOCK = "collect.lock"
+
+
+def _holds_collection(folder: str) -> bool:
+    return os.path.exists(os.path.join(folder, CollectionLog.NAME))
+
+
+def collection_producer(policy: str, settings: dict, episodes_file: str | None) -> dict:
+    """What a collection folder depends on (vlnce.provenance): the policy and its params, the settings, the
+    episode file."""
+    from streamvln_jax.vlnce.provenance import checkpoint_hash, file_hash
+
+    producer = {"policy": settings["policy"]}
+    if policy != "oracle":
+        producer["params"] = checkpoint_hash(policy)
+    return {**producer, "settings": {k: v for k, v in settings.items() if k != "policy"},
+            "episodes": file_hash(episodes_file) if episodes_file else None}
+
+
+def _collect(episodes, scenes_dir, out_dir, config, policy, beta, seed, dataset, progress, noise) -> CollectStats:
     import time
 
     import numpy as np
@@ -173,10 +211,6 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
     from streamvln_jax.eval.rollout import SceneStore
     from streamvln_jax.sim import core
 
-    if not 0.0 <= beta <= 1.0:
-        raise UserError(f"--beta must be in [0, 1], got {beta}")
-    if not 0.0 <= noise <= 1.0:
-        raise UserError(f"--noise must be in [0, 1], got {noise}")
     settings = collection_settings(config, policy, beta, seed, noise)
     videos = [video_name(e.scene_name, dataset, _record_id(e, i)) for i, e in enumerate(episodes)]
     log = CollectionLog(out_dir)
@@ -225,6 +259,12 @@ def collection_settings(config, policy: str, beta: float, seed: int, noise: floa
     import json
 
     from streamvln_jax.config import to_dict
+    from streamvln_jax.errors import UserError
+
+    if not 0.0 <= beta <= 1.0:
+        raise UserError(f"--beta must be in [0, 1], got {beta}")
+    if not 0.0 <= noise <= 1.0:
+        raise UserError(f"--noise must be in [0, 1], got {noise}")
 
     settings = {"policy": policy, "sim": to_dict(config.sim)}
     if policy != "oracle":  # the oracle is deterministic: beta, seed and the agent do not change its output
@@ -379,7 +419,7 @@ class CollectionLog:
                 shutil.rmtree(final)
             os.makedirs(os.path.dirname(final), exist_ok=True)
             os.replace(staged, final)
-            _fsync_dir(os.path.dirname(final))
+            fsync_dir(os.path.dirname(final))
         entry = {"video": video, "episode_id": episode.episode_id, "scene_id": episode.scene_id,
                  "written": record is not None, "record": record, "settings": settings}
         self._append(entry)
@@ -412,21 +452,13 @@ def _differences(logged: dict, now: dict, prefix: str = "") -> str:
     return ", ".join(out)
 
 
-def _fsync_dir(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _fsync_tree(path: str) -> None:
     """Flushes a trajectory's files and folders to disk before the log line that indexes them."""
     for root, _, files in os.walk(path):
         for name in files:
             with open(os.path.join(root, name), "rb") as f:
                 os.fsync(f.fileno())
-        _fsync_dir(root)
+        fsync_dir(root)
 
 
 def run(args) -> int:
@@ -441,7 +473,8 @@ def run(args) -> int:
         raise UserError(f"--scenes {scenes_dir}: scene folder not found")
     beta = 1.0 if args.policy == "oracle" else args.beta
     stats = collect(episodes, scenes_dir, args.out, config, args.policy, beta, args.seed, args.dataset,
-                    progress=not args.no_progress, noise=args.noise)
+                    progress=not args.no_progress, noise=args.noise, episodes_file=args.episodes,
+                    overwrite=args.overwrite)
     print(f"wrote {stats.written} trajectories to {args.out} (skipped {stats.skipped_long} over {MAX_ACTIONS} "
           f"actions or without STOP; {stats.already_done} already there; chunks: expert {stats.expert_chunks}, "
           f"policy {stats.policy_chunks}, noise {stats.noise_chunks})")

@@ -14,7 +14,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from streamvln_jax.errors import UserError
-from streamvln_jax.vlnce.provenance import checkpoint_hash, file_hash, json_hash
+from streamvln_jax.vlnce.provenance import checkpoint_hash, file_hash
 from streamvln_jax.vlnce.metrics import format_summary, summarize
 from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, claim_results, episode_key,  # noqa: F401
                                         read_results, results_path, shard_episodes, summary_of, write_summary)
@@ -104,7 +104,7 @@ def eval_producer(bundle: PolicyBundle, options: "EvalOptions") -> dict:
     """What the results of this run depend on (vlnce.provenance): the policy, its params, the config, the episode
     file, the seed of the random policy."""
     producer = {"policy": bundle.name if bundle.name in ("oracle", "random") else os.path.abspath(bundle.name),
-                **bundle.identity, "config": json_hash(result_config(bundle)),
+                **bundle.identity, "config": result_config(bundle),
                 "episodes": file_hash(options.episodes_file) if options.episodes_file else None}
     if bundle.name == "random":
         producer["seed"] = options.seed

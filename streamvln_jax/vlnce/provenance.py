@@ -1,8 +1,8 @@
 """What produced a results folder (stdlib only, Python >= 3.9): `provenance.json` beside the results.
 
-A producer is a flat dict of identities: the policy (a checkpoint path, `oracle`, `random`, or a server's model),
-the hash of a checkpoint's params manifest, the hash of the run's result-relevant config, the hash of the episode
-file, ... Every run into a folder claims it with its producer first: a folder claimed by another producer (or one
+A producer is a dict of identities: the policy (a checkpoint path, `oracle`, `random`, or a server's model), the
+hash of a checkpoint's params manifest, the run's result-relevant settings (a section, compared key by key), the
+hash of the episode file, ... Every run into a folder claims it with its producer first: a folder claimed by another producer (or one
 holding results that no provenance file explains) is refused, naming both, unless the run was asked to
 `overwrite`, which moves the old contents aside to `<folder>.old-<n>` (never deletes them). The code version is
 recorded with every run that wrote to the folder (`code_versions`), not compared: resuming after an update of the
@@ -68,12 +68,20 @@ def code_version() -> str:
 
 
 def describe(producer: Dict) -> str:
-    return ", ".join(f"{k} {v}" for k, v in producer.items())
+    """One line: each identity, a section (a dict, e.g. the config) by its hash."""
+    return ", ".join(f"{k} {json_hash(v) if isinstance(v, dict) else v}" for k, v in producer.items())
 
 
-def _differences(old: Dict, new: Dict) -> str:
-    keys = list(dict.fromkeys([*old, *new]))
-    return ", ".join(f"{k} ({old.get(k)} there, {new.get(k)} now)" for k in keys if old.get(k) != new.get(k))
+def differences(old: Dict, new: Dict, prefix: str = "") -> str:
+    """The keys (dotted into sections) whose values differ, each with both values."""
+    out = []
+    for key in dict.fromkeys([*old, *new]):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += [d for d in [differences(a, b, f"{prefix}{key}.")] if d]
+        elif a != b:
+            out.append(f"{prefix}{key} ({a} there, {b} now)")
+    return ", ".join(out)
 
 
 def read_provenance(folder: str) -> Optional[Dict]:
@@ -111,7 +119,8 @@ def claim(folder: str, producer: Dict, holds_results, overwrite: bool = False, f
         theirs = record["producer"] if record else None
         if theirs != producer and (record is not None or (os.path.isdir(folder) and holds_results(folder))):
             if not overwrite:
-                what = (f"the results of {describe(theirs)}; this run differs in {_differences(theirs, producer)}"
+                what = (f"the results of another run (policy {theirs.get('policy')}); this run differs in "
+                        f"{differences(theirs, producer)}"
                         if theirs else f"results without a provenance file (an unknown producer); this run is "
                         f"{describe(producer)}")
                 raise UserError(f"{folder} holds {what}. Write to another --out, or pass {flag} to move the old "
