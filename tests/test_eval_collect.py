@@ -195,7 +195,7 @@ def test_a_rerun_extends_the_folder_and_never_rewrites_it(tmp_path, oracle_data)
 
     from streamvln_jax.errors import UserError
 
-    with pytest.raises(UserError, match=r"differs in settings\.sim\.max_steps \(100 there, 7 now\)"):
+    with pytest.raises(UserError, match=r"differs in settings\.sim\.max_steps \(500 there, 7 now\)"):
         collect(more, scenes_dir(), out, tiny_config("sim.max_steps=7"), "oracle", beta=1.0, progress=False)
     assert tree(out)["annotations.json"] == json.dumps(records, ensure_ascii=False).encode()
 
@@ -218,7 +218,7 @@ def test_a_folder_without_a_log_is_extended_and_unknown_videos_are_refused(tmp_p
     os.makedirs(os.path.join(foreign, records[0]["video"]))
     with pytest.raises(UserError, match="refusing to overwrite"):
         collect(episodes, scenes_dir(), foreign, tiny_config(), "oracle", beta=1.0, progress=False)
-    assert sorted(os.listdir(foreign)) == ["images"]
+    assert sorted(os.listdir(foreign)) == ["images", "provenance.json"]  # the claim, nothing else
     with open(os.path.join(foreign, "collect_log.jsonl"), "w"):
         pass  # a log that does not announce the folder does not make it ours either
     with pytest.raises(UserError, match="refusing to overwrite"):

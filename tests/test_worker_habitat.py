@@ -322,3 +322,22 @@ def test_a_lost_connection_reconnects_and_resumes(server, tmp_path, capsys):
     server.close()
     with pytest.raises(SystemExit, match="unreachable.*rerun the same command to resume"):
         worker.main(args_for(str(tmp_path / "other"), server.url, "--max-episodes", "1"))
+
+
+def test_a_rerun_by_another_producer_is_refused_and_overwrite_moves_the_old_results_aside(server, tmp_path,
+                                                                                         capsys):
+    out = str(tmp_path / "out")
+    assert worker.main(args_for(out, server.url, "--max-episodes", "1")) == 0
+    with pytest.raises(SystemExit, match=r"holds the results of another run \(policy scripted\); this run differs "
+                                         r"in settings\.max_steps \(None there, 5 now\)"):
+        worker.main(args_for(out, server.url, "--max-episodes", "2", "--max-steps", "5"))
+    assert len(worker.read_results(out)) == 1  # nothing written by the refused run
+    assert worker.main(args_for(out, server.url, "--max-episodes", "1", "--max-steps", "5", "--overwrite")) == 0
+    with open(os.path.join(str(tmp_path), "out.old-1", "provenance.json")) as f:
+        assert json.load(f)["producer"]["settings"]["max_steps"] is None  # the old results, moved aside whole
+    assert len(worker.read_results(os.path.join(str(tmp_path), "out.old-1"))) == 1
+    summary = worker.merge_results(out)
+    with open(os.path.join(out, worker.SUMMARY)) as f:
+        assert json.load(f) == summary  # strict JSON: an undefined mean is null
+    assert summary["producer"]["policy"] == "scripted" and summary["producer"]["settings"]["max_steps"] == 5
+    assert summary["episodes"] == 1 and summary["undefined_values"] == 0

@@ -56,6 +56,12 @@ class TrainCheckpoints:
         )
         self.manager.save(step, args=args, force=True)
 
+    def saved_config(self, step: int) -> dict:
+        """The config dict saved with a step (read alone, before anything is built for the resumed run)."""
+        import orbax.checkpoint as ocp
+
+        return self.manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+
     def restore(self, step: int, abstract_state: Any, iterator: Any) -> tuple[Any, dict]:
         """(state, config dict) of a saved step, arrays placed as `abstract_state`'s shardings; `iterator` is
         set to the saved position in place."""

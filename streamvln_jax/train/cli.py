@@ -3,7 +3,8 @@
     streamvln-jax train --config configs/tiny.yaml --data data/R2R,data/RxR --tokenizer ckpt/ train.steps=200
 
 Data folders come from --data or data.folders; the tokenizer from --tokenizer or the train.init_checkpoint folder.
-A run resumes from the latest complete checkpoint in train.out_dir. Multi-host: see docs/training.md.
+A run resumes from the latest complete checkpoint in train.out_dir; a config that differs from the checkpoint's
+in a key that changes the run is refused unless --allow-change names it. Multi-host: see docs/training.md.
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--synthetic", action="store_true",
                         help="train on synthetic windows instead of data (smoke tests; needs train.steps)")
     parser.add_argument("--stop-after", type=int, help="stop after this step (the schedule still spans train.steps)")
+    parser.add_argument("--allow-change", action="append", default=[], metavar="KEY[,KEY...]",
+                        help="resume although these config keys differ from the checkpoint's (a deliberate change, "
+                             "e.g. train.steps to extend a run; logged in metrics.jsonl); other changes are refused")
     parser.add_argument("--peak-tflops", type=float, help="peak TFLOP/s of one device for the MFU estimate")
     parser.add_argument("--coordinator", help="multi-host: coordinator host:port (not needed on SLURM / TPU pods)")
     parser.add_argument("--num-processes", type=int, help="multi-host: number of processes")
@@ -63,7 +67,7 @@ def _data_source(args, config):
                                     shard_index=jax.process_index(), shard_count=jax.process_count())
 
         return make, None, None, None
-    folders = _folders(args, config)
+    folders = [f for f in config.data.folders if f]
     if not folders:
         raise UserError("no training data: pass --data DIR[,DIR...] or set data.folders (or use --synthetic)")
     from streamvln_jax.data.pipeline import make_train_pipeline
@@ -83,17 +87,20 @@ def _data_source(args, config):
     return make, pipeline.batches_per_epoch, tokenizer, pipeline
 
 
-def _folders(args, config) -> list[str]:
-    return [f for f in (args.data.split(",") if args.data else config.data.folders) if f]
-
-
 def _load_config(args):
+    """The config with --out as train.out_dir and --data as data.folders (so that a resume compares them)."""
+    import dataclasses
+
     from streamvln_jax.config import load_config
 
     overrides = list(args.overrides)
     if args.out:
         overrides.append(f"train.out_dir={args.out}")
-    return load_config(args.config, overrides)
+    config = load_config(args.config, overrides)
+    if args.data:
+        folders = tuple(f for f in args.data.split(",") if f)
+        config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=folders))
+    return config
 
 
 def plan(args: argparse.Namespace) -> list[str]:
@@ -112,7 +119,7 @@ def plan(args: argparse.Namespace) -> list[str]:
     if args.synthetic:
         lines.append("data=(synthetic)")
     else:
-        folders = _folders(args, config)
+        folders = [f for f in config.data.folders if f]
         if not folders:
             raise UserError("no training data: pass --data DIR[,DIR...] or set data.folders")
         for folder in folders:
@@ -168,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
     make_iterator, per_epoch, tokenizer, pipeline = _data_source(args, config)
     options = RunOptions(total_steps=schedule_steps(config, per_epoch), stop_after=args.stop_after,
                          peak_flops=args.peak_tflops * 1e12 if args.peak_tflops else None,
-                         progress=not args.no_progress, record_batches=args.record_batches)
+                         progress=not args.no_progress, record_batches=args.record_batches,
+                         allow_changes=tuple(k for item in args.allow_change for k in item.split(",") if k))
     result = run_training(config, make_iterator, config.train.out_dir, options, tokenizer)
     if jax.process_index() == 0:
         last = result.losses.get(result.last_step)

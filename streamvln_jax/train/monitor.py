@@ -106,6 +106,12 @@ class MetricsLogger:
             keys = ("loss", "lr", "grad_norm", "tokens_per_s", "mfu")
             self.bar.set_postfix({k: f"{metrics[k]:.4g}" for k in keys if isinstance(metrics.get(k), float)})
 
+    def event(self, step: int, name: str, detail) -> None:
+        """A record that is not a step's metrics ({"step", "event", name: detail}; read_metrics skips it)."""
+        if self.enabled:
+            self.jsonl.write(json.dumps({"step": step, "event": name, name: detail}) + "\n")
+            self.jsonl.flush()
+
     def close(self) -> None:
         if not self.enabled:
             return
@@ -116,13 +122,15 @@ class MetricsLogger:
 
 
 def read_metrics(path: str | os.PathLike) -> list[dict]:
-    """The records of metrics.jsonl; a resumed run appends, so the last record of a step wins."""
+    """The step records of metrics.jsonl (not the events); a resumed run appends, so the last record of a step
+    wins."""
     by_step: dict[int, dict] = {}
     with open(path) as f:
         for line in f:
             if line.strip():
                 record = json.loads(line)
-                by_step[record["step"]] = record
+                if "event" not in record:
+                    by_step[record["step"]] = record
     return [by_step[s] for s in sorted(by_step)]
 
 

@@ -20,7 +20,7 @@ from typing import Any, Callable, Iterator
 import jax
 import numpy as np
 
-from streamvln_jax.config import Config, save_config
+from streamvln_jax.config import Config, save_config, to_dict
 from streamvln_jax.errors import UserError
 from streamvln_jax.train import checkpoints as ckpt_lib
 from streamvln_jax.train import monitor
@@ -44,6 +44,7 @@ class RunOptions:
     progress: bool = True
     save_final: bool = True
     num_devices: int | None = None  # use only the first n devices (tests); None: all
+    allow_changes: tuple[str, ...] = ()  # config keys a resume may change on purpose (logged in metrics.jsonl)
 
 
 @dataclasses.dataclass
@@ -69,6 +70,42 @@ def _restore_or_init(config: Config, mesh, optimizer, shardings, checkpoints, it
         _, params = load_pretrained(config.train.init_checkpoint, config.train.master_dtype, shardings.params)
         return step_lib.init_state(config, mesh, optimizer, params, shardings), None
     return step_lib.init_state(config, mesh, optimizer, None, shardings), None
+
+
+# Config keys a resume may change freely: they decide what is logged, kept or shown, or how a value is computed
+# (model.remat recomputes the same activations), never the updates. agent.* and sim.* are not read by training.
+RESUME_NEUTRAL = ("train.log_every", "train.checkpoint_every", "train.keep_checkpoints", "train.out_dir",
+                  "train.init_checkpoint", "data.num_workers", "model.remat", "mesh.", "agent.", "sim.")
+
+
+def flat_config(tree: dict, prefix: str = "") -> dict:
+    """{"train.steps": 100, ...}: every leaf of a config dict under its dotted key (lists as tuples)."""
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(flat_config(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = tuple(value) if isinstance(value, list) else value
+    return flat
+
+
+def resume_changes(saved: dict, config: Config) -> dict:
+    """{key: (saved value, new value)} of the run-changing keys (all but RESUME_NEUTRAL) that differ."""
+    old, new = flat_config(saved), flat_config(to_dict(config))
+    keys = [k for k in dict.fromkeys([*old, *new]) if not k.startswith(RESUME_NEUTRAL)]
+    return {k: (old.get(k), new.get(k)) for k in keys if old.get(k) != new.get(k)}
+
+
+def check_resume(saved: dict, config: Config, allowed: tuple[str, ...], where) -> dict:
+    """The changes `allowed` lets through; a UserError listing each change it does not."""
+    changes = resume_changes(saved, config)
+    refused = {k: v for k, v in changes.items() if k not in allowed}
+    if refused:
+        listed = "; ".join(f"{k}: {a!r} in the checkpoint, {b!r} now" for k, (a, b) in refused.items())
+        raise UserError(f"{where}: resuming with a changed config ({listed}). Resume with the saved values, train "
+                        f"into another train.out_dir, or pass --allow-change {','.join(refused)} if the change is "
+                        "deliberate (it is logged in metrics.jsonl)")
+    return changes
 
 
 def _check_same_shapes(model_cfg, config: Config) -> None:
@@ -109,6 +146,15 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
     """Train from `make_iterator()` (this process's numpy batches) under config.mesh; resumes from out_dir."""
     out_dir = Path(out_dir)
     primary = ckpt_lib.is_primary()
+    checkpoints = ckpt_lib.TrainCheckpoints(out_dir / "checkpoints", config.train.checkpoint_every,
+                                            config.train.keep_checkpoints, options.async_checkpoints)
+    latest = checkpoints.latest_step()
+    try:  # before anything is built for the resumed run
+        changes = {} if latest is None else check_resume(checkpoints.saved_config(latest), config,
+                                                         options.allow_changes, checkpoints.directory / str(latest))
+    except UserError:
+        checkpoints.close()
+        raise
     devices = jax.devices()[:options.num_devices] if options.num_devices else None
     mesh = shd.make_mesh(config.mesh, devices)
     optimizer = opt_lib.make_optimizer(config.train, options.total_steps, config.model)
@@ -118,8 +164,6 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
     if primary:
         out_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, out_dir / "config.yaml")
-    checkpoints = ckpt_lib.TrainCheckpoints(out_dir / "checkpoints", config.train.checkpoint_every,
-                                            config.train.keep_checkpoints, options.async_checkpoints)
     iterator = make_iterator()
     if not (hasattr(iterator, "get_state") and hasattr(iterator, "set_state")):
         raise UserError("the data iterator must be checkpointable (get_state / set_state), like grain's")
@@ -133,6 +177,9 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
     peak = options.peak_flops or monitor.peak_flops(jax.devices()[0].device_kind)
     vision_trains = "vision" in opt_lib.trainable_parts(config.train)
     logger = monitor.MetricsLogger(out_dir, options.total_steps, start, primary, options.progress)
+    if changes:
+        log.warning("resuming from step %d with deliberate changes: %s", start, changes)
+        logger.event(start, "resume_changes", {k: list(v) for k, v in changes.items()})
     losses: dict[int, float] = {}
     pending = None  # (step, device metrics, host batch, start time): fetched after the next dispatch
     try:

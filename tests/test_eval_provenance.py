@@ -1,0 +1,103 @@
+"""Nothing silently wrong, run as users run it (the CLI): a results folder names its producer and refuses
+another one (--overwrite moves the old results aside), a summary says how many new episodes it covers and is
+strict JSON, `--no-refill` with window-start lanes runs every episode to its step limit, eval records say when
+an instruction was cut, key=value overrides go anywhere among the options, and a second collection into a
+folder being written is refused naming the first's pid and host."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from eval_helpers import checkpoint, episodes_path, load_episodes
+from streamvln_jax import cli
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def strict_json(path):
+    """The file's JSON; NaN or Infinity (not JSON) fails the test."""
+    with open(path) as f:
+        return json.loads(f.read(), parse_constant=lambda word: pytest.fail(f"{path}: {word} is not JSON"))
+
+
+def records(out):
+    with open(os.path.join(out, "results.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def test_another_producer_is_refused_overwrite_moves_the_old_results_aside(tmp_path, capsys):
+    out = str(tmp_path / "eval")
+    base = ["eval", "--episodes", episodes_path(), "--out", out, "--batch", "4", "--no-progress"]
+    assert cli.main([*base, "--policy", "random", "--limit", "2", "sim.max_steps=40"]) == 0
+    assert cli.main([*base, "--policy", "oracle", "sim.max_steps=100"]) == 2
+    err = capsys.readouterr().err
+    assert "holds the results of another run (policy random); this run differs in policy (random there, oracle " \
+           "now)" in err and "sim.max_steps (40 there, 100 now)" in err and "--overwrite" in err
+    assert len(records(out)) == 2 and strict_json(os.path.join(out, "summary.json"))["policy"] == "random"
+
+    assert cli.main([*base, "--policy", "oracle", "--overwrite", "sim.max_steps=100"]) == 0
+    assert f"moved the old results of {out} to {out}.old-1" in capsys.readouterr().out
+    assert len(records(out + ".old-1")) == 2  # moved, not deleted
+    summary = strict_json(os.path.join(out, "summary.json"))
+    assert (summary["policy"], summary["episodes"], summary["evaluated_now"], summary["success"]) == \
+        ("oracle", 4, 4, 1.0)  # the oracle scores 100
+    assert summary["producer"]["policy"] == "oracle" and summary["producer"]["config"]["sim"]["max_steps"] == 100
+    assert "note" not in summary
+
+    assert cli.main([*base, "--policy", "oracle", "sim.max_steps=100"]) == 0  # the same producer resumes
+    assert "no new episodes: all 4 of this run's episodes were already in" in capsys.readouterr().out
+    assert strict_json(os.path.join(out, "summary.json"))["evaluated_now"] == 0
+
+
+def test_a_summary_over_no_episodes_is_strict_json_and_counts_its_undefined_values(tmp_path):
+    out = str(tmp_path / "none")
+    assert cli.main(["eval", "--episodes", episodes_path(), "--out", out, "--policy", "oracle", "--limit", "0",
+                     "--no-progress"]) == 0
+    summary = strict_json(os.path.join(out, "summary.json"))
+    assert summary["episodes"] == 0 and summary["success"] is None and summary["undefined_values"] == 9
+    assert summary["note"].startswith("no new episodes")
+
+
+def test_no_refill_with_lanes_runs_each_episode_to_its_step_limit_and_records_cut_instructions(tmp_path):
+    """A checkpoint that never STOPs: every episode must run to sim.max_steps; with one window-start lane the
+    fixed scan used to leave the rows that waited short of it. The overrides come after the options."""
+    out = str(tmp_path / "lanes")
+    assert cli.main(["eval", "--policy", checkpoint(True), "--episodes", episodes_path(), "--out", out,
+                     "--no-refill", "agent.start_lanes=[1]", "--batch", "4", "sim.max_steps=12", "--no-progress",
+                     "agent.max_instruction_tokens=8"]) == 0
+    got = records(out)
+    assert len(got) == 4 and [r["steps"] for r in got] == [12] * 4
+    from streamvln_jax.text.tokenizer import load_tokenizer
+
+    tokenizer = load_tokenizer(checkpoint(True))
+    long = {e.episode_id for e in load_episodes(episodes_path())
+            if len(tokenizer.encode(e.instruction, add_special_tokens=False)) > 8}
+    assert long and {r["episode_id"] for r in got if r.get("instruction_truncated")} == long
+
+
+def test_override_errors_show_the_subcommands_usage(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--no-progress", "train.steps=3", "--bogus"])
+    assert "usage: streamvln-jax train" in capsys.readouterr().err
+
+
+def test_a_second_collect_into_a_folder_being_written_is_refused_naming_the_holder(tmp_path, capsys):
+    out = tmp_path / "trajectories"
+    hold = ("import sys, time\nfrom streamvln_jax.vlnce.files import FolderLock\n"
+            "lock = FolderLock(sys.argv[1])\nassert lock.acquire()\nprint('held', flush=True)\ntime.sleep(120)")
+    holder = subprocess.Popen([sys.executable, "-c", hold, str(out / "collect.lock")], stdout=subprocess.PIPE,
+                              text=True, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT))
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        code = cli.main(["collect", "--episodes", episodes_path(), "--out", str(out), "--limit", "1",
+                         "--no-progress"])
+        assert code == 2
+        assert f"is being written by pid {holder.pid} on {socket.gethostname()}" in capsys.readouterr().err
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not os.path.exists(out / "annotations.json")
