@@ -2,6 +2,7 @@
 the outputs exist and load; a run killed after the step-6 checkpoint, during the step-12 save, resumes through the
 CLI from step 6 and reproduces the losses and batches of the uninterrupted run."""
 
+import json
 import os
 import shutil
 import subprocess
@@ -32,7 +33,7 @@ def uninterrupted(tmp_path_factory):
     root = tmp_path_factory.mktemp("train_resume")
     data = write_dataset(root / "data", episodes=4, length=12)
     tok_dir = write_tokenizer(root / "tokenizer")
-    config = tiny_config(*OVERRIDES)
+    config = tiny_config(*OVERRIDES, f"data.folders={data}")  # as the CLI's --data sets it
     tokenizer = load_tokenizer(tok_dir)
     pipeline = make_train_pipeline(config, tokenizer, [data], batch_size=4, seed=config.data.seed)
     options = RunOptions(total_steps=STEPS, record_batches=True, progress=False, num_devices=1)
@@ -85,3 +86,28 @@ def test_killed_run_resumes_from_last_complete_checkpoint_via_cli(uninterrupted)
     _, pb = load_pretrained(run_b)
     for a, b in zip(jax.tree.leaves(pa), jax.tree.leaves(pb)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-6)
+
+
+def test_a_resume_with_a_changed_config_is_refused_unless_the_change_is_allowed(uninterrupted, tmp_path, capsys):
+    """The saved config is compared with the new one: run-changing keys are an error listing each; a deliberate
+    change (--allow-change) resumes and is logged in metrics.jsonl; logging keys pass."""
+    from streamvln_jax import cli
+
+    root, data, tok_dir, _ = uninterrupted
+    run_c = tmp_path / "run_c"
+    shutil.copytree(root / "run_a" / "checkpoints", run_c / "checkpoints")
+    other_data = write_dataset(tmp_path / "other_data", episodes=2, length=12, seed=1)
+    base = ["train", "--config", TINY, "--tokenizer", tok_dir, "--out", str(run_c), "--no-progress", *SMALL_WINDOWS,
+            *OVERRIDES, "train.log_every=1", "mesh.fsdp=4", "mesh.tensor=2"]  # logging and the mesh do not change the run
+    assert cli.main([*base, "--data", other_data, "train.steps=30", "train.learning_rate=1e-2"]) == 2
+    err = capsys.readouterr().err
+    for change in (f"data.folders: ('{data}',) in the checkpoint, ('{other_data}',) now",
+                   "train.steps: 24 in the checkpoint, 30 now", "train.learning_rate: 0.001 in the checkpoint, 0.01 now"):
+        assert change in err
+    assert "--allow-change data.folders,train.steps,train.learning_rate" in err and "log_every" not in err
+    assert cli.main([*base, "--data", data, "train.steps=30", "--allow-change", "train.steps",
+                     "--stop-after", "24"]) == 0
+    assert "trained to step 24 of 30, resumed from step 24" in capsys.readouterr().out
+    with open(run_c / "metrics.jsonl") as f:
+        events = [json.loads(line) for line in f]
+    assert events == [{"step": 24, "event": "resume_changes", "resume_changes": {"train.steps": [24, 30]}}]
