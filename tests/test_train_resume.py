@@ -98,11 +98,12 @@ def test_a_resume_with_a_changed_config_is_refused_unless_the_change_is_allowed(
     shutil.copytree(root / "run_a" / "checkpoints", run_c / "checkpoints")
     other_data = write_dataset(tmp_path / "other_data", episodes=2, length=12, seed=1)
     base = ["train", "--config", TINY, "--tokenizer", tok_dir, "--out", str(run_c), "--no-progress", *SMALL_WINDOWS,
-            *OVERRIDES, "train.log_every=1", "mesh.fsdp=4", "mesh.tensor=2"]  # logging and the mesh do not change the run
+            *OVERRIDES, "train.log_every=1", "mesh.fsdp=4", "mesh.tensor=2"]  # logging, mesh: the run is the same
     assert cli.main([*base, "--data", other_data, "train.steps=30", "train.learning_rate=1e-2"]) == 2
     err = capsys.readouterr().err
     for change in (f"data.folders: ('{data}',) in the checkpoint, ('{other_data}',) now",
-                   "train.steps: 24 in the checkpoint, 30 now", "train.learning_rate: 0.001 in the checkpoint, 0.01 now"):
+                   "train.steps: 24 in the checkpoint, 30 now",
+                   "train.learning_rate: 0.001 in the checkpoint, 0.01 now"):
         assert change in err
     assert "--allow-change data.folders,train.steps,train.learning_rate" in err and "log_every" not in err
     assert cli.main([*base, "--data", data, "train.steps=30", "--allow-change", "train.steps",

@@ -2,9 +2,9 @@
 
 A producer is a dict of identities: the policy (a checkpoint path, `oracle`, `random`, or a server's model), the
 hash of a checkpoint's params manifest, the run's result-relevant settings (a section, compared key by key), the
-hash of the episode file, ... Every run into a folder claims it with its producer first: a folder claimed by another producer (or one
-holding results that no provenance file explains) is refused, naming both, unless the run was asked to
-`overwrite`, which moves the old contents aside to `<folder>.old-<n>` (never deletes them). The code version is
+hash of the episode file, ... Every run into a folder claims it with its producer first: a folder claimed by
+another producer (or one holding results that no provenance file explains) is refused, naming both, unless the
+run was asked to `overwrite`, which moves the old contents aside to `<folder>.old-<n>` (never deletes them). The code version is
 recorded with every run that wrote to the folder (`code_versions`), not compared: resuming after an update of the
 code is allowed, and visible.
 """

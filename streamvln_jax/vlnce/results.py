@@ -4,8 +4,9 @@ One JSON line per episode in `results.jsonl` (or `results.rank<R>.jsonl` with se
 fsynced per record so a kill loses nothing already written; a rerun skips the episodes already there.
 A writer holds an exclusive lock (`<results file>.lock`, vlnce.files.FolderLock) for as long as it writes, so a
 second writer of the same rank and `merge_results` both refuse to run beside it, naming its pid and host. The
-folder's producer is in `provenance.json` (vlnce.provenance, `claim_results`); summaries name it. A record with an `error` field is an episode that failed (its reason); it counts as done on a rerun
-unless failures are retried, and the summary counts it apart.
+folder's producer is in `provenance.json` (vlnce.provenance, `claim_results`); summaries name it. A record with
+an `error` field is an episode that failed (its reason); it counts as done on a rerun unless failures are
+retried, and the summary counts it apart.
 """
 
 from __future__ import annotations
