@@ -42,3 +42,10 @@ CHECKPOINT_MODEL = tiny_config(*ONE_LAYER).model
 @functools.lru_cache(maxsize=None)
 def checkpoint(never_stop: bool = True) -> str:
     return write_tiny_checkpoint(tempfile.mkdtemp(prefix="eval_ckpt_"), CHECKPOINT_MODEL, never_stop=never_stop)
+
+
+def assert_ran_to_the_end(records: list, max_steps: int) -> None:
+    """Every episode ran to its STOP or to its own step limit (sim.max_steps), never short of both."""
+    for r in records:
+        assert r["steps"] == len(r["actions"]), r["episode_id"]
+        assert r["steps"] == max_steps or r["actions"][-1:] == [0], (r["episode_id"], r["steps"], r["actions"][-3:])

@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-from eval_helpers import checkpoint, episodes_path, load_episodes
+from eval_helpers import assert_ran_to_the_end, checkpoint, episodes_path, load_episodes
 from streamvln_jax import cli
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -49,7 +49,7 @@ def test_another_producer_is_refused_overwrite_moves_the_old_results_aside(tmp_p
     assert "note" not in summary
 
     assert cli.main([*base, "--policy", "oracle", "sim.max_steps=100"]) == 0  # the same producer resumes
-    assert "no new episodes: all 4 of this run's episodes were already in" in capsys.readouterr().out
+    assert f"no new episodes (4 asked for, 4 of them already in {out}): the means are of the 4 records there" in capsys.readouterr().out
     assert strict_json(os.path.join(out, "summary.json"))["evaluated_now"] == 0
 
 
@@ -71,6 +71,7 @@ def test_no_refill_with_lanes_runs_each_episode_to_its_step_limit_and_records_cu
                      "agent.max_instruction_tokens=8"]) == 0
     got = records(out)
     assert len(got) == 4 and [r["steps"] for r in got] == [12] * 4
+    assert_ran_to_the_end(got, 12)
     from streamvln_jax.text.tokenizer import load_tokenizer
 
     tokenizer = load_tokenizer(checkpoint(True))

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from eval_helpers import all_episodes, checkpoint, scenes_dir, tiny_config
+from eval_helpers import all_episodes, assert_ran_to_the_end, checkpoint, scenes_dir, tiny_config
 from streamvln_jax.eval import refill, rollout, runner
 from streamvln_jax.sim.gridenv import GridEnv
 from test_eval_rollout import assert_same
@@ -36,6 +36,7 @@ def test_oracle_refill_equals_fixed_scan_and_streams_per_call():
     for start in range(0, len(episodes), 3):
         want += fixed(rollout.make_batch(store, episodes[start: start + 3], 3))
     assert_same(got, want)
+    assert_ran_to_the_end(got, 100)
     # one row-turn per turn an episode took (4 actions each but the last), and less than the fixed scan computes
     turns = sum(math.ceil(r["steps"] / 4) for r in got)
     assert program.utilisation["useful_turns"] == turns
@@ -54,6 +55,7 @@ def test_random_refill_equals_imperative():
     got = program(store, episodes)
     reference = runner.run_imperative(GridEnv(episodes, scenes_dir(), env), bundle.make_imperative(), episodes)
     assert_same(got, reference)
+    assert_ran_to_the_end(got, 40)
     assert program.compiles == 1
 
 
@@ -69,6 +71,10 @@ def test_tiny_agent_refill_equals_batch1(pruning, lanes):
     got = program(store, episodes)
     reference = runner.run_imperative(GridEnv(episodes, scenes_dir(), env), bundle.make_imperative(), episodes)
     assert_same(got, reference)
+    assert_ran_to_the_end(got, 36)
+    if lanes != "[]":  # the fixed scan would leave the rows that waited short of the step limit: it refuses
+        with pytest.raises(ValueError, match="window-start lanes"):
+            rollout.Rollout(env, bundle.jitted, bundle.params)
     if pruning != "none":
         assert [r["pruning"] for r in got] == [r["pruning"] for r in reference]
     assert program.compiles == 1

@@ -4,7 +4,7 @@ the random policy and the tiny streaming agent; one executable serves batches of
 import numpy as np
 import pytest
 
-from eval_helpers import all_episodes, checkpoint, scenes_dir, tiny_config
+from eval_helpers import all_episodes, assert_ran_to_the_end, checkpoint, scenes_dir, tiny_config
 from streamvln_jax.eval import policies, rollout, runner
 from streamvln_jax.vlnce.metrics import METRIC_KEYS
 from streamvln_jax.sim.gridenv import GridEnv
@@ -43,6 +43,7 @@ def test_oracle_jitted_equals_imperative_and_compiles_once():
     assert len({e.scene_id for e in episodes}) == 2
     jitted, reference, (program, _) = run_both("oracle", ["sim.max_steps=100"], episodes, batch_size=3)
     assert_same(jitted, reference)
+    assert_ran_to_the_end(jitted, 100)
     assert program.compiles == 1  # two batches (other scenes, one padded row pair) -> one executable
     assert np.mean([r["metrics"]["success"] for r in jitted]) >= 0.8
     assert all(r["actions"][-1] == 0 for r in jitted if r["metrics"]["success"])
@@ -52,6 +53,7 @@ def test_random_jitted_equals_imperative():
     episodes = all_episodes()[:6]
     jitted, reference, (program, store) = run_both("random", ["sim.max_steps=40"], episodes, batch_size=4)
     assert_same(jitted, reference)
+    assert_ran_to_the_end(jitted, 40)
     # the policy is seeded per episode, not per batch position
     alone = program(rollout.make_batch(store, episodes[5:6], 4))
     assert alone[0]["actions"] == jitted[5]["actions"]

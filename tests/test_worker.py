@@ -113,10 +113,10 @@ def test_ranks_split_the_episodes_and_merge(agent, dataset, tmp_path):
         for rank in range(2):
             gridworld_worker.main(worker_args(dataset, out, "--server", server.url, "--rank", str(rank), "--world-size", "2",
                                     "--max-episodes", "1"))
-    assert sorted(os.listdir(out)) == ["results.rank0.jsonl", "results.rank1.jsonl"]
+    assert sorted(os.listdir(out)) == ["provenance.json", "results.rank0.jsonl", "results.rank1.jsonl"]
     summary = worker.merge_results(out)
-    assert sorted(os.listdir(out)) == ["results.jsonl", "summary.json"]
-    assert summary["episodes"] == 2
+    assert sorted(os.listdir(out)) == ["provenance.json", "results.jsonl", "summary.json"]
+    assert summary["episodes"] == 2 and summary["producer"]["policy"] == "tiny"  # the server's info reply
     assert json.load(open(os.path.join(out, "summary.json")))["episodes"] == 2
 
 

@@ -14,8 +14,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from streamvln_jax.errors import UserError
-from streamvln_jax.vlnce.provenance import checkpoint_hash, file_hash
 from streamvln_jax.vlnce.metrics import format_summary, summarize
+from streamvln_jax.vlnce.provenance import checkpoint_hash, file_hash
 from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, claim_results, episode_key,  # noqa: F401
                                         read_results, results_path, shard_episodes, summary_of, write_summary)
 
@@ -183,8 +183,8 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     summary = summary_of(records, options.out_dir, **pruning_summary(records), policy=bundle.name,
                          rank_episodes=len(mine), evaluated_now=len(written))
     if not written:
-        summary["note"] = (f"no new episodes: all {len(mine)} of this run's episodes were already in "
-                           f"{options.out_dir}; the means are of the {len(records)} records there")
+        summary["note"] = (f"no new episodes ({len(mine)} asked for, {len(mine) - len(todo)} of them already in "
+                           f"{options.out_dir}): the means are of the {len(records)} records there")
     write_summary(options.out_dir, summary, SUMMARY if options.world_size == 1 else f"summary.rank{options.rank}.json")
     return summary
 
