@@ -12,8 +12,9 @@ import sys
 
 import pytest
 
-from eval_helpers import assert_ran_to_the_end, checkpoint, episodes_path, load_episodes
+from eval_helpers import assert_ran_to_the_end, checkpoint, episodes_path
 from streamvln_jax import cli
+from streamvln_jax.vlnce.episodes import load_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -30,27 +31,29 @@ def records(out):
 
 
 def test_another_producer_is_refused_overwrite_moves_the_old_results_aside(tmp_path, capsys):
+    """The random policy with two seeds: two producers, one compiled program."""
     out = str(tmp_path / "eval")
-    base = ["eval", "--episodes", episodes_path(), "--out", out, "--batch", "4", "--no-progress"]
-    assert cli.main([*base, "--policy", "random", "--limit", "2", "sim.max_steps=40"]) == 0
-    assert cli.main([*base, "--policy", "oracle", "sim.max_steps=100"]) == 2
+    base = ["eval", "--episodes", episodes_path(), "--out", out, "--batch", "4", "--no-progress", "--no-refill",
+            "--policy", "random", "sim.max_steps=40"]
+    assert cli.main([*base, "--limit", "2"]) == 0
+    assert cli.main([*base, "--seed", "1"]) == 2
     err = capsys.readouterr().err
-    assert "holds the results of another run (policy random); this run differs in policy (random there, oracle " \
-           "now)" in err and "sim.max_steps (40 there, 100 now)" in err and "--overwrite" in err
-    assert len(records(out)) == 2 and strict_json(os.path.join(out, "summary.json"))["policy"] == "random"
+    assert "holds the results of another run (policy random); this run differs in seed (0 there, 1 now)" in err
+    assert "--overwrite" in err
+    assert len(records(out)) == 2 and strict_json(os.path.join(out, "summary.json"))["producer"]["seed"] == 0
 
-    assert cli.main([*base, "--policy", "oracle", "--overwrite", "sim.max_steps=100"]) == 0
+    assert cli.main([*base, "--seed", "1", "--overwrite"]) == 0
     assert f"moved the old results of {out} to {out}.old-1" in capsys.readouterr().out
     assert len(records(out + ".old-1")) == 2  # moved, not deleted
     summary = strict_json(os.path.join(out, "summary.json"))
-    assert (summary["policy"], summary["episodes"], summary["evaluated_now"], summary["success"]) == \
-        ("oracle", 4, 4, 1.0)  # the oracle scores 100
-    assert summary["producer"]["policy"] == "oracle" and summary["producer"]["config"]["sim"]["max_steps"] == 100
+    assert (summary["policy"], summary["episodes"], summary["evaluated_now"]) == ("random", 4, 4)
+    assert summary["producer"]["seed"] == 1 and summary["producer"]["config"]["sim"]["max_steps"] == 40
     assert "note" not in summary
 
-    assert cli.main([*base, "--policy", "oracle", "sim.max_steps=100"]) == 0  # the same producer resumes
-    assert f"no new episodes (4 asked for, 4 of them already in {out}): the means are of the 4 records there" in capsys.readouterr().out
-    assert strict_json(os.path.join(out, "summary.json"))["evaluated_now"] == 0
+    assert cli.main([*base, "--seed", "1"]) == 0  # the same producer resumes
+    note = f"no new episodes (4 asked for, 4 of them already in {out}): the means are of the 4 records there"
+    assert note in capsys.readouterr().out
+    assert strict_json(os.path.join(out, "summary.json"))["note"] == note
 
 
 def test_a_summary_over_no_episodes_is_strict_json_and_counts_its_undefined_values(tmp_path):
