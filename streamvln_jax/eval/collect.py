@@ -178,7 +178,8 @@ def collect(episodes, scenes_dir: str, out_dir: str, config, policy: str = "orac
     settings = collection_settings(config, policy, beta, seed, noise)
     claim(out_dir, collection_producer(policy, settings, episodes_file), _holds_collection, overwrite)
     with FolderLock(os.path.join(out_dir, LOCK)).acquire_or_raise(out_dir):
-        return _collect(episodes, scenes_dir, out_dir, config, policy, beta, seed, dataset, progress, noise)
+        return _collect(episodes, scenes_dir, out_dir, config, settings, policy, beta, seed, dataset, progress,
+                        noise)
 
 
 LOCK = "collect.lock"
@@ -200,7 +201,8 @@ def collection_producer(policy: str, settings: dict, episodes_file: str | None) 
             "episodes": file_hash(episodes_file) if episodes_file else None}
 
 
-def _collect(episodes, scenes_dir, out_dir, config, policy, beta, seed, dataset, progress, noise) -> CollectStats:
+def _collect(episodes, scenes_dir, out_dir, config, settings, policy, beta, seed, dataset, progress,
+             noise) -> CollectStats:
     import time
 
     import numpy as np
@@ -211,7 +213,6 @@ def _collect(episodes, scenes_dir, out_dir, config, policy, beta, seed, dataset,
     from streamvln_jax.eval.rollout import SceneStore
     from streamvln_jax.sim import core
 
-    settings = collection_settings(config, policy, beta, seed, noise)
     videos = [video_name(e.scene_name, dataset, _record_id(e, i)) for i, e in enumerate(episodes)]
     log = CollectionLog(out_dir)
     todo = log.plan(episodes, videos, settings)  # checks every episode before anything is written
@@ -381,9 +382,11 @@ class CollectionLog:
             entry = self.entries.get(video)
             if entry is not None:
                 if entry["settings"] != settings:
-                    differences = _differences(entry["settings"], settings)
-                    raise UserError(f"{self.path}: {video} was collected with {differences}; collect into another "
-                                    "--out, or use another --dataset (it names the videos)")
+                    from streamvln_jax.vlnce.provenance import differences
+
+                    raise UserError(f"{self.path}: {video} was collected with other settings: "
+                                    f"{differences(entry['settings'], settings)}; collect into another --out, or use "
+                                    "another --dataset (it names the videos)")
                 continue
             if video in indexed:
                 self.kept += 1
@@ -436,20 +439,6 @@ class CollectionLog:
     def records(self) -> list:
         """annotations.json: the kept records, then the written ones in log order."""
         return self.base + [e["record"] for e in self.entries.values() if e["written"]]
-
-
-def _differences(logged: dict, now: dict, prefix: str = "") -> str:
-    keys = sorted(set(logged) | set(now))
-    out = []
-    for key in keys:
-        a, b = logged.get(key), now.get(key)
-        if isinstance(a, dict) and isinstance(b, dict):
-            inner = _differences(a, b, f"{prefix}{key}.")
-            if inner:
-                out.append(inner)
-        elif a != b:
-            out.append(f"{prefix}{key}={a!r} (now {b!r})")
-    return ", ".join(out)
 
 
 def _fsync_tree(path: str) -> None:
