@@ -12,6 +12,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -85,6 +86,9 @@ class ScriptedServer:
             session = f"s{len(self.sessions)}"
             self.sessions[session] = {"instruction": request["instruction"], "turn": 0}
             return {"type": "open_reply", "id": rid, "session": session, "image_size": request["image_size"]}
+        if kind == "info":
+            return {"type": "info_reply", "id": rid, "model": "scripted", "sessions_in_use": len(self.sessions),
+                    "max_sessions": 64}
         state = self.sessions[request["session"]]
         if kind == "reset":
             state.update(instruction=request["instruction"], turn=0)
@@ -312,9 +316,10 @@ def test_merge_refuses_while_a_rank_is_writing_and_fsyncs(tmp_path, monkeypatch)
     out = str(tmp_path)
     writer = results_mod.ResultWriter(results_mod.results_path(out, 0, 2))
     writer.write({"scene_id": "a", "episode_id": "1", "metrics": {"success": 1.0}})
-    with pytest.raises(UserError, match="still being written"):
+    holder = f"pid {os.getpid()} on {socket.gethostname()}"
+    with pytest.raises(UserError, match=f"still being written by {holder}"):
         results_mod.merge_results(out)
-    with pytest.raises(UserError, match="being written by another process"):
+    with pytest.raises(UserError, match=f"being written by {holder}"):
         results_mod.ResultWriter(results_mod.results_path(out, 0, 2))  # the same rank twice
     writer.close()
     synced = []
@@ -432,3 +437,23 @@ def test_a_lost_connection_reconnects_and_resumes(server, tmp_path, capsys, smal
     server.close()
     with pytest.raises(SystemExit, match="unreachable.*rerun the same command to resume"):
         worker.main(args_for(str(tmp_path / "other"), server.url, "--max-episodes", "1", split_dir=small_split))
+
+
+def test_a_rerun_by_another_producer_is_refused_and_overwrite_moves_the_old_results_aside(server, tmp_path,
+                                                                                         capsys, small_split):
+    out = str(tmp_path / "out")
+    assert worker.main(args_for(out, server.url, "--max-episodes", "1", split_dir=small_split)) == 0
+    with pytest.raises(SystemExit, match=r"holds the results of another run \(policy scripted\); this run differs "
+                                         r"in settings\.max_steps \(None there, 5 now\)"):
+        worker.main(args_for(out, server.url, "--max-episodes", "2", "--max-steps", "5", split_dir=small_split))
+    assert len(worker.read_results(out)) == 1  # nothing written by the refused run
+    assert worker.main(args_for(out, server.url, "--max-episodes", "1", "--max-steps", "5", "--overwrite",
+                                split_dir=small_split)) == 0
+    with open(os.path.join(str(tmp_path), "out.old-1", "provenance.json")) as f:
+        assert json.load(f)["producer"]["settings"]["max_steps"] is None  # the old results, moved aside whole
+    assert len(worker.read_results(os.path.join(str(tmp_path), "out.old-1"))) == 1
+    summary = worker.merge_results(out)
+    with open(os.path.join(out, worker.SUMMARY)) as f:
+        assert json.load(f) == summary  # strict JSON: an undefined mean is null
+    assert summary["producer"]["policy"] == "scripted" and summary["producer"]["settings"]["max_steps"] == 5
+    assert summary["episodes"] == 1 and summary["undefined_values"] == 0
