@@ -173,3 +173,53 @@ def test_client_modules_import_without_jax_or_pillow():
             "bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'PIL', 'torch', 'flax')]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def rigid(angle=0.3, translation=(1.0, -2.0, 0.5)):
+    c, s = np.cos(angle), np.sin(angle)
+    pose = np.eye(4)
+    pose[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+    pose[:3, 3] = translation
+    return pose
+
+
+def sheared():
+    pose = rigid()
+    pose[0, 1] = 0.2
+    return pose
+
+
+def reflected():
+    pose = rigid()
+    pose[:, 0] *= -1
+    return pose
+
+
+def test_a_rigid_pose_is_accepted_to_the_tolerance():
+    np.testing.assert_array_equal(protocol.decode_pose(protocol.pack_array(rigid())), rigid())
+    almost = rigid()
+    almost[:3, :3] *= 1 + 0.4 * protocol.POSE_TOLERANCE  # |R^T R - I| = 0.8e-3 after squaring
+    protocol.decode_pose(almost.tolist())
+
+
+@pytest.mark.parametrize("pose, why", [
+    (np.zeros((4, 4)), "bottom row"),
+    (np.diag([1000.0, 1000.0, 1000.0, 1.0]), "not orthonormal"),
+    (sheared(), "not orthonormal"),
+    (rigid() * (1 + 2 * protocol.POSE_TOLERANCE), "bottom row"),
+    (np.vstack([rigid()[:3], [0.0, 0.0, 0.1, 1.0]]), "bottom row"),
+    (reflected(), "reflection"),
+])
+def test_poses_that_are_not_rigid_transforms_are_refused(pose, why):
+    with pytest.raises(ProtocolError, match=f"must be a rigid transform.*{why}") as err:
+        protocol.decode_pose(protocol.pack_array(pose), "step.pose")
+    assert (err.value.code, err.value.field) == (protocol.BAD_FIELD, "step.pose")
+
+
+@pytest.mark.parametrize("shape", [[2**32, 2**32], [2**63], [2**64 - 1, 1], [0, 2**63]])
+def test_a_shape_whose_byte_count_overflows_int64_is_bad_field(shape):
+    message = {"type": "step", "session": "a", "rgb": {"encoding": "raw", "dtype": "uint8", "shape": shape,
+                                                       "data": b""}}
+    with pytest.raises(ProtocolError) as err:
+        protocol.decode_image(decode_message(msgpack.packb(message, use_bin_type=True))["rgb"], "step.rgb")
+    assert (err.value.code, err.value.field) == (protocol.BAD_FIELD, "step.rgb.shape"), err.value

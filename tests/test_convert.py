@@ -243,6 +243,40 @@ def test_error_unreadable_file(tmp_path, capsys):
                           capsys)
 
 
+def test_error_tensor_in_two_shards_or_not_where_the_index_says(tmp_path, capsys):
+    src = _fresh_source(tmp_path, layout="hf4_state_dict", shards=2)
+    first, second = src / "model-00001-of-00002.safetensors", src / "model-00002-of-00002.safetensors"
+    name = sorted(load_file(str(first)))[0]
+    copy = load_file(str(first))[name] + 1.0
+    (tmp_path / "out").mkdir()
+    _rewrite(second, lambda t: t.__setitem__(name, copy))  # a second, different copy in the later shard
+    _assert_fails_cleanly(src, tmp_path / "out" / "dst",
+                          rf"{re.escape(str(second))}: tensor {re.escape(name)} is also in {first.name}", capsys)
+    _rewrite(first, lambda t: t.pop(name))  # now only in the second shard, which the index does not name
+    _assert_fails_cleanly(src, tmp_path / "out" / "dst", rf"{re.escape(str(second))}: tensor {re.escape(name)} is "
+                          rf"in this shard but model\.safetensors\.index\.json lists it in {first.name}", capsys)
+
+
+@pytest.mark.parametrize("value, pattern", [
+    (np.float32("nan"), "holds 1 NaN/Inf values"), (np.float32("inf"), "holds 1 NaN/Inf values"),
+    (np.int64(3), "has dtype I64, which cannot hold weights"), (np.bool_(True), "has dtype BOOL, which cannot"),
+])
+def test_error_values_or_dtypes_that_cannot_be_weights(tmp_path, capsys, value, pattern):
+    src = _fresh_source(tmp_path)
+    name = "model.layers.1.mlp.down_proj.weight"
+
+    def spoil(tensors):
+        if isinstance(value, np.floating):
+            tensors[name][1, 2] = value
+        else:
+            tensors[name] = np.full(tensors[name].shape, value)
+
+    _rewrite(src / "model.safetensors", spoil)
+    (tmp_path / "out").mkdir()
+    _assert_fails_cleanly(src, tmp_path / "out" / "dst",
+                          rf"{re.escape(str(src / 'model.safetensors'))}: tensor {re.escape(name)} {pattern}", capsys)
+
+
 def test_error_config_missing_or_invalid(tmp_path, capsys):
     src = _fresh_source(tmp_path)
     (tmp_path / "out").mkdir()

@@ -51,8 +51,18 @@ def raises(code: str, field: str, call, *args, **kwargs) -> None:
 OVER = (4000, 4000)
 
 
-def test_the_pixel_limit_fits_a_raw_rgbd_frame_in_one_message():
-    assert protocol.MAX_IMAGE_PIXELS * 5 <= protocol.MAX_MESSAGE_BYTES
+def test_the_largest_allowed_frame_fits_one_message():
+    """A step of the largest image_size an open accepts, raw RGB + raw depth + pose, with the largest id and
+    counter, encoded as PolicyClient.step does, is within MAX_MESSAGE_BYTES; one pixel more is refused at open."""
+    pixels = protocol.MAX_IMAGE_PIXELS
+    protocol.validate_message({"type": "open", "instruction": "go", "image_size": [1, pixels]})
+    raises(protocol.BAD_FIELD, "open.image_size", protocol.validate_message,
+           {"type": "open", "instruction": "go", "image_size": [1, pixels + 1]})
+    step = {"type": "step", "id": 2**63 - 1, "session": "f" * 16, "step": 2**63 - 1,
+            "rgb": protocol.encode_image(np.zeros((1, pixels, 3), np.uint8)),
+            "depth": protocol.encode_depth(np.zeros((1, pixels), np.uint16)), "pose": np.eye(4)}
+    size = len(protocol.encode_message(step))
+    assert protocol.MAX_MESSAGE_BYTES - protocol.STEP_ENVELOPE_BYTES < size <= protocol.MAX_MESSAGE_BYTES, size
     assert OVER[0] * OVER[1] > protocol.MAX_IMAGE_PIXELS > 640 * 480 * 40
 
 

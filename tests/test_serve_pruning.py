@@ -52,6 +52,13 @@ def test_pruning_server_equals_the_in_process_agent(agent):
             client.open(INSTRUCTION, image_size=(S, S), intrinsics=K)
             with pytest.raises(ServerError, match="pose"):  # this server needs geometry every step
                 client.step(frame_for(0)[0], depth=geometry_for(0)[0])
+            depth, pose = geometry_for(0)
+            shear = np.eye(4)
+            shear[0, 1] = 0.1
+            for bad in (np.zeros((4, 4)), pose * 1000.0, pose @ shear):  # pruning would project with these
+                with pytest.raises(ServerError, match="must be a rigid transform") as err:
+                    client.step(frame_for(0)[0], depth=depth, pose=bad)
+                assert err.value.field == "step.pose"
             got = []
             for turn in range(TURNS):
                 depth, pose = geometry_for(turn)

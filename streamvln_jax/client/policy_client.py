@@ -8,6 +8,7 @@ one open session at a time; use several clients for several robots.
 from __future__ import annotations
 
 import itertools
+import time
 from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
@@ -16,12 +17,14 @@ from streamvln_jax.client import protocol
 
 
 class ServerError(RuntimeError):
-    """The server answered with an `error` reply; `code` and `field` say what it rejected."""
+    """The server answered with an `error` reply; `code` and `field` say what it rejected. `retryable`: the
+    request was not accepted (code busy) and the same request may be sent again later."""
 
     def __init__(self, reply: Dict[str, Any]):
         self.code = reply.get("code")
         self.field = reply.get("field")
         self.reply = reply
+        self.retryable = self.code == protocol.BUSY
         where = f" ({self.field})" if self.field else ""
         super().__init__(f"server error {self.code}{where}: {reply.get('message')}")
 
@@ -30,11 +33,17 @@ class ServerTimeout(TimeoutError):
     """No reply within the client's timeout: treat the robot's last action as stale (see docs/robot_integration.md)."""
 
 
+BUSY_BACKOFF_S = 0.01  # first wait before resending a request answered busy; doubled up to the maximum
+BUSY_BACKOFF_MAX_S = 0.5
+
+
 class PolicyClient:
     """`open` an episode, `step` it frame by frame, `reset` for a new instruction, `close` when done.
 
     rgb_encoding: "raw" (no dependencies, ~0.9 MB per 640x480 frame), "jpeg" or "png" (need Pillow).
     depth_encoding: "raw" or "png". timeout: seconds to wait for each reply (and for the connection).
+    A `busy` reply (the server's queues are full) is retried with backoff for up to `timeout` seconds, then
+    raised as a ServerError with `retryable` set.
     """
 
     def __init__(self, url: str, timeout: float = 30.0, rgb_encoding: str = "raw", depth_encoding: str = "raw",
@@ -149,6 +158,19 @@ class PolicyClient:
         return self.session
 
     def _request(self, request: Dict[str, Any]) -> Dict[str, Any]:
+        """Sends `request` and returns its reply; a busy request is sent again (unchanged but for its id)."""
+        deadline = time.monotonic() + self.timeout
+        backoff = BUSY_BACKOFF_S
+        while True:
+            try:
+                return self._send_and_receive(request)
+            except ServerError as err:
+                if not err.retryable or time.monotonic() + backoff > deadline:
+                    raise
+            time.sleep(backoff)
+            backoff = min(2 * backoff, BUSY_BACKOFF_MAX_S)
+
+    def _send_and_receive(self, request: Dict[str, Any]) -> Dict[str, Any]:
         from websockets.exceptions import ConnectionClosed
 
         request["id"] = next(self._ids)

@@ -21,7 +21,11 @@ from streamvln_jax.vlnce.actions import NUM_ACTIONS
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # a 640x480 raw RGB + depth frame is ~1.5 MB; websockets' default is 1 MiB
-MAX_IMAGE_PIXELS = MAX_MESSAGE_BYTES // 5  # H * W of the largest raw RGB (3 B) + depth (2 B) frame one message holds
+# Room a step message needs besides its pixels (type, id, session, step, the array maps, a packed pose: ~330 B).
+STEP_ENVELOPE_BYTES = 4096
+# H * W of the largest frame whose raw RGB (3 B a pixel) + depth (2 B) step message fits MAX_MESSAGE_BYTES.
+MAX_IMAGE_PIXELS = (MAX_MESSAGE_BYTES - STEP_ENVELOPE_BYTES) // 5
+POSE_TOLERANCE = 1e-3  # a pose's |R^T R - I| and bottom-row error may be at most this (rigid transforms only)
 
 # Error codes carried by `error` replies.
 BAD_MESSAGE = "bad_message"  # not msgpack, not a map, unknown type
@@ -32,10 +36,11 @@ NO_FREE_SESSION = "no_free_session"
 WRONG_IMAGE_SIZE = "wrong_image_size"
 OUT_OF_ORDER = "out_of_order"
 TOO_LARGE = "too_large"  # a message over MAX_MESSAGE_BYTES, an image over MAX_IMAGE_PIXELS (checked before decoding)
+BUSY = "busy"  # the server's queue bound: the request was not accepted; send it again unchanged after a reply
 INTERNAL = "internal"
 ERROR_CODES = (
     BAD_MESSAGE, BAD_FIELD, UNKNOWN_SESSION, SESSION_CLOSED, NO_FREE_SESSION, WRONG_IMAGE_SIZE, OUT_OF_ORDER,
-    TOO_LARGE, INTERNAL,
+    TOO_LARGE, BUSY, INTERNAL,
 )
 
 IMAGE_ENCODINGS = ("raw", "jpeg", "png")
@@ -124,8 +129,9 @@ def _check_packed(value: Any, field: str) -> None:
         raise ProtocolError("must be binary data", f"{field}.data")
     if encoding == "raw" or "shape" in value:
         shape = value.get("shape")
-        if not isinstance(shape, (list, tuple)) or not all(_is_int(s) and s >= 0 for s in shape):
-            raise ProtocolError(f"must be a list of non-negative integers, got {shape!r}", f"{field}.shape")
+        if not isinstance(shape, (list, tuple)) or not all(_is_int(s) and 0 <= s <= MAX_MESSAGE_BYTES for s in shape):
+            raise ProtocolError(f"must be a list of integers in 0..{MAX_MESSAGE_BYTES}, got {shape!r}",
+                                f"{field}.shape")
     if encoding == "raw" and value.get("dtype") not in ARRAY_DTYPES:
         raise ProtocolError(f"must be one of {ARRAY_DTYPES}, got {value.get('dtype')!r}", f"{field}.dtype")
 
@@ -312,7 +318,7 @@ def unpack_array(obj: Any, field: str, dtypes: Optional[Sequence[str]] = None,
             raise ProtocolError("arrays must use encoding 'raw'", f"{field}.encoding")
         dtype = np.dtype(obj["dtype"]).newbyteorder("<")
         shape = tuple(int(s) for s in obj["shape"])
-        expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        expected = math.prod(shape) * dtype.itemsize  # Python ints: a huge shape cannot wrap around
         if len(obj["data"]) != expected:
             raise ProtocolError(f"has {len(obj['data'])} bytes, shape {list(shape)} of {obj['dtype']} needs "
                                 f"{expected}", f"{field}.data")
@@ -438,8 +444,26 @@ def decode_depth(obj: Any, field: str = "depth", image_size: Optional[Sequence[i
 
 
 def decode_pose(obj: Any, field: str = "pose") -> np.ndarray:
-    """4x4 camera-to-world float64 matrix."""
-    return unpack_array(obj, field, shapes=[(4, 4)]).astype(np.float64)
+    """4x4 camera-to-world float64 matrix, checked to be rigid (`check_rigid`)."""
+    pose = unpack_array(obj, field, shapes=[(4, 4)]).astype(np.float64)
+    check_rigid(pose, field)
+    return pose
+
+
+def check_rigid(pose: np.ndarray, field: str = "pose", tolerance: float = POSE_TOLERANCE) -> None:
+    """A rotation and a translation: bottom row [0, 0, 0, 1] and |R^T R - I| within `tolerance`, det R > 0.
+    Depth pruning projects points with it, so a scaled, sheared or zero matrix would silently prune wrong."""
+    bottom = np.abs(pose[3] - (0.0, 0.0, 0.0, 1.0)).max()
+    if bottom > tolerance:
+        raise ProtocolError(f"must be a rigid transform: the bottom row is {pose[3].tolist()}, not [0, 0, 0, 1]",
+                            field)
+    rotation = pose[:3, :3]
+    error = np.abs(rotation.T @ rotation - np.eye(3)).max()
+    if error > tolerance:
+        raise ProtocolError(f"must be a rigid transform: the 3x3 rotation is not orthonormal (max |R^T R - I| = "
+                            f"{error:.3g} > {tolerance:g}; scaled or sheared?)", field)
+    if np.linalg.det(rotation) < 0:
+        raise ProtocolError("must be a rigid transform: the 3x3 rotation is a reflection (det -1)", field)
 
 
 def decode_intrinsics(obj: Any, field: str = "intrinsics") -> np.ndarray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import shutil
 import tempfile
@@ -27,6 +28,7 @@ from streamvln_jax.text.tokenizer import copy_tokenizer_files
 # rows beyond the config vocab are sliced off (docs/streamvln_facts.md, "Checkpoint layouts")
 VOCAB_PATHS = (("llm", "embed"), ("llm", "lm_head"))
 DTYPES = ("bfloat16", "float32")
+WEIGHT_DTYPES = ("F64", "F32", "F16", "BF16")  # safetensors dtypes a converted tensor may have
 
 
 @dataclasses.dataclass
@@ -76,6 +78,9 @@ def plan_reads(src: Source, cfg: ModelConfig) -> tuple[list[Target], list[_Read]
             if name not in src.tensors:
                 raise UserError(f"{src.folder}: tensor {src.source_name(name)} is missing")
             info = src.tensors[name]
+            if info.dtype not in WEIGHT_DTYPES:
+                raise UserError(f"{info.file}: tensor {info.name} has dtype {info.dtype}, which cannot hold weights "
+                                f"(expected one of {', '.join(WEIGHT_DTYPES)})")
             expected, rows = t.source_shape, None
             if t.path in VOCAB_PATHS and len(info.shape) == 2 and info.shape[0] > expected[0] == cfg.llm.vocab_size:
                 rows = expected[0]
@@ -129,9 +134,16 @@ def _open_safetensors(path: Path):
 
 def _load_tensor(f, path: Path, name: str, rows: int | None) -> np.ndarray:
     try:
-        return np.asarray(f.get_slice(name)[:rows] if rows is not None else f.get_tensor(name))
+        value = np.asarray(f.get_slice(name)[:rows] if rows is not None else f.get_tensor(name))
     except Exception as e:  # truncated data, I/O errors: name the file and tensor
         raise UserError(f"{path}: cannot read tensor {name} ({type(e).__name__}: {e})") from None
+    # One float64 sum is finite exactly when every value is (float32 or narrower weights cannot overflow it:
+    # n * 3.4e38 << 1.8e308), and it costs no array of flags.
+    if not math.isfinite(value.sum(dtype=np.float64)):
+        bad = int(np.count_nonzero(~np.isfinite(value)))
+        raise UserError(f"{path}: tensor {name} holds {bad} NaN/Inf values (of {value.size}); a corrupt or "
+                        "diverged checkpoint")
+    return value
 
 
 def read_params(src: Source, cfg: ModelConfig, plan: list[Target], reads: list[_Read], dtype: str,

@@ -54,19 +54,31 @@ class Source:
         return self.tensors[llava_name].shape
 
 
-def _safetensors_files(folder: Path) -> list[Path]:
+def _safetensors_files(folder: Path) -> tuple[list[Path], dict | None]:
+    """The safetensors files to read, and the index's weight_map (tensor name -> file name) if there is one."""
     index = folder / INDEX_FILE
     if index.exists():
         weight_map = read_json_object(index).get("weight_map")
         if not isinstance(weight_map, dict) or not weight_map:
             raise UserError(f"{index}: no 'weight_map' object")
-        return [folder / name for name in dict.fromkeys(weight_map.values())]
+        return [folder / name for name in dict.fromkeys(weight_map.values())], weight_map
     if (folder / SINGLE_FILE).exists():
-        return [folder / SINGLE_FILE]
+        return [folder / SINGLE_FILE], None
     files = sorted(folder.glob("*.safetensors"))
     if not files:
         raise UserError(f"{folder}: no safetensors files (expected {SINGLE_FILE} or {INDEX_FILE})")
-    return files
+    return files, None
+
+
+def _check_placement(info: TensorInfo, path: Path, weight_map: dict | None, earlier: TensorInfo | None) -> None:
+    """Every tensor is in one file, and in the file the index names: otherwise which copy is meant is a guess."""
+    if earlier is not None:
+        raise UserError(f"{path}: tensor {info.name} is also in {earlier.file.name}; a tensor must be in one "
+                        "shard only (which copy is meant?)")
+    if weight_map is not None and weight_map.get(info.name) != path.name:
+        listed = weight_map.get(info.name)
+        where = f"lists it in {listed}" if listed else "does not list it"
+        raise UserError(f"{path}: tensor {info.name} is in this shard but {INDEX_FILE} {where}")
 
 
 def read_header(path: Path) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -93,11 +105,13 @@ def open_source(folder: str | Path) -> Source:
     if not folder.is_dir():
         raise UserError(f"{folder}: source checkpoint folder not found")
     config = read_json_object(folder / CONFIG_FILE)
-    files = _safetensors_files(folder)
+    files, weight_map = _safetensors_files(folder)
     raw: dict[str, TensorInfo] = {}
     for path in files:
         for name, (shape, dtype) in read_header(path).items():
-            raw[name] = TensorInfo(path, name, shape, dtype)
+            info = TensorInfo(path, name, shape, dtype)
+            _check_placement(info, path, weight_map, raw.get(name))
+            raw[name] = info
     layout = detect_layout(raw)
     if layout is None:
         sample = ", ".join(sorted(raw)[:3])

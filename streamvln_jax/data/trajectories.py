@@ -24,13 +24,13 @@ import numpy as np
 from PIL import Image
 
 from streamvln_jax.errors import UserError
+from streamvln_jax.text.dialogue import check_instruction
 
 log = logging.getLogger(__name__)
 
 ANNOTATIONS = "annotations.json"
 DUMMY_ACTION = -1  # actions[0] of every record (docs/streamvln_facts.md, "Trajectory data")
 NUM_ACTIONS = 4
-_PLACEHOLDER_STRINGS = ("<image>", "<memory>", "<video>")
 
 
 class BadEpisode(Exception):
@@ -105,9 +105,10 @@ def _instructions(record: dict) -> tuple[str, ...]:
     if not isinstance(value, list) or not value or not all(isinstance(s, str) and s.strip() for s in value):
         raise BadEpisode("malformed record", "'instructions' must be a non-empty string or list of strings")
     for s in value:
-        for p in _PLACEHOLDER_STRINGS:
-            if p in s:
-                raise BadEpisode("malformed record", f"an instruction contains the reserved string {p}")
+        try:
+            check_instruction(s)
+        except ValueError as e:
+            raise BadEpisode("malformed record", str(e)) from None
     return tuple(value)
 
 

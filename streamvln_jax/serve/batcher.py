@@ -1,10 +1,13 @@
 """The policy server's batcher and model thread: the only code that touches the shared agent state.
 
-Requests arrive from the connection handlers (serve/server.py) already checked and decoded, as `Step`s (one
-frame of one session) and `Control`s (open / reset: a new episode in a session's row). They run in arrival
-order. Steps of different sessions that arrive within the batching window become one `agent.act` call with a
-rows mask (window 0: one call per step); a control, or a second step of a row already in the batch, closes the
-batch. Every agent call runs in ONE model thread, so the event loop keeps answering while the model runs.
+Requests arrive from the connection handlers (serve/server.py) already checked, decoded and admitted (the
+server bounds what each session and all sessions may have queued), as `Step`s (one frame of one session) and
+`Control`s (open / reset: a new episode in a session's row). Each session has its own queue, run in arrival
+order. A batch takes the first step of every session's queue (round robin: one step per session, so a session
+with many queued steps delays nobody else by more than one turn), waiting up to the batching window for the
+sessions without one; it becomes one `agent.act` call with a rows mask (window 0: no waiting). A queued control
+runs before the batch. Every agent call runs in ONE model thread, so the event loop keeps answering while the
+model runs.
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ class Batcher:
         self.state = agent.initial_state()
         self.stats = {"batches": 0, "steps": 0, "rows_per_batch_max": 0}
         self._model_pool = ThreadPoolExecutor(1, thread_name_prefix="streamvln-model")
-        self._pending: Deque[Union[Step, Control]] = collections.deque()
+        self._queues: Dict[str, Deque[Union[Step, Control]]] = {}  # session id -> its queued items, oldest first
         self._arrived: Optional[asyncio.Event] = None
         self._loop: Optional[asyncio.AbstractEventLoop] = None
 
@@ -100,7 +103,6 @@ class Batcher:
         item = Step(session, request_id, session.next_step, rgb, depth, pose, received, time.perf_counter(),
                     self._loop.create_future())
         session.next_step += 1
-        session.pending += 1
         self._queue(item)
         return item.reply
 
@@ -110,71 +112,81 @@ class Batcher:
         request_id = reply.get("id")
         item = Control(lambda: self._reset_row(session, instruction, request, request_id, reply),
                        self._loop.create_future(), session, request, request_id)
-        session.pending += 1
         self._queue(item)
         return item.reply
 
-    # ------------------------------------------------------------------------------------------ the queue
+    # ------------------------------------------------------------------------------------------ the queues
 
-    def _queue(self, item: Union[Step, Control]) -> None:
-        self._pending.append(item)
+    def _queue(self, item: Union[Step, Control], first: bool = False) -> None:
+        queue = self._queues.setdefault(item.session.id, collections.deque())
+        if first:
+            queue.appendleft(item)
+        else:
+            queue.append(item)
         self._arrived.set()
 
-    async def _next_item(self, deadline: Optional[float]):
-        """The oldest queued item, waiting until `deadline` (loop time; None: forever). None on timeout."""
-        while not self._pending:
-            self._arrived.clear()
-            timeout = None if deadline is None else deadline - self._loop.time()
-            if timeout is not None and timeout <= 0:
-                return None
-            try:
-                await asyncio.wait_for(self._arrived.wait(), timeout)
-            except asyncio.TimeoutError:
-                return None
-        return self._pending.popleft()
+    def _heads(self, kind: type, taken: Optional[set] = None) -> List[Any]:
+        """Pops the first item of every session's queue (but `taken`'s) where that item is a `kind`."""
+        heads = []
+        for session_id, queue in list(self._queues.items()):
+            if isinstance(queue[0], kind) and (taken is None or session_id not in taken):
+                heads.append(queue.popleft())
+                if not queue:
+                    del self._queues[session_id]
+        return heads
+
+    async def _arrival(self, deadline: Optional[float]) -> bool:
+        """Waits for the next queued item until `deadline` (loop time; None: forever); False on timeout."""
+        self._arrived.clear()
+        timeout = None if deadline is None else deadline - self._loop.time()
+        if timeout is not None and timeout <= 0:
+            return False
+        try:
+            await asyncio.wait_for(self._arrived.wait(), timeout)
+        except asyncio.TimeoutError:
+            return False
+        return True
 
     async def _run(self) -> None:
         while True:
-            item = await self._next_item(None)
-            if isinstance(item, Control):
-                await self._run_control(item)
+            if not self._queues:
+                await self._arrival(None)
                 continue
-            batch = [item]
-            if self.batch_window_s > 0:
+            for control in self._heads(Control):
+                await self._run_control(control)
+            batch = self._heads(Step)
+            if batch and self.batch_window_s > 0:
                 await self._gather(batch)
-            await self._run_batch(batch)
+            if batch:
+                await self._run_batch(batch)
 
     async def _gather(self, batch: List[Step]) -> None:
-        """Adds steps of other sessions until the window closes or every open session has a step in. The
-        first item that cannot join (a control, a second step of a row) stays first in the queue."""
+        """Adds the first step of the other sessions' queues until the window closes or every open session has
+        a step in."""
         deadline = self._loop.time() + self.batch_window_s
-        rows = {batch[0].session.row}
-        while len(batch) < self.sessions.in_use:
-            item = await self._next_item(deadline)
-            if item is None:
-                return
-            if not isinstance(item, Step) or item.session.row in rows:
-                self._pending.appendleft(item)
-                return
-            batch.append(item)
-            rows.add(item.session.row)
+        taken = {item.session.id for item in batch}
+        while len(batch) < self.sessions.in_use and await self._arrival(deadline):
+            for item in self._heads(Step, taken):
+                batch.append(item)
+                taken.add(item.session.id)
 
     # ------------------------------------------------------------------------------------------ running items
 
     async def _run_control(self, item: Control) -> None:
+        if item.session.closed:  # its row may already hold another session: leave it alone
+            item.reply.set_result(protocol.error_message(
+                protocol.SESSION_CLOSED, f"session {item.session.id} was closed", f"{item.request}.session",
+                item.request, item.request_id, item.session.id))
+            return
         try:
             reply = await self._loop.run_in_executor(self._model_pool, item.run)
         except Exception as err:
             log.exception("agent reset failed")
             reply = protocol.error_message(protocol.INTERNAL, f"{type(err).__name__}: {err}", None, item.request,
                                            item.request_id, item.session.id)
-        finally:
-            item.session.pending -= 1
         item.reply.set_result(reply)
 
     async def _run_batch(self, batch: List[Step]) -> None:
-        for item in batch:
-            item.session.pending -= 1
         live = []
         for item in batch:
             error = _stale(item)
@@ -197,9 +209,8 @@ class Batcher:
         self.stats["rows_per_batch_max"] = max(self.stats["rows_per_batch_max"], len(live))
         # A window start beyond the agent's lanes (agent.start_lanes) waited: its state is untouched, so the same
         # step runs again first in the next batch and its reply comes a turn later.
-        for item in reversed([item for item in live if waiting[item.session.row]]):
-            item.session.pending += 1
-            self._pending.appendleft(item)
+        for item in (item for item in live if waiting[item.session.row]):
+            self._queue(item, first=True)
             self.stats["waits"] = self.stats.get("waits", 0) + 1
         for item in (item for item in live if not waiting[item.session.row]):
             chosen = [int(a) for a in actions[item.session.row] if a >= 0]

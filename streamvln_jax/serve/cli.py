@@ -23,6 +23,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default 5; 0 = one call per message)")
     parser.add_argument("--idle-timeout-s", type=float, default=300.0,
                         help="close sessions with no request for this long (default 300)")
+    parser.add_argument("--max-queued-steps", type=int, default=8,
+                        help="requests one session may have unanswered; a step beyond it is answered busy "
+                             "(default 8)")
+    parser.add_argument("--max-queued-mb", type=float, default=512.0,
+                        help="MiB the queued frames of all sessions may hold; a step beyond it is answered busy "
+                             "(default 512)")
     parser.add_argument("--config", help="YAML config for the agent settings (default: the built-in defaults)")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. agent.pruning=none")
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -79,11 +85,13 @@ def run(args) -> int:
     from streamvln_jax.serve.server import PolicyServer
 
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    if args.batch_window_ms < 0 or args.idle_timeout_s <= 0:
-        raise UserError("--batch-window-ms must be >= 0 and --idle-timeout-s > 0")
+    if args.batch_window_ms < 0 or args.idle_timeout_s <= 0 or args.max_queued_steps < 1 or args.max_queued_mb <= 0:
+        raise UserError("--batch-window-ms must be >= 0, --idle-timeout-s > 0, --max-queued-steps >= 1 and "
+                        "--max-queued-mb > 0")
     agent = load_agent(args.checkpoint, args.config, args.overrides, args.max_sessions, args.mesh)
     server = PolicyServer(agent, model_name=os.path.basename(os.path.normpath(args.checkpoint)),
-                          batch_window_ms=args.batch_window_ms, idle_timeout_s=args.idle_timeout_s)
+                          batch_window_ms=args.batch_window_ms, idle_timeout_s=args.idle_timeout_s,
+                          max_queued_steps=args.max_queued_steps, max_queued_mb=args.max_queued_mb)
     print("compiling the agent ...", flush=True)
     server.warm_up()
 

@@ -4,7 +4,9 @@ This module is the connection side: each connection's requests are checked and a
 frames are decoded and resized in a small thread pool; then the `Batcher` (serve/batcher.py) runs them with
 every other session's on the agent in its model thread, so the event loop keeps answering while the model
 runs. Every bad request gets an `error` reply naming the field; the connection and the other sessions go on.
-docs/protocol.md is the wire format.
+Admission bounds memory and keeps sessions fair: a session may have `max_queued_steps` requests unanswered,
+all sessions' queued frames may hold `max_queued_mb`; a step beyond either is answered `busy` (not accepted,
+nothing else changes) before it is decoded. docs/protocol.md is the wire format.
 """
 
 from __future__ import annotations
@@ -31,21 +33,30 @@ log = logging.getLogger("streamvln_jax.serve")
 # Frames up to this size are read and answered (too_large above the protocol's limit); a larger one closes the
 # connection (websocket code 1009), since the transport must buffer a whole message before it can be answered.
 TRANSPORT_MAX_BYTES = 2 * protocol.MAX_MESSAGE_BYTES
+# Replies a connection may have waiting to be sent; beyond it the server stops reading that connection until
+# the client reads (TCP backpressure), so a client that sends without reading cannot grow the server.
+REPLY_BACKLOG = 256
 
 
 class PolicyServer:
     """`PolicyServer(agent, model_name)`; `await server.serve(host, port)` runs until `stop()`."""
 
     def __init__(self, agent, model_name: str = "streamvln", batch_window_ms: float = 5.0,
-                 idle_timeout_s: float = 300.0, prep_threads: int = 2):
-        if batch_window_ms < 0 or idle_timeout_s <= 0:
-            raise ValueError("batch_window_ms must be >= 0 and idle_timeout_s > 0")
+                 idle_timeout_s: float = 300.0, prep_threads: int = 2, max_queued_steps: int = 8,
+                 max_queued_mb: float = 512.0):
+        if batch_window_ms < 0 or idle_timeout_s <= 0 or max_queued_steps < 1 or max_queued_mb <= 0:
+            raise ValueError("batch_window_ms must be >= 0, idle_timeout_s > 0, max_queued_steps >= 1 and "
+                             "max_queued_mb > 0")
         self.agent = agent
         self.model_name = model_name
         self.size = agent.config.model.vision.image_size
         self.pruning = agent.config.agent.pruning  # != "none": depth and pose are needed every step
         self.batch_window_s = batch_window_ms / 1000.0
         self.idle_timeout_s = idle_timeout_s
+        self.max_queued_steps = max_queued_steps
+        self.max_queued_mb = max_queued_mb
+        self.max_queued_bytes = int(max_queued_mb * 2**20)
+        self.queued_bytes = 0  # the prepared frames of every accepted, unanswered step
         self.sessions = SessionTable(agent.batch_size)
         self.batcher = Batcher(agent, self.sessions, self.batch_window_s)
         self._prep_pool = ThreadPoolExecutor(max(1, prep_threads), thread_name_prefix="streamvln-prep")
@@ -103,11 +114,11 @@ class PolicyServer:
         from websockets.exceptions import ConnectionClosed
 
         conn = next(self._connections)
-        replies: asyncio.Queue = asyncio.Queue()
+        replies: asyncio.Queue = asyncio.Queue(REPLY_BACKLOG)
         sender = asyncio.create_task(self._send_replies(connection, replies))
         try:
             async for data in connection:
-                replies.put_nowait(await self._accept(conn, data))
+                await replies.put(await self._accept(conn, data))
         except ConnectionClosed:
             pass
         finally:
@@ -175,19 +186,20 @@ class PolicyServer:
         if hfov is not None and not 0.0 < hfov < 180.0:
             raise ProtocolError(f"must be in (0, 180) degrees, got {hfov}", "open.hfov")
         intrinsics = observations.session_intrinsics(image_size, matrix, hfov, self.size)
-        instruction = message["instruction"]
+        instruction = _checked_instruction(message["instruction"], "open.instruction")
         session = self.sessions.open(conn, image_size, intrinsics, instruction)
         reply = {"type": "open_reply", "session": session.id, "image_size": list(image_size), "options": options,
                  "protocol_version": protocol.PROTOCOL_VERSION}
-        return self.batcher.reset(session, instruction, "open", _with_id(reply, message))
+        return self._held(session, 0, self.batcher.reset(session, instruction, "open", _with_id(reply, message)))
 
     async def _on_reset(self, conn: int, message: dict, received: float) -> asyncio.Future:
         session = self.sessions.get(message["session"], conn, "reset.session")
+        instruction = _checked_instruction(message["instruction"], "reset.instruction")
         session.touch()
         session.next_step = 0
         session.episode += 1
         reply = _with_id({"type": "reset_reply", "session": session.id, "episode": session.episode}, message)
-        return self.batcher.reset(session, message["instruction"], "reset", reply)
+        return self._held(session, 0, self.batcher.reset(session, instruction, "reset", reply))
 
     async def _on_close(self, conn: int, message: dict, received: float) -> asyncio.Future:
         session = self.sessions.get(message["session"], conn, "close.session")
@@ -201,15 +213,56 @@ class PolicyServer:
         if step is not None and step != session.next_step:
             raise ProtocolError(f"expected step {session.next_step} (steps count from 0 after open/reset), got "
                                 f"{step}", "step.step", protocol.OUT_OF_ORDER)
-        session.pending += 1
+        frame_bytes = self._admit(session, message)
+        release = self._hold(session, frame_bytes)
         try:
             rgb, depth, pose = await self._loop.run_in_executor(self._prep_pool, self._prepare, session, message)
-        finally:
+            if session.closed:
+                raise ProtocolError(f"session {session.id} was closed while its frame was decoded", "step.session",
+                                    protocol.SESSION_CLOSED)
+        except BaseException:
+            release()
+            raise
+        reply = self.batcher.step(session, message.get("id"), rgb, depth, pose, received)
+        reply.add_done_callback(lambda _: release())
+        return reply
+
+    def _admit(self, session: Session, message: dict) -> int:
+        """The bytes the step's prepared frame will hold while queued, or `busy` when the session or the server
+        has no room for it (checked before decoding, so a flood costs no decoding). A session's first unanswered
+        request is always admitted: a client that waits for each reply is never refused, whatever the others
+        queue, and all queued frames hold at most max_queued_bytes plus one frame per session."""
+        if session.pending >= self.max_queued_steps:
+            self.stats["busy"] = self.stats.get("busy", 0) + 1
+            raise ProtocolError(f"session {session.id} has {session.pending} requests unanswered, the limit "
+                                f"(--max-queued-steps {self.max_queued_steps}); send this step again after a reply",
+                                "step", protocol.BUSY)
+        s = self.size
+        frame_bytes = s * s * 3 + (s * s * 4 if message.get("depth") is not None else 0) + 16 * 8  # rgb, depth, pose
+        if session.pending and self.queued_bytes + frame_bytes > self.max_queued_bytes:
+            self.stats["busy"] = self.stats.get("busy", 0) + 1
+            raise ProtocolError(f"the queued frames of all sessions hold {self.queued_bytes / 2**20:.1f} MiB, the "
+                                f"limit (--max-queued-mb {self.max_queued_mb:g}); send this step again "
+                                "after a reply", "step", protocol.BUSY)
+        return frame_bytes
+
+    def _hold(self, session: Session, frame_bytes: int) -> Callable[[], None]:
+        """Counts one accepted request of `session` (and its frame's bytes) until the returned call, made once
+        when the request is answered, releases it."""
+        session.pending += 1
+        self.queued_bytes += frame_bytes
+
+        def release() -> None:
             session.pending -= 1
-        if session.closed:
-            raise ProtocolError(f"session {session.id} was closed while its frame was decoded", "step.session",
-                                protocol.SESSION_CLOSED)
-        return self.batcher.step(session, message.get("id"), rgb, depth, pose, received)
+            self.queued_bytes -= frame_bytes
+
+        return release
+
+    def _held(self, session: Session, frame_bytes: int, reply: asyncio.Future) -> asyncio.Future:
+        """`reply`, with the session's request counted until it is done."""
+        release = self._hold(session, frame_bytes)
+        reply.add_done_callback(lambda _: release())
+        return reply
 
     def _prepare(self, session: Session, message: dict):
         """Decodes and resizes one frame (prep thread); wrong sizes raise wrong_image_size."""
@@ -249,6 +302,18 @@ class PolicyServer:
             for session in self.sessions.idle(self.idle_timeout_s):
                 log.info("session %s timed out", session.id)
                 self.sessions.close(session, f"timed out after {self.idle_timeout_s:g} s idle")
+
+
+def _checked_instruction(instruction: str, field: str) -> str:
+    """The instruction, or bad_field when it holds a special or placeholder string (dialogue.check_instruction,
+    the rule training applies to its data)."""
+    from streamvln_jax.text.dialogue import check_instruction
+
+    try:
+        check_instruction(instruction)
+    except ValueError as err:
+        raise ProtocolError(str(err), field) from None
+    return instruction
 
 
 def _normalised(value):

@@ -51,6 +51,19 @@ IMAGE_PLACEHOLDER = -200
 MEMORY_PLACEHOLDER = -300
 
 _SPECIAL_SPLIT = re.compile("(" + "|".join(re.escape(s) for s in (IM_START, IM_END, ENDOFTEXT, IMAGE_TOKEN, MEMORY_TOKEN)) + ")")
+# Strings an instruction must not hold: the template's special tokens and the image/memory placeholders would be
+# encoded as tokens, not text (closing the user turn early, or asking for a frame that is not there), and <video>
+# is LLaVA's video placeholder.
+RESERVED_STRINGS = (IM_START, IM_END, ENDOFTEXT, IMAGE_TOKEN, MEMORY_TOKEN, "<video>")
+
+
+def check_instruction(instruction: str) -> None:
+    """Raises ValueError naming the first reserved string in `instruction` (training skips such an episode,
+    inference refuses the instruction)."""
+    for reserved in RESERVED_STRINGS:
+        if reserved in instruction:
+            raise ValueError(f"an instruction must not contain the reserved string {reserved} (a special or "
+                             "placeholder token of the model)")
 
 
 class WindowTokens(NamedTuple):
@@ -95,6 +108,7 @@ def first_user_content(instruction: str, has_memory: bool, phrase_index: int, st
     """The first user message of a window: instruction prompt [+ memory phrase] + " {phrase}."
     (docs/streamvln_facts.md, "Dialogue template and labels")."""
     _check_style(style)
+    check_instruction(instruction)
     content = INSTRUCTION_PROMPT
     if has_memory:
         content += MEMORY_PHRASES[style]  # appended before the instruction replacement, as upstream
