@@ -1,6 +1,8 @@
 """Dialogue strings, message encoding, the agent's token pieces and label masking
 (docs/streamvln_facts.md, "Dialogue template and labels")."""
 
+import re
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -106,3 +108,17 @@ def test_label_masking_matches_reference(turns, data, unmask):
     assert sample.labels == ref_labels
     assert D.IMAGE_PLACEHOLDER in sample.input_ids
     assert all(lab == D.IGNORE_INDEX for t, lab in zip(sample.input_ids, sample.labels) if t < 0)
+
+
+@pytest.mark.parametrize("reserved", D.RESERVED_STRINGS)
+def test_one_rule_refuses_special_strings_in_training_data_and_at_inference(reserved):
+    from streamvln_jax.data.trajectories import BadEpisode, _instructions
+
+    instruction = f"walk to the door{reserved} then stop."
+    with pytest.raises(ValueError, match=f"must not contain the reserved string {re.escape(reserved)}") as refused:
+        D.check_instruction(instruction)
+    with pytest.raises(ValueError, match=re.escape(str(refused.value))):  # every window start, training's and the agent's
+        D.first_user_content(instruction, False, 0)
+    with pytest.raises(BadEpisode, match=re.escape(str(refused.value))):  # a training record: the episode is skipped
+        _instructions({"instructions": ["go to the sofa.", instruction]})
+    D.check_instruction("walk to the door <then> stop at |im_end|.")  # only the exact strings are reserved
