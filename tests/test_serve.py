@@ -480,7 +480,7 @@ def test_a_busy_step_is_sent_again_by_the_client_and_the_memory_bound_holds(agen
     bound (the per-session bound is the flood test's): PolicyClient resends its step until the server takes it.
     Replies keep request order, so a busy reply comes after those of the requests before it."""
     policy_server = PolicyServer(agent, "tiny", batch_window_ms=0.0, max_queued_steps=2, max_queued_mb=0.05)
-    frame_bytes = S * S * 3 + 128  # one queued RGB frame and its pose slot: 0.05 MiB holds one
+    frame_bytes = S * S * 3  # one queued RGB frame (no depth, no pose): 0.05 MiB holds one
     with BackgroundServer(policy_server) as background, PolicyClient(background.url, timeout=30) as client:
         client.open(INSTRUCTIONS[0], image_size=(S, S))
         other = Raw(background.url)

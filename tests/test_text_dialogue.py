@@ -117,7 +117,8 @@ def test_one_rule_refuses_special_strings_in_training_data_and_at_inference(rese
     instruction = f"walk to the door{reserved} then stop."
     with pytest.raises(ValueError, match=f"must not contain the reserved string {re.escape(reserved)}") as refused:
         D.check_instruction(instruction)
-    with pytest.raises(ValueError, match=re.escape(str(refused.value))):  # every window start, training's and the agent's
+    # every window start, training's and the agent's
+    with pytest.raises(ValueError, match=re.escape(str(refused.value))):
         D.first_user_content(instruction, False, 0)
     with pytest.raises(BadEpisode, match=re.escape(str(refused.value))):  # a training record: the episode is skipped
         _instructions({"instructions": ["go to the sofa.", instruction]})

@@ -190,7 +190,7 @@ class PolicyServer:
         session = self.sessions.open(conn, image_size, intrinsics, instruction)
         reply = {"type": "open_reply", "session": session.id, "image_size": list(image_size), "options": options,
                  "protocol_version": protocol.PROTOCOL_VERSION}
-        return self._held(session, 0, self.batcher.reset(session, instruction, "open", _with_id(reply, message)))
+        return self._held(session, self.batcher.reset(session, instruction, "open", _with_id(reply, message)))
 
     async def _on_reset(self, conn: int, message: dict, received: float) -> asyncio.Future:
         session = self.sessions.get(message["session"], conn, "reset.session")
@@ -199,7 +199,7 @@ class PolicyServer:
         session.next_step = 0
         session.episode += 1
         reply = _with_id({"type": "reset_reply", "session": session.id, "episode": session.episode}, message)
-        return self._held(session, 0, self.batcher.reset(session, instruction, "reset", reply))
+        return self._held(session, self.batcher.reset(session, instruction, "reset", reply))
 
     async def _on_close(self, conn: int, message: dict, received: float) -> asyncio.Future:
         session = self.sessions.get(message["session"], conn, "close.session")
@@ -237,8 +237,9 @@ class PolicyServer:
             raise ProtocolError(f"session {session.id} has {session.pending} requests unanswered, the limit "
                                 f"(--max-queued-steps {self.max_queued_steps}); send this step again after a reply",
                                 "step", protocol.BUSY)
-        s = self.size
-        frame_bytes = s * s * 3 + (s * s * 4 if message.get("depth") is not None else 0) + 16 * 8  # rgb, depth, pose
+        s = self.size  # what the prepared frame holds: uint8 RGB, float32 depth, float64 pose
+        frame_bytes = (s * s * 3 + (s * s * 4 if message.get("depth") is not None else 0)
+                       + (16 * 8 if message.get("pose") is not None else 0))
         if session.pending and self.queued_bytes + frame_bytes > self.max_queued_bytes:
             self.stats["busy"] = self.stats.get("busy", 0) + 1
             raise ProtocolError(f"the queued frames of all sessions hold {self.queued_bytes / 2**20:.1f} MiB, the "
@@ -258,9 +259,9 @@ class PolicyServer:
 
         return release
 
-    def _held(self, session: Session, frame_bytes: int, reply: asyncio.Future) -> asyncio.Future:
-        """`reply`, with the session's request counted until it is done."""
-        release = self._hold(session, frame_bytes)
+    def _held(self, session: Session, reply: asyncio.Future) -> asyncio.Future:
+        """`reply` of an open / reset, with the session's request counted until it is done."""
+        release = self._hold(session, 0)
         reply.add_done_callback(lambda _: release())
         return reply
 
