@@ -506,3 +506,11 @@ def test_a_busy_step_is_sent_again_by_the_client_and_the_memory_bound_holds(agen
         assert "--max-queued-mb 0.05" in replies[1]["message"]
         other.close()
     assert policy_server.queued_bytes == 0
+
+
+@pytest.mark.parametrize("flag, value", [("--max-queued-steps", "0"), ("--max-queued-mb", "0")])
+def test_serve_refuses_queue_bounds_that_admit_nothing(flag, value, capsys):
+    from streamvln_jax.cli import main
+
+    assert main(["serve", "--checkpoint", "nowhere", flag, value]) == 2  # before any checkpoint is read
+    assert "--max-queued-steps >= 1 and --max-queued-mb > 0" in capsys.readouterr().err
