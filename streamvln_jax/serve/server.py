@@ -233,19 +233,19 @@ class PolicyServer:
         request is always admitted: a client that waits for each reply is never refused, whatever the others
         queue, and all queued frames hold at most max_queued_bytes plus one frame per session."""
         if session.pending >= self.max_queued_steps:
-            self.stats["busy"] = self.stats.get("busy", 0) + 1
-            raise ProtocolError(f"session {session.id} has {session.pending} requests unanswered, the limit "
-                                f"(--max-queued-steps {self.max_queued_steps}); send this step again after a reply",
-                                "step", protocol.BUSY)
+            raise self._busy(f"session {session.id} has {session.pending} requests unanswered, the limit "
+                             f"(--max-queued-steps {self.max_queued_steps})")
         s = self.size  # what the prepared frame holds: uint8 RGB, float32 depth, float64 pose
         frame_bytes = (s * s * 3 + (s * s * 4 if message.get("depth") is not None else 0)
                        + (16 * 8 if message.get("pose") is not None else 0))
         if session.pending and self.queued_bytes + frame_bytes > self.max_queued_bytes:
-            self.stats["busy"] = self.stats.get("busy", 0) + 1
-            raise ProtocolError(f"the queued frames of all sessions hold {self.queued_bytes / 2**20:.1f} MiB, the "
-                                f"limit (--max-queued-mb {self.max_queued_mb:g}); send this step again "
-                                "after a reply", "step", protocol.BUSY)
+            raise self._busy(f"the queued frames of all sessions hold {self.queued_bytes / 2**20:.1f} MiB, the "
+                             f"limit (--max-queued-mb {self.max_queued_mb:g})")
         return frame_bytes
+
+    def _busy(self, why: str) -> ProtocolError:
+        self.stats["busy"] = self.stats.get("busy", 0) + 1
+        return ProtocolError(f"{why}; send this step again after a reply", "step", protocol.BUSY)
 
     def _hold(self, session: Session, frame_bytes: int) -> Callable[[], None]:
         """Counts one accepted request of `session` (and its frame's bytes) until the returned call, made once
