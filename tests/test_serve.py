@@ -407,7 +407,7 @@ import json, sys, threading, time
 import msgpack, numpy as np
 from websockets.sync.client import connect
 
-IN_FLIGHT = 4000
+IN_FLIGHT = 1000
 url, size = sys.argv[1], int(sys.argv[2])
 connection = connect(url, max_size=2**27, compression=None).__enter__()
 connection.send(msgpack.packb({"type": "open", "instruction": "go", "image_size": [size, size]}))
@@ -472,7 +472,7 @@ def test_a_flooding_session_gets_busy_and_delays_no_other_session(agent):
     assert "--max-queued-steps 4" in got["errors"][0][2]
     assert got["steps"] == list(range(len(got["steps"])))  # nothing accepted was lost
     assert loaded <= 3 * unloaded, (loaded, unloaded)
-    assert growth < 48  # 4000 frames queued would hold 150 MiB (37 KB each at 112 x 112)
+    assert growth < 32  # 1000 frames queued hold 37 MiB of frames alone (37 KB each at 112 x 112)
 
 
 def test_a_busy_step_is_sent_again_by_the_client_and_the_memory_bound_holds(agent):

@@ -6,7 +6,8 @@ every other session's on the agent in its model thread, so the event loop keeps 
 runs. Every bad request gets an `error` reply naming the field; the connection and the other sessions go on.
 Admission bounds memory and keeps sessions fair: a session may have `max_queued_steps` requests unanswered,
 all sessions' queued frames may hold `max_queued_mb`; a step beyond either is answered `busy` (not accepted,
-nothing else changes) before it is decoded. docs/protocol.md is the wire format.
+nothing else changes) before it is decoded, and its connection is read again once the session has room.
+docs/protocol.md is the wire format.
 """
 
 from __future__ import annotations
@@ -213,7 +214,15 @@ class PolicyServer:
         if step is not None and step != session.next_step:
             raise ProtocolError(f"expected step {session.next_step} (steps count from 0 after open/reset), got "
                                 f"{step}", "step.step", protocol.OUT_OF_ORDER)
-        frame_bytes = self._admit(session, message)
+        try:
+            frame_bytes = self._admit(session, message)
+        except ProtocolError:
+            # The connection is not read further until the session has room: a flood costs the server one busy
+            # reply per answered step, not a spin. The busy reply is not delayed by it: replies keep request
+            # order, so it follows the replies of the requests still queued anyway.
+            session.answered.clear()
+            await session.answered.wait()
+            raise
         release = self._hold(session, frame_bytes)
         try:
             rgb, depth, pose = await self._loop.run_in_executor(self._prep_pool, self._prepare, session, message)
@@ -256,6 +265,7 @@ class PolicyServer:
         def release() -> None:
             session.pending -= 1
             self.queued_bytes -= frame_bytes
+            session.answered.set()
 
         return release
 

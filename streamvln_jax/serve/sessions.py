@@ -3,6 +3,7 @@ bookkeeping: ids, rows, per-session camera, step counters, idle times)."""
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import dataclasses
 import secrets
@@ -31,6 +32,7 @@ class Session:
     stopped_at: Optional[int] = None  # the step whose reply held STOP; later steps are out of order until reset
     closed: bool = False
     pending: int = 0  # queued requests not yet answered (an idle timeout never hits these)
+    answered: asyncio.Event = dataclasses.field(default_factory=asyncio.Event, repr=False)  # set as one is
 
     def touch(self) -> None:
         self.last_active = time.monotonic()
