@@ -31,9 +31,8 @@ import sys
 
 import numpy as np
 
-from streamvln_jax.vlnce import actions
+from streamvln_jax.train.probes import ACTION_NAMES, action_forward, teacher_forced, window_samples
 
-ACTION_NAMES = tuple(name.removeprefix("TURN ") for name in actions.ACTION_NAMES)  # STOP FORWARD LEFT RIGHT
 MOTION_NAMES = ("none", "forward", "left", "right")
 
 
@@ -103,97 +102,7 @@ def stop_frequency(episodes, geometry) -> dict:
             "episode_steps_mean": float(np.mean(lengths)), "episode_steps_max": int(np.max(lengths))}
 
 
-# ---------------------------------------------------------------------------------------------- teacher forcing
-
-
-def _forward_fn(model_cfg):
-    import jax
-    import jax.numpy as jnp
-
-    from streamvln_jax.model import logits_from_hidden
-    from streamvln_jax.train.step import forward_hidden, shift_labels
-
-    @jax.jit
-    def fn(params, batch, action_ids):
-        hidden = forward_hidden(model_cfg, params, batch)
-        logits = logits_from_hidden(model_cfg, params, hidden)
-        targets = shift_labels(batch["labels"])
-        picked = jnp.take_along_axis(logits, jnp.maximum(targets, 0)[..., None], axis=-1)[..., 0]
-        ce = jax.nn.logsumexp(logits, axis=-1) - picked
-        choice = jnp.argmax(logits[..., action_ids], axis=-1)  # the agent decodes over the 4 action tokens
-        return ce, targets, choice
-
-    return fn
-
-
-def window_samples(episodes, tokenizer, geometry, max_tokens, seed: int = 0):
-    """Every window sample of `episodes`, built as the training pipeline builds them (no augmentation); the
-    conjunction phrases come from a fixed seed per sample so every checkpoint sees the same tokens."""
-    from streamvln_jax.data.pipeline import WindowBuilder
-    from streamvln_jax.data.windows import window_specs
-
-    builder = WindowBuilder(episodes=episodes, tokenizer=tokenizer, geometry=geometry, max_tokens=max_tokens)
-    specs = window_specs([e.actions for e in episodes], [len(e.instructions) for e in episodes],
-                         geometry.num_frames)
-    out = []
-    for k, spec in enumerate(specs):
-        sample = builder(np.asarray(spec, np.int64), np.random.default_rng([seed, k]))
-        if "skipped" not in sample:
-            out.append(sample)
-    return out
-
-
-def teacher_forced(forward, params, samples, tokenizer, config, batch_size: int = 8) -> dict:
-    """Confusion matrix (label x greedy choice among the 4 action tokens) at every supervised action token,
-    the first action of each turn apart, and mean CE of action tokens and of the other supervised tokens."""
-    import jax.numpy as jnp
-
-    from streamvln_jax.data.windows import collate
-    from streamvln_jax.text.dialogue import IGNORE_INDEX
-    from streamvln_jax.text.tokenizer import action_token_ids, special_ids
-
-    action_ids = np.asarray(action_token_ids(tokenizer), np.int32)
-    to_action = {int(t): a for a, t in enumerate(action_ids)}
-    geometry_frames = config.data.max_frames_per_sample
-    confusion = np.zeros((4, 4), np.int64)
-    first = np.zeros((4, 4), np.int64)
-    ce_action = ce_other = 0.0
-    n_action = n_other = 0
-    pad = special_ids(tokenizer).pad
-    for i in range(0, len(samples), batch_size):
-        chunk = samples[i: i + batch_size]
-        chunk = chunk + [chunk[-1]] * (batch_size - len(chunk))  # a fixed batch shape; repeats are dropped below
-        real = min(batch_size, len(samples) - i)
-        batch = collate(chunk, config.data.length_buckets, geometry_frames, config.model.vision.image_size, pad)
-        batch.pop("sample_ids")
-        ce, targets, choice = map(np.asarray, forward(params, {k: jnp.asarray(v) for k, v in batch.items()},
-                                                      jnp.asarray(action_ids)))
-        ce, targets, choice = ce[:real], targets[:real], choice[:real]
-        is_action = np.isin(targets, action_ids)
-        supervised = targets != IGNORE_INDEX
-        ce_action += float(ce[is_action].sum())
-        n_action += int(is_action.sum())
-        ce_other += float(ce[supervised & ~is_action].sum())
-        n_other += int((supervised & ~is_action).sum())
-        labels = np.vectorize(lambda t: to_action.get(int(t), -1))(targets)
-        np.add.at(confusion, (labels[is_action], choice[is_action]), 1)
-        # the first action token of a turn: its input position is not an action token
-        inputs_action = np.isin(batch["input_ids"][:real], action_ids)
-        starts = is_action & ~inputs_action
-        np.add.at(first, (labels[starts], choice[starts]), 1)
-    return {"confusion": confusion.tolist(), "first_of_turn_confusion": first.tolist(),
-            "accuracy": _accuracy(confusion), "first_of_turn_accuracy": _accuracy(first),
-            "recall": _recall(confusion), "first_of_turn_recall": _recall(first),
-            "ce_action_tokens": ce_action / max(n_action, 1), "ce_other_tokens": ce_other / max(n_other, 1),
-            "action_tokens": n_action, "other_tokens": n_other, "windows": len(samples)}
-
-
-def _accuracy(m: np.ndarray) -> float:
-    return float(np.trace(m) / max(m.sum(), 1))
-
-
-def _recall(m: np.ndarray) -> dict:
-    return {name: (float(m[a, a] / m[a].sum()) if m[a].sum() else None) for a, name in enumerate(ACTION_NAMES)}
+# ---------------------------------------------------------------------------------------------- checkpoints
 
 
 def load_checkpoint_params(run: str, step: str):
@@ -492,7 +401,7 @@ def main(argv=None) -> int:
         for step in steps:
             model_cfg, params = load_checkpoint_params(run, step)
             cfg = dataclasses.replace(config, model=model_cfg)
-            forward = forward or _forward_fn(model_cfg)
+            forward = forward or action_forward(model_cfg)
             report["teacher_forced"][step] = {name: teacher_forced(forward, params, s, tokenizer, cfg)
                                               for name, s in samples.items()}
             print(step, json.dumps({n: {k: v for k, v in r.items() if "confusion" not in k}

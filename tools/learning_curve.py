@@ -1,0 +1,245 @@
+"""How a recipe learns to navigate: train it to N steps and measure it on held-out scenes at chosen steps.
+
+    python tools/learning_curve.py --out runs/curves/default --steps 4000 --eval-at 420,1000,2000,3000,4000 \
+        [--data runs/quickstart] [--noise 0.3] [--scenes 24 --episodes 12] [key=value ...]
+    python tools/learning_curve.py --plot runs/curves/default runs/curves/other --png docs/curves.png
+
+The recipe is the quickstart's (its data, its config, its overrides) with `train.steps=N`: one warm-up + cosine
+schedule over all N steps, so the points are checkpoints of one run, not separate runs. The data come from
+`--data` (a quickstart --out folder: scenes, tokenizer, oracle trajectories) or are made in OUT/data as the
+quickstart makes them. At every step of --eval-at (a multiple of train.checkpoint_every, 20 here) the tool
+writes the checkpoint's model to OUT/models/step_<s> and measures, on the val_unseen episodes (scenes no training
+episode uses):
+
+* NE, SR, OS, SPL, nDTW of the jitted evaluation (OUT/eval/step_<s>, the quickstart's settings);
+* teacher-forced first-of-turn accuracy and per-action recall on the oracle's val_unseen trajectories and on
+  the training trajectories (streamvln_jax.train.probes);
+* frame-swap sensitivity on the val_unseen windows: the share of first-of-turn choices that change when two
+  windows trade their frames (about 0: the model ignores its pictures).
+
+Each point is one line of OUT/curve.jsonl, with the training wall time so far; OUT/curve.md is the table and
+OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. Everything resumes:
+a killed run continues from its last checkpoint and skips the points it has. Run it in the background:
+`nohup python tools/learning_curve.py ... > OUT.log 2>&1 &`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+CHECKPOINT_EVERY = 20
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", help="the curve's folder")
+    parser.add_argument("--steps", type=int, default=4000, help="the schedule's length")
+    parser.add_argument("--eval-at", default="420,1000,2000,3000,4000", help="comma-separated steps to measure")
+    parser.add_argument("--data", default=None, help="a quickstart --out folder to take data from")
+    parser.add_argument("--scenes", type=int, default=24, help="scenes to make when --data is not given")
+    parser.add_argument("--episodes", type=int, default=12, help="episodes per scene when --data is not given")
+    parser.add_argument("--noise", type=float, default=0.0,
+                        help="also train on a noise-injected oracle collection with this share of perturbed turns")
+    parser.add_argument("--config", default=None, help="model/training config (default: the quickstart's)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--train-windows", type=int, default=400, help="teacher forcing on the first N train windows")
+    parser.add_argument("--plot", nargs="+", metavar="CURVE_DIR", help="only plot these curves together")
+    parser.add_argument("--png", default=None, help="with --plot: the picture's path")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides of the recipe")
+    args = parser.parse_args(argv)
+    if not args.plot and not args.out:
+        parser.error("--out is required (or --plot)")
+    return args
+
+
+def recipe_config(args):
+    from streamvln_jax import quickstart
+
+    size = dict(quickstart.SIZES["default"], rounds=(args.steps,))
+    overrides = [*args.overrides, f"train.steps={args.steps}", f"train.checkpoint_every={CHECKPOINT_EVERY}",
+                 "train.keep_checkpoints=2"]
+    return quickstart._config(argparse.Namespace(config=args.config, seed=args.seed, overrides=overrides), size)
+
+
+def prepare_data(args, config, out: str) -> dict:
+    """Folders of the recipe: scenes, tokenizer, train/val episodes, training trajectories, val trajectories."""
+    from streamvln_jax import quickstart
+
+    root = os.path.abspath(args.data) if args.data else os.path.join(out, "data_root")
+    data_dir = os.path.join(root, "data")
+    size = dict(quickstart.SIZES["default"], scenes=args.scenes, episodes=args.episodes)
+    if not args.data:
+        quickstart._make_data(data_dir, size, args.seed)
+    tokenizer = quickstart._tokenizer(os.path.join(root, "tokenizer"), config)
+    train_eps, val_eps = quickstart._episodes(data_dir)
+    scenes = os.path.join(data_dir, "scenes")
+    folders = [os.path.join(root, "trajectories")]
+    quickstart._collect(train_eps, scenes, folders[0], config)
+    if args.noise > 0:
+        folders.append(os.path.join(out, f"noisy_{args.noise:g}"))
+        quickstart._collect(train_eps, scenes, folders[-1], config, noise=args.noise, seed=args.seed)
+    val_trajectories = os.path.join(root, "val_trajectories")
+    quickstart._collect(val_eps, scenes, val_trajectories, config)
+    return {"tokenizer": tokenizer, "train_episodes": train_eps, "val_episodes": val_eps, "scenes": scenes,
+            "folders": folders, "val_trajectories": val_trajectories}
+
+
+def train_to(config, data: dict, out: str, step: int) -> float:
+    """Train (resuming) up to `step`; the seconds this call spent."""
+    from streamvln_jax.data.pipeline import make_train_pipeline
+    from streamvln_jax.train.trainer import RunOptions, local_batch_size, run_training
+
+    began = time.perf_counter()
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(data["folders"])))
+    pipeline = make_train_pipeline(config, data["tokenizer"], data["folders"], batch_size=local_batch_size(config),
+                                   seed=config.data.seed)
+    run_training(config, lambda: iter(pipeline.dataset), os.path.join(out, "train"),
+                 RunOptions(total_steps=config.train.steps, stop_after=step, progress=False), data["tokenizer"])
+    return time.perf_counter() - began
+
+
+def export_step(config, data: dict, out: str, step: int) -> str:
+    """OUT/models/step_<s>: the checkpoint's params as a model folder that eval and serve load."""
+    import orbax.checkpoint as ocp
+
+    from streamvln_jax.model import save_pretrained
+
+    folder = os.path.join(out, "models", f"step_{step}")
+    if os.path.exists(os.path.join(folder, "model.yaml")):
+        return folder
+    manager = ocp.CheckpointManager(os.path.join(out, "train", "checkpoints"), item_names=("state",))
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    finally:
+        manager.close()
+    save_pretrained(folder, config.model, restored["state"]["params"])
+    data["tokenizer"].save_pretrained(folder)
+    return folder
+
+
+def measure(config, data: dict, model_dir: str, out: str, step: int, train_windows: int, samples: dict) -> dict:
+    from streamvln_jax.eval.runner import EvalOptions, build_policy, run_eval
+    from streamvln_jax.model import load_pretrained
+    from streamvln_jax.train import probes
+
+    eval_dir = os.path.join(out, "eval", f"step_{step}")
+    os.makedirs(eval_dir, exist_ok=True)
+    summary = run_eval(build_policy(model_dir, config, batch_size=8), data["val_episodes"], data["scenes"],
+                       EvalOptions(out_dir=eval_dir, batch_size=8, progress=False))
+    model_cfg, params = load_pretrained(model_dir, "float32")
+    cfg = dataclasses.replace(config, model=model_cfg)
+    forward = probes.action_forward(model_cfg)
+    val = probes.teacher_forced(forward, params, samples["val"], data["tokenizer"], cfg)
+    train = probes.teacher_forced(forward, params, samples["train"][:train_windows], data["tokenizer"], cfg)
+    swap = probes.frame_swap_sensitivity(forward, params, samples["val"], data["tokenizer"], cfg)
+    return {"step": step, **{k: summary.get(k) for k in ("distance_to_goal", "success", "oracle_success", "spl",
+                                                          "ndtw", "episodes")},
+            "val_first_of_turn_accuracy": val["first_of_turn_accuracy"],
+            "val_first_of_turn_recall": val["first_of_turn_recall"],
+            "train_first_of_turn_accuracy": train["first_of_turn_accuracy"],
+            "train_first_of_turn_recall": train["first_of_turn_recall"],
+            "val_ce_action_tokens": val["ce_action_tokens"], "frame_swap_sensitivity": swap["sensitivity"]}
+
+
+def window_sets(config, data: dict) -> dict:
+    from streamvln_jax.data.pipeline import geometry_from_config
+    from streamvln_jax.data.trajectories import load_trajectories
+    from streamvln_jax.train.probes import window_samples
+
+    geometry, longest = geometry_from_config(config), max(config.data.length_buckets)
+    return {"val": window_samples(load_trajectories([data["val_trajectories"]]).episodes, data["tokenizer"],
+                                  geometry, longest),
+            "train": window_samples(load_trajectories([data["folders"][0]]).episodes, data["tokenizer"],
+                                    geometry, longest)}
+
+
+def read_rows(out: str) -> list[dict]:
+    path = os.path.join(out, "curve.jsonl")
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = ["| step | train min | NE (m) | SR (%) | OS (%) | SPL (%) | first-of-turn acc. val / train | "
+             "recall val STOP / FWD / LEFT / RIGHT | frame-swap sensitivity |", "|" + "---|" * 9]
+    for r in rows:
+        recall = " / ".join("-" if v is None else f"{v:.2f}" for v in r["val_first_of_turn_recall"].values())
+        lines.append(f"| {r['step']} | {r['train_seconds'] / 60:.1f} | {r['distance_to_goal']:.2f} | "
+                     f"{100 * r['success']:.1f} | {100 * r['oracle_success']:.1f} | {100 * r['spl']:.1f} | "
+                     f"{r['val_first_of_turn_accuracy']:.3f} / {r['train_first_of_turn_accuracy']:.3f} | {recall} | "
+                     f"{r['frame_swap_sensitivity']:.3f} |")
+    return "\n".join(lines)
+
+
+def plot(curves: dict[str, list[dict]], png: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for name, rows in curves.items():
+        for ax, x in zip(axes, ("step", "train_seconds")):
+            xs = [r[x] / (60 if x == "train_seconds" else 1) for r in rows]
+            line, = ax.plot(xs, [100 * r["success"] for r in rows], "o-", label=f"{name}: SR")
+            ax.plot(xs, [100 * r["val_first_of_turn_accuracy"] for r in rows], "s--", color=line.get_color(),
+                    label=f"{name}: first-of-turn acc. (val)")
+    for ax, label in zip(axes, ("training steps (batch 8)", "training wall time (min, this machine)")):
+        ax.set_xlabel(label)
+        ax.set_ylabel("% on val_unseen")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def run_curve(args) -> int:
+    out = os.path.abspath(args.out)
+    os.makedirs(out, exist_ok=True)
+    config = recipe_config(args)
+    points = sorted(int(s) for s in args.eval_at.split(","))
+    if any(s % CHECKPOINT_EVERY or not 0 < s <= args.steps for s in points):
+        raise SystemExit(f"--eval-at {args.eval_at}: every step must be a multiple of {CHECKPOINT_EVERY} in "
+                         f"1..{args.steps}")
+    data = prepare_data(args, config, out)
+    rows = read_rows(out)
+    done = {r["step"] for r in rows}
+    train_seconds = max((r["train_seconds"] for r in rows), default=0.0)
+    samples = None
+    for step in points:
+        if step in done:
+            continue
+        train_seconds += train_to(config, data, out, step)
+        samples = samples or window_sets(config, data)
+        row = measure(config, data, export_step(config, data, out, step), out, step, args.train_windows, samples)
+        row["train_seconds"] = round(train_seconds, 1)
+        rows.append(row)
+        with open(os.path.join(out, "curve.jsonl"), "a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(format_table(rows[-1:]).splitlines()[-1], flush=True)
+    with open(os.path.join(out, "curve.md"), "w") as f:
+        f.write(format_table(rows) + "\n")
+    plot({os.path.basename(out): rows}, os.path.join(out, "curve.png"))
+    print(format_table(rows))
+    return 0
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.plot:
+        plot({os.path.basename(os.path.abspath(d)): read_rows(d) for d in args.plot}, args.png or "curves.png")
+        return 0
+    return run_curve(args)
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+    sys.exit(main())
