@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Every --gpu-7b benchmark on one GPU, in under 8 minutes on an H100, into one JSON and one markdown table.
+# Every --gpu-7b benchmark on one GPU, in under 12 minutes on an H100, into one JSON and one markdown table.
 #
 #   tools/gpu_check.sh [OUT_DIR]          # default runs/gpu_check; writes gpu_check.json and gpu_check.md there
 #
@@ -11,9 +11,12 @@
 #                                              and decode ms/step over a 1,900-token context, batch 1
 #   train   tools/bench_train.py --gpu-7b      train step at 7B width, 4 LLM + 4 tower layers (fits one GPU):
 #                                              step time, tokens/s, MFU
+#   train_vs_torch  tools/bench_train.py --vs-torch --sizes 7b   our train step beside transformers + torch
+#                                              AdamW (eager, torch.compile) at 7B width, 2 LLM + 2 tower layers,
+#                                              bf16 compute: p50 step, tokens/s, MFU of each, equal loss at step 1
 #   eval    tools/bench_eval.py --gpu-7b       jitted rollout episodes/h at batch 32 (64-step episodes)
 #   aot     tools/aot_memory.py                XLA's memory analysis of the 7B agent turn at batch 32, bfloat16
-#                                              (only with time left in the 8 minutes)
+#                                              (only with time left in the 12 minutes)
 # Then tools/gpu_report.py merges the step JSONs. Put the table in docs/benchmarks_gpu.md with the device named.
 set -u
 cd "$(dirname "$0")/.." || exit 2
@@ -42,8 +45,10 @@ step agent 170 python tools/bench_agent.py --gpu-7b --json "$OUT/agent.json"
 step model 80 python tools/bench_model.py --gpu-7b --batches 1 --prefill 2115 --decode-steps 32 --context 1900 \
   --capacity 4096 --json "$OUT/model.json"
 step train 100 python tools/bench_train.py --gpu-7b --layers 4 --steps 3 --json "$OUT/train.json"
+step train_vs_torch 240 python tools/bench_train.py --vs-torch --sizes 7b --steps 3 --case-dir "$OUT/vs_torch" \
+  --json "$OUT/train_vs_torch.json"
 step eval 110 python tools/bench_eval.py --gpu-7b --max-steps 64 --out "$OUT/eval.json"
-LEFT=$((465 - (SECONDS - START)))
+LEFT=$((705 - (SECONDS - START)))
 if [ "$LEFT" -gt 30 ]; then
   step aot "$LEFT" python tools/aot_memory.py --parts agent --batches 32 --dtype bfloat16 --json "$OUT/aot.json"
 fi

@@ -29,7 +29,9 @@ from streamvln_jax.text.dialogue import IGNORE_INDEX
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
 
-LOGITS_CHUNK = 1024  # sequence positions per float32 logits chunk: B * 1024 * 152064 * 4 bytes at 7B
+# Sequence positions per float32 logits chunk (B * 128 * 152064 * 4 bytes at 7B). Supervised positions come
+# first, so it is also the granularity of the skipping: a 7B window supervises about 40-70 tokens.
+LOGITS_CHUNK = 128
 
 # The batch contract of the data pipeline: key -> ndim (fixed shapes per bucket).
 BATCH_KEYS = {"input_ids": 2, "labels": 2, "attention_mask": 2, "positions": 2, "visual_index": 2, "frames": 5,
@@ -61,13 +63,27 @@ def batch_constraint(mesh: Mesh | None):
     return constrain
 
 
-def forward_hidden(cfg: ModelConfig, params: dict, batch: dict, constrain=_no_constraint) -> jax.Array:
-    """Final-normed hidden [B, T, D] of a training window: every frame slot through the tower (masked slots are
-    computed and never gathered), spliced into the token embeddings, one causal forward."""
-    frames = batch["frames"]
+def encode_used_frames(cfg: ModelConfig, params: dict, frames: jax.Array, frame_mask: jax.Array,
+                       constrain=_no_constraint) -> jax.Array:
+    """Visual tokens [B, F * tokens_per_frame, D] of the frame slots, one slot column (every row's slot f) per
+    call; a column no row uses is skipped (lax.cond, zeros; never gathered). A row's real frames are its first
+    slots (windows.collate), so a batch of first windows (8 turn frames, no memory) computes 8 of 16 columns."""
     b, f, s = frames.shape[:3]
-    pixels = constrain(frames.reshape(b * f, s, s, 3))  # uint8: encode_frames normalises on the device
-    visual = constrain(encode_frames(cfg, params, pixels).reshape(b, f * cfg.tokens_per_frame, -1))
+    width = cfg.llm.hidden_size
+
+    def column(xs):
+        pixels, used = xs  # [B, S, S, 3] uint8: encode_frames normalises on the device; [B]
+        return jax.lax.cond(used.any(), lambda p: encode_frames(cfg, params, constrain(p)),
+                            lambda p: jnp.zeros((b, cfg.tokens_per_frame, width), jnp.dtype(cfg.dtype)), pixels)
+
+    visual = jax.lax.map(column, (frames.swapaxes(0, 1), frame_mask.swapaxes(0, 1)))  # [F, B, tokens, D]
+    return constrain(visual.swapaxes(0, 1).reshape(b, f * cfg.tokens_per_frame, width))
+
+
+def forward_hidden(cfg: ModelConfig, params: dict, batch: dict, constrain=_no_constraint) -> jax.Array:
+    """Final-normed hidden [B, T, D] of a training window: the used frame slots through the tower, spliced into
+    the token embeddings, one causal forward."""
+    visual = encode_used_frames(cfg, params, batch["frames"], batch["frame_mask"], constrain)
     embeds = constrain(splice_visual(embed_tokens(cfg, params, batch["input_ids"]), visual, batch["visual_index"]))
     return constrain(decoder_hidden(cfg, params, embeds, batch["attention_mask"], batch["positions"]))
 
@@ -86,11 +102,16 @@ def chunk_size(length: int, limit: int = LOGITS_CHUNK) -> int:
 
 def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
                       chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()) -> jax.Array:
-    """Summed float32 token CE over targets != IGNORE_INDEX (each weighted by `token_weights`), logits built one
-    sequence chunk at a time and recomputed in the backward pass, so the [B, T, vocab] logits never exist at
-    once."""
+    """Summed float32 token CE over targets != IGNORE_INDEX (each weighted by `token_weights`). Each row's
+    supervised positions are moved to its front (a stable sort), then logits are built one sequence chunk at a
+    time, recomputed in the backward pass, and a chunk with no supervised target in any row is skipped
+    (lax.cond): a window supervises its few action tokens, so the lm_head runs on about one chunk per row
+    instead of the whole [B, T, vocab]."""
     b, t, d = hidden.shape
     c = chunk_size(t, chunk)
+    order = jnp.argsort(targets == IGNORE_INDEX, axis=1, stable=True)  # supervised (False) first
+    hidden = jnp.take_along_axis(hidden, order[..., None], axis=1)
+    targets = jnp.take_along_axis(targets, order, axis=1)
     hidden_chunks = hidden.reshape(b, t // c, c, d).swapaxes(0, 1)
     target_chunks = targets.reshape(b, t // c, c).swapaxes(0, 1)
 
@@ -102,7 +123,9 @@ def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets
         return jnp.sum(token_weights(tgt, weighted_tokens) * per_token)
 
     def body(total, xs):
-        return total + chunk_loss(*xs), None
+        h, tgt = xs
+        needed = jnp.any(tgt != IGNORE_INDEX)
+        return total + jax.lax.cond(needed, chunk_loss, lambda h, tgt: jnp.zeros((), jnp.float32), h, tgt), None
 
     total, _ = jax.lax.scan(body, jnp.zeros((), jnp.float32), (hidden_chunks, target_chunks))
     return total
