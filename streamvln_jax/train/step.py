@@ -65,19 +65,26 @@ def batch_constraint(mesh: Mesh | None):
 
 def encode_used_frames(cfg: ModelConfig, params: dict, frames: jax.Array, frame_mask: jax.Array,
                        constrain=_no_constraint) -> jax.Array:
-    """Visual tokens [B, F * tokens_per_frame, D] of the frame slots, one slot column (every row's slot f) per
-    call; a column no row uses is skipped (lax.cond, zeros; never gathered). A row's real frames are its first
-    slots (windows.collate), so a batch of first windows (8 turn frames, no memory) computes 8 of 16 columns."""
+    """Visual tokens [B, F * tokens_per_frame, D] of the frame slots. A row's real frames are its first slots
+    (windows.collate), so the second half of the slots is encoded only when some row uses it (one lax.cond;
+    zeros otherwise, never gathered): a batch of first windows (8 turn frames, no memory) encodes 8 of 16.
+    One cond around the whole half, not one per slot: a cond inside a loop makes reverse-mode save the weights
+    it closes over once per iteration."""
     b, f, s = frames.shape[:3]
-    width = cfg.llm.hidden_size
+    half = f // 2
 
-    def column(xs):
-        pixels, used = xs  # [B, S, S, 3] uint8: encode_frames normalises on the device; [B]
-        return jax.lax.cond(used.any(), lambda p: encode_frames(cfg, params, constrain(p)),
-                            lambda p: jnp.zeros((b, cfg.tokens_per_frame, width), jnp.dtype(cfg.dtype)), pixels)
+    def encode(pixels):  # [B, n, S, S, 3] uint8: encode_frames normalises on the device
+        n = pixels.shape[1]
+        out = encode_frames(cfg, params, constrain(pixels.reshape(b * n, s, s, 3)))
+        return out.reshape(b, n * cfg.tokens_per_frame, -1)
 
-    visual = jax.lax.map(column, (frames.swapaxes(0, 1), frame_mask.swapaxes(0, 1)))  # [F, B, tokens, D]
-    return constrain(visual.swapaxes(0, 1).reshape(b, f * cfg.tokens_per_frame, width))
+    first = encode(frames[:, :f - half])
+    if half == 0:
+        return constrain(first)
+    second = jax.lax.cond(frame_mask[:, f - half:].any(), encode,
+                          lambda p: jnp.zeros((b, half * cfg.tokens_per_frame, first.shape[-1]), first.dtype),
+                          frames[:, f - half:])
+    return constrain(jnp.concatenate([first, second], axis=1))
 
 
 def forward_hidden(cfg: ModelConfig, params: dict, batch: dict, constrain=_no_constraint) -> jax.Array:
@@ -102,18 +109,19 @@ def chunk_size(length: int, limit: int = LOGITS_CHUNK) -> int:
 
 def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
                       chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()) -> jax.Array:
-    """Summed float32 token CE over targets != IGNORE_INDEX (each weighted by `token_weights`). Each row's
-    supervised positions are moved to its front (a stable sort), then logits are built one sequence chunk at a
-    time, recomputed in the backward pass, and a chunk with no supervised target in any row is skipped
-    (lax.cond): a window supervises its few action tokens, so the lm_head runs on about one chunk per row
-    instead of the whole [B, T, vocab]."""
+    """Summed float32 token CE over targets != IGNORE_INDEX (each weighted by `token_weights`), logits built one
+    sequence chunk at a time and recomputed in the backward pass, so the [B, T, vocab] logits never exist.
+
+    Each row's supervised positions are first moved to its front (a stable sort; the sum does not depend on the
+    order). The first chunk always runs; the others (a plain scan) only when some row supervises more than one
+    chunk's worth of tokens (one lax.cond): a window supervises its few reply tokens, so the lm_head usually
+    runs on one chunk instead of the whole window. One cond around the rest, not one per chunk: a cond inside
+    the scan makes reverse-mode save the lm_head it closes over once per chunk."""
     b, t, d = hidden.shape
     c = chunk_size(t, chunk)
     order = jnp.argsort(targets == IGNORE_INDEX, axis=1, stable=True)  # supervised (False) first
     hidden = jnp.take_along_axis(hidden, order[..., None], axis=1)
     targets = jnp.take_along_axis(targets, order, axis=1)
-    hidden_chunks = hidden.reshape(b, t // c, c, d).swapaxes(0, 1)
-    target_chunks = targets.reshape(b, t // c, c).swapaxes(0, 1)
 
     @jax.checkpoint
     def chunk_loss(h, tgt):
@@ -122,13 +130,18 @@ def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets
         per_token = jax.nn.logsumexp(logits, axis=-1) - picked
         return jnp.sum(token_weights(tgt, weighted_tokens) * per_token)
 
-    def body(total, xs):
-        h, tgt = xs
-        needed = jnp.any(tgt != IGNORE_INDEX)
-        return total + jax.lax.cond(needed, chunk_loss, lambda h, tgt: jnp.zeros((), jnp.float32), h, tgt), None
+    def chunks_loss(h, tgt):
+        n = h.shape[1] // c
+        xs = (h.reshape(b, n, c, d).swapaxes(0, 1), tgt.reshape(b, n, c).swapaxes(0, 1))
+        total, _ = jax.lax.scan(lambda acc, x: (acc + chunk_loss(*x), None), jnp.zeros((), jnp.float32), xs)
+        return total
 
-    total, _ = jax.lax.scan(body, jnp.zeros((), jnp.float32), (hidden_chunks, target_chunks))
-    return total
+    first = chunk_loss(hidden[:, :c], targets[:, :c])
+    if c == t:
+        return first
+    rest = jax.lax.cond(jnp.any(targets[:, c:] != IGNORE_INDEX), chunks_loss,
+                        lambda h, tgt: jnp.zeros((), jnp.float32), hidden[:, c:], targets[:, c:])
+    return first + rest
 
 
 def token_weights(targets: jax.Array, weighted_tokens: tuple = ()) -> jax.Array:
