@@ -1,4 +1,4 @@
-"""Train-step benchmark. Three modes, each prints a table (ratios against a baseline of the same run) and writes JSON.
+"""Train-step benchmark. Five modes, each prints a table (ratios against a baseline of the same run) and writes JSON.
 
   python tools/bench_train.py --tiny          step time / tokens/s of the tiny config on this machine
                                               (baseline remat=none; remat=full; grad_accum=2)
@@ -7,6 +7,16 @@
   python tools/bench_train.py --gpu-mfu       reduced-depth model at 7B width, bf16, on the local accelerator
                                               (also --gpu-7b; tools/gpu_check.sh runs it):
                                               step time, tokens/s, MFU (keep it under ~3 minutes)
+  python tools/bench_train.py --vs-torch      ours against the official approach (transformers' LlavaOnevision
+                                              + torch AdamW, eager and torch.compile; train/torch_step.py) on
+                                              the same converted weights and real batch, alternating, in worker
+                                              processes pinned to the same cores: p50/p90 step, tokens/s, MFU,
+                                              peak RSS, first step apart, and the equal-work check (step 1's loss
+                                              and updated weights). --sizes tiny,mid (Qwen2-0.5B widths, 2+2
+                                              layers, 384 px) or 7b (7B width, 2+2 layers, bf16; a GPU's)
+  python tools/bench_train.py --padding       padding share of real windows with the length buckets, the best
+                                              buckets of the same count, and our tiny step on the same windows at
+                                              both row lengths
 
 --memory numbers come from XLA:CPU's buffer assignment (fake CPU devices), which upcasts bf16 matmuls and
 schedules differently from XLA:GPU/TPU: read them as relative (remat vs not), not as GPU HBM. It compiles
@@ -595,6 +605,46 @@ def bench_padding(trajectories: str, draws: int) -> list[dict]:
     return rows
 
 
+def bench_bucket_step(trajectories: str, buckets: tuple[int, ...], steps: int) -> list[dict]:
+    """Our tiny step on the --vs-torch batch (the same 8 windows) collated to today's bucket and to the smallest of
+    `buckets` that holds it, alternating from the same initial weights: step time and the first step's loss."""
+    import jax
+    import numpy as np
+
+    from streamvln_jax import sharding as shd
+    from streamvln_jax.train import optimizer as opt_lib, step as step_lib
+
+    config, tokenizer = vs_torch_config("tiny", VS_BATCH["tiny"])
+    samples = real_samples(config, tokenizer, trajectories)
+    picked = [samples[i] for i in np.random.default_rng(0).choice(len(samples), VS_BATCH["tiny"], replace=False)]
+    mesh = shd.make_mesh(config.mesh, jax.devices()[:1])
+    optimizer = opt_lib.make_optimizer(config.train, 1000, config.model)
+    runs = []
+    for name, bk in (("today", config.data.length_buckets), ("chosen", buckets)):
+        cfg = dataclasses.replace(config, data=dataclasses.replace(config.data, length_buckets=tuple(bk)))
+        host = collate_rows(cfg, tokenizer, picked)
+        state = step_lib.init_state(cfg, mesh, optimizer)
+        runs.append({"name": name, "fn": step_lib.make_train_step(cfg, mesh, optimizer, 1000), "state": state,
+                     "batch": shd.global_batch(mesh, step_lib.select_batch(host)), "times": [],
+                     "length": host["input_ids"].shape[1]})
+    for i in range(steps + 2):  # step 0: compile + the loss; step 1: warm-up
+        for r in runs if i % 2 else runs[::-1]:
+            t0 = time.perf_counter()
+            r["state"], m = r["fn"](r["state"], r["batch"])
+            jax.block_until_ready(r["state"])
+            if i == 0:
+                r["loss"] = float(m["loss"])
+            elif i > 1:
+                r["times"].append(time.perf_counter() - t0)
+    rows = [{"buckets": r["name"], "row_length": r["length"], "p50_s": float(np.median(r["times"])),
+             "loss_step1": r["loss"]} for r in runs]
+    for r in rows:
+        r["ratio"] = r["p50_s"] / rows[0]["p50_s"]
+    _table(f"tiny step, the same {VS_BATCH['tiny']} windows at two row lengths ({steps} alternating steps)", rows,
+           ["buckets", "row_length", "p50_s", "ratio", "loss_step1"])
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tiny", action="store_true")
@@ -651,6 +701,9 @@ def main(argv=None) -> int:
         results["gpu_mfu"] = bench_gpu_mfu(args.steps, args.layers, args.seq_len, args.frames, args.batch)
     if args.padding:
         results["padding"] = bench_padding(args.trajectories, args.draws)
+        chosen = next(r for r in results["padding"] if r["size"] == "tiny" and r["buckets"].startswith("chosen"))
+        buckets = tuple(int(b) for b in chosen["buckets"].split()[1].split(","))
+        results["bucket_step"] = bench_bucket_step(args.trajectories, buckets, args.steps)
     if args.vs_torch:
         cores = set(map(int, args.cores.split(","))) if args.cores else os.sched_getaffinity(0)
         for size in args.sizes.split(","):

@@ -30,7 +30,8 @@ from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
 
 # Sequence positions per float32 logits chunk (B * 128 * 152064 * 4 bytes at 7B). Supervised positions come
-# first, so it is also the granularity of the skipping: a 7B window supervises about 40-70 tokens.
+# first, so it is also the granularity of the skipping: the collected windows supervise 72 tokens on average
+# (tools/bench_train.py --padding).
 LOGITS_CHUNK = 128
 
 # The batch contract of the data pipeline: key -> ndim (fixed shapes per bucket).
@@ -68,8 +69,7 @@ def encode_used_frames(cfg: ModelConfig, params: dict, frames: jax.Array, frame_
     """Visual tokens [B, F * tokens_per_frame, D] of the frame slots. A row's real frames are its first slots
     (windows.collate), so the second half of the slots is encoded only when some row uses it (one lax.cond;
     zeros otherwise, never gathered): a batch of first windows (8 turn frames, no memory) encodes 8 of 16.
-    One cond around the whole half, not one per slot: a cond inside a loop makes reverse-mode save the weights
-    it closes over once per iteration."""
+    One cond around the whole half, not one per slot (see cross_entropy_sum)."""
     b, f, s = frames.shape[:3]
     half = f // 2
 
@@ -115,8 +115,9 @@ def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets
     Each row's supervised positions are first moved to its front (a stable sort; the sum does not depend on the
     order). The first chunk always runs; the others (a plain scan) only when some row supervises more than one
     chunk's worth of tokens (one lax.cond): a window supervises its few reply tokens, so the lm_head usually
-    runs on one chunk instead of the whole window. One cond around the rest, not one per chunk: a cond inside
-    the scan makes reverse-mode save the lm_head it closes over once per chunk."""
+    runs on one chunk instead of the whole window. One cond around the rest, not one per chunk: with a cond per chunk
+    and one per frame slot, XLA:CPU's step at Qwen2-0.5B widths held 12.7 GiB of temporaries instead of 4.8 (a
+    cond inside a loop keeps what it closes over, the weights, once per iteration for the backward pass)."""
     b, t, d = hidden.shape
     c = chunk_size(t, chunk)
     order = jnp.argsort(targets == IGNORE_INDEX, axis=1, stable=True)  # supervised (False) first
