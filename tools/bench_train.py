@@ -405,8 +405,6 @@ def run_worker(kind: str, size: str, batch: int, case_dir: str, overrides: list[
             out["peak_rss_mib"] = _peak_mib()
         elif cmd["op"] == "save_params":
             np.savez(cmd["path"], **{"/".join(k): v for k, v in _flatten(worker.params())})
-        elif cmd["op"] == "quit":
-            break
         print(json.dumps(out), flush=True)
 
 
