@@ -29,7 +29,10 @@ from streamvln_jax.text.dialogue import IGNORE_INDEX
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
 
-LOGITS_CHUNK = 1024  # sequence positions per float32 logits chunk: B * 1024 * 152064 * 4 bytes at 7B
+# Sequence positions per float32 logits chunk (B * 128 * 152064 * 4 bytes at 7B). Supervised positions come
+# first, so it is also the granularity of the skipping: the collected windows supervise 72 tokens on average
+# (tools/bench_train.py --padding).
+LOGITS_CHUNK = 128
 
 # The batch contract of the data pipeline: key -> ndim (fixed shapes per bucket).
 BATCH_KEYS = {"input_ids": 2, "labels": 2, "attention_mask": 2, "positions": 2, "visual_index": 2, "frames": 5,
@@ -61,13 +64,33 @@ def batch_constraint(mesh: Mesh | None):
     return constrain
 
 
-def forward_hidden(cfg: ModelConfig, params: dict, batch: dict, constrain=_no_constraint) -> jax.Array:
-    """Final-normed hidden [B, T, D] of a training window: every frame slot through the tower (masked slots are
-    computed and never gathered), spliced into the token embeddings, one causal forward."""
-    frames = batch["frames"]
+def encode_used_frames(cfg: ModelConfig, params: dict, frames: jax.Array, frame_mask: jax.Array,
+                       constrain=_no_constraint) -> jax.Array:
+    """Visual tokens [B, F * tokens_per_frame, D] of the frame slots. A row's real frames are its first slots
+    (windows.collate), so the second half of the slots is encoded only when some row uses it (one lax.cond;
+    zeros otherwise, never gathered): a batch of first windows (8 turn frames, no memory) encodes 8 of 16.
+    One cond around the whole half, not one per slot (see cross_entropy_sum)."""
     b, f, s = frames.shape[:3]
-    pixels = constrain(frames.reshape(b * f, s, s, 3))  # uint8: encode_frames normalises on the device
-    visual = constrain(encode_frames(cfg, params, pixels).reshape(b, f * cfg.tokens_per_frame, -1))
+    half = f // 2
+
+    def encode(pixels):  # [B, n, S, S, 3] uint8: encode_frames normalises on the device
+        n = pixels.shape[1]
+        out = encode_frames(cfg, params, constrain(pixels.reshape(b * n, s, s, 3)))
+        return out.reshape(b, n * cfg.tokens_per_frame, -1)
+
+    first = encode(frames[:, :f - half])
+    if half == 0:
+        return constrain(first)
+    second = jax.lax.cond(frame_mask[:, f - half:].any(), encode,
+                          lambda p: jnp.zeros((b, half * cfg.tokens_per_frame, first.shape[-1]), first.dtype),
+                          frames[:, f - half:])
+    return constrain(jnp.concatenate([first, second], axis=1))
+
+
+def forward_hidden(cfg: ModelConfig, params: dict, batch: dict, constrain=_no_constraint) -> jax.Array:
+    """Final-normed hidden [B, T, D] of a training window: the used frame slots through the tower, spliced into
+    the token embeddings, one causal forward."""
+    visual = encode_used_frames(cfg, params, batch["frames"], batch["frame_mask"], constrain)
     embeds = constrain(splice_visual(embed_tokens(cfg, params, batch["input_ids"]), visual, batch["visual_index"]))
     return constrain(decoder_hidden(cfg, params, embeds, batch["attention_mask"], batch["positions"]))
 
@@ -87,12 +110,19 @@ def chunk_size(length: int, limit: int = LOGITS_CHUNK) -> int:
 def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
                       chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()) -> jax.Array:
     """Summed float32 token CE over targets != IGNORE_INDEX (each weighted by `token_weights`), logits built one
-    sequence chunk at a time and recomputed in the backward pass, so the [B, T, vocab] logits never exist at
-    once."""
+    sequence chunk at a time and recomputed in the backward pass, so the [B, T, vocab] logits never exist.
+
+    Each row's supervised positions are first moved to its front (a stable sort; the sum does not depend on the
+    order). The first chunk always runs; the others (a plain scan) only when some row supervises more than one
+    chunk's worth of tokens (one lax.cond): a window supervises its few reply tokens, so the lm_head usually
+    runs on one chunk instead of the whole window. One cond around the rest, not one per chunk: with a cond per chunk
+    and one per frame slot, XLA:CPU's step at Qwen2-0.5B widths held 12.7 GiB of temporaries instead of 4.8 (a
+    cond inside a loop keeps what it closes over, the weights, once per iteration for the backward pass)."""
     b, t, d = hidden.shape
     c = chunk_size(t, chunk)
-    hidden_chunks = hidden.reshape(b, t // c, c, d).swapaxes(0, 1)
-    target_chunks = targets.reshape(b, t // c, c).swapaxes(0, 1)
+    order = jnp.argsort(targets == IGNORE_INDEX, axis=1, stable=True)  # supervised (False) first
+    hidden = jnp.take_along_axis(hidden, order[..., None], axis=1)
+    targets = jnp.take_along_axis(targets, order, axis=1)
 
     @jax.checkpoint
     def chunk_loss(h, tgt):
@@ -101,11 +131,18 @@ def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets
         per_token = jax.nn.logsumexp(logits, axis=-1) - picked
         return jnp.sum(token_weights(tgt, weighted_tokens) * per_token)
 
-    def body(total, xs):
-        return total + chunk_loss(*xs), None
+    def chunks_loss(h, tgt):
+        n = h.shape[1] // c
+        xs = (h.reshape(b, n, c, d).swapaxes(0, 1), tgt.reshape(b, n, c).swapaxes(0, 1))
+        total, _ = jax.lax.scan(lambda acc, x: (acc + chunk_loss(*x), None), jnp.zeros((), jnp.float32), xs)
+        return total
 
-    total, _ = jax.lax.scan(body, jnp.zeros((), jnp.float32), (hidden_chunks, target_chunks))
-    return total
+    first = chunk_loss(hidden[:, :c], targets[:, :c])
+    if c == t:
+        return first
+    rest = jax.lax.cond(jnp.any(targets[:, c:] != IGNORE_INDEX), chunks_loss,
+                        lambda h, tgt: jnp.zeros((), jnp.float32), hidden[:, c:], targets[:, c:])
+    return first + rest
 
 
 def token_weights(targets: jax.Array, weighted_tokens: tuple = ()) -> jax.Array:
