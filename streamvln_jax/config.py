@@ -149,6 +149,40 @@ class DataConfig:
     max_frames_per_sample: int = 16  # memory (8) + turns (8)
 
 
+MIXTURE_KINDS = ("trajectories", "llava_video", "scanqa", "mmc4")  # data/sources.py
+MIXTURE_ORDERS = ("proportional", "task_grouped")  # data/mixture.py
+
+
+@dataclass(frozen=True)
+class AnnotationConfig:
+    """One annotation file (or folder) of a mixture source and which of its items to use (data/selection.py)."""
+
+    path: str = ""
+    selection: str = "all"  # all, first:N, end:N, random:N (N a count or P%)
+    subset: tuple[str, ...] = ()  # keep items whose video path contains one of these keywords
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    name: str = ""
+    kind: str = choice("trajectories", MIXTURE_KINDS)
+    media: str = ""  # root of the videos / scene frames / images (unused for trajectories)
+    annotations: tuple[AnnotationConfig, ...] = ()
+    weight: float = 0.0  # proportional order: relative weight; 0 = the source's size
+    num_frames: int = 32  # llava_video and scanqa: frames per sample (docs/streamvln_facts.md, "Co-training data")
+    length_buckets: tuple[int, ...] = ()  # extra token buckets for this source's samples
+
+
+@dataclass(frozen=True)
+class MixtureConfig:
+    """Co-training sources (docs/training.md, "Co-training"); empty: navigation windows of data.folders only."""
+
+    sources: tuple[SourceConfig, ...] = ()
+    # proportional: grain's weighted mixing, rows of a step from any source; task_grouped: every optimizer step
+    # from one source, as the official run (docs/streamvln_facts.md, "Co-training data")
+    order: str = choice("proportional", MIXTURE_ORDERS)
+
+
 @dataclass(frozen=True)
 class MeshConfig:
     data: int = 1
@@ -205,6 +239,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     data: DataConfig = field(default_factory=DataConfig)
+    mixture: MixtureConfig = field(default_factory=MixtureConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     sim: SimConfig = field(default_factory=SimConfig)
@@ -283,7 +318,7 @@ def to_dict(cfg: Any) -> dict:
         if dataclasses.is_dataclass(v):
             v = to_dict(v)
         elif isinstance(v, tuple):
-            v = list(v)
+            v = [to_dict(e) if dataclasses.is_dataclass(e) else e for e in v]
         out[f.name] = v
     return out
 

@@ -131,7 +131,8 @@ def test_golden_window_without_special_unmasking(tmp_path):
 def test_golden_window_frames_and_batch(tmp_path):
     _write_episode(tmp_path)
     builder, cfg = _builder(tmp_path)
-    sample = builder(np.array([0, 0, 8]), np.random.default_rng(0))
+    sample = {**builder(np.array([0, 0, 8]), np.random.default_rng(0)), "source": 0}  # mixture.MixtureBuilder adds it
+    assert sample["frame_roles"].tolist() == [windows.ROLE_MEMORY] * 4 + [windows.ROLE_CURRENT] * 2
     files = ["001", "003", "005", "007", "009", "013"]
     want = np.stack([preprocess_rgb(Image.open(tmp_path / "images/scene_R2R_000007/rgb" / f"{f}.jpg"), 56) for f in files])
     np.testing.assert_array_equal(sample["frames"], want)

@@ -145,7 +145,7 @@ def test_too_long_windows_are_skipped(dataset):
 
 def test_a_pipeline_that_skips_everything_stops_with_an_error(dataset):
     pipe = _pipe(dataset, 1, 1, (0, 1), "data.length_buckets=[64]")
-    with pytest.raises(UserError, match="every window.*too long"):
+    with pytest.raises(UserError, match="every sample.*too long"):
         next(iter(pipe.dataset))
 
 

@@ -102,7 +102,9 @@ def _sample(n, frames, start=0):
         "labels": np.full(n, 3, np.int32),
         "visual_index": np.full(n, -1, np.int32),
         "frames": np.full((frames, 8, 8, 3), frames, np.uint8),
+        "frame_roles": np.full(frames, windows.ROLE_VIDEO, np.int8),
         "sample_id": np.array([1, 0, start], np.int32),
+        "source": 1,
     }
 
 
@@ -117,3 +119,12 @@ def test_collate_pads_to_the_smallest_fitting_bucket():
     assert windows.collate([_sample(20, 2)], (32, 64), 6, 8, 1)["input_ids"].shape == (1, 32)
     with pytest.raises(ValueError, match="largest bucket"):
         windows.collate([_sample(65, 2)], (32, 64), 6, 8, 1)
+
+
+def test_collate_picks_the_smallest_frame_slot_bucket_and_keeps_roles_and_sources():
+    small = windows.collate([_sample(20, 2), _sample(30, 5)], (32,), (6, 32), 8, 1)
+    assert small["frames"].shape == (2, 6, 8, 8, 3) and small["source"].tolist() == [1, 1]
+    assert small["frame_roles"].tolist() == [[2, 2, -1, -1, -1, -1], [2] * 5 + [-1]]
+    assert windows.collate([_sample(20, 7)], (32,), (6, 32), 8, 1)["frames"].shape == (1, 32, 8, 8, 3)
+    with pytest.raises(ValueError, match="frame slots"):
+        windows.collate([_sample(20, 33)], (32,), (6, 32), 8, 1)

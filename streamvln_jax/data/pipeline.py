@@ -1,17 +1,18 @@
-"""The training input pipeline (grain): window source -> global shuffle -> decode/tokenise -> shard -> batch.
+"""The training input pipeline (grain): sources -> mixture order -> decode/tokenise -> shard -> batch.
 
-    MapDataset.source(WindowSource)           random access over (episode, instruction, start) triples
-      .shuffle(seed).repeat()                 a new global permutation every epoch (grain folds in the epoch)
-      .random_map(WindowBuilder)              JPEG decode, augmentation, tokenisation; rng from (seed, global index)
+    open_sources                              navigation windows and the co-training sources (data/sources.py)
+    mixture order                             (source, spec) elements: proportional or task-grouped (data/mixture.py)
+      .random_map(MixtureBuilder)             decode, augmentation, tokenisation; rng from (seed, global index)
       [shard_index::shard_count]              each JAX process takes every shard_count-th element (lazily)
       .to_iter_dataset().mp_prefetch(n)       n worker processes run everything above (0: in this process)
       .filter(skipped samples, counted)       runs in the main process, so the counts are complete
       .batch(collate)                         fixed shapes, see windows.collate
 
-Batching: every batch is padded to the smallest length bucket that fits its longest sample (no grouping by
-bucket). Grouping would need a stateful, buffered stage that makes resume and worker elasticity harder, and
-StreamVLN windows span a narrow range (window 0 has no memory, the others ~1.6k tokens more), so at most
-len(length_buckets) shapes are compiled and the padding cost is small. Everything up to the batch is a pure
+Batching: every batch is padded to the smallest length bucket that fits its longest sample, and to the smallest
+frame-slot count of the sources that fits its most frames (no grouping by bucket). Grouping would need a
+stateful, buffered stage that makes resume and worker elasticity harder, and StreamVLN windows span a narrow
+range (window 0 has no memory, the others ~1.6k tokens more), so few shapes are compiled and the padding cost is
+small; a task-grouped mixture puts one source's samples in each step, so its steps pad to that source's sizes. Everything up to the batch is a pure
 function of the element index, so the iterator state (grain's get_state/set_state, saved with orbax through
 grain.checkpoint.CheckpointSave) resumes exactly the batches an uninterrupted run would have seen.
 
@@ -19,7 +20,7 @@ Several processes: the stream is endless (.repeat()), every process draws one ba
 number of batches per epoch (len // shard_count // batch_size), so no process runs out early and there is no
 partial last batch. The builder's rng depends on the *global* element index, so process i's k-th sample is
 global element i + k * shard_count with the same tokens and augmentation whatever the process count: the global
-batch of step s is the same set of windows on 1 or N processes (rows in another order). The one shape chosen per
+batch of step s is the same set of samples on 1 or N processes (rows in another order). The one shape chosen per
 process, the length bucket, is agreed across processes by train/batches.AgreedShapes before the step (each
 process pads its batch to the largest bucket any process needs); `pad_batch` does that padding.
 """
@@ -29,33 +30,21 @@ from __future__ import annotations
 import collections
 import functools
 import logging
+import os
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
 from streamvln_jax.data import image as image_ops
-from streamvln_jax.data import trajectories, windows
+from streamvln_jax.data import mixture, selection, sources, trajectories, windows
 from streamvln_jax.errors import UserError
 from streamvln_jax.text import dialogue
 from streamvln_jax.text.tokenizer import special_ids
 
 log = logging.getLogger(__name__)
 
-SKIPPED = "skipped"  # key of the marker a worker returns for a sample it could not build
-
-
-class WindowSource:
-    """grain random-access source over window samples; an element is int64 [3] (episode, instruction, start)."""
-
-    def __init__(self, specs: Sequence[windows.WindowSpec]):
-        self._specs = np.asarray(specs, dtype=np.int64).reshape(-1, 3)
-
-    def __len__(self) -> int:
-        return len(self._specs)
-
-    def __getitem__(self, index: int) -> np.ndarray:
-        return self._specs[index]
+SKIPPED = sources.SKIPPED  # key of the marker a worker returns for a sample it could not build
 
 
 @dataclass
@@ -110,51 +99,80 @@ class WindowBuilder:
             frames = np.stack([self.frame(episode.frame_paths[t], rng if self.augment else None) for t in plan.frames])
         except trajectories.BadEpisode as e:
             return {SKIPPED: e.reason, "name": episode.name, "detail": str(e)}
+        roles = [windows.ROLE_MEMORY] * len(plan.memory_frames) + [windows.ROLE_CURRENT] * len(plan.turn_frames)
         return {
             "input_ids": expanded.input_ids,
             "labels": expanded.labels,
             "visual_index": expanded.visual_index,
             "frames": frames,
+            "frame_roles": np.asarray(roles, np.int8),
             "sample_id": np.asarray(element, dtype=np.int32),
         }
 
 
-class SkipCounter:
-    """grain filter dropping the samples a worker could not build; counts them and names each episode once."""
+@dataclass
+class NavigationSource:
+    """The navigation windows of trajectory folders (oracle or DAgger) as a mixture `sources.Source`."""
 
-    def __init__(self, max_consecutive: int):
-        self.counts: collections.Counter = collections.Counter()
+    name: str
+    specs: np.ndarray
+    max_frames: int
+    read_skipped: collections.Counter
+    build: WindowBuilder
+
+    def __call__(self, spec: np.ndarray, rng: np.random.Generator) -> dict:
+        return self.build(spec, rng)
+
+
+class SkipCounter:
+    """grain filter dropping the samples a worker could not build; counts them by reason and by source and names
+    each item once."""
+
+    def __init__(self, max_consecutive: int, source_names: Sequence[str] = ("navigation",)):
+        self.counts: collections.Counter = collections.Counter()  # reason -> samples
+        self.by_source: collections.Counter = collections.Counter()  # source name -> samples
+        self._names = tuple(source_names)
         self._named: set[str] = set()
         self._consecutive = 0
         self._max_consecutive = max_consecutive  # a whole epoch skipped: the data can never fill a batch
 
     def __call__(self, sample: dict) -> bool:
+        source = self._names[sample["source"]]
+        for marker in sample.pop(mixture.REPLACED):
+            self._count(source, marker)
         if SKIPPED not in sample:
             self._consecutive = 0
             return True
-        self.counts[sample[SKIPPED]] += 1
+        self._count(source, sample)
         self._consecutive += 1
         if self._consecutive >= self._max_consecutive:
-            raise UserError(f"every window of an epoch was skipped ({dict(self.counts)}); last: {sample['name']}: {sample['detail']}")
-        if sample["name"] not in self._named:
-            self._named.add(sample["name"])
-            log.warning("skipping a window of %s: %s", sample["name"], sample["detail"])
+            raise UserError(f"every sample of an epoch was skipped ({dict(self.counts)}); last: {sample['name']}: {sample['detail']}")
         return False
+
+    def _count(self, source: str, marker: dict) -> None:
+        self.counts[marker[SKIPPED]] += 1
+        self.by_source[source] += 1
+        if marker["name"] not in self._named:
+            self._named.add(marker["name"])
+            log.warning("skipping a sample of source %s, %s: %s", source, marker["name"], marker["detail"])
 
 
 @dataclass
 class TrainPipeline:
     dataset: object  # grain IterDataset of batches
-    num_windows: int  # window samples in the whole dataset (all shards)
+    num_windows: int  # samples in one epoch of the mixture (all shards)
     batches_per_epoch: int  # for this shard
-    episodes_skipped: collections.Counter  # reason -> episodes, found while reading the folders
-    windows_skipped: SkipCounter  # reason -> windows, found while building samples (this process)
+    episodes_skipped: collections.Counter  # reason -> items (episodes, records, documents) dropped while reading
+    windows_skipped: SkipCounter  # reason / source -> samples, found while building samples (this process)
     pad_id: int  # the tokenizer's pad id (what pad_batch fills input_ids with)
+    source_names: tuple[str, ...]  # batch["source"] indexes this
+    source_sizes: tuple[int, ...]  # items (nav: windows) per source
+    read_skipped: dict  # source name -> Counter of what its reader dropped
 
 
 # What each batch key is padded with (windows.collate's values); input_ids take the tokenizer's pad id.
 PAD_VALUES = {"labels": windows.IGNORE_INDEX, "attention_mask": False, "positions": 0, "visual_index": -1,
-              "frames": 0, "frame_mask": False}
+              "frames": 0, "frame_mask": False, "frame_roles": -1}
 
 
 def pad_batch(batch: dict, shapes: dict[str, tuple[int, ...]], pad_id: int | None) -> dict:
@@ -196,6 +214,95 @@ def _resolve_shard(shard_index: int | None, shard_count: int | None) -> tuple[in
     return shard_index, shard_count
 
 
+def navigation_source(config, tokenizer, name: str, folders: Sequence[str], annotations=(), seed: int = 0,
+                      verify_frames: bool = True) -> NavigationSource:
+    """The windows of trajectory folders; `annotations` (config.AnnotationConfig, one per folder) select episodes."""
+    geometry = geometry_from_config(config)
+    episodes, skipped = [], collections.Counter()
+    for k, folder in enumerate(folders):
+        data = trajectories.load_trajectories([folder], verify_frames=verify_frames)
+        skipped.update(data.skipped)
+        chosen = data.episodes
+        if annotations:
+            a = annotations[k]
+            chosen = selection.select(chosen, a.selection, seed, f"{name}:{folder}", a.subset, key=lambda e: e.video)
+        episodes += chosen
+    specs = windows.window_specs([e.actions for e in episodes], [len(e.instructions) for e in episodes], geometry.num_frames)
+    too_short = sum(len(e.actions) < windows.MIN_RAW_ACTIONS for e in episodes)
+    if too_short:  # docs/streamvln_facts.md, "Training windows": skipped as upstream does, counted but not an error
+        skipped[f"fewer than {windows.MIN_RAW_ACTIONS} actions"] += too_short
+    sources.finish_reading(name, "trajectories", len(specs), collections.Counter() if specs else skipped)
+    builder = WindowBuilder(
+        episodes=episodes,
+        tokenizer=tokenizer,
+        geometry=geometry,
+        max_tokens=max(token_buckets(config)),
+        augment=config.data.augment,
+        unmask_special_in_user=config.data.unmask_special_in_user,
+    )
+    return NavigationSource(name, np.asarray(specs, np.int64).reshape(-1, 3), geometry.max_frames, skipped, builder)
+
+
+def _records(annotation, name: str, seed: int) -> list:
+    records = sources.read_json_records(annotation.path)
+    return selection.select(records, annotation.selection, seed, f"{name}:{annotation.path}", annotation.subset,
+                            key=lambda r: str(r.get("video", "")) if isinstance(r, dict) else "")
+
+
+def _documents(annotation, name: str, seed: int) -> list[tuple[str, object]]:
+    """MMC4: the selection picks files of a folder (the official end:N), or documents of one file."""
+    where = f"{name}:{annotation.path}"
+    if os.path.isdir(annotation.path):
+        files = selection.select(selection.list_documents(annotation.path), annotation.selection, seed, where)
+        return [(f, doc) for f in files for doc in sources.read_json_records(f)]
+    return [(annotation.path, doc) for doc in _records(annotation, name, seed)]
+
+
+def conversation_source(config, tokenizer, source_config, seed: int) -> sources.ConversationSource:
+    name, kind, media = source_config.name, source_config.kind, source_config.media
+    skipped: collections.Counter = collections.Counter()
+    items: list = []
+    for a in source_config.annotations:
+        if kind == "llava_video":
+            items += sources.video_qa_items(_records(a, name, seed), a.path, media, source_config.num_frames, skipped)
+        elif kind == "scanqa":
+            items += sources.scene_qa_items(_records(a, name, seed), a.path, media, source_config.num_frames, skipped)
+        else:
+            items += sources.document_items(_documents(a, name, seed), media, skipped)
+    sources.finish_reading(name, kind, len(items), skipped)
+    frames = sources.MMC4_MAX_IMAGES if kind == "mmc4" else source_config.num_frames
+    return sources.ConversationSource(name, items, tokenizer, config.model.vision.image_size,
+                                      config.model.tokens_per_frame, max(token_buckets(config)), frames,
+                                      config.data.unmask_special_in_user, skipped)
+
+
+def open_sources(config, tokenizer, folders: Sequence[str], seed: int, verify_frames: bool = True) -> list:
+    """The mixture's sources (config.mixture.sources), or the navigation windows of `folders` alone."""
+    if not config.mixture.sources:
+        return [navigation_source(config, tokenizer, "navigation", folders, seed=seed, verify_frames=verify_frames)]
+    if folders:
+        raise UserError("data.folders (or --data) and mixture.sources are both set: list the trajectory folders "
+                        "as the annotations of a mixture source of kind trajectories")
+    names = [s.name for s in config.mixture.sources]
+    if not all(names) or len(set(names)) != len(names):
+        raise UserError(f"mixture.sources: every source needs a unique name, found {names}")
+    out = []
+    for s in config.mixture.sources:
+        if not s.annotations:
+            raise UserError(f"mixture source {s.name!r}: no annotations (paths) given")
+        if s.kind == "trajectories":
+            out.append(navigation_source(config, tokenizer, s.name, [a.path for a in s.annotations], s.annotations,
+                                         seed, verify_frames))
+        else:
+            out.append(conversation_source(config, tokenizer, s, seed))
+    return out
+
+
+def token_buckets(config) -> tuple[int, ...]:
+    """data.length_buckets with every source's own buckets."""
+    return tuple(sorted(set(config.data.length_buckets).union(*(s.length_buckets for s in config.mixture.sources))))
+
+
 def make_train_pipeline(
     config,
     tokenizer,
@@ -206,47 +313,47 @@ def make_train_pipeline(
     shard_count: int | None = None,
     verify_frames: bool = True,
 ) -> TrainPipeline:
-    """The grain pipeline of this process's batches (batch_size is per process). Folders default to
-    config.data.folders, seed to config.data.seed; the shard to this JAX process."""
+    """The grain pipeline of this process's batches (batch_size is per process). The sources are
+    config.mixture.sources, or the navigation windows of `folders` (default config.data.folders); the seed
+    defaults to config.data.seed, the shard to this JAX process."""
     import grain
 
     folders = list(folders if folders is not None else config.data.folders)
     seed = config.data.seed if seed is None else seed
     shard_index, shard_count = _resolve_shard(shard_index, shard_count)
     geometry = geometry_from_config(config)
-    data = trajectories.load_trajectories(folders, verify_frames=verify_frames)
-    specs = windows.window_specs([e.actions for e in data.episodes], [len(e.instructions) for e in data.episodes], geometry.num_frames)
-    too_short = sum(len(e.actions) < windows.MIN_RAW_ACTIONS for e in data.episodes)
-    if too_short:  # docs/streamvln_facts.md, "Training windows": skipped as upstream does, counted but not an error
-        data.skipped[f"fewer than {windows.MIN_RAW_ACTIONS} actions"] += too_short
-    per_shard = len(specs) // shard_count
+    mixed = open_sources(config, tokenizer, folders, seed, verify_frames)
+    names = tuple(s.name for s in mixed)
+    if config.mixture.order == "task_grouped":
+        order = mixture.TaskGroupedOrder(mixed, batch_size * shard_count, seed)
+        ds, total = grain.MapDataset.source(order), order.epoch_length
+    else:
+        ds = mixture.proportional(mixed, [s.weight for s in config.mixture.sources] or [0.0], seed)
+        total = sum(len(s.specs) for s in mixed)
+    per_shard = total // shard_count
     if per_shard < batch_size:
-        raise UserError(f"{folders}: {len(specs)} window samples over {shard_count} shard(s) cannot fill one batch of {batch_size}")
-    builder = WindowBuilder(
-        episodes=data.episodes,
-        tokenizer=tokenizer,
-        geometry=geometry,
-        max_tokens=max(config.data.length_buckets),
-        augment=config.data.augment,
-        unmask_special_in_user=config.data.unmask_special_in_user,
-    )
-    # 2 epochs of consecutive skips contain one whole epoch: no window of this shard can be built.
-    skips = SkipCounter(max_consecutive=2 * per_shard)
+        raise UserError(f"{list(names)}: {total} samples over {shard_count} shard(s) cannot fill one batch of {batch_size}")
+    # 2 epochs of consecutive skips contain one whole epoch: no sample of this shard can be built.
+    skips = SkipCounter(max_consecutive=2 * per_shard, source_names=names)
     pad = special_ids(tokenizer).pad
-    ds = grain.MapDataset.source(WindowSource(specs)).shuffle(seed=seed).repeat()
     # random_map before the shard: a sample's rng is keyed by its global index, whatever the process count.
-    ds = ds.random_map(builder, seed=seed)[shard_index::shard_count]
+    # Task-grouped: a bad item is replaced by another of its source, so a step never mixes sources.
+    substitutes = 8 if config.mixture.order == "task_grouped" else 0
+    ds = ds.random_map(mixture.MixtureBuilder(mixed, substitutes), seed=seed)[shard_index::shard_count]
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(1, min(4, 2 * batch_size)), prefetch_buffer_size=2 * batch_size))
     if config.data.num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=config.data.num_workers))
+    frame_slots = tuple(sorted({s.max_frames for s in mixed}))
     it = it.filter(skips).batch(
         batch_size,
         drop_remainder=True,
         batch_fn=functools.partial(
-            windows.collate, buckets=config.data.length_buckets, max_frames=geometry.max_frames, image_size=geometry.image_size, pad_id=pad
+            windows.collate, buckets=token_buckets(config), max_frames=frame_slots, image_size=geometry.image_size, pad_id=pad
         ),
     )
-    return TrainPipeline(it, len(specs), per_shard // batch_size, data.skipped, skips, pad)
+    read_skipped = {s.name: s.read_skipped for s in mixed}
+    return TrainPipeline(it, total, per_shard // batch_size, sum(read_skipped.values(), collections.Counter()), skips,
+                         pad, names, tuple(len(s.specs) for s in mixed), read_skipped)
 
 
 def make_train_iterator(config, tokenizer, folders=None, batch_size=1, seed=None, shard_index=None, shard_count=None):

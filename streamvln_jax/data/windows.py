@@ -23,6 +23,11 @@ from streamvln_jax.text.dialogue import IGNORE_INDEX, IMAGE_PLACEHOLDER, MEMORY_
 
 MIN_RAW_ACTIONS = 4  # docs/streamvln_facts.md, "Training windows": episodes with fewer raw actions are skipped
 
+# What each frame of a sample is (batch key "frame_roles", -1 on padding slots). Host-side bookkeeping: the model
+# encodes every frame slot alike (docs/streamvln_facts.md, "Co-training data").
+ROLE_CURRENT, ROLE_MEMORY, ROLE_VIDEO, ROLE_IMAGE = 0, 1, 2, 3
+ROLE_NAMES = ("current", "memory", "video", "image")
+
 
 @dataclass(frozen=True)
 class WindowGeometry:
@@ -155,13 +160,20 @@ def pick_bucket(length: int, buckets: Sequence[int]) -> int | None:
     return fitting[0] if fitting else None
 
 
-def collate(samples: Sequence[dict], buckets: Sequence[int], max_frames: int, image_size: int, pad_id: int) -> dict:
-    """Fixed-shape batch. Every sample is padded to the smallest bucket that fits the batch's longest sample,
-    and to max_frames frame slots (frame_mask marks the real ones)."""
+def collate(samples: Sequence[dict], buckets: Sequence[int], max_frames: int | Sequence[int], image_size: int,
+            pad_id: int) -> dict:
+    """Fixed-shape batch of samples of any source (the sample contract: input_ids, labels, visual_index, frames
+    [F,S,S,3], frame_roles [F], sample_id [3], source). Every sample is padded to the smallest token bucket that
+    fits the batch's longest sample, and to the smallest frame-slot bucket (`max_frames`: one count or several)
+    that fits its most frames (frame_mask marks the real ones)."""
     longest = max(len(s["input_ids"]) for s in samples)
     t = pick_bucket(longest, buckets)
     if t is None:
         raise ValueError(f"a sample of {longest} tokens exceeds the largest bucket {max(buckets)}")
+    most = max(len(s["frames"]) for s in samples)
+    slots = pick_bucket(most, (max_frames,) if isinstance(max_frames, int) else max_frames)
+    if slots is None:
+        raise ValueError(f"a sample of {most} frames exceeds the frame slots {max_frames}")
     b = len(samples)
     batch = {
         "input_ids": np.full((b, t), pad_id, np.int32),
@@ -169,9 +181,11 @@ def collate(samples: Sequence[dict], buckets: Sequence[int], max_frames: int, im
         "attention_mask": np.zeros((b, t), bool),
         "positions": np.zeros((b, t), np.int32),
         "visual_index": np.full((b, t), -1, np.int32),
-        "frames": np.zeros((b, max_frames, image_size, image_size, 3), np.uint8),
-        "frame_mask": np.zeros((b, max_frames), bool),
-        "sample_ids": np.zeros((b, 3), np.int32),  # (episode, instruction, start): host-side bookkeeping
+        "frames": np.zeros((b, slots, image_size, image_size, 3), np.uint8),
+        "frame_mask": np.zeros((b, slots), bool),
+        "frame_roles": np.full((b, slots), -1, np.int8),  # host-side bookkeeping, like the next two
+        "sample_ids": np.zeros((b, 3), np.int32),  # the source's own ids, e.g. (episode, instruction, start)
+        "source": np.zeros((b,), np.int32),  # index of the sample's source in the mixture
     }
     for row, s in enumerate(samples):
         n, f = len(s["input_ids"]), len(s["frames"])
@@ -183,5 +197,7 @@ def collate(samples: Sequence[dict], buckets: Sequence[int], max_frames: int, im
         batch["visual_index"][row, :n] = s["visual_index"]
         batch["frames"][row, :f] = s["frames"]
         batch["frame_mask"][row, :f] = True
+        batch["frame_roles"][row, :f] = s["frame_roles"]
         batch["sample_ids"][row] = s["sample_id"]
+        batch["source"][row] = s["source"]
     return batch
