@@ -23,13 +23,14 @@ SUBCOMMANDS = {
     "make-episodes": ("streamvln_jax.sim.cli", "generate GridWorld-CE scenes and R2R-CE / RxR-CE episode files"),
     "eval": ("streamvln_jax.eval.cli", "evaluate a policy on episodes (jitted rollouts on GridWorld-CE)"),
     "collect": ("streamvln_jax.eval.collect", "collect oracle or DAgger trajectories in the StreamVLN format"),
+    "make-qa": ("streamvln_jax.eval.gridworld_qa", "write GridWorld-QA video QA (LLaVA-Video layout) from trajectories"),
     "serve": ("streamvln_jax.serve.cli", "run the websocket policy server"),
 }
 
 
 # Top-level modules of the `jax` extra: a missing one means a client-only install.
 FULL_INSTALL_MODULES = {"jax", "jaxlib", "optax", "orbax", "grain", "transformers", "tokenizers",
-                        "safetensors", "PIL", "yaml", "tqdm", "imageio", "matplotlib", "scipy", "tensorboardX"}
+                        "safetensors", "PIL", "yaml", "tqdm", "imageio", "matplotlib", "scipy", "tensorboardX", "av"}
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict]:

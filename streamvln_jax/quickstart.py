@@ -1,6 +1,6 @@
 """The whole job on the embedded simulator, from an empty folder to a trained, evaluated agent.
 
-    streamvln-jax quickstart [--out DIR]
+    streamvln-jax quickstart [--out DIR] [--cotrain]
 
 1. GridWorld-CE scenes and R2R-CE episodes (train and val_unseen on disjoint scenes);
 2. oracle trajectories in the StreamVLN trajectory format, and a second set in which random perturbations before
@@ -8,6 +8,9 @@
 3. the tiny config trained on them on this CPU (checkpoints, progress bar, loss plot);
 4. jitted evaluation on val_unseen: random, the untrained model, the trained model and the oracle;
 5. a video of one evaluated episode. Every stage resumes from what a previous run left in DIR.
+
+--cotrain also writes GridWorld-QA video QA about the oracle trajectories (eval/gridworld_qa.py) and trains on the
+mixture of navigation windows and that QA (docs/training.md, "Co-training").
 """
 
 from __future__ import annotations
@@ -44,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise", type=float, default=None,
                         help="a second oracle collection of the train episodes with an unrecorded random "
                              "perturbation before this share of turns (collect --noise); 0: none")
+    parser.add_argument("--cotrain", action="store_true",
+                        help="co-train on navigation windows + GridWorld-QA video QA about the train trajectories")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                         help="config overrides, e.g. train.learning_rate=5e-4")
 
@@ -76,6 +81,9 @@ def run(args) -> int:
     train_eps, val_eps = _episodes(paths["data"])
     scenes_dir = os.path.join(paths["data"], "scenes")
     stage("2/5 oracle trajectories", lambda: _collect(train_eps, scenes_dir, paths["trajectories"], config))
+    qa_dir = os.path.join(out, "gridworld_qa") if getattr(args, "cotrain", False) else None
+    if qa_dir:
+        stage("2/5 GridWorld-QA clips", lambda: _make_qa(paths["trajectories"], scenes_dir, qa_dir, config))
     folders, previous = [paths["trajectories"]], None
     if size["noise"] > 0:
         folders.append(os.path.join(out, "noisy"))
@@ -88,9 +96,10 @@ def run(args) -> int:
             folders.append(os.path.join(out, f"dagger{r}"))
             stage(f"3/5 DAgger trajectories, round {r}", functools.partial(
                 _collect, train_eps, scenes_dir, folders[-1], config, policy=previous, beta=size["beta"], seed=r))
-        stage(f"3/5 training, round {r}", functools.partial(
-            _train, _round_config(config, steps, previous, size["continue_lr"] if r else 1.0), list(folders),
-            model_dir, tokenizer))
+        round_config = _round_config(config, steps, previous, size["continue_lr"] if r else 1.0)
+        if qa_dir:
+            round_config = cotrain_config(round_config, folders, qa_dir)
+        stage(f"3/5 training, round {r}", functools.partial(_train, round_config, list(folders), model_dir, tokenizer))
         previous = model_dir
     rows = stage("4/5 evaluation on val_unseen", lambda: _evaluate(
         config, val_eps, scenes_dir, paths, {"random": "random", "untrained model": paths["untrained"],
@@ -101,7 +110,7 @@ def run(args) -> int:
     loss_png = os.path.join(paths["train"], "loss.png")
     elapsed = time.perf_counter() - began
     peak_rss = _peak_rss_mib()
-    report = {"rows": rows, "stage_seconds": stage_times, "rounds": list(size["rounds"]), "beta": size["beta"],
+    report = {"rows": rows, "stage_seconds": stage_times, "cotrain": bool(qa_dir), "rounds": list(size["rounds"]), "beta": size["beta"],
               "noise": size["noise"], "continue_lr": size["continue_lr"],
               "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
               "video": video, "loss_plot": loss_png, "size": args.size, "train_episodes": len(train_eps),
@@ -229,6 +238,36 @@ def _collect(episodes, scenes_dir: str, out: str, config, policy: str = "oracle"
           f"{stats.expert_chunks}, by the policy {stats.policy_chunks}; {stats.noise_chunks} random perturbations)")
 
 
+QA_FRAMES = 8  # frames per GridWorld-QA sample: 8 x 16 tokens at the tiny config's 112 px
+
+
+def _make_qa(trajectories: str, scenes_dir: str, out: str, config) -> None:
+    import os
+
+    from streamvln_jax.eval.gridworld_qa import ANNOTATIONS, write_gridworld_qa
+
+    if os.path.exists(os.path.join(out, ANNOTATIONS)):
+        print(f"reusing {out}")
+        return
+    count = write_gridworld_qa(trajectories, scenes_dir, out, hfov_deg=config.sim.hfov)
+    print(f"wrote {count} GridWorld-QA clips to {out}")
+
+
+def cotrain_config(config, folders: list, qa_dir: str):
+    """`config` with a proportional mixture: the navigation windows of `folders` and the GridWorld-QA of qa_dir."""
+    import dataclasses
+    import os
+
+    from streamvln_jax.config import AnnotationConfig, MixtureConfig, SourceConfig
+    from streamvln_jax.eval.gridworld_qa import ANNOTATIONS
+
+    nav = SourceConfig(name="nav", kind="trajectories", annotations=tuple(AnnotationConfig(path=f) for f in folders))
+    qa = SourceConfig(name="gridworld_qa", kind="llava_video", media=qa_dir, num_frames=QA_FRAMES,
+                      annotations=(AnnotationConfig(path=os.path.join(qa_dir, ANNOTATIONS)),))
+    return dataclasses.replace(config, mixture=MixtureConfig(sources=(nav, qa)),
+                               data=dataclasses.replace(config.data, folders=()))
+
+
 def _untrained(out: str, config, tokenizer) -> None:
     import os
 
@@ -252,10 +291,12 @@ def _train(config, folders: list, out: str, tokenizer) -> None:
     if os.path.exists(os.path.join(out, "model.yaml")):
         print(f"reusing {out}")
         return
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(folders)))
-    pipeline = make_train_pipeline(config, tokenizer, list(folders), batch_size=local_batch_size(config),
+    if not config.mixture.sources:  # a co-training config names its folders in the mixture
+        config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(folders)))
+    pipeline = make_train_pipeline(config, tokenizer, list(config.data.folders), batch_size=local_batch_size(config),
                                    seed=config.data.seed)
-    print(f"{pipeline.num_windows} training windows, {config.train.steps} steps of {config.train.batch_size}")
+    sizes = ", ".join(f"{n} {k}" for n, k in zip(pipeline.source_sizes, pipeline.source_names))
+    print(f"{pipeline.num_windows} training samples ({sizes}), {config.train.steps} steps of {config.train.batch_size}")
     result = run_training(config, lambda: iter(pipeline.dataset), out, RunOptions(total_steps=config.train.steps),
                           tokenizer)
     print(f"final loss {result.losses.get(result.last_step, float('nan')):.4f}")

@@ -102,8 +102,8 @@ def write_mmc4(root: str, docs: int = 6) -> tuple[str, str]:
     return folder, media
 
 
-def mixture_overrides(root: str, nav_folder: str, order: str = "proportional") -> list[str]:
-    """key=value overrides of a mixture of every source kind, written under `root`."""
+def mixture_overrides(root: str, nav_folder: str, order: str = "proportional", weight: float = 0.0) -> list[str]:
+    """key=value overrides of a mixture of every source kind, written under `root` (weight 0: by size)."""
     qa, qa_media = write_video_qa(root)
     scan, scan_media = write_scanqa(root)
     docs, docs_media = write_mmc4(root)
@@ -115,4 +115,6 @@ def mixture_overrides(root: str, nav_folder: str, order: str = "proportional") -
          "annotations": [{"path": scan}]},
         {"name": "mmc4", "kind": "mmc4", "media": docs_media, "annotations": [{"path": docs, "selection": "end:3"}]},
     ]
+    for source in sources:
+        source["weight"] = weight
     return [f"mixture.sources={json.dumps(sources)}", f"mixture.order={order}"]

@@ -169,3 +169,17 @@ def test_task_grouped_steps_are_single_source_and_resume_exactly(files):
     for a, b in zip(after, [next(again) for _ in range(3)]):
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_the_stage_two_mixture_in_the_docs_is_a_valid_config():
+    import re
+
+    import yaml
+
+    from streamvln_jax.config import Config, from_dict
+
+    text = open(os.path.join(os.path.dirname(__file__), "..", "docs", "training.md")).read()
+    block = re.search(r"```yaml\n(mixture:.*?)```", text, re.S).group(1)
+    mix = from_dict(Config, yaml.safe_load(block)).mixture
+    assert mix.order == "task_grouped" and [s.kind for s in mix.sources] == ["trajectories", "llava_video", "scanqa", "mmc4"]
+    assert mix.sources[1].annotations[2].selection == "random:140000" and mix.sources[3].annotations[0].selection == "end:1400"

@@ -1,9 +1,11 @@
 """Two JAX processes on localhost (2 CPU devices each, gloo collectives, a local coordinator) train through the CLI
-on real collected GridWorld-CE trajectories whose windows fall into different length buckets: one job forms, the
-loss falls, both processes compute the same losses, checkpoints are written, the losses equal a one-process run
-on the same global batches, and a run killed after a checkpoint (and during the next save) resumes to the losses
-of the uninterrupted run. Without an agreed bucket per step the processes would build global arrays of different
-shapes and abort in the first mismatched collective."""
+on a co-training mixture of every source kind (real collected GridWorld-CE trajectories, whose windows fall into
+different length buckets, PyAV-encoded video QA, ScanNet-style jpg scenes and MMC4 documents, each with a bad
+item): one job forms, the loss falls, both processes compute the same losses, checkpoints are written, the losses
+equal a one-process run on the same global batches, the per-source metrics add up to the step's, and a run killed
+after a checkpoint (and during the next save) resumes to the losses of the uninterrupted run. Without an agreed
+bucket per step the processes would build global arrays of different shapes and abort in the first mismatched
+collective."""
 
 import os
 import shutil
@@ -13,6 +15,7 @@ import threading
 
 import numpy as np
 import pytest
+from cotrain_helpers import mixture_overrides
 from multihost_helpers import (
     OVERRIDES,
     STEPS,
@@ -35,9 +38,17 @@ TRAIN = [sys.executable, "-m", "streamvln_jax.cli", "train", "--config", TINY, "
 TIMEOUT = 600
 
 
-def _two_processes(env: dict, data: str, tok: str, out) -> list[str]:
+@pytest.fixture(scope="module")
+def mixture(tmp_path_factory):
+    """(mixture overrides, tokenizer folder): the GridWorld-CE trajectories and one source of every other kind,
+    equal weights (each source a quarter of the samples)."""
+    data, tok = gridworld_data(tmp_path_factory)
+    return mixture_overrides(str(tmp_path_factory.mktemp("mixture")), data, weight=1.0), tok
+
+
+def _two_processes(env: dict, mix: list[str], tok: str, out) -> list[str]:
     port = free_port()
-    cmd = TRAIN + ["--data", data, "--tokenizer", tok, "--out", str(out), "--coordinator", f"localhost:{port}",
+    cmd = TRAIN + [*mix, "--tokenizer", tok, "--out", str(out), "--coordinator", f"localhost:{port}",
                    "--num-processes", "2"]
     procs = [subprocess.Popen(cmd + ["--process-id", str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True) for i in range(2)]
@@ -51,15 +62,15 @@ def _two_processes(env: dict, data: str, tok: str, out) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    data, tok = gridworld_data(tmp_path_factory)
+def runs(tmp_path_factory, mixture):
+    mix, tok = mixture
     root = tmp_path_factory.mktemp("train_multiprocess")
     env2 = run_env(tmp_path_factory, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    two_logs = _two_processes(env2, data, tok, root / "two")
+    two_logs = _two_processes(env2, mix, tok, root / "two")
 
     # One process with the same 4 devices and mesh: the same global batches, rows in another order.
     env1 = run_env(tmp_path_factory, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    one = subprocess.run(TRAIN + ["--data", data, "--tokenizer", tok, "--out", str(root / "one")], cwd=ROOT,
+    one = subprocess.run(TRAIN + [*mix, "--tokenizer", tok, "--out", str(root / "one")], cwd=ROOT,
                          env=env1, capture_output=True, text=True, timeout=TIMEOUT)
     assert one.returncode == 0, one.stderr[-3000:]
 
@@ -68,37 +79,43 @@ def runs(tmp_path_factory):
     shutil.copytree(root / "two" / "checkpoints", ckpts)
     os.rename(ckpts / str(STEPS), ckpts / f"{STEPS}.orbax-checkpoint-tmp-1765650000000000")
     shutil.rmtree(ckpts / f"{STEPS}.orbax-checkpoint-tmp-1765650000000000" / "state")
-    resumed_logs = _two_processes(env2, data, tok, root / "killed")
-    return {"data": data, "tok": tok, "root": root, "two_logs": two_logs, "resumed_logs": resumed_logs}
+    resumed_logs = _two_processes(env2, mix, tok, root / "killed")
+    return {"tok": tok, "root": root, "two_logs": two_logs, "resumed_logs": resumed_logs}
 
 
-def _local_pipelines(data, tok, n):
-    config = load_config(TINY, OVERRIDES)
+def _local_pipelines(mixture, n, *overrides):
+    mix, tok = mixture
+    config = load_config(TINY, [*OVERRIDES, *mix, *overrides])
     tokenizer = load_tokenizer(tok)
-    return [make_train_pipeline(config, tokenizer, [data], batch_size=4 // n, shard_index=i, shard_count=n)
+    return [make_train_pipeline(config, tokenizer, [], batch_size=4 // n, shard_index=i, shard_count=n)
             for i in range(n)]
 
 
-def test_the_data_puts_the_processes_in_different_buckets(tmp_path_factory):
+def test_the_data_puts_the_processes_in_different_buckets(mixture):
     """The precondition of the multi-process tests: on their own, the two shards would pick different buckets."""
-    data, tok = gridworld_data(tmp_path_factory)
-    its = [iter(p.dataset) for p in _local_pipelines(data, tok, 2)]
+    its = [iter(p.dataset) for p in _local_pipelines(mixture, 2)]
     buckets = [[next(it)["input_ids"].shape[1] for _ in range(STEPS)] for it in its]
     assert buckets[0] != buckets[1], buckets
 
 
-def test_shards_of_two_processes_hold_the_one_process_batches(tmp_path_factory):
-    """Step s of two processes is the same set of windows, with the same tokens, as step s of one process."""
-    data, tok = gridworld_data(tmp_path_factory)
-    (one,), two = _local_pipelines(data, tok, 1), _local_pipelines(data, tok, 2)
-    assert one.batches_per_epoch == two[0].batches_per_epoch == two[1].batches_per_epoch  # 47 windows: 11
+def _rows(batches):
+    return {(int(k), *i): tuple(x[m]) for b in batches for k, i, x, m in
+            zip(b["source"], b["sample_ids"], b["input_ids"], b["attention_mask"])}
+
+
+@pytest.mark.parametrize("order", ["proportional", "task_grouped"])
+def test_shards_of_two_processes_hold_the_one_process_batches(mixture, order):
+    """Step s of two processes is the same set of samples, with the same tokens, as step s of one process (a bad
+    item replaced by the same substitute on both), and a task-grouped step is one source on both processes."""
+    (one,), two = _local_pipelines(mixture, 1, f"mixture.order={order}"), \
+        _local_pipelines(mixture, 2, f"mixture.order={order}")
+    assert one.batches_per_epoch == two[0].batches_per_epoch == two[1].batches_per_epoch
     it1, its2 = iter(one.dataset), [iter(p.dataset) for p in two]
-    for _ in range(STEPS):
+    for _ in range(2 * STEPS):
         b1, parts = next(it1), [next(it) for it in its2]
-        rows1 = {tuple(i): tuple(x[m]) for i, x, m in zip(b1["sample_ids"], b1["input_ids"], b1["attention_mask"])}
-        rows2 = {tuple(i): tuple(x[m]) for b in parts for i, x, m in
-                 zip(b["sample_ids"], b["input_ids"], b["attention_mask"])}
-        assert rows1 == rows2
+        assert _rows([b1]) == _rows(parts)
+        if order == "task_grouped":
+            assert len({int(k) for b in parts for k in b["source"]}) == 1
 
 
 class ThreadAllgather:
@@ -117,9 +134,8 @@ class ThreadAllgather:
         return gather
 
 
-def test_agreed_shapes_pad_every_process_to_the_step_bucket_and_resume_exactly(tmp_path_factory):
-    data, tok = gridworld_data(tmp_path_factory)
-    pipelines, pad = _local_pipelines(data, tok, 2), special_ids(load_tokenizer(tok)).pad
+def test_agreed_shapes_pad_every_process_to_the_step_bucket_and_resume_exactly(mixture):
+    pipelines, pad = _local_pipelines(mixture, 2), special_ids(load_tokenizer(mixture[1])).pad
     gather, out = ThreadAllgather(2), [[], []]
 
     def process(rank, steps=7):
@@ -148,16 +164,15 @@ def test_agreed_shapes_pad_every_process_to_the_step_bucket_and_resume_exactly(t
     assert any(a[0]["input_ids"].shape != b[0]["input_ids"].shape for a, b in zip(*out))  # padding happened
 
 
-def test_padding_to_the_agreed_bucket_equals_collating_to_it(tmp_path_factory):
-    data, tok = gridworld_data(tmp_path_factory)
-    (pipeline,) = _local_pipelines(data, tok, 1)
+def test_padding_to_the_agreed_bucket_equals_collating_to_it(mixture):
+    (pipeline,) = _local_pipelines(mixture, 1)
     batch = next(iter(pipeline.dataset))  # its rows, un-padded, are collated again below
-    pad = special_ids(load_tokenizer(tok)).pad
+    pad = special_ids(load_tokenizer(mixture[1])).pad
     n = batch["attention_mask"].sum(1)
     samples = [{"input_ids": batch["input_ids"][r, :n[r]], "labels": batch["labels"][r, :n[r]],
-                "visual_index": batch["visual_index"][r, :n[r]],
-                "frames": batch["frames"][r, batch["frame_mask"][r]], "sample_id": batch["sample_ids"][r]}
-               for r in range(len(n))]
+                "visual_index": batch["visual_index"][r, :n[r]], "frames": batch["frames"][r, batch["frame_mask"][r]],
+                "frame_roles": batch["frame_roles"][r, batch["frame_mask"][r]], "sample_id": batch["sample_ids"][r],
+                "source": batch["source"][r]} for r in range(len(n))]
     size, slots = batch["frames"].shape[2], batch["frames"].shape[1]
     small = windows.collate(samples, [232, 256], slots, size, pad)
     big = windows.collate(samples, [512], slots, size, pad)
@@ -183,6 +198,24 @@ def test_both_processes_compute_the_same_losses_on_their_own_rows(runs):
         assert a["loss"] == b["loss"], step  # one global computation
         assert a["shapes"] == b["shapes"], step  # the agreed bucket
         assert not {tuple(r) for r in a["sample_ids"]} & {tuple(r) for r in b["sample_ids"]}, step
+
+
+def test_per_source_metrics_add_up_to_the_step_and_every_source_trains(runs):
+    """Tolerance: relative 1e-5 (float32 sums of the same per-row losses in another order)."""
+    from streamvln_jax.train.monitor import read_metrics
+
+    records = read_metrics(runs["root"] / "two" / "metrics.jsonl")
+    names = ("nav", "video_qa", "scanqa", "mmc4")
+    for r in records:
+        present = [n for n in names if f"loss/{n}" in r]
+        assert sum(r[f"samples/{n}"] for n in present) == 4 and sum(r[f"tokens/{n}"] for n in present) == r["tokens"]
+        weights = [r[f"supervised_tokens/{n}"] for n in present]
+        mean = sum(r[f"loss/{n}"] * w for n, w in zip(present, weights)) / sum(weights)
+        assert mean == pytest.approx(r["loss"], rel=1e-5), r["step"]
+    assert {n for r in records for n in names if f"loss/{n}" in r} == set(names)
+    assert all(records[-1][f"skipped/{n}"] == 0 for n in ("nav", "scanqa"))  # this process's replaced items
+    one = read_metrics(runs["root"] / "one" / "metrics.jsonl")[-1]  # the one process draws every corrupt file
+    assert one["skipped/video_qa"] >= 1 and one["skipped/mmc4"] >= 1 and one["skipped/nav"] == 0
 
 
 def test_checkpoints_are_written_with_one_data_state_per_process(runs):

@@ -337,8 +337,10 @@ def make_train_pipeline(
     skips = SkipCounter(max_consecutive=2 * per_shard, source_names=names)
     pad = special_ids(tokenizer).pad
     # random_map before the shard: a sample's rng is keyed by its global index, whatever the process count.
-    # Task-grouped: a bad item is replaced by another of its source, so a step never mixes sources.
-    substitutes = 8 if config.mixture.order == "task_grouped" else 0
+    # In a mixture a bad item is replaced by another of its source: a task-grouped step never mixes sources, and a
+    # global batch is the same set of samples on 1 or N processes even with bad data. (The navigation-only
+    # pipeline drops them.)
+    substitutes = 8 if config.mixture.sources else 0
     ds = ds.random_map(mixture.MixtureBuilder(mixed, substitutes), seed=seed)[shard_index::shard_count]
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(1, min(4, 2 * batch_size)), prefetch_buffer_size=2 * batch_size))
     if config.data.num_workers > 0:

@@ -64,8 +64,9 @@ def _data_source(args, config):
 
         return make, None, None, None
     folders = _folders(args, config)
-    if not folders:
-        raise UserError("no training data: pass --data DIR[,DIR...] or set data.folders (or use --synthetic)")
+    if not folders and not config.mixture.sources:
+        raise UserError("no training data: pass --data DIR[,DIR...], set data.folders or mixture.sources (or use "
+                        "--synthetic)")
     from streamvln_jax.data.pipeline import make_train_pipeline
 
     tokenizer = _tokenizer(args, config)
@@ -113,8 +114,14 @@ def plan(args: argparse.Namespace) -> list[str]:
         lines.append("data=(synthetic)")
     else:
         folders = _folders(args, config)
-        if not folders:
-            raise UserError("no training data: pass --data DIR[,DIR...] or set data.folders")
+        if not folders and not config.mixture.sources:
+            raise UserError("no training data: pass --data DIR[,DIR...], set data.folders or mixture.sources")
+        for source in config.mixture.sources:
+            for annotation in source.annotations:
+                if not os.path.exists(annotation.path):
+                    raise UserError(f"mixture source {source.name!r}: {os.path.abspath(annotation.path)} does not "
+                                    "exist (missing, or not mounted here)")
+                lines.append(f"data={source.name}:{source.kind}:{os.path.abspath(annotation.path)}")
         for folder in folders:
             if not os.path.isfile(os.path.join(folder, "annotations.json")):
                 raise UserError(f"data folder {os.path.abspath(folder)}: no annotations.json (missing, or not "
@@ -168,7 +175,9 @@ def run(args: argparse.Namespace) -> int:
     make_iterator, per_epoch, tokenizer, pipeline = _data_source(args, config)
     options = RunOptions(total_steps=schedule_steps(config, per_epoch), stop_after=args.stop_after,
                          peak_flops=args.peak_tflops * 1e12 if args.peak_tflops else None,
-                         progress=not args.no_progress, record_batches=args.record_batches)
+                         progress=not args.no_progress, record_batches=args.record_batches,
+                         skipped_by_source=pipeline and (lambda: {n: pipeline.windows_skipped.by_source[n]
+                                                                  for n in pipeline.source_names}))
     result = run_training(config, make_iterator, config.train.out_dir, options, tokenizer)
     if jax.process_index() == 0:
         last = result.losses.get(result.last_step)
@@ -176,8 +185,8 @@ def run(args: argparse.Namespace) -> int:
         loss = f", loss {last:.4f}" if last is not None else ""
         print(f"trained to step {result.last_step} of {options.total_steps}{resumed}{loss}; outputs in {result.out_dir}")
         if pipeline is not None:
-            skipped = dict(pipeline.episodes_skipped) | {f"window: {k}": v for k, v in
-                                                         pipeline.windows_skipped.counts.items()}
+            skipped = {f"{name}: {k}": v for name, c in pipeline.read_skipped.items() for k, v in c.items()}
+            skipped |= {f"sample: {k}": v for k, v in pipeline.windows_skipped.counts.items()}
             if skipped:
                 print(f"skipped: {skipped}")
     return 0

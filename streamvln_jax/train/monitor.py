@@ -71,6 +71,29 @@ def batch_flops(config: Config, host_batch: dict, vision_trains: bool = True) ->
     return step_flops(config, lengths, frames, vision_trains)
 
 
+# Per-source sums of a mixture step (train/step.py source_metrics), float [num_sources] each.
+SOURCE_SUMS = ("source_loss_sum", "source_weight", "source_tokens", "source_samples")
+
+
+def source_names(config: Config) -> tuple[str, ...]:
+    """The mixture's source names when it has several (batch["source"] indexes them); () otherwise."""
+    names = tuple(s.name for s in config.mixture.sources)
+    return names if len(names) > 1 else ()
+
+
+def per_source(names: tuple[str, ...], sums: dict) -> dict:
+    """loss/<name>, supervised_tokens/<name> (loss weights), tokens/<name>, samples/<name> of the sources present
+    in the step; the step's loss is the supervised-token-weighted mean of the sources' losses."""
+    out = {}
+    for k, name in enumerate(names):
+        if sums["source_samples"][k] > 0:
+            out[f"loss/{name}"] = float(sums["source_loss_sum"][k] / max(sums["source_weight"][k], 1.0))
+            out[f"supervised_tokens/{name}"] = float(sums["source_weight"][k])
+            out[f"tokens/{name}"] = float(sums["source_tokens"][k])
+            out[f"samples/{name}"] = float(sums["source_samples"][k])
+    return out
+
+
 class MetricsLogger:
     """tqdm bar + TensorBoard events + metrics.jsonl while training; a PNG loss curve at the end.
     Only the primary process writes (enabled=False elsewhere)."""
@@ -103,7 +126,7 @@ class MetricsLogger:
                 self.writer.add_scalar(f"train/{key}", value, step)
         self.bar.update(step - self.bar.n)
         if show:
-            keys = ("loss", "lr", "grad_norm", "tokens_per_s", "mfu")
+            keys = ("loss", "lr", "grad_norm", "tokens_per_s", "mfu", *(k for k in metrics if k.startswith("loss/")))
             self.bar.set_postfix({k: f"{metrics[k]:.4g}" for k in keys if isinstance(metrics.get(k), float)})
 
     def close(self) -> None:

@@ -84,11 +84,11 @@ def chunk_size(length: int, limit: int = LOGITS_CHUNK) -> int:
     return max(c for c in range(1, min(length, limit) + 1) if length % c == 0)
 
 
-def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
-                      chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()) -> jax.Array:
+def cross_entropy_rows(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
+                       chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()) -> jax.Array:
     """Summed float32 token CE over targets != IGNORE_INDEX (each weighted by `token_weights`), logits built one
     sequence chunk at a time and recomputed in the backward pass, so the [B, T, vocab] logits never exist at
-    once."""
+    once. float32 [B], one sum per row."""
     b, t, d = hidden.shape
     c = chunk_size(t, chunk)
     hidden_chunks = hidden.reshape(b, t // c, c, d).swapaxes(0, 1)
@@ -99,13 +99,18 @@ def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets
         logits = logits_from_hidden(cfg, params, h)  # float32
         picked = jnp.take_along_axis(logits, jnp.maximum(tgt, 0)[..., None], axis=-1)[..., 0]
         per_token = jax.nn.logsumexp(logits, axis=-1) - picked
-        return jnp.sum(token_weights(tgt, weighted_tokens) * per_token)
+        return jnp.sum(token_weights(tgt, weighted_tokens) * per_token, axis=-1)
 
     def body(total, xs):
         return total + chunk_loss(*xs), None
 
-    total, _ = jax.lax.scan(body, jnp.zeros((), jnp.float32), (hidden_chunks, target_chunks))
+    total, _ = jax.lax.scan(body, jnp.zeros((b,), jnp.float32), (hidden_chunks, target_chunks))
     return total
+
+
+def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
+                      chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()) -> jax.Array:
+    return jnp.sum(cross_entropy_rows(cfg, params, hidden, targets, chunk, weighted_tokens))
 
 
 def token_weights(targets: jax.Array, weighted_tokens: tuple = ()) -> jax.Array:
@@ -117,10 +122,28 @@ def token_weights(targets: jax.Array, weighted_tokens: tuple = ()) -> jax.Array:
     return weights
 
 
+def loss_rows(cfg: ModelConfig, params: dict, batch: dict, chunk: int = LOGITS_CHUNK,
+              constrain=_no_constraint, weighted_tokens: tuple = ()) -> jax.Array:
+    """The summed CE of every row, float32 [B]."""
+    hidden = forward_hidden(cfg, params, batch, constrain)
+    return cross_entropy_rows(cfg, params, hidden, shift_labels(batch["labels"]), chunk, weighted_tokens)
+
+
 def loss_sum(cfg: ModelConfig, params: dict, batch: dict, chunk: int = LOGITS_CHUNK,
              constrain=_no_constraint, weighted_tokens: tuple = ()) -> jax.Array:
-    hidden = forward_hidden(cfg, params, batch, constrain)
-    return cross_entropy_sum(cfg, params, hidden, shift_labels(batch["labels"]), chunk, weighted_tokens)
+    return jnp.sum(loss_rows(cfg, params, batch, chunk, constrain, weighted_tokens))
+
+
+def source_metrics(batch: dict, row_loss: jax.Array, weighted_tokens: tuple, num_sources: int) -> dict:
+    """float32 [num_sources] sums by batch["source"]: summed CE and loss weight (their ratio is the source's
+    loss), real tokens and rows."""
+    def by_source(x):
+        return jax.ops.segment_sum(x, batch["source"], num_segments=num_sources)
+
+    weights = jnp.sum(token_weights(shift_labels(batch["labels"]), weighted_tokens), axis=1)
+    return {"source_loss_sum": by_source(row_loss), "source_weight": by_source(weights),
+            "source_tokens": by_source(jnp.sum(batch["attention_mask"], axis=1).astype(jnp.float32)),
+            "source_samples": by_source(jnp.ones_like(row_loss))}
 
 
 def supervised_count(labels: jax.Array, weighted_tokens: tuple = ()) -> jax.Array:
@@ -149,9 +172,11 @@ def split_micro_batches(batch: dict, accum: int, mesh: Mesh | None) -> dict:
 
 
 def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: optax.GradientTransformation,
-               total_steps: int, mesh: Mesh | None = None, chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()):
+               total_steps: int, mesh: Mesh | None = None, chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = (),
+               num_sources: int = 1):
     """One update. weighted_tokens: (token id, loss weight) pairs (train.stop_loss_weight); the loss is the
-    weighted mean over the global batch's supervised tokens."""
+    weighted mean over the global batch's supervised tokens. num_sources > 1: the batch has "source" [B] and the
+    metrics add `source_metrics`."""
     cfg, tc = config.model, config.train
     trainable = opt_lib.trainable_parts(tc)
     frozen = {k: cast_tree(v, cfg.dtype) for k, v in state.params.items() if k not in trainable}
@@ -160,21 +185,23 @@ def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: opt
 
     def micro_loss(train_params, micro):
         params = {**cast_tree(train_params, cfg.dtype), **frozen}  # bf16 compute, float32 grads
-        return loss_sum(cfg, params, micro, chunk, constrain, weighted_tokens) / count
+        rows = loss_rows(cfg, params, micro, chunk, constrain, weighted_tokens)
+        return jnp.sum(rows) / count, rows
 
-    grad_fn = jax.value_and_grad(micro_loss)
+    grad_fn = jax.value_and_grad(micro_loss, has_aux=True)
     train_params = {k: state.params[k] for k in trainable}
     if tc.grad_accum == 1:
-        loss, grads = grad_fn(train_params, batch)
+        (loss, rows), grads = grad_fn(train_params, batch)
     else:
         def body(carry, micro):
             loss_acc, grad_acc = carry
-            loss_m, grads_m = grad_fn(train_params, micro)
-            return (loss_acc + loss_m, jax.tree.map(jnp.add, grad_acc, grads_m)), None
+            (loss_m, rows_m), grads_m = grad_fn(train_params, micro)
+            return (loss_acc + loss_m, jax.tree.map(jnp.add, grad_acc, grads_m)), rows_m
 
         zeros = jax.tree.map(jnp.zeros_like, train_params)
         micro = split_micro_batches(batch, tc.grad_accum, mesh)
-        (loss, grads), _ = jax.lax.scan(body, (jnp.zeros((), jnp.float32), zeros), micro)
+        (loss, grads), rows = jax.lax.scan(body, (jnp.zeros((), jnp.float32), zeros), micro)
+        rows = rows.swapaxes(0, 1).reshape(-1)  # [accum, B/accum] back to batch rows (split_micro_batches)
 
     full_grads = {k: grads[k] if k in trainable else jax.tree.map(jnp.zeros_like, v)
                   for k, v in state.params.items()}
@@ -184,6 +211,8 @@ def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: opt
     metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "lr": lrs["llm"], "lr_vision": lrs["vision"],
                "supervised_tokens": supervised_count(batch["labels"]),  # the plain count, whatever the weights
                "tokens": jnp.sum(batch["attention_mask"]).astype(jnp.float32)}
+    if num_sources > 1:
+        metrics |= source_metrics(batch, rows, weighted_tokens, num_sources)
     return TrainState(state.step + 1, params, opt_state), metrics
 
 
@@ -227,8 +256,13 @@ def abstract_state(config: Config, optimizer: optax.GradientTransformation, shar
     return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), shapes, shardings)
 
 
-def batch_shardings(mesh: Mesh) -> dict:
-    return {k: shd.batch_sharding(mesh, nd) for k, nd in BATCH_KEYS.items()}
+def batch_keys(num_sources: int = 1) -> dict:
+    """BATCH_KEYS, with "source" [B] for a mixture of several sources."""
+    return {**BATCH_KEYS, "source": 1} if num_sources > 1 else BATCH_KEYS
+
+
+def batch_shardings(mesh: Mesh, num_sources: int = 1) -> dict:
+    return {k: shd.batch_sharding(mesh, nd) for k, nd in batch_keys(num_sources).items()}
 
 
 def check_batch_size(config: Config, mesh: Mesh) -> None:
@@ -240,13 +274,14 @@ def check_batch_size(config: Config, mesh: Mesh) -> None:
 
 
 def make_train_step(config: Config, mesh: Mesh, optimizer: optax.GradientTransformation, total_steps: int,
-                    shardings: TrainState | None = None, chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()):
+                    shardings: TrainState | None = None, chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = (),
+                    num_sources: int = 1):
     """jit(train_step) with explicit in/out shardings; the state argument is donated."""
     check_batch_size(config, mesh)
     shardings = shardings or state_shardings(config, mesh, optimizer)
     fn = functools.partial(train_step, config=config, optimizer=optimizer, total_steps=total_steps, mesh=mesh,
-                           chunk=chunk, weighted_tokens=tuple(weighted_tokens))
-    return jax.jit(fn, in_shardings=(shardings, batch_shardings(mesh)),
+                           chunk=chunk, weighted_tokens=tuple(weighted_tokens), num_sources=num_sources)
+    return jax.jit(fn, in_shardings=(shardings, batch_shardings(mesh, num_sources)),
                    out_shardings=(shardings, shd.replicated(mesh)), donate_argnums=0)
 
 
@@ -294,11 +329,12 @@ def place(tree: Any, shardings: Any) -> Any:
     return jax.tree.map(put, tree, shardings)
 
 
-def select_batch(batch: dict) -> dict:
+def select_batch(batch: dict, num_sources: int = 1) -> dict:
     """The keys the step consumes (a pipeline may add bookkeeping keys)."""
-    missing = sorted(set(BATCH_KEYS) - set(batch))
+    keys = batch_keys(num_sources)
+    missing = sorted(set(keys) - set(batch))
     if missing:
         from streamvln_jax.errors import UserError
 
-        raise UserError(f"batch: missing key(s) {missing}; expected {sorted(BATCH_KEYS)}")
-    return {k: batch[k] for k in BATCH_KEYS}
+        raise UserError(f"batch: missing key(s) {missing}; expected {sorted(keys)}")
+    return {k: batch[k] for k in keys}

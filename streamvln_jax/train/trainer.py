@@ -44,6 +44,7 @@ class RunOptions:
     progress: bool = True
     save_final: bool = True
     num_devices: int | None = None  # use only the first n devices (tests); None: all
+    skipped_by_source: Callable[[], dict] | None = None  # samples skipped so far, by source (the data pipeline)
 
 
 @dataclasses.dataclass
@@ -81,7 +82,10 @@ def _check_same_shapes(model_cfg, config: Config) -> None:
 
 def _step_metrics(config: Config, device_metrics: dict, host_batch: dict, seconds: float, devices: int,
                   peak: float | None, vision_trains: bool) -> dict:
-    m = {k: float(v) for k, v in jax.device_get(device_metrics).items()}
+    m = jax.device_get(device_metrics)
+    names = monitor.source_names(config)
+    sums = {k: m.pop(k) for k in monitor.SOURCE_SUMS} if names else {}
+    m = {k: float(v) for k, v in m.items()} | monitor.per_source(names, sums)
     flops = monitor.batch_flops(config, host_batch, vision_trains) * jax.process_count()
     m["step_time"] = seconds
     m["tokens_per_s"] = m["tokens"] / seconds if seconds > 0 else float("nan")
@@ -113,8 +117,10 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
     mesh = shd.make_mesh(config.mesh, devices)
     optimizer = opt_lib.make_optimizer(config.train, options.total_steps, config.model)
     shardings = step_lib.state_shardings(config, mesh, optimizer)
+    sources = monitor.source_names(config)
     step_fn = step_lib.make_train_step(config, mesh, optimizer, options.total_steps, shardings,
-                                       weighted_tokens=weighted_tokens(config, tokenizer))
+                                       weighted_tokens=weighted_tokens(config, tokenizer),
+                                       num_sources=max(1, len(sources)))
     if primary:
         out_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, out_dir / "config.yaml")
@@ -138,7 +144,7 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
     try:
         for step in range(start, stop):
             host_batch = next(iterator)
-            batch = shd.global_batch(mesh, step_lib.select_batch(host_batch))
+            batch = shd.global_batch(mesh, step_lib.select_batch(host_batch, max(1, len(sources))))
             began = time.perf_counter()
             state, device_metrics = step_fn(state, batch)
             if pending is not None:
@@ -162,6 +168,8 @@ def _finish_step(config, logger, pending, mesh, peak, vision_trains, options) ->
     jax.block_until_ready(device_metrics)
     metrics = _step_metrics(config, device_metrics, host_batch, time.perf_counter() - began, mesh.devices.size,
                             peak, vision_trains)
+    if options.skipped_by_source is not None:
+        metrics |= {f"skipped/{name}": float(n) for name, n in options.skipped_by_source().items()}
     show = step % max(1, config.train.log_every) == 0
     if options.record_batches:
         from streamvln_jax.train.synthetic import fingerprint
@@ -182,8 +190,9 @@ def _record_process_batch(out_dir: Path, step: int, metrics: dict, host_batch: d
 
     record = {"step": step, "loss": metrics["loss"], "batch": metrics["batch"],
               "shapes": {k: list(np.shape(v)) for k, v in host_batch.items()}}
-    if "sample_ids" in host_batch:
-        record["sample_ids"] = [list(map(int, row)) for row in host_batch["sample_ids"]]
+    if "sample_ids" in host_batch:  # with the source index first when the pipeline gives one
+        sources = host_batch.get("source", [])
+        record["sample_ids"] = [[int(k) for k in (*sources[r:r + 1], *row)] for r, row in enumerate(host_batch["sample_ids"])]
     path = out_dir / "batches" / f"process-{jax.process_index()}.jsonl"
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a") as f:
