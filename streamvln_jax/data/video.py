@@ -2,7 +2,9 @@
 
 `decode_uniform` samples frames uniformly as the official loader does (indices linspace(0, N-1, n) truncated to
 integers, times index / fps, duration N / fps) and converts only those frames, straight from the decoder's YUV to
-RGB at the model's square size with FFmpeg's bicubic scaler: no full-size RGB frame is ever made.
+RGB at the model's square size with FFmpeg's bicubic scaler: no full-size RGB frame is ever made. Between two
+sampled frames the decoder skips the frames no other frame references (B-frames): the sampled frames are decoded
+bit for bit as in a full decode.
 `decode_uniform_full` is the official order of work (every sampled frame to a full-size RGB array, then a PIL
 bicubic resize), kept as the reference the fast path is measured and tested against (tools/bench_data.py).
 """
@@ -23,17 +25,48 @@ class Clip(NamedTuple):
     duration: float  # seconds (frame count / average frame rate)
 
 
+SKIP_MARGIN = 8  # frames: more than the usual reordering delay (B-frames); a frame lost anyway means a re-decode
+
+
 def uniform_indices(total: int, count: int) -> np.ndarray:
     return np.linspace(0, total - 1, count).astype(np.int64)
 
 
-def _decode(path: str, count: int, convert) -> Clip:
+def _frames(container, stream, needed: set, skip_ahead: bool):
+    """(display index, frame) of the decoded frames up to the last needed one. With `skip_ahead` the decoder skips
+    non-reference frames (no other frame depends on them) while the next needed frame is more than SKIP_MARGIN
+    frames ahead; indices then come from the timestamps (constant frame rate)."""
+    todo = sorted(needed)
+    rate = stream.average_rate
+    first = None
+    k = -1
+    for frame in container.decode(stream):
+        if skip_ahead and frame.pts is not None:
+            first = frame.pts if first is None else first
+            k = int(round(float((frame.pts - first) * stream.time_base * rate)))
+        else:
+            k += 1
+        if todo and todo[0] < k:  # a needed frame was skipped or its pts is off the grid
+            raise _Missed
+        yield k, frame
+        if todo and todo[0] == k:
+            todo.pop(0)
+        if not todo:
+            return
+        if skip_ahead:
+            stream.codec_context.skip_frame = "NONREF" if todo[0] - k > SKIP_MARGIN else "DEFAULT"
+
+
+class _Missed(Exception):
+    """Skipping ahead lost a needed frame (long reordering, variable frame rate): decode again without it."""
+
+
+def _decode(path: str, count: int, convert, skip_ahead: bool = True) -> Clip:
     import av
 
     try:
         with av.open(path) as container:
             stream = container.streams.video[0]
-            stream.thread_type = "AUTO"
             fps = float(stream.average_rate or 0) or 30.0
             total = stream.frames
             if total <= 0:  # no count in the header: one counting pass
@@ -42,13 +75,12 @@ def _decode(path: str, count: int, convert) -> Clip:
             if total <= 0:
                 raise BadEpisode("unreadable video", f"video {path} holds no frames")
             wanted = uniform_indices(total, count)
-            needed, last = set(wanted.tolist()), int(wanted[-1])
-            out: dict[int, np.ndarray] = {}
-            for k, frame in enumerate(container.decode(stream)):
-                if k in needed:
-                    out[k] = convert(frame)
-                if k >= last:
-                    break
+            needed = set(wanted.tolist())
+            # frame threading would apply a skip_frame change late, on frames already in flight
+            stream.thread_type = "SLICE" if skip_ahead else "AUTO"
+            out = {k: convert(frame) for k, frame in _frames(container, stream, needed, skip_ahead) if k in needed}
+    except _Missed:
+        return _decode(path, count, convert, skip_ahead=False)
     except BadEpisode:
         raise
     except (av.FFmpegError, OSError, IndexError, ValueError) as e:

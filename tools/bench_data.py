@@ -1,0 +1,199 @@
+"""Input-pipeline throughput per source at 7B shapes: samples/s on one CPU core, ours against the official order of
+work, measured alternately in the same run.
+
+    python tools/bench_data.py [--rounds 5] [--out bench_data.json]
+
+Media are written first (a temporary folder): a navigation episode of 640x480 JPEGs (a 16-frame window: 8 memory
++ 8 turn frames), a 20 s 640x480 30 fps H.264 mp4 (32 frames sampled), a ScanNet-style scene of 320 640x480
+JPEGs (every 10th, 32 kept) and an MMC4 document with 6 1024x768 JPEGs. The frames are smooth random fields with
+fine noise, so that JPEG and H.264 work as on camera images.
+
+    ours       the pipeline's own builders (data/pipeline.WindowBuilder, data/sources.ConversationSource): uint8
+               frames (normalised on the device), video frames converted only when sampled and scaled straight
+               from YUV by FFmpeg, JPEGs decoded at a reduced DCT scale when still >= 384 px
+    official   every frame decoded to full-size RGB (every video frame decoded, the sampled ones converted), then
+               transformers' SigLIP image processor (PIL bicubic resize, rescale, normalise, float32), as the
+               official loaders call it; the same tokenisation as ours
+
+The process is pinned to one core (os.sched_setaffinity), so the figures are per core. Prints a table and writes
+JSON; docs/training.md, "Co-training" turns it into host cores per 7B step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+from PIL import Image
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from streamvln_jax.config import AnnotationConfig, SourceConfig, load_config  # noqa: E402
+from streamvln_jax.data import pipeline, sources, trajectories, video  # noqa: E402
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+QWEN2 = os.path.join(ROOT, "..", "shared", "real", "qwen2_tokenizer")
+
+
+def camera_like(rng, height: int, width: int) -> np.ndarray:
+    """A smooth random colour field plus fine noise, uint8 [H, W, 3]."""
+    coarse = rng.integers(0, 256, (height // 32 + 2, width // 32 + 2, 3)).astype(np.uint8)
+    smooth = np.asarray(Image.fromarray(coarse).resize((width, height), Image.BICUBIC), np.int16)
+    return np.clip(smooth + rng.integers(-12, 13, smooth.shape), 0, 255).astype(np.uint8)
+
+
+def write_media(root: str, rng) -> dict:
+    nav = os.path.join(root, "nav")
+    actions = [-1] + [1, 1, 2, 1] * 16  # 65 frames: the window at start 32 has 8 memory + 8 turn frames
+    frames = [camera_like(rng, 480, 640) for _ in range(len(actions))]
+    records = [trajectories.write_episode(nav, 0, "images/bench_R2R_000000", frames, actions, ["Walk to the door."])]
+    trajectories.write_annotations(nav, records)
+
+    media = os.path.join(root, "video")
+    os.makedirs(os.path.join(media, "src"), exist_ok=True)
+    base = camera_like(rng, 480 + 300, 640 + 300)
+    video.write_mp4(os.path.join(media, "src", "clip.mp4"),
+                    [base[k // 2: k // 2 + 480, k // 3: k // 3 + 640] for k in range(600)], fps=30)
+    qa = os.path.join(root, "qa.json")
+    turns = [{"from": "human", "value": "<image>\nWhat happens in the video?"},
+             {"from": "gpt", "value": "A person walks through a kitchen and opens the fridge."}]
+    with open(qa, "w") as f:
+        json.dump([{"id": 0, "data_source": "src", "video": "clip.mp4", "conversations": turns}], f)
+
+    scene = os.path.join(root, "scannet", "scannet", "scene0000_00")
+    os.makedirs(scene)
+    for k in range(320):
+        Image.fromarray(camera_like(rng, 480, 640)).save(os.path.join(scene, f"{k}.jpg"), quality=90)
+    scan = os.path.join(root, "scanqa.json")
+    with open(scan, "w") as f:
+        json.dump([{"id": 0, "video": "scannet/scene0000_00", "metadata": {},
+                    "conversations": [{"from": "human", "value": "<video>\nWhat is left of the sofa?"},
+                                      {"from": "gpt", "value": "a lamp"}]}], f)
+
+    images = os.path.join(root, "mmc4")
+    os.makedirs(images)
+    for k in range(6):
+        Image.fromarray(camera_like(rng, 768, 1024)).save(os.path.join(images, f"{k}.jpg"), quality=90)
+    doc = os.path.join(root, "docs_shard_0_v3.jsonl")
+    with open(doc, "w") as f:
+        f.write(json.dumps({"url": "u", "text_list": [f"Sentence {j}. " * 8 for j in range(12)],
+                            "image_info": [{"image_name": f"{k}.jpg", "matched_text_index": 2 * k} for k in range(6)],
+                            "similarity_matrix": []}) + "\n")
+    return {"nav": nav, "qa": (qa, media), "scanqa": (scan, os.path.join(root, "scannet")), "mmc4": (doc, images)}
+
+
+def official_frames(processor, images) -> np.ndarray:
+    return processor(images=images, return_tensors="np")["pixel_values"]
+
+
+def official_video(processor, path: str, count: int) -> np.ndarray:
+    """Every frame decoded (decord's get_batch decodes up to the last sampled frame too), the sampled ones
+    converted to full-size RGB, then the processor."""
+    import av
+
+    with av.open(path) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        wanted = set(video.uniform_indices(stream.frames, count).tolist())
+        frames = [f.to_ndarray(format="rgb24") for k, f in enumerate(container.decode(stream)) if k in wanted]
+    return official_frames(processor, [Image.fromarray(f) for f in frames])
+
+
+def builders(media: dict, tokenizer):
+    config = load_config(os.path.join(ROOT, "configs", "streamvln_7b.yaml"), ["data.augment=false",
+                                                                              "data.length_buckets=[8192]"])
+    nav = pipeline.navigation_source(config, tokenizer, "nav", [media["nav"]])
+    spec = next(s for s in nav.specs if s[2] == 32)  # 8 memory + 8 turn frames
+    out = {"nav": (lambda: nav(spec, np.random.default_rng(0)), nav)}
+    for name, kind in (("video_qa", "llava_video"), ("scanqa", "scanqa"), ("mmc4", "mmc4")):
+        path, root = media["qa" if name == "video_qa" else name]
+        src = pipeline.conversation_source(config, tokenizer, SourceConfig(
+            name=name, kind=kind, media=root, annotations=(AnnotationConfig(path=path),)), seed=0)
+        out[name] = (lambda src=src: src(src.specs[0], np.random.default_rng(0)), src)
+    return out
+
+
+def official(name: str, source, processor, tokenizer):
+    """The official order of work for the same sample: full-size decode + processor, then the same tokens."""
+    if name == "nav":
+        build = source.build
+        spec = next(s for s in source.specs if s[2] == 32)
+        episode = build.episodes[spec[0]]
+
+        def run():
+            _, plan = build.tokens(pipeline.windows.WindowSpec(*map(int, spec)), [0] * 8)
+            return official_frames(processor, [Image.open(episode.frame_paths[t]).convert("RGB") for t in plan.frames])
+        return run
+    item = source.items[0]
+
+    def run():
+        if name == "video_qa":
+            pixels = official_video(processor, item.path, item.num_frames)
+            turns = item.turns
+        else:
+            paths = item.frame_paths if name == "scanqa" else item.image_paths
+            pixels = official_frames(processor, [Image.open(p).convert("RGB") for p in paths])
+            turns = item.turns
+        sources.encode_conversation(tokenizer, turns, True)
+        return pixels
+    return run
+
+
+def timed(fn, n: int) -> float:
+    start = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return n / (time.perf_counter() - start)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--samples", type=int, default=3, help="samples per source and round")
+    parser.add_argument("--out", default="bench_data.json")
+    args = parser.parse_args()
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    from transformers import SiglipImageProcessorPil
+
+    from streamvln_jax.text.tokenizer import build_qwen2_tokenizer, build_tiny_tokenizer
+
+    processor = SiglipImageProcessorPil(size={"height": 384, "width": 384})
+    if os.path.isdir(QWEN2):
+        tokenizer = build_qwen2_tokenizer(os.path.join(QWEN2, "vocab.json"), os.path.join(QWEN2, "merges.txt"))
+    else:
+        tokenizer = build_tiny_tokenizer(["Walk to the door. What happens in the video?"], vocab_size=600)
+    with tempfile.TemporaryDirectory() as root:
+        media = write_media(root, np.random.default_rng(0))
+        ours = builders(media, tokenizer)
+        theirs = {name: official(name, src, processor, tokenizer) for name, (_, src) in ours.items()}
+        rates = {name: {"ours": [], "official": []} for name in ours}
+        for name, (fn, _) in ours.items():  # warm-up (imports, first decode)
+            sample = fn()
+            assert sources.SKIPPED not in sample, sample
+            theirs[name]()
+            rates[name]["frames"] = int(len(sample["frames"]))
+            rates[name]["tokens"] = int(len(sample["input_ids"]))
+        for _ in range(args.rounds):
+            for name, (fn, _) in ours.items():
+                rates[name]["official"].append(timed(theirs[name], args.samples))
+                rates[name]["ours"].append(timed(fn, args.samples))
+    print("| source | frames | tokens | official samples/s/core | ours samples/s/core | ratio |")
+    print("|---|---|---|---|---|---|")
+    result = {}
+    for name, r in rates.items():
+        o, t = float(np.median(r["official"])), float(np.median(r["ours"]))
+        ratio = float(np.median(np.asarray(r["ours"]) / np.asarray(r["official"])))
+        result[name] = {"frames": r["frames"], "tokens": r["tokens"], "official": o, "ours": t, "ratio": ratio}
+        print(f"| {name} | {r['frames']} | {r['tokens']} | {o:.2f} | {t:.2f} | {ratio:.2f}x |")
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
