@@ -8,11 +8,10 @@ import os
 
 import numpy as np
 import pytest
-from cotrain_helpers import QA_FRAMES, VIDEO_FRAMES, mixture_overrides, write_mmc4, write_scanqa, write_video_qa
+from cotrain_helpers import QA_FRAMES, VIDEO_FRAMES, mixture_overrides
 from data_helpers import tiny_config, tiny_tokenizer, write_dataset
 
 from streamvln_jax.config import AnnotationConfig, SourceConfig
-from streamvln_jax.data import image as image_ops
 from streamvln_jax.data import pipeline, selection, sources, video, windows
 from streamvln_jax.errors import UserError
 from streamvln_jax.text.dialogue import IGNORE_INDEX, IMAGE_PLACEHOLDER
@@ -29,9 +28,12 @@ def files(tmp_path_factory):
 
 
 def _source(files, kind, **fields):
+    """One source of the fixture's files (as cotrain_helpers wrote them)."""
     root = files[0]
-    paths = {"llava_video": write_video_qa, "scanqa": write_scanqa, "mmc4": write_mmc4}
-    path, media = paths[kind](os.path.join(root, f"again_{kind}"))
+    path, media = {"llava_video": ("0_30_s_academic_oe_v0_1_qa_processed.json", "LLaVA-Video-178K"),
+                   "scanqa": ("ScanNet/scanqa_annotations.json", "ScanNet"),
+                   "mmc4": ("MMC4-core", "MMC4-core/images")}[kind]
+    path, media = os.path.join(root, path), os.path.join(root, media)
     cfg = SourceConfig(name=kind, kind=kind, media=media, num_frames=QA_FRAMES,
                        annotations=(AnnotationConfig(path=path, **fields),))
     return pipeline.conversation_source(tiny_config(), tiny_tokenizer(), cfg, seed=0)
@@ -127,8 +129,9 @@ def test_bad_data_is_counted_per_source_named_once_and_an_empty_source_is_an_err
         for _ in range(3 * pipe.batches_per_epoch):
             seen.update(pipe.source_names[k] for k in next(it)["source"])
     assert set(seen) == {"nav", "video_qa", "scanqa", "mmc4"}
-    assert pipe.windows_skipped.by_source == {"video_qa": pytest.approx(pipe.windows_skipped.counts["unreadable video"]),
-                                              "mmc4": pipe.windows_skipped.counts["unreadable image"]}
+    counts = pipe.windows_skipped.counts  # the corrupt video and the broken image, each replaced when drawn
+    assert counts["unreadable video"] > 0 and counts["unreadable image"] > 0
+    assert pipe.windows_skipped.by_source == {"video_qa": counts["unreadable video"], "mmc4": counts["unreadable image"]}
     assert sum("corrupt.mp4" in r.message for r in caplog.records) == 1  # named once however often it is drawn
     empty = os.path.join(root, "empty.json")
     with open(empty, "w") as f:
@@ -142,7 +145,7 @@ def _sources_of(pipe, batches):
     return collections.Counter(pipe.source_names[k] for b in batches for k in b["source"])
 
 
-def test_the_proportional_mixture_follows_the_sizes_or_the_weights(files):
+def test_the_proportional_mixture_follows_the_sizes(files):
     _, _, overrides = files
     pipe = pipeline.make_train_pipeline(tiny_config(*overrides), tiny_tokenizer(), [], 4, 0, 0, 1)
     it = iter(pipe.dataset)

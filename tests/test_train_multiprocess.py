@@ -214,7 +214,7 @@ def test_per_source_metrics_add_up_to_the_step_and_every_source_trains(runs):
         assert mean == pytest.approx(r["loss"], rel=1e-5), r["step"]
     assert {n for r in records for n in names if f"loss/{n}" in r} == set(names)
     assert all(records[-1][f"skipped/{n}"] == 0 for n in ("nav", "scanqa"))  # this process's replaced items
-    one = read_metrics(runs["root"] / "one" / "metrics.jsonl")[-1]  # the one process draws every corrupt file
+    one = read_metrics(runs["root"] / "one" / "metrics.jsonl")[-1]  # one process meets both corrupt files by step 4
     assert one["skipped/video_qa"] >= 1 and one["skipped/mmc4"] >= 1 and one["skipped/nav"] == 0
 
 
@@ -275,3 +275,14 @@ def test_agreed_shapes_refuse_what_padding_cannot_fix():
         next(AgreedShapes(_ListIterator([mine] * 4), 0, allgather=elsewhere((3, 8))))
     padded = next(AgreedShapes(_ListIterator([mine] * 4), 7, allgather=elsewhere((2, 16))))
     assert padded["input_ids"].shape == (2, 16) and (padded["input_ids"][:, 8:] == 7).all()
+
+
+def test_per_row_losses_of_accumulated_micro_batches_return_to_batch_order():
+    """The step's per-row losses (per-source metrics) come back from the accumulation scan as [accum, B/accum];
+    the step undoes split_micro_batches with swapaxes + reshape."""
+    from streamvln_jax.train.step import split_micro_batches
+
+    rows = np.arange(12)
+    micro = np.asarray(split_micro_batches({"r": rows}, 3, None)["r"])  # micro-batch a = rows a, a+3, ...
+    assert micro[1].tolist() == [1, 4, 7, 10]
+    np.testing.assert_array_equal(micro.swapaxes(0, 1).reshape(-1), rows)

@@ -12,9 +12,10 @@ Batching: every batch is padded to the smallest length bucket that fits its long
 frame-slot count of the sources that fits its most frames (no grouping by bucket). Grouping would need a
 stateful, buffered stage that makes resume and worker elasticity harder, and StreamVLN windows span a narrow
 range (window 0 has no memory, the others ~1.6k tokens more), so few shapes are compiled and the padding cost is
-small; a task-grouped mixture puts one source's samples in each step, so its steps pad to that source's sizes. Everything up to the batch is a pure
-function of the element index, so the iterator state (grain's get_state/set_state, saved with orbax through
-grain.checkpoint.CheckpointSave) resumes exactly the batches an uninterrupted run would have seen.
+small; a task-grouped mixture puts one source's samples in each step, so its steps pad to that source's sizes.
+Everything up to the batch is a pure function of the element index, so the iterator state (grain's
+get_state/set_state, saved with orbax through grain.checkpoint.CheckpointSave) resumes exactly the batches an
+uninterrupted run would have seen.
 
 Several processes: the stream is endless (.repeat()), every process draws one batch per step and has the same
 number of batches per epoch (len // shard_count // batch_size), so no process runs out early and there is no
@@ -231,7 +232,8 @@ def navigation_source(config, tokenizer, name: str, folders: Sequence[str], anno
     too_short = sum(len(e.actions) < windows.MIN_RAW_ACTIONS for e in episodes)
     if too_short:  # docs/streamvln_facts.md, "Training windows": skipped as upstream does, counted but not an error
         skipped[f"fewer than {windows.MIN_RAW_ACTIONS} actions"] += too_short
-    sources.finish_reading(name, "trajectories", len(specs), collections.Counter() if specs else skipped)
+    if not specs:
+        raise UserError(f"mixture source {name!r} (trajectories): no windows in {list(folders)} (skipped: {dict(skipped)})")
     builder = WindowBuilder(
         episodes=episodes,
         tokenizer=tokenizer,

@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image
 
 from streamvln_jax.data import image as image_ops
-from streamvln_jax.data import selection, trajectories, video, windows
+from streamvln_jax.data import trajectories, video, windows
 from streamvln_jax.data.trajectories import BadEpisode
 from streamvln_jax.errors import UserError
 from streamvln_jax.text import dialogue
@@ -41,7 +41,6 @@ from streamvln_jax.text.tokenizer import IMAGE_TOKEN, MEMORY_TOKEN, special_ids
 
 log = logging.getLogger(__name__)
 
-KINDS = ("trajectories", "llava_video", "scanqa", "mmc4")
 SKIPPED = "skipped"  # key of the marker a builder returns for a sample it could not build
 IMAGE = IMAGE_TOKEN
 VIDEO = "<video>"
