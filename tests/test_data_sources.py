@@ -8,6 +8,7 @@ import os
 
 import numpy as np
 import pytest
+from PIL import Image
 from cotrain_helpers import QA_FRAMES, VIDEO_FRAMES, mixture_overrides
 from data_helpers import tiny_config, tiny_tokenizer, write_dataset
 
@@ -82,6 +83,18 @@ def test_scene_frames_keep_every_tenth_jpg_then_a_fixed_stride_and_image_reads_a
         assert len(set(sample["visual_index"][sample["visual_index"] >= 0] // TPF)) == QA_FRAMES
     few = sources.scene_frames(os.path.dirname(src.items[0].frame_paths[0]), 16)  # 10 kept < 16: repeated
     assert [int(os.path.basename(p)[:-4]) for p in few] == [10 * (k * 10 // 16) for k in range(16)]
+
+
+def test_scene_jpgs_through_ffmpeg_stay_within_two_levels_of_pil_bicubic(tmp_path):
+    """FFmpeg's bicubic scaler from the JPEG's YUV against PIL's decode + bicubic (image.preprocess_rgb) on a
+    textured 640x480 JPEG: mean absolute difference below 2.5 levels (measured 1.99)."""
+    rng = np.random.default_rng(0)
+    coarse = rng.integers(0, 256, (17, 22, 3)).astype(np.uint8)
+    smooth = np.asarray(Image.fromarray(coarse).resize((640, 480), Image.BICUBIC), np.int16)
+    Image.fromarray(np.clip(smooth + rng.integers(-12, 13, smooth.shape), 0, 255).astype(np.uint8)).save(
+        tmp_path / "0.jpg", quality=90)
+    ours, pil = video.decode_image(str(tmp_path / "0.jpg"), 384), sources.load_image(str(tmp_path / "0.jpg"), 384)
+    assert ours.shape == pil.shape == (384, 384, 3) and np.abs(ours.astype(int) - pil).mean() < 2.5
 
 
 def test_mmc4_documents_order_images_by_sentence_and_supervise_the_text_after_each(files):

@@ -37,7 +37,9 @@ from streamvln_jax.config import AnnotationConfig, SourceConfig, load_config  # 
 from streamvln_jax.data import pipeline, sources, trajectories, video  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-QWEN2 = os.path.join(ROOT, "..", "shared", "real", "qwen2_tokenizer")
+# ../shared/real next to the repository (a worktree one level deeper sees it at ../../shared)
+QWEN2 = next((p for p in (os.path.join(ROOT, *up, "shared", "real", "qwen2_tokenizer") for up in ([".."], ["..", ".."]))
+              if os.path.isdir(p)), None)
 
 
 def camera_like(rng, height: int, width: int) -> np.ndarray:
@@ -163,9 +165,10 @@ def main() -> int:
     from streamvln_jax.text.tokenizer import build_qwen2_tokenizer, build_tiny_tokenizer
 
     processor = SiglipImageProcessorPil(size={"height": 384, "width": 384})
-    if os.path.isdir(QWEN2):
+    if QWEN2:
         tokenizer = build_qwen2_tokenizer(os.path.join(QWEN2, "vocab.json"), os.path.join(QWEN2, "merges.txt"))
     else:
+        print("../shared/real/qwen2_tokenizer not found: a tiny tokenizer (shorter token counts)")
         tokenizer = build_tiny_tokenizer(["Walk to the door. What happens in the video?"], vocab_size=600)
     with tempfile.TemporaryDirectory() as root:
         media = write_media(root, np.random.default_rng(0))

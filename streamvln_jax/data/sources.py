@@ -142,7 +142,7 @@ class SceneQAItem:
     turns: tuple[tuple[str, str], ...]
 
     def load(self, size):
-        frames = np.stack([load_image(p, size) for p in self.frame_paths])
+        frames = np.stack([video.decode_image(p, size) for p in self.frame_paths])  # like the video QA frames
         marker = IMAGE * len(self.frame_paths)
         turns = tuple((role, text.replace(VIDEO, IMAGE).replace(IMAGE, marker) if role == "user" else text)
                       for role, text in self.turns)
