@@ -110,7 +110,8 @@ def run(args) -> int:
     loss_png = os.path.join(paths["train"], "loss.png")
     elapsed = time.perf_counter() - began
     peak_rss = _peak_rss_mib()
-    report = {"rows": rows, "stage_seconds": stage_times, "cotrain": bool(qa_dir), "rounds": list(size["rounds"]), "beta": size["beta"],
+    report = {"rows": rows, "stage_seconds": stage_times, "cotrain": bool(qa_dir), "rounds": list(size["rounds"]),
+              "beta": size["beta"],
               "noise": size["noise"], "continue_lr": size["continue_lr"],
               "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
               "video": video, "loss_plot": loss_png, "size": args.size, "train_episodes": len(train_eps),

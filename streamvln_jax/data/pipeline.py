@@ -147,7 +147,8 @@ class SkipCounter:
         self._count(source, sample)
         self._consecutive += 1
         if self._consecutive >= self._max_consecutive:
-            raise UserError(f"every sample of an epoch was skipped ({dict(self.counts)}); last: {sample['name']}: {sample['detail']}")
+            raise UserError(f"every sample of an epoch was skipped ({dict(self.counts)}); last: {sample['name']}: "
+                            f"{sample['detail']}")
         return False
 
     def _count(self, source: str, marker: dict) -> None:
@@ -228,12 +229,14 @@ def navigation_source(config, tokenizer, name: str, folders: Sequence[str], anno
             a = annotations[k]
             chosen = selection.select(chosen, a.selection, seed, f"{name}:{folder}", a.subset, key=lambda e: e.video)
         episodes += chosen
-    specs = windows.window_specs([e.actions for e in episodes], [len(e.instructions) for e in episodes], geometry.num_frames)
+    specs = windows.window_specs([e.actions for e in episodes], [len(e.instructions) for e in episodes],
+                                 geometry.num_frames)
     too_short = sum(len(e.actions) < windows.MIN_RAW_ACTIONS for e in episodes)
     if too_short:  # docs/streamvln_facts.md, "Training windows": skipped as upstream does, counted but not an error
         skipped[f"fewer than {windows.MIN_RAW_ACTIONS} actions"] += too_short
     if not specs:
-        raise UserError(f"mixture source {name!r} (trajectories): no windows in {list(folders)} (skipped: {dict(skipped)})")
+        raise UserError(f"mixture source {name!r} (trajectories): no windows in {list(folders)} "
+                        f"(skipped: {dict(skipped)})")
     builder = WindowBuilder(
         episodes=episodes,
         tokenizer=tokenizer,
@@ -334,7 +337,8 @@ def make_train_pipeline(
         total = sum(len(s.specs) for s in mixed)
     per_shard = total // shard_count
     if per_shard < batch_size:
-        raise UserError(f"{list(names)}: {total} samples over {shard_count} shard(s) cannot fill one batch of {batch_size}")
+        raise UserError(f"{list(names)}: {total} samples over {shard_count} shard(s) cannot fill one batch of "
+                        f"{batch_size}")
     # 2 epochs of consecutive skips contain one whole epoch: no sample of this shard can be built.
     skips = SkipCounter(max_consecutive=2 * per_shard, source_names=names)
     pad = special_ids(tokenizer).pad
@@ -352,7 +356,8 @@ def make_train_pipeline(
         batch_size,
         drop_remainder=True,
         batch_fn=functools.partial(
-            windows.collate, buckets=token_buckets(config), max_frames=frame_slots, image_size=geometry.image_size, pad_id=pad
+            windows.collate, buckets=token_buckets(config), max_frames=frame_slots, image_size=geometry.image_size,
+            pad_id=pad,
         ),
     )
     read_skipped = {s.name: s.read_skipped for s in mixed}

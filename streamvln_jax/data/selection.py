@@ -41,7 +41,8 @@ def selection_count(spec: str, total: int, where: str) -> int:
             return min(total, math.ceil(percent * total / 100))
         count = int(number)
     except ValueError:
-        raise UserError(f"{where}: selection {spec!r}: N must be a positive count or a percentage in (0, 100]") from None
+        raise UserError(f"{where}: selection {spec!r}: N must be a positive count or a percentage in (0, 100]") \
+            from None
     if count <= 0:
         raise UserError(f"{where}: selection {spec!r}: N must be positive")
     return min(total, count)

@@ -40,7 +40,8 @@ QUESTIONS = {
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trajectories", required=True, help="a trajectory folder written by collect (with depth)")
-    parser.add_argument("--scenes", required=True, help="the scenes folder of its episodes (make-episodes --out)/scenes")
+    parser.add_argument("--scenes", required=True,
+                        help="the scenes folder of its episodes: <make-episodes --out>/scenes")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--clip-steps", type=int, default=32, help="frames per clip (default 32)")
     parser.add_argument("--hfov", type=float, default=79.0, help="horizontal field of view in degrees (sim.hfov)")

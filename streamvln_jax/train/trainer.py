@@ -192,7 +192,8 @@ def _record_process_batch(out_dir: Path, step: int, metrics: dict, host_batch: d
               "shapes": {k: list(np.shape(v)) for k, v in host_batch.items()}}
     if "sample_ids" in host_batch:  # with the source index first when the pipeline gives one
         sources = host_batch.get("source", [])
-        record["sample_ids"] = [[int(k) for k in (*sources[r:r + 1], *row)] for r, row in enumerate(host_batch["sample_ids"])]
+        record["sample_ids"] = [[int(k) for k in (*sources[r:r + 1], *row)]
+                                for r, row in enumerate(host_batch["sample_ids"])]
     path = out_dir / "batches" / f"process-{jax.process_index()}.jsonl"
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a") as f:
