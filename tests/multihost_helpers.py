@@ -21,7 +21,8 @@ from streamvln_jax.testing import ONE_LAYER
 STEPS = 4
 # Short windows (8 steps, 2 memory frames, 4 frame slots): 176-248 tokens on the collected data, so two buckets
 # split them. With data.seed=0 the two shards pick different buckets at steps 1-3 (see the first test) while every
-# global batch needs 256: one compiled step per run. A constant LR (no warm-up, min = peak). tensor=2 and fsdp=2
+# global batch of these windows needs 256: one compiled step per run (the mixture of tests/test_train_multiprocess.py
+# adds shorter samples, so its runs can compile a second one). A constant LR (no warm-up, min = peak). tensor=2 and fsdp=2
 # shard the params over both processes. One layer each: process 0's programs come from the session's compilation
 # cache, but JAX keys them by each process's view of the devices and writes the cache from process 0 only, so
 # process 1 compiles the step in every run while process 0 waits (7.3 s instead of 9.4 s with the 2 layers).
