@@ -68,8 +68,9 @@ def _data_source(args, config):
 
         return make, None, None, None
     folders = [f for f in config.data.folders if f]
-    if not folders:
-        raise UserError("no training data: pass --data DIR[,DIR...] or set data.folders (or use --synthetic)")
+    if not folders and not config.mixture.sources:
+        raise UserError("no training data: pass --data DIR[,DIR...], set data.folders or mixture.sources (or use "
+                        "--synthetic)")
     from streamvln_jax.data.pipeline import make_train_pipeline
 
     tokenizer = _tokenizer(args, config)
@@ -120,8 +121,14 @@ def plan(args: argparse.Namespace) -> list[str]:
         lines.append("data=(synthetic)")
     else:
         folders = [f for f in config.data.folders if f]
-        if not folders:
-            raise UserError("no training data: pass --data DIR[,DIR...] or set data.folders")
+        if not folders and not config.mixture.sources:
+            raise UserError("no training data: pass --data DIR[,DIR...], set data.folders or mixture.sources")
+        for source in config.mixture.sources:
+            for annotation in source.annotations:
+                if not os.path.exists(annotation.path):
+                    raise UserError(f"mixture source {source.name!r}: {os.path.abspath(annotation.path)} does not "
+                                    "exist (missing, or not mounted here)")
+                lines.append(f"data={source.name}:{source.kind}:{os.path.abspath(annotation.path)}")
         for folder in folders:
             if not os.path.isfile(os.path.join(folder, "annotations.json")):
                 raise UserError(f"data folder {os.path.abspath(folder)}: no annotations.json (missing, or not "
@@ -176,7 +183,9 @@ def run(args: argparse.Namespace) -> int:
     options = RunOptions(total_steps=schedule_steps(config, per_epoch), stop_after=args.stop_after,
                          peak_flops=args.peak_tflops * 1e12 if args.peak_tflops else None,
                          progress=not args.no_progress, record_batches=args.record_batches,
-                         allow_changes=tuple(k for item in args.allow_change for k in item.split(",") if k))
+                         allow_changes=tuple(k for item in args.allow_change for k in item.split(",") if k),
+                         skipped_by_source=pipeline and (lambda: {n: pipeline.windows_skipped.by_source[n]
+                                                                  for n in pipeline.source_names}))
     result = run_training(config, make_iterator, config.train.out_dir, options, tokenizer)
     if jax.process_index() == 0:
         last = result.losses.get(result.last_step)
@@ -184,8 +193,8 @@ def run(args: argparse.Namespace) -> int:
         loss = f", loss {last:.4f}" if last is not None else ""
         print(f"trained to step {result.last_step} of {options.total_steps}{resumed}{loss}; outputs in {result.out_dir}")
         if pipeline is not None:
-            skipped = dict(pipeline.episodes_skipped) | {f"window: {k}": v for k, v in
-                                                         pipeline.windows_skipped.counts.items()}
+            skipped = {f"{name}: {k}": v for name, c in pipeline.read_skipped.items() for k, v in c.items()}
+            skipped |= {f"sample: {k}": v for k, v in pipeline.windows_skipped.counts.items()}
             if skipped:
                 print(f"skipped: {skipped}")
     return 0
