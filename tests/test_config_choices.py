@@ -17,6 +17,7 @@ CHOICE_KEYS = {  # every field declared with config.choice, by section
     "model": {"dtype", "param_dtype", "remat"},
     "agent": {"prompt_style", "pruning", "depth_reduce"},
     "train": {"tunable_parts", "master_dtype"},
+    "mixture": {"order"},
 }
 
 

@@ -52,7 +52,8 @@ def test_training_and_inference_feed_the_tower_bit_identical_pixels(capture):
     frames.reshape(-1)[:256] = np.arange(256, dtype=np.uint8)  # every byte value appears
     params = random_params(CFG.model)
 
-    trained = tower_input(lambda: forward_hidden(CFG.model, params, {"frames": frames[None]}))
+    trained = tower_input(lambda: forward_hidden(  # two rows of one frame slot: one tower call
+        CFG.model, params, {"frames": frames[:, None], "frame_mask": np.ones((2, 1), bool)}))
 
     tokenizer = build_tiny_tokenizer(["go to the door"], vocab_size=CFG.model.llm.vocab_size)
     agent = StreamingAgent(CFG, params, tokenizer, batch_size=2)

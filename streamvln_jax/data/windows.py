@@ -199,5 +199,5 @@ def collate(samples: Sequence[dict], buckets: Sequence[int], max_frames: int | S
         batch["frame_mask"][row, :f] = True
         batch["frame_roles"][row, :f] = s["frame_roles"]
         batch["sample_ids"][row] = s["sample_id"]
-        batch["source"][row] = s["source"]
+        batch["source"][row] = s.get("source", 0)  # samples built outside a mixture are its only source
     return batch

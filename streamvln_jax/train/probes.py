@@ -73,6 +73,7 @@ def _choices(forward, params, samples: Sequence[dict], tokenizer, config, batch_
     from streamvln_jax.data.windows import collate
     from streamvln_jax.text.dialogue import IGNORE_INDEX
     from streamvln_jax.text.tokenizer import action_token_ids, special_ids
+    from streamvln_jax.train.step import select_batch
 
     action_ids = np.asarray(action_token_ids(tokenizer), np.int32)
     lookup = np.full(int(max(action_ids.max(), config.model.llm.vocab_size)) + 1, -1, np.int64)
@@ -84,8 +85,7 @@ def _choices(forward, params, samples: Sequence[dict], tokenizer, config, batch_
         chunk += [chunk[-1]] * (batch_size - real)  # one batch shape; the repeats are dropped below
         batch = collate(chunk, config.data.length_buckets, config.data.max_frames_per_sample,
                         config.model.vision.image_size, pad)
-        batch.pop("sample_ids")
-        ce, targets, choice = map(np.asarray, forward(params, {k: jnp.asarray(v) for k, v in batch.items()},
+        ce, targets, choice = map(np.asarray, forward(params, {k: jnp.asarray(v) for k, v in select_batch(batch).items()},
                                                       jnp.asarray(action_ids)))
         for row in range(real):
             label = np.where(targets[row] >= 0, lookup[np.maximum(targets[row], 0)], -1)
