@@ -14,6 +14,9 @@ from streamvln_jax.errors import UserError
 from streamvln_jax.model import load_pretrained
 from streamvln_jax.train.step import host_init_params
 
+# `streamvln-jax quickstart --size small` at the README table's commit, with the versions of constraints.txt
+PINNED_LOSSES = {1: 7.0593414306640625, 2: 7.057660102844238}
+
 
 def test_quickstart_small_end_to_end(tmp_path, capsys):
     out = tmp_path / "qs"
@@ -27,6 +30,9 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     report = json.loads((out / "quickstart.json").read_text())
     metrics = [json.loads(line) for line in (out / "train" / "metrics.jsonl").read_text().splitlines() if line]
     assert [m["step"] for m in metrics][-1] == quickstart.SIZES["small"]["rounds"][-1]
+    # The run's training losses, pinned: a change of code or of a dependency (constraints.txt) that moves training
+    # fails here until these and the README's quickstart table are regenerated from a fresh install.
+    assert {m["step"]: m["loss"] for m in metrics if "loss" in m} == pytest.approx(PINNED_LOSSES, rel=1e-6, abs=0)
     config = load_config(str(out / "train" / "config.yaml"))
     assert config.train.stop_loss_weight == 5  # the weighted-STOP loss ran
     # "untrained model" is the weights training started from
