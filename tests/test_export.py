@@ -226,51 +226,19 @@ def test_transformers_greedy_actions_equal_our_agent_on_an_episode(onevision, ck
     """Our StreamingAgent is called at the turns of one recorded episode (release-format trajectory folder, JPEG
     frames; a turn every actions_per_turn steps, one window, train prompt style); the transformers model, given
     the same dialogue (its own embeddings, its own visual tokens of the same frames), picks the same greedy action
-    at every decision."""
+    at every decision. tools/check_export_actions.py runs the same check on a trained model."""
     from train_helpers import write_dataset
 
     from streamvln_jax.agent import StreamingAgent
-    from streamvln_jax.data.trajectories import load_frame, load_trajectories
-    from streamvln_jax.text import dialogue
-    from streamvln_jax.text.tokenizer import action_token_ids, load_tokenizer, special_ids
+    from streamvln_jax.convert.reference import agent_turns, transformers_turn_actions
+    from streamvln_jax.data.trajectories import load_trajectories
+    from streamvln_jax.text.tokenizer import load_tokenizer
 
     _, ref, _ = onevision
     cfg, params = M.load_pretrained(ckpt_f32)
     tokenizer = load_tokenizer(ckpt_f32)
     steps = TURNS * CFG.agent.actions_per_turn
     episode = load_trajectories([write_dataset(tmp_path, episodes=1, length=steps)]).episodes[0]
-    instruction = episode.instructions[0]
-    agent = StreamingAgent(CFG, params, tokenizer, batch_size=1)
-    state = agent.reset([instruction])
-    turns = []  # (preprocessed frame, phrase, actions)
-    for step in range(0, steps, CFG.agent.actions_per_turn):
-        rgb = np.asarray(load_frame(episode.frame_paths[step]))[None]
-        state, actions, aux = agent.act_with_aux(state, rgb)
-        turns.append((agent.preprocess(rgb)[0], int(aux["phrase"][0]), actions[0].tolist()))
-    assert all(a > 0 for _, _, acts in turns for a in acts)  # a never-stop head: every turn has 4 actions
-
-    ids, action_ids = special_ids(tokenizer), action_token_ids(tokenizer)
-    pieces, decisions = [], []  # embeddings (torch [n, D]) in order; positions whose logits choose an action
-
-    def add(tid, frame):
-        if tid == dialogue.IMAGE_PLACEHOLDER:
-            pixels = torch.from_numpy((frame.astype(np.float32) / 255.0 - 0.5) / 0.5).permute(2, 0, 1)
-            visual = ref.model.get_video_features(pixels[None, None], vision_feature_layer=-1,
-                                                  vision_feature_select_strategy="full").pooler_output
-            pieces.append(visual[0, :-1])  # HF appends an image_newline; StreamVLN does not
-        else:
-            pieces.append(ref.get_input_embeddings()(torch.tensor([tid])))
-
-    with torch.no_grad():
-        for k, (frame, phrase, acts) in enumerate(turns):
-            prompt = (dialogue.encode_window_start(tokenizer, instruction, False, phrase) if k == 0
-                      else [ids.im_end, ids.newline] + dialogue.encode_turn_prompt(tokenizer, phrase))
-            for tid in prompt:
-                add(tid, frame)
-            for a in acts:
-                decisions.append(sum(len(p) for p in pieces) - 1)
-                add(action_ids[a], frame)
-    with torch.no_grad():
-        logits = ref(inputs_embeds=torch.cat(pieces)[None]).logits[0].numpy()
-    hf_actions = logits[decisions][:, list(action_ids)].argmax(-1)
-    assert hf_actions.tolist() == [a for _, _, acts in turns for a in acts]
+    turns, ours = agent_turns(StreamingAgent(CFG, params, tokenizer, batch_size=1), episode, TURNS)
+    assert len(ours) == steps and all(a > 0 for a in ours)  # a never-stop head: every turn has 4 actions
+    assert transformers_turn_actions(ref, tokenizer, episode.instructions[0], turns) == ours

@@ -120,3 +120,53 @@ class Reference:
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))
+
+
+def agent_turns(agent, episode, turns: int) -> tuple[list, list]:
+    """Our StreamingAgent at the first `turns` turns of a recorded episode (a turn every actions_per_turn steps,
+    stopping after a STOP): [(preprocessed frame, phrase index, actions)], and the greedy actions in order."""
+    from streamvln_jax.data.trajectories import load_frame
+
+    state = agent.reset([episode.instructions[0]])
+    out = []
+    step_size = agent.config.agent.actions_per_turn
+    for step in range(0, min(turns * step_size, len(episode.frame_paths)), step_size):
+        rgb = np.asarray(load_frame(episode.frame_paths[step]))[None]
+        state, actions, aux = agent.act_with_aux(state, rgb)
+        acts = [a for a in actions[0].tolist() if a >= 0]
+        out.append((agent.preprocess(rgb)[0], int(aux["phrase"][0]), acts))
+        if 0 in acts:
+            break
+    return out, [a for _, _, acts in out for a in acts]
+
+
+def transformers_turn_actions(model, tokenizer, instruction: str, turns: list) -> list[int]:
+    """The greedy action of transformers' LlavaOnevision `model` at every decision of `turns` (agent_turns), given
+    the same dialogue (train prompt style, one window) with its own embeddings and its own visual tokens of the
+    same frames: teacher-forced on our actions, one forward over the whole dialogue."""
+    from streamvln_jax.text import dialogue
+    from streamvln_jax.text.tokenizer import action_token_ids, special_ids
+
+    ids, action_ids = special_ids(tokenizer), action_token_ids(tokenizer)
+    pieces, decisions = [], []  # embeddings (torch [n, D]) in order; positions whose logits choose an action
+
+    def add(tid, frame):
+        if tid == dialogue.IMAGE_PLACEHOLDER:
+            pixels = torch.from_numpy((frame.astype(np.float32) / 255.0 - 0.5) / 0.5).permute(2, 0, 1)
+            visual = model.model.get_video_features(pixels[None, None], vision_feature_layer=-1,
+                                                    vision_feature_select_strategy="full").pooler_output
+            pieces.append(visual[0, :-1])  # transformers appends an image_newline; StreamVLN does not
+        else:
+            pieces.append(model.get_input_embeddings()(torch.tensor([tid])))
+
+    with torch.no_grad():
+        for k, (frame, phrase, acts) in enumerate(turns):
+            prompt = (dialogue.encode_window_start(tokenizer, instruction, False, phrase) if k == 0
+                      else [ids.im_end, ids.newline] + dialogue.encode_turn_prompt(tokenizer, phrase))
+            for tid in prompt:
+                add(tid, frame)
+            for a in acts:
+                decisions.append(sum(len(p) for p in pieces) - 1)
+                add(action_ids[a], frame)
+        logits = model(inputs_embeds=torch.cat(pieces)[None]).logits[0].numpy()
+    return logits[decisions][:, list(action_ids)].argmax(-1).tolist()
