@@ -231,7 +231,7 @@ def test_transformers_greedy_actions_equal_our_agent_on_an_episode(onevision, ck
 
     from streamvln_jax.agent import StreamingAgent
     from streamvln_jax.convert.reference import agent_turns, transformers_turn_actions
-    from streamvln_jax.data.trajectories import load_trajectories
+    from streamvln_jax.data.trajectories import load_frame, load_trajectories
     from streamvln_jax.text.tokenizer import load_tokenizer
 
     _, ref, _ = onevision
@@ -239,6 +239,7 @@ def test_transformers_greedy_actions_equal_our_agent_on_an_episode(onevision, ck
     tokenizer = load_tokenizer(ckpt_f32)
     steps = TURNS * CFG.agent.actions_per_turn
     episode = load_trajectories([write_dataset(tmp_path, episodes=1, length=steps)]).episodes[0]
-    turns, ours = agent_turns(StreamingAgent(CFG, params, tokenizer, batch_size=1), episode, TURNS)
+    frames = [load_frame(p) for p in episode.frame_paths[::CFG.agent.actions_per_turn]]  # a turn every 4 steps
+    turns, ours = agent_turns(StreamingAgent(CFG, params, tokenizer, batch_size=1), episode.instructions[0], frames)
     assert len(ours) == steps and all(a > 0 for a in ours)  # a never-stop head: every turn has 4 actions
     assert transformers_turn_actions(ref, tokenizer, episode.instructions[0], turns) == ours

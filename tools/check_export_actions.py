@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     from streamvln_jax.config import load_config
     from streamvln_jax.convert.export import export
     from streamvln_jax.convert.reference import agent_turns, transformers_turn_actions
-    from streamvln_jax.data.trajectories import load_trajectories
+    from streamvln_jax.data.trajectories import load_frame, load_trajectories
     from streamvln_jax.model import load_pretrained
     from streamvln_jax.text.tokenizer import load_tokenizer
 
@@ -49,7 +49,9 @@ def main(argv=None) -> int:
         reference = LlavaOnevisionForConditionalGeneration.from_pretrained(dst, dtype=torch.float32).eval()
     agree = True
     for episode in load_trajectories([args.trajectories]).episodes[: args.episodes]:
-        turns, ours = agent_turns(agent, episode, args.turns)
+        step = config.agent.actions_per_turn  # a turn every actions_per_turn recorded steps
+        frames = [load_frame(p) for p in episode.frame_paths[::step][: args.turns]]
+        turns, ours = agent_turns(agent, episode.instructions[0], frames)
         theirs = transformers_turn_actions(reference, tokenizer, episode.instructions[0], turns)
         agree &= theirs == ours
         print(f"{episode.name}: {len(ours)} decisions, ours {ours}, transformers {theirs}: "

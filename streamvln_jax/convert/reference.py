@@ -122,16 +122,13 @@ def rel_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))
 
 
-def agent_turns(agent, episode, turns: int) -> tuple[list, list]:
-    """Our StreamingAgent at the first `turns` turns of a recorded episode (a turn every actions_per_turn steps,
-    stopping after a STOP): [(preprocessed frame, phrase index, actions)], and the greedy actions in order."""
-    from streamvln_jax.data.trajectories import load_frame
-
-    state = agent.reset([episode.instructions[0]])
+def agent_turns(agent, instruction: str, frames) -> tuple[list, list]:
+    """Our StreamingAgent at successive turns, one uint8 frame [H, W, 3] each, stopping after a STOP:
+    [(preprocessed frame, phrase index, actions)], and the greedy actions in order."""
+    state = agent.reset([instruction])
     out = []
-    step_size = agent.config.agent.actions_per_turn
-    for step in range(0, min(turns * step_size, len(episode.frame_paths)), step_size):
-        rgb = np.asarray(load_frame(episode.frame_paths[step]))[None]
+    for frame in frames:
+        rgb = np.asarray(frame)[None]
         state, actions, aux = agent.act_with_aux(state, rgb)
         acts = [a for a in actions[0].tolist() if a >= 0]
         out.append((agent.preprocess(rgb)[0], int(aux["phrase"][0]), acts))

@@ -66,25 +66,13 @@ def batch_constraint(mesh: Mesh | None):
 
 def encode_used_frames(cfg: ModelConfig, params: dict, frames: jax.Array, frame_mask: jax.Array,
                        constrain=_no_constraint) -> jax.Array:
-    """Visual tokens [B, F * tokens_per_frame, D] of the frame slots. A row's real frames are its first slots
-    (windows.collate), so the second half of the slots is encoded only when some row uses it (one lax.cond;
-    zeros otherwise, never gathered): a batch of first windows (8 turn frames, no memory) encodes 8 of 16.
-    One cond around the whole half, not one per slot (see cross_entropy_sum)."""
+    """Visual tokens [B, F * tokens_per_frame, D] of every frame slot (unused slots are never gathered). All slots
+    go through the tower: with the unused second half skipped under a lax.cond on frame_mask, the two-process
+    tensor-parallel launch test (tests/test_launch_scripts.py) gave NaN losses in one of three runs, from the first
+    step whose rows disagreed about that half; the cond stays out until that is understood."""
     b, f, s = frames.shape[:3]
-    half = f // 2
-
-    def encode(pixels):  # [B, n, S, S, 3] uint8: encode_frames normalises on the device
-        n = pixels.shape[1]
-        out = encode_frames(cfg, params, constrain(pixels.reshape(b * n, s, s, 3)))
-        return out.reshape(b, n * cfg.tokens_per_frame, -1)
-
-    first = encode(frames[:, :f - half])
-    if half == 0:
-        return constrain(first)
-    second = jax.lax.cond(frame_mask[:, f - half:].any(), encode,
-                          lambda p: jnp.zeros((b, half * cfg.tokens_per_frame, first.shape[-1]), first.dtype),
-                          frames[:, f - half:])
-    return constrain(jnp.concatenate([first, second], axis=1))
+    out = encode_frames(cfg, params, constrain(frames.reshape(b * f, s, s, 3)))  # uint8: normalised on the device
+    return constrain(out.reshape(b, f * cfg.tokens_per_frame, -1))
 
 
 def forward_hidden(cfg: ModelConfig, params: dict, batch: dict, constrain=_no_constraint) -> jax.Array:
