@@ -2,6 +2,7 @@
 the outputs exist and load; a run killed after the step-6 checkpoint, during the step-12 save, resumes through the
 CLI from step 6 and reproduces the losses and batches of the uninterrupted run."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -112,3 +113,14 @@ def test_a_resume_with_a_changed_config_is_refused_unless_the_change_is_allowed(
     with open(run_c / "metrics.jsonl") as f:
         events = [json.loads(line) for line in f]
     assert events == [{"step": 24, "event": "resume_changes", "resume_changes": {"train.steps": [24, 30]}}]
+
+
+def test_a_section_added_since_the_checkpoint_counts_as_its_default():
+    from streamvln_jax.config import Config, to_dict
+    from streamvln_jax.train.trainer import resume_changes
+
+    saved = to_dict(Config())
+    del saved["mixture"]  # a run written before the section existed trained with its defaults
+    assert resume_changes(saved, Config()) == {}
+    changed = Config(mixture=dataclasses.replace(Config().mixture, order="task_grouped"))
+    assert resume_changes(saved, changed) == {"mixture.order": ("proportional", "task_grouped")}

@@ -91,8 +91,10 @@ def flat_config(tree: dict, prefix: str = "") -> dict:
 
 
 def resume_changes(saved: dict, config: Config) -> dict:
-    """{key: (saved value, new value)} of the run-changing keys (all but RESUME_NEUTRAL) that differ."""
-    old, new = flat_config(saved), flat_config(to_dict(config))
+    """{key: (saved value, new value)} of the run-changing keys (all but RESUME_NEUTRAL) that differ. A key the
+    saved config lacks (a section added since it was written) counts as its default, which that run trained with."""
+    old = flat_config(to_dict(Config())) | flat_config(saved)
+    new = flat_config(to_dict(config))
     keys = [k for k in dict.fromkeys([*old, *new]) if not k.startswith(RESUME_NEUTRAL)]
     return {k: (old.get(k), new.get(k)) for k in keys if old.get(k) != new.get(k)}
 
