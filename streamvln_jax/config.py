@@ -116,6 +116,9 @@ class AgentConfig:
     prune_stride: int = 16
     prune_threshold: float = 0.1
     depth_reduce: str = choice("center", DEPTH_REDUCTIONS)
+    # the depth sensor's range (sim.min_depth / sim.max_depth of the frames the agent sees): a reading at either
+    # end is the sensor's clip value, no surface to prune by (docs/streamvln_facts.md, "Depth sensor")
+    min_depth: float = 0.0
     max_depth: float = 10.0
     # The window-start prefill runs at the shortest of this many fixed chunk lengths that holds its kept tokens
     # (pruned and absent memory tokens compacted away); 1 = always the full length. docs/pruning.md
@@ -230,8 +233,21 @@ class SimConfig:
     success_distance: float = 3.0
     allow_sliding: bool = True
     camera_height: float = 1.25
+    # the navigable floor is the free floor eroded by this radius, computed when a scene is loaded
+    # (docs/streamvln_facts.md, "Habitat settings": agentRadius)
+    agent_radius: float = 0.1
+    # depth is clipped to [min_depth, max_depth] and observed as (d - min) / (max - min)
+    # (docs/streamvln_facts.md, "Depth sensor")
+    min_depth: float = 0.0
     max_depth: float = 10.0
     render: bool = True
+
+    def __post_init__(self):
+        if not 0.0 <= self.min_depth < self.max_depth:
+            raise ConfigError(f"sim.min_depth ({self.min_depth}) and sim.max_depth ({self.max_depth}): need "
+                              "0 <= min_depth < max_depth")
+        if self.agent_radius < 0.0:
+            raise ConfigError(f"sim.agent_radius ({self.agent_radius}): must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -89,7 +89,8 @@ def frame_voxels(st: AgentStatic, state: AgentState, depth, pose, intrinsics):
     origin = jnp.where(first[:, None], pose[:, :3, 3], state.origin)
     relative = pose.at[:, :3, 3].add(-origin)
     ids = pruning.token_voxel_ids(jnp.asarray(depth, F32), jnp.asarray(intrinsics, F32), relative, a.voxel_size,
-                                  grid=st.grid, reduce=a.depth_reduce, max_depth=a.max_depth)
+                                  grid=st.grid, reduce=a.depth_reduce, max_depth=a.max_depth,
+                                  min_depth=a.min_depth)
     return ids.reshape(st.batch_size, st.tpf), origin
 
 

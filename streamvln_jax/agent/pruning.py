@@ -22,10 +22,10 @@ AXIS_HALF = 1 << (AXIS_BITS - 1)
 REDUCTIONS = DEPTH_REDUCTIONS  # agent.depth_reduce, checked when a config loads
 
 
-def valid_depth(depth: jax.Array, max_depth: float) -> jax.Array:
-    """A reading is a surface when it is finite, > 0 and below max_depth (the sensor's clip value itself means
-    no return within range)."""
-    return jnp.isfinite(depth) & (depth > 0) & (depth < max_depth)
+def valid_depth(depth: jax.Array, max_depth: float, min_depth: float = 0.0) -> jax.Array:
+    """A reading is a surface when it is finite and strictly inside (min_depth, max_depth): the sensor's clip
+    values themselves mean nothing within range (docs/streamvln_facts.md, "Depth sensor")."""
+    return jnp.isfinite(depth) & (depth > min_depth) & (depth < max_depth)
 
 
 def _cell_pixels(size: int, cells: int) -> tuple[np.ndarray, np.ndarray]:
@@ -37,7 +37,7 @@ def _cell_pixels(size: int, cells: int) -> tuple[np.ndarray, np.ndarray]:
     return np.minimum(idx, size - 1), idx < edges[1:, None]
 
 
-def token_depth(depth: jax.Array, grid: tuple[int, int], reduce: str, max_depth: float):
+def token_depth(depth: jax.Array, grid: tuple[int, int], reduce: str, max_depth: float, min_depth: float = 0.0):
     """depth [T, H, W] metres -> (depth per token [T, gh, gw], valid [T, gh, gw]).
 
     "center": the pixel nearest the cell centre; "median"/"mean": over the valid pixels of the cell."""
@@ -52,12 +52,12 @@ def token_depth(depth: jax.Array, grid: tuple[int, int], reduce: str, max_depth:
         rows = np.minimum(np.floor((np.arange(gh) + 0.5) * h / gh), h - 1).astype(np.int32)
         cols = np.minimum(np.floor((np.arange(gw) + 0.5) * w / gw), w - 1).astype(np.int32)
         d = depth[:, rows][:, :, cols]
-        return d, valid_depth(d, max_depth)
+        return d, valid_depth(d, max_depth, min_depth)
     ri, rm = _cell_pixels(h, gh)
     ci, cm = _cell_pixels(w, gw)
     patches = depth[:, ri][:, :, :, ci]  # [T, gh, rh, gw, cw]
     inside = (rm[:, :, None, None] & cm[None, None, :, :])[None]
-    ok = valid_depth(patches, max_depth) & inside
+    ok = valid_depth(patches, max_depth, min_depth) & inside
     values = jnp.where(ok, patches, jnp.nan)
     values = jnp.moveaxis(values, 3, 2).reshape(t, gh, gw, -1)
     any_ok = jnp.moveaxis(ok, 3, 2).reshape(t, gh, gw, -1).any(-1)
@@ -98,17 +98,18 @@ def hash_voxels(points: jax.Array, voxel_size: float) -> jax.Array:
     return jnp.where(in_range, packed, -1)
 
 
-@functools.partial(jax.jit, static_argnames=("voxel_size", "grid", "reduce", "max_depth"))
+@functools.partial(jax.jit, static_argnames=("voxel_size", "grid", "reduce", "max_depth", "min_depth"))
 def token_voxel_ids(depth: jax.Array, intrinsics: jax.Array, pose: jax.Array, voxel_size: float,
-                    grid: tuple[int, int] = (14, 14), reduce: str = "center", max_depth: float = 10.0) -> jax.Array:
+                    grid: tuple[int, int] = (14, 14), reduce: str = "center", max_depth: float = 10.0,
+                    min_depth: float = 0.0) -> jax.Array:
     """One voxel id per visual token: depth [T, H, W] float32 metres (planar z-depth), intrinsics [T, 4, 4] of the
     image as given (fx' != fy' after the squash, docs/streamvln_facts.md, "Camera, pose and intrinsics"), pose [T, 4, 4]
     camera-to-world with OpenCV camera axes (x right, y down, z forward). Returns int32 [T, gh, gw], -1 where the depth
-    is invalid (0, NaN, >= max_depth) or the voxel is outside [-2^9, 2^9) cells on an axis (±102 m at 0.2 m voxels)."""
+    is invalid (<= min_depth, NaN, >= max_depth) or the voxel is outside [-2^9, 2^9) cells on an axis (±102 m at 0.2 m voxels)."""
     t, h, w = depth.shape
     if intrinsics.shape != (t, 4, 4) or pose.shape != (t, 4, 4):
         raise ValueError(f"intrinsics and pose must be [{t}, 4, 4], got {intrinsics.shape} and {pose.shape}")
-    d, ok = token_depth(depth, tuple(grid), reduce, max_depth)
+    d, ok = token_depth(depth, tuple(grid), reduce, max_depth, min_depth)
     u, v = token_pixel_centres(h, w, tuple(grid))
     ids = hash_voxels(back_project(d, u, v, intrinsics, pose), voxel_size)
     return jnp.where(ok, ids, -1)

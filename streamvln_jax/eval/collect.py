@@ -111,7 +111,7 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
     perturbation is the expert's recovery (recording the perturbation would label its unseen in-chunk states)."""
     import numpy as np
 
-    from streamvln_jax.sim import oracle
+    from streamvln_jax.sim import core, oracle
 
     env = stepper.env
     state, obs = stepper.reset(env, scene, arrays)
@@ -127,7 +127,7 @@ def collect_episode(stepper, scene, arrays, episode, agent=None, beta: float = 1
             if stats is not None:
                 stats.noise_chunks += 1
         rgb.append(np.asarray(obs["rgb"]))
-        depth.append(np.asarray(obs["depth"], np.float32)[..., 0] * np.float32(env.max_depth))
+        depth.append(core.depth_metres(env, np.asarray(obs["depth"], np.float32)[..., 0]))
         poses.append(np.asarray(stepper.pose(state), np.float32))
         if t % 4 == 0:
             expert_drives = agent is None or rng.random() < beta
@@ -225,7 +225,7 @@ def _collect(episodes, scenes_dir, out_dir, config, settings, policy, beta, seed
 
             agent = build_policy(policy, config, 1).jitted.agent
         env = core.EnvParams.from_config(config.sim, render=True)
-        store = SceneStore(scenes_dir, [episodes[i].scene_id for i in todo])
+        store = SceneStore(scenes_dir, [episodes[i].scene_id for i in todo], env.agent_radius)
         stepper = _Stepper(env)
         index_due = 0.0  # monotonic time after which annotations.json is rewritten
         for index in tqdm(todo, desc="collect", unit="episode", disable=not progress):

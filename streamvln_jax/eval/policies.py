@@ -253,7 +253,7 @@ class ImperativeRandom:
 
 class ImperativeAgent:
     """A batch-1 StreamingAgent driven one turn at a time from the env's observation: the RGB frame, and with
-    pruning the depth (obs depth x max_depth, metres), the camera pose from `agent_pose` and the intrinsics of the
+    pruning the depth (in metres, `observation_geometry`), the camera pose from `agent_pose` and the intrinsics of the
     rendered frame, as the jitted rollout computes them."""
 
     def __init__(self, agent):
@@ -290,12 +290,13 @@ class ImperativeAgent:
 
 def observation_geometry(env, obs) -> tuple:
     """(depth [H, W] metres, pose [4, 4], intrinsics [4, 4]), float32, from a GridEnv and its observation
-    (obs depth is metres / max_depth, as habitat's normalize_depth,
-    docs/streamvln_facts.md, "Camera, pose and intrinsics")."""
+    (obs depth normalised over [min_depth, max_depth], as habitat's normalize_depth,
+    docs/streamvln_facts.md, "Camera, pose and intrinsics", "Depth sensor")."""
+    from streamvln_jax.sim.core import depth_metres
     from streamvln_jax.sim.geometry import camera_to_world, intrinsics_matrix, quaternion_to_yaw
 
     params = env.params
     position, rotation = env.agent_pose()
-    depth = np.asarray(obs["depth"], np.float32)[..., 0] * np.float32(params.max_depth)
+    depth = depth_metres(params, np.asarray(obs["depth"], np.float32)[..., 0])
     pose = np.asarray(camera_to_world(position, np.float32(quaternion_to_yaw(rotation)), params.camera_height))
     return depth, pose.astype(np.float32), intrinsics_matrix(params)

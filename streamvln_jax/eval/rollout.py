@@ -27,7 +27,7 @@ from streamvln_jax.eval.policies import DEFAULT_CHUNK, NO_ACTION, TurnInputs, ep
 from streamvln_jax.sim import core
 from streamvln_jax.sim.geodesic import grid_graph
 from streamvln_jax.sim.geometry import camera_to_world, intrinsics_matrix
-from streamvln_jax.sim.scene import Scene, load_scene, pad_scene
+from streamvln_jax.sim.scene import AGENT_RADIUS, Scene, load_scene, pad_scene, with_agent_radius
 
 GRID_MULTIPLE = 64  # grids are padded up to a multiple of this, so nearby scene sizes share an executable
 
@@ -38,12 +38,13 @@ def num_turns(max_steps: int, chunk: int = DEFAULT_CHUNK) -> int:
 
 
 class SceneStore:
-    """Scenes of a run, loaded once and padded to one grid shape (the largest, rounded up to GRID_MULTIPLE);
-    caches each scene's grid graph for the distance fields."""
+    """Scenes of a run, loaded once, navigable for `agent_radius` (sim.agent_radius) and padded to one grid shape
+    (the largest, rounded up to GRID_MULTIPLE); caches each scene's grid graph for the distance fields."""
 
-    def __init__(self, scenes_dir: str, scene_ids: Sequence[str]):
+    def __init__(self, scenes_dir: str, scene_ids: Sequence[str], agent_radius: float = AGENT_RADIUS):
         self.scenes_dir = os.fspath(scenes_dir)
-        raw = {sid: load_scene(os.path.join(self.scenes_dir, sid)) for sid in sorted(set(scene_ids))}
+        raw = {sid: with_agent_radius(load_scene(os.path.join(self.scenes_dir, sid)), agent_radius)
+               for sid in sorted(set(scene_ids))}
         if not raw:
             raise UserError(f"{self.scenes_dir}: no scenes requested")
         shapes = [np.asarray(s.height).shape for s in raw.values()]

@@ -158,7 +158,7 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     written = []
     try:
         if todo:
-            store = SceneStore(scenes_dir, [e.scene_id for e in todo])
+            store = SceneStore(scenes_dir, [e.scene_id for e in todo], env.agent_radius)
             by_key = {episode_key(e.scene_id, e.episode_id): e for e in todo}
             bar = tqdm(total=len(todo), desc=f"eval {os.path.basename(bundle.name.rstrip('/'))}", unit="episode",
                        disable=not options.progress)

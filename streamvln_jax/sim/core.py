@@ -216,9 +216,21 @@ def yaw_from_turns(params: EnvParams, start_yaw, turns):
 # Observations and the API
 
 
+def normalise_depth(params: EnvParams, metres):
+    """Depth in metres clipped to [min_depth, max_depth] -> [0, 1], as habitat's depth sensor with normalize_depth
+    (docs/streamvln_facts.md, "Depth sensor")."""
+    return (metres - params.min_depth) / (params.max_depth - params.min_depth)
+
+
+def depth_metres(params: EnvParams, normalised):
+    """The inverse of `normalise_depth`: an observation's depth [0, 1] -> metres in [min_depth, max_depth]
+    (float32 in, float32 out)."""
+    return normalised * np.float32(params.max_depth - params.min_depth) + np.float32(params.min_depth)
+
+
 def observe(params: EnvParams, scene, episode: EpisodeArrays, state: State) -> dict:
-    """Habitat-shaped observations: rgb uint8 [H, W, 3], depth [H, W, 1] in [0, 1] (metres / max_depth, as with
-    normalize_depth), gps (2,), compass (1,). Without rendering, only gps and compass."""
+    """Habitat-shaped observations: rgb uint8 [H, W, 3], depth [H, W, 1] in [0, 1] (`normalise_depth`), gps (2,),
+    compass (1,). Without rendering, only gps and compass."""
     obs = {
         "gps": geometry.gps(state.position, episode.start_position, episode.start_yaw),
         "compass": geometry.compass(state.yaw, episode.start_yaw),
@@ -226,7 +238,7 @@ def observe(params: EnvParams, scene, episode: EpisodeArrays, state: State) -> d
     if params.render:
         rgb, depth = render_frame(params, scene, state.position, state.yaw)
         obs["rgb"] = rgb
-        obs["depth"] = depth / params.max_depth
+        obs["depth"] = normalise_depth(params, depth)
     return obs
 
 

@@ -331,7 +331,7 @@ def make_dataset(out_dir: str, num_scenes: int = 10, episodes_per_scene: int = 1
     scores = []
     for k in tqdm(range(num_scenes), desc="make-episodes", unit="scene", disable=not progress):
         name = f"grid{seed:03d}_{k:03d}"
-        scene = scene_lib.generate_scene(int(rng.integers(2**31)))
+        scene = scene_lib.generate_scene(int(rng.integers(2**31)), agent_radius=params.agent_radius)
         scene_lib.save_scene(os.path.join(out_dir, "scenes", scene_id(name)), scene)
         split = "val_unseen" if k >= num_scenes - num_val else "train"
         first = k * episodes_per_scene

@@ -12,20 +12,22 @@ import numpy as np
 from streamvln_jax.errors import UserError
 from streamvln_jax.sim import core, geometry, oracle
 from streamvln_jax.sim.geodesic import UNREACHABLE, distance_field, geodesic_lookup_np, grid_graph
-from streamvln_jax.sim.scene import Scene, load_scene, pad_scene
+from streamvln_jax.sim.scene import Scene, load_scene, pad_scene, with_agent_radius
 from streamvln_jax.vlnce.metrics import episode_metrics
 
 
 class GridEnv:
     """`GridEnv(episodes, scenes_dir_or_scenes, params)`. `scenes` is a directory holding `<scene_id>` files or a
-    dict {scene_id: Scene}. Scenes are padded to a common grid so the jitted step compiles once per size."""
+    dict {scene_id: Scene}. Scenes are padded to a common grid so the jitted step compiles once per size, and
+    their navigable grid is computed for `params.agent_radius` when first used."""
 
     def __init__(self, episodes: Sequence, scenes, params=None, oracle_radius: float = 0.25):
         self.episodes = list(episodes)
         self.params = core.EnvParams.from_config(params)
         self.oracle_radius = oracle_radius
         self._scenes_dir = None if isinstance(scenes, dict) else os.fspath(scenes)
-        self._scenes = dict(scenes) if isinstance(scenes, dict) else {}
+        self._given = dict(scenes) if isinstance(scenes, dict) else {}
+        self._scenes: dict = {}
         self._graphs: dict = {}
         self._grid = None
         self._index = -1
@@ -37,9 +39,13 @@ class GridEnv:
     # -- scenes ---------------------------------------------------------------------------------------------
     def _scene(self, scene_id: str) -> Scene:
         if scene_id not in self._scenes:
-            if self._scenes_dir is None:
+            if scene_id in self._given:
+                scene = self._given[scene_id]
+            elif self._scenes_dir is None:
                 raise UserError(f"scene {scene_id!r} is not among the scenes given to GridEnv")
-            self._scenes[scene_id] = load_scene(os.path.join(self._scenes_dir, scene_id))
+            else:
+                scene = load_scene(os.path.join(self._scenes_dir, scene_id))
+            self._scenes[scene_id] = with_agent_radius(scene, self.params.agent_radius)
         scene = self._scenes[scene_id]
         shape = np.asarray(scene.height).shape
         if self._grid is None or shape[0] > self._grid[0] or shape[1] > self._grid[1]:

@@ -165,8 +165,8 @@ def _first_hits(params, scene, rays, planar, n, cam_h):
 
 
 def render(params, scene, position, yaw):
-    """RGB uint8 [H, W, 3] and planar depth in metres float32 [H, W, 1] (clipped to max_depth) from the agent at
-    `position` (x, y, z) facing `yaw`; the camera is `params.camera_height` above the floor.
+    """RGB uint8 [H, W, 3] and planar depth in metres float32 [H, W, 1] (clipped to [min_depth, max_depth]) from
+    the agent at `position` (x, y, z) facing `yaw`; the camera is `params.camera_height` above the floor.
 
     On CPU a vmapped render runs frame by frame (lax.map), so one frame's [H, W] intermediates stay in cache;
     a batched render there is memory-bound and was slower per frame than one frame at a time."""
@@ -229,7 +229,7 @@ def _render_frame(params, scene, position, yaw):
 
     material = jnp.where(face == CEILING, scene_lib.CEILING_MATERIAL, _gather(scene.material, ci_hit, cj_hit, scene_lib.FIRST_WALL))
     rgb = _shade(params, position, directions, planar, depth, face, material, mm, cam_h)
-    depth_m = jnp.clip(depth, 0.0, params.max_depth)
+    depth_m = jnp.clip(depth, params.min_depth, params.max_depth)  # docs/streamvln_facts.md, "Depth sensor"
     return rgb, depth_m[..., None].astype(jnp.float32)
 
 

@@ -14,11 +14,12 @@ from typing import NamedTuple, Sequence
 import numpy as np
 from scipy import ndimage
 
+from streamvln_jax.config import SimConfig
 from streamvln_jax.errors import UserError
 
 RESOLUTION = 0.05
 MAX_CLIMB = 0.2  # docs/streamvln_facts.md, "Habitat settings": agentMaxClimb
-AGENT_RADIUS = 0.1  # docs/streamvln_facts.md, "Habitat settings": agentRadius
+AGENT_RADIUS = SimConfig.agent_radius  # the default sim.agent_radius
 MAX_ROOMS = 12
 MAX_OBJECTS = 40
 WALL_CELLS = 1  # each room rect paints a one-cell ring, so a wall between two rooms is 2 cells (10 cm)
@@ -63,7 +64,7 @@ class Scene(NamedTuple):
     material: np.ndarray  # i32 [nx, nz] material of the column (floor material where free)
     room_ids: np.ndarray  # i32 [nx, nz] room index, -1 outside
     object_ids: np.ndarray  # i32 [nx, nz] object index, -1 none
-    navigable: np.ndarray  # bool [nx, nz] free floor eroded by the agent radius
+    navigable: np.ndarray  # bool [nx, nz] free floor eroded by the agent radius (with_agent_radius)
     obstacle_distance: np.ndarray  # f32 [nx, nz] distance (m) from a cell centre to the nearest non-navigable cell
     ceiling: np.ndarray  # f32 [] ceiling height above the floor (m)
     floor_y: np.ndarray  # f32 [] world y of the floor
@@ -89,11 +90,12 @@ class Scene(NamedTuple):
 # Derived fields
 
 
-def navigable_from_height(height: np.ndarray, res: float = RESOLUTION) -> np.ndarray:
-    """free = height <= max climb, eroded by a disk of the agent radius
+def navigable_from_height(height: np.ndarray, res: float = RESOLUTION,
+                          agent_radius: float = AGENT_RADIUS) -> np.ndarray:
+    """free = height <= max climb, eroded by a disk of the agent radius (rounded to whole cells)
     (docs/streamvln_facts.md, "GridWorld-CE design")."""
     free = height <= MAX_CLIMB
-    r = int(round(AGENT_RADIUS / res))
+    r = int(round(agent_radius / res))
     yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
     disk = (xx**2 + yy**2) <= r * r
     return ndimage.binary_erosion(free, structure=disk, border_value=0)
@@ -102,6 +104,14 @@ def navigable_from_height(height: np.ndarray, res: float = RESOLUTION) -> np.nda
 def obstacle_distance_from_navigable(navigable: np.ndarray, res: float = RESOLUTION) -> np.ndarray:
     padded = np.pad(navigable, 1, constant_values=False)
     return (ndimage.distance_transform_edt(padded)[1:-1, 1:-1] * res).astype(np.float32)
+
+
+def with_agent_radius(scene: Scene, agent_radius: float) -> Scene:
+    """The scene's navigable grid and obstacle distances for an agent of `agent_radius` (m), from its heights:
+    everything that depends on the radius (collisions, sliding, geodesics, the oracle) reads these two fields."""
+    navigable = navigable_from_height(np.asarray(scene.height), float(scene.res), agent_radius)
+    return scene._replace(navigable=navigable,
+                          obstacle_distance=obstacle_distance_from_navigable(navigable, float(scene.res)))
 
 
 def world_to_cell(scene: Scene, xz) -> np.ndarray:
@@ -181,13 +191,13 @@ def _paint_rooms(rng, nx, nz, rooms, doors, ceiling):
     return height, material, room_ids
 
 
-def _connected(height: np.ndarray) -> bool:
-    nav = navigable_from_height(height)
+def _connected(height: np.ndarray, agent_radius: float) -> bool:
+    nav = navigable_from_height(height, agent_radius=agent_radius)
     labels, n = ndimage.label(nav)
     return n == 1
 
 
-def _place_objects(rng, height, material, rooms, doors):
+def _place_objects(rng, height, material, rooms, doors, agent_radius):
     object_ids = np.full(height.shape, -1, np.int32)
     objects = []  # (category, colour, (i0, j0, i1, j1))
     door_cells = [(d[0], d[1]) for d in doors]
@@ -210,7 +220,7 @@ def _place_objects(rng, height, material, rooms, doors):
                 continue
             trial = height.copy()
             trial[i0 : box[2], j0 : box[3]] = rng.uniform(hlo, hhi)
-            if not _connected(trial):
+            if not _connected(trial, agent_radius):
                 continue
             colour = int(rng.integers(0, len(COLOURS)))
             height[:] = trial
@@ -220,9 +230,11 @@ def _place_objects(rng, height, material, rooms, doors):
     return object_ids, objects
 
 
-def generate_scene(seed: int, size_range: tuple = (9.0, 14.0), pad_to: int = 320, min_room: float = 2.6) -> Scene:
+def generate_scene(seed: int, size_range: tuple = (9.0, 14.0), pad_to: int = 320, min_room: float = 2.6,
+                   agent_radius: float = AGENT_RADIUS) -> Scene:
     """A seeded random scene: rooms from recursive splits, doors of 0.8-1.2 m, furniture boxes with a category and a
-    colour, per-room floor and wall materials. Padded to `pad_to` cells a side (or the next multiple of 32)."""
+    colour, per-room floor and wall materials, its floor connected for an agent of `agent_radius`. Padded to
+    `pad_to` cells a side (or the next multiple of 32)."""
     for attempt in range(50):
         rng = np.random.default_rng([int(seed), attempt])
         nx = int(rng.uniform(*size_range) / RESOLUTION)
@@ -233,16 +245,18 @@ def generate_scene(seed: int, size_range: tuple = (9.0, 14.0), pad_to: int = 320
             continue
         ceiling = float(rng.uniform(2.6, 3.0))
         height, material, room_ids = _paint_rooms(rng, nx, nz, rooms, doors, ceiling)
-        if not _connected(height):
+        if not _connected(height, agent_radius):
             continue
-        object_ids, objects = _place_objects(rng, height, material, rooms, doors)
+        object_ids, objects = _place_objects(rng, height, material, rooms, doors, agent_radius)
         floor_y = float(np.round(rng.uniform(-1.0, 3.0), 3))
         origin = np.array([-nx * RESOLUTION / 2, -nz * RESOLUTION / 2], np.float32).round(2)
-        return _assemble(rng, height, material, room_ids, object_ids, rooms, objects, ceiling, floor_y, origin, pad_to)
+        return _assemble(rng, height, material, room_ids, object_ids, rooms, objects, ceiling, floor_y, origin, pad_to,
+                         agent_radius)
     raise RuntimeError(f"generate_scene(seed={seed}): no connected layout in 50 attempts")
 
 
-def _assemble(rng, height, material, room_ids, object_ids, rooms, objects, ceiling, floor_y, origin, pad_to):
+def _assemble(rng, height, material, room_ids, object_ids, rooms, objects, ceiling, floor_y, origin, pad_to,
+              agent_radius=AGENT_RADIUS):
     nx, nz = height.shape
     res = RESOLUTION
     room_types = np.full(MAX_ROOMS, -1, np.int32)
@@ -267,18 +281,19 @@ def _assemble(rng, height, material, room_ids, object_ids, rooms, objects, ceili
         object_category=object_category, object_colour=object_colour, object_boxes=object_boxes,
     )
     target = max(pad_to, -(-max(nx, nz) // 32) * 32)
-    return pad_scene(scene, (target, target))
+    return with_agent_radius(pad_scene(scene, (target, target)), agent_radius)
 
 
 def pad_scene(scene: Scene, shape: tuple) -> Scene:
-    """Pads the grids to `shape` with wall (height = ceiling) and recomputes navigable / obstacle distance."""
+    """Pads the grids to `shape` with wall (height = ceiling, not navigable). The erosion treats the grid's edge
+    as wall, so the navigable cells and their obstacle distances are those of the unpadded scene."""
     nx, nz = np.asarray(scene.height).shape
     px, pz = int(shape[0]) - nx, int(shape[1]) - nz
     if px < 0 or pz < 0:
         raise ValueError(f"pad_scene: scene grid {nx}x{nz} is larger than the target {shape}")
     pad = ((0, px), (0, pz))
     height = np.pad(np.asarray(scene.height, np.float32), pad, constant_values=float(scene.ceiling))
-    navigable = navigable_from_height(height, float(scene.res))
+    navigable = np.pad(np.asarray(scene.navigable, bool), pad, constant_values=False)
     return scene._replace(
         height=height,
         material=np.pad(np.asarray(scene.material), pad, constant_values=FIRST_WALL),

@@ -47,7 +47,7 @@ class GridWorldAdapter:
 
     def frame(self, obs: dict):
         """(rgb uint8 [H, W, 3], depth metres [H, W], camera-to-world pose)."""
-        depth = np.asarray(obs["depth"], np.float64)[..., 0] * self.params.max_depth
+        depth = core.depth_metres(self.params, np.asarray(obs["depth"], np.float64)[..., 0])
         position, rotation = self.env.agent_pose()
         return np.asarray(obs["rgb"]), depth, camera_to_world(position, rotation, self.params.camera_height)
 
