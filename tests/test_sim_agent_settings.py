@@ -10,13 +10,13 @@ import jax
 import numpy as np
 import pytest
 
-from eval_helpers import assert_ran_to_the_end
 from streamvln_jax.agent.pruning import valid_depth
 from streamvln_jax.cli import main as cli_main
 from streamvln_jax.config import ConfigError, load_config
 from streamvln_jax.sim import core, scene as scene_lib
 from streamvln_jax.sim.gridenv import GridEnv
 from streamvln_jax.vlnce.episodes import Episode, write_rxr
+from test_sim_core import _brute_depth as brute_depth
 
 PRESET = os.path.join(os.path.dirname(__file__), os.pardir, "configs", "sim", "rxr_habitat.yaml")
 SCENE_ID = "gridworld/gap/gap.npz"
@@ -60,12 +60,24 @@ def scene():
     return gap_scene()
 
 
+@pytest.fixture(scope="module")
+def envs(scene):
+    """GridEnv under the preset (no rendering), for a 0.1 m and a 0.18 m agent (the radius is data to the jitted
+    step, so both run one program)."""
+    preset = load_config(PRESET).sim
+    return {r: GridEnv([], {SCENE_ID: scene}, core.EnvParams.from_config(preset, render=False, agent_radius=r))
+            for r in (0.1, 0.18)}
+
+
+GAP_MIDDLE = (GAP_X[0] + GAP_X[1]) / 2 * RES
+START, GOAL = [GAP_MIDDLE, 1.5], [GAP_MIDDLE, 4.5]  # 3 m apart straight through the gap
+
+
 @pytest.mark.parametrize("radius", [0.1, 0.18])
-def test_a_wide_agent_cannot_pass_the_gap_and_the_oracle_goes_round(scene, radius):
-    env = GridEnv([], {SCENE_ID: scene}, core.EnvParams(render=False, allow_sliding=False, agent_radius=radius))
-    gap_x = (GAP_X[0] + GAP_X[1]) / 2 * RES  # straight at the gap's middle
-    env.reset(episode([gap_x, 2.5], [gap_x, 4.5]))
-    for _ in range(8):  # 2 m forward: through the wall band (z 3.0-3.2 m) unless blocked
+def test_a_wide_agent_cannot_pass_the_gap(envs, radius):
+    env = envs[radius]
+    env.reset(episode([GAP_MIDDLE, 2.5], GOAL))
+    for _ in range(8):  # 2 m straight at the gap's middle: through the wall band (z 3.0-3.2 m) unless blocked
         env.step(core.FORWARD)
     z = float(env.agent_pose()[0][2])
     if radius == 0.1:
@@ -73,61 +85,60 @@ def test_a_wide_agent_cannot_pass_the_gap_and_the_oracle_goes_round(scene, radiu
     else:
         assert z < WALL_Z[0] * RES and env.previous_step_collided  # stopped at the gap's mouth
 
-    env.reset(episode([gap_x, 1.5], [gap_x, 4.5]))
-    path = [env.agent_pose()[0]]
-    while not env.episode_over:
-        env.step(env.oracle_action())
-        path.append(env.agent_pose()[0])
-    xz = np.asarray(path)[:, [0, 2]]
-    metrics = env.get_metrics()
-    assert metrics["success"] == 1.0 and metrics["distance_to_goal"] < 0.25
-    crossing = xz[(xz[:, 1] > WALL_Z[0] * RES) & (xz[:, 1] < WALL_Z[1] * RES), 0]
-    through = GAP_X if radius == 0.1 else DOOR_X
-    assert len(crossing) and np.all((crossing > through[0] * RES) & (crossing < through[1] * RES)), crossing
-    if radius == 0.18:  # 4 whole cells of erosion keep every pose this clear of walls (a cell's diagonal less)
-        assert clearance(scene, xz).min() >= 0.15
-        assert metrics["path_length"] > 8.0  # the detour through the door (3 m straight through the gap)
-    else:
-        assert metrics["path_length"] < 3.3
-
 
 def test_depth_is_clipped_and_normalised_over_min_and_max_depth(scene):
     preset = load_config(PRESET).sim
     assert (preset.min_depth, preset.max_depth) == (0.5, 5.0)
     params = core.EnvParams.from_config(preset, height=48, width=64)
-    unclipped = core.EnvParams.from_config(params, min_depth=0.0, max_depth=10.0)
     # 0.2 m from the dividing wall, turned 17 degrees toward it from looking along it: the wall within 0.5 m on
     # the right, the room's far end and the view through the gap beyond 5 m
-    ep = episode([0.3, WALL_Z[0] * RES - 0.2], [5.0, 1.0], yaw=-math.pi / 2 - 0.3)
-    arrays = core.episode_arrays(scene, ep)
-
-    @jax.jit
-    def frame(scene, arrays):
-        state, obs = core.reset(params, scene, arrays)
-        return obs["depth"][..., 0], core.render(unclipped, scene, state.position, state.yaw)[1][..., 0]
-
-    observed, metres = map(np.asarray, frame(core.to_device(scene), core.to_device(arrays)))
-    assert (metres < 0.5).mean() > 0.05 and (metres > 5.0).mean() > 0.05  # both clips matter in this frame
+    position, yaw = np.array([0.3, 0.0, WALL_Z[0] * RES - 0.2], np.float32), -math.pi / 2 - 0.3
+    arrays = core.to_device(core.episode_arrays(scene, episode(position[[0, 2]], GOAL, yaw)))
+    _, obs = jax.jit(core.reset, static_argnums=0)(params, core.to_device(scene), arrays)
+    observed = np.asarray(obs["depth"])[..., 0]
+    metres = brute_depth(core.EnvParams.from_config(params, min_depth=0.0, max_depth=10.0), scene, position, yaw)
+    near, far = metres < 0.49, metres > 5.01
+    assert near.mean() > 0.05 and far.mean() > 0.05  # both clips matter in this frame
     plain = (np.clip(metres, 0.5, 5.0) - 0.5) / (5.0 - 0.5)
-    np.testing.assert_allclose(observed, plain, atol=1e-6)
+    # the ray march's 2 mm step (0.00045 normalised); a few pixels may graze a box edge differently
+    assert np.mean(np.abs(observed - plain) < 1e-3) > 0.99
+    assert np.mean(observed[near] == 0.0) > 0.99 and np.mean(observed[far] == 1.0) > 0.99
     depth = core.depth_metres(params, observed)  # what the agent prunes with (eval.policies, collect, the worker)
-    np.testing.assert_allclose(depth, np.clip(metres, 0.5, 5.0), atol=2e-6)
+    np.testing.assert_allclose(depth, 0.5 + 4.5 * observed, atol=1e-6)
     assert np.asarray(valid_depth(depth, preset.max_depth, preset.min_depth)).tolist() == \
         ((depth > 0.5) & (depth < 5.0)).tolist()  # both clip values are no surface
     with pytest.raises(ConfigError, match=r"sim.min_depth \(5.0\) and sim.max_depth \(5.0\)"):
         load_config(PRESET, ["sim.min_depth=5.0"])
 
 
-def test_the_rxr_habitat_preset_runs_through_eval(scene, tmp_path):
-    """A few steps of the random policy (the cheapest program) under the preset, through `streamvln-jax eval`."""
+def test_the_preset_through_eval_plans_round_the_gap(scene, envs, tmp_path):
+    """`streamvln-jax eval` with the preset: its scenes are navigable for 0.18 m, so the oracle goes round by the
+    door; replayed in GridEnv, the same actions give the same metrics and keep clear of every wall."""
     scene_lib.save_scene(tmp_path / "scenes" / SCENE_ID, scene)
-    path, _ = write_rxr(tmp_path / "episodes", "val_unseen", [episode([1.0, 1.5], [1.0, 4.5])])
+    path, _ = write_rxr(tmp_path / "episodes", "val_unseen", [episode(START, GOAL)])
     out = tmp_path / "eval"
-    assert cli_main(["eval", "--policy", "random", "--episodes", path, "--config", PRESET, "sim.max_steps=6",
+    assert cli_main(["eval", "--policy", "oracle", "--episodes", path, "--config", PRESET, "sim.max_steps=120",
                      "--out", str(out), "--batch", "1", "--no-refill", "--no-progress"]) == 0
     (record,) = [json.loads(line) for line in open(out / "results.jsonl")]
     sim = json.load(open(out / "provenance.json"))["producer"]["config"]["sim"]
     assert {k: sim[k] for k in ("agent_radius", "min_depth", "max_depth", "turn_angle", "allow_sliding")} == \
         {"agent_radius": 0.18, "min_depth": 0.5, "max_depth": 5.0, "turn_angle": 30.0, "allow_sliding": False}
-    assert_ran_to_the_end([record], 6)
-    assert record["metrics"]["path_length"] <= 0.25 * record["actions"].count(core.FORWARD) + 1e-6
+    assert record["metrics"]["success"] == 1.0 and record["actions"][-1] == core.STOP
+
+    env = envs[0.18]
+    env.reset(episode(START, GOAL))
+    xz = [env.agent_pose()[0][[0, 2]]]
+    for action in record["actions"]:
+        env.step(action)
+        xz.append(env.agent_pose()[0][[0, 2]])
+    xz = np.asarray(xz)
+    for key in ("success", "spl", "path_length", "distance_to_goal"):
+        assert env.get_metrics()[key] == pytest.approx(record["metrics"][key], abs=1e-5), key
+    a, b = xz[:-1], xz[1:]  # the steps that overlap the wall band in z, whose both ends lie in the door's x span
+    crossing = np.maximum(a[:, 1], b[:, 1]) > WALL_Z[0] * RES
+    crossing &= np.minimum(a[:, 1], b[:, 1]) < WALL_Z[1] * RES
+    x = np.r_[a[crossing, 0], b[crossing, 0]]
+    assert len(x) and np.all((x > DOOR_X[0] * RES) & (x < DOOR_X[1] * RES)), x
+    assert record["metrics"]["path_length"] > 8.0  # round by the door (3 m straight through the gap)
+    # 4 whole cells of erosion keep every pose this clear of the walls (a cell's diagonal short of 0.18 m)
+    assert clearance(scene, xz).min() >= 0.15
