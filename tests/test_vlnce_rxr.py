@@ -16,8 +16,9 @@ from streamvln_jax.vlnce.episodes import RXR_LANGUAGES, Episode, write_rxr
 from streamvln_jax.text.tokenizer import build_qwen2_tokenizer
 
 REPO = Path(__file__).resolve().parents[1]
-# Written for this test (not RxR's own text): "You are in a bedroom. Turn left and leave through the door. Walk
-# straight down the hallway, turn right at the stairs and enter the kitchen. Stop next to the table."
+# Written for this test (not RxR's own text): one instruction in English and as Hindi and Telugu speakers would say it.
+ENGLISH = ("You are in a bedroom. Turn left and leave through the door. Walk straight down the hallway, turn right "
+           "at the stairs and enter the kitchen. Stop next to the table.")
 HINDI = ("आप एक बेडरूम में खड़े हैं। अपनी बाईं ओर मुड़ें और दरवाज़े से बाहर निकलें। गलियारे में सीधे चलें, सीढ़ियों के "
          "पास दाईं ओर मुड़ें और रसोई में जाएँ। मेज़ के पास रुक जाएँ।")
 TELUGU = ("మీరు పడకగదిలో ఉన్నారు. ఎడమవైపుకు తిరిగి తలుపు నుండి బయటకు వెళ్ళండి. హాలులో నేరుగా నడవండి, మెట్ల దగ్గర "
@@ -57,9 +58,11 @@ def test_the_gridworld_presets_are_the_workers_settings():
         sim = load_config(str(REPO / "configs" / "sim" / f"{preset}.yaml")).sim
         s = worker.SETTINGS[name]
         assert (sim.height, sim.width, sim.hfov, sim.forward_step, sim.turn_angle, sim.max_steps,
-                sim.success_distance, sim.allow_sliding, sim.camera_height, sim.max_depth) == \
+                sim.success_distance, sim.allow_sliding, sim.camera_height, sim.agent_radius, sim.min_depth,
+                sim.max_depth) == \
             (s["height"], s["width"], s["hfov"], s["forward_step_size"], s["turn_angle"], s["max_episode_steps"],
-             s["success_distance"], s["allow_sliding"], s["camera_height"], s["max_depth"]), preset
+             s["success_distance"], s["allow_sliding"], s["camera_height"], s["agent_radius"], s["min_depth"],
+             s["max_depth"]), preset
 
 
 @pytest.fixture(scope="module")
@@ -78,16 +81,16 @@ def fit(tokenizer, text, config=AgentConfig()):
 
 def test_hindi_and_telugu_instructions_fit_the_budget_or_are_cut_and_flagged(qwen2):
     budget = AgentConfig().max_instruction_tokens
-    measured = {}
+    measured = {"english": (len(qwen2.encode(ENGLISH, add_special_tokens=False)), len(ENGLISH.split()))}
     for name, text in (("hindi", HINDI), ("telugu", TELUGU)):
         ids = qwen2.encode(text, add_special_tokens=False)
         assert qwen2.decode(ids) == text  # byte-level BPE: every script round-trips
         words = len(text.split())
         measured[name] = (len(ids), words)
-        assert len(ids) > 2 * words  # far more tokens per word than English (about 1.3)
         assert fit(qwen2, text) == (text, False)  # one RxR-sized sentence group fits the default budget
         long_text = " ".join([text] * 8)  # RxR guide instructions run to well over 100 words
         cut, truncated = fit(qwen2, long_text)
         assert truncated and long_text.startswith(cut) and "\ufffd" not in cut  # cut on a character boundary
         assert budget - 8 <= len(qwen2.encode(cut, add_special_tokens=False)) <= budget
-    print("tokens, words:", measured)
+    # (tokens, words) of the same instruction; docs/habitat_evaluation.md, "RxR-CE" quotes them
+    assert measured == {"english": (36, 31), "hindi": (163, 34), "telugu": (221, 21)}
