@@ -53,7 +53,7 @@ def turn_frames(scenes: int, episodes: int):
         depths, poses = [], []
         for t, action in enumerate(list(ep.gt_actions or [])):
             if t % ACTIONS == 0:
-                depths.append(np.asarray(obs["depth"])[..., 0] * params.max_depth)
+                depths.append(core.depth_metres(params, np.asarray(obs["depth"])[..., 0]))
                 poses.append(np.asarray(camera_to_world(state.position, state.yaw, params.camera_height)))
             if action == 0:
                 break

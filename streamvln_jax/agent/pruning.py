@@ -105,7 +105,8 @@ def token_voxel_ids(depth: jax.Array, intrinsics: jax.Array, pose: jax.Array, vo
     """One voxel id per visual token: depth [T, H, W] float32 metres (planar z-depth), intrinsics [T, 4, 4] of the
     image as given (fx' != fy' after the squash, docs/streamvln_facts.md, "Camera, pose and intrinsics"), pose [T, 4, 4]
     camera-to-world with OpenCV camera axes (x right, y down, z forward). Returns int32 [T, gh, gw], -1 where the depth
-    is invalid (<= min_depth, NaN, >= max_depth) or the voxel is outside [-2^9, 2^9) cells on an axis (±102 m at 0.2 m voxels)."""
+    is invalid (NaN, <= min_depth, >= max_depth) or the voxel is outside [-2^9, 2^9) cells on an axis (±102 m at
+    0.2 m voxels)."""
     t, h, w = depth.shape
     if intrinsics.shape != (t, 4, 4) or pose.shape != (t, 4, 4):
         raise ValueError(f"intrinsics and pose must be [{t}, 4, 4], got {intrinsics.shape} and {pose.shape}")

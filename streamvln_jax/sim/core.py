@@ -224,7 +224,7 @@ def normalise_depth(params: EnvParams, metres):
 
 def depth_metres(params: EnvParams, normalised):
     """The inverse of `normalise_depth`: an observation's depth [0, 1] -> metres in [min_depth, max_depth]
-    (float32 in, float32 out)."""
+    (of the input's float type)."""
     return normalised * np.float32(params.max_depth - params.min_depth) + np.float32(params.min_depth)
 
 
