@@ -164,6 +164,18 @@ def test_invalid_depth_gives_negative_ids(reduce):
     assert (far[0] < 0).all()
 
 
+def test_both_clip_values_of_the_depth_range_are_invalid():
+    """A sensor clipped to [0.5, 5] m (the RxR-Habitat challenge's) reads 0.5 for anything nearer: no surface."""
+    pose = np.eye(4, dtype=np.float32)[None]
+    depth = np.full((1, 14, 14), 2.0, np.float32)
+    depth[0, 0, 0], depth[0, 1, 1] = 0.5, 5.0
+    k = np.array([[7, 0, 6.5, 0], [0, 7, 6.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]], np.float32)[None]
+    ids = np.asarray(token_voxel_ids(jnp.asarray(depth), jnp.asarray(k), jnp.asarray(pose), 0.1, grid=(14, 14),
+                                     max_depth=5.0, min_depth=0.5))
+    assert ids[0, 0, 0] < 0 and ids[0, 1, 1] < 0
+    assert (np.delete(ids[0].reshape(-1), [0, 15]) >= 0).all()
+
+
 def test_median_and_mean_reduce_over_valid_pixels():
     rng = np.random.default_rng(3)
     depth = rng.uniform(1.0, 3.0, (2, 30, 30)).astype(np.float32)  # 30/7: uneven cells of 4 or 5 pixels
