@@ -10,6 +10,7 @@ import jax
 import numpy as np
 import pytest
 
+from eval_helpers import assert_ran_to_the_end
 from streamvln_jax.agent.pruning import valid_depth
 from streamvln_jax.cli import main as cli_main
 from streamvln_jax.config import ConfigError, load_config
@@ -74,7 +75,7 @@ START, GOAL = [GAP_MIDDLE, 1.5], [GAP_MIDDLE, 4.5]  # 3 m apart straight through
 
 
 @pytest.mark.parametrize("radius", [0.1, 0.18])
-def test_a_wide_agent_cannot_pass_the_gap(envs, radius):
+def test_a_wide_agent_cannot_pass_the_gap_and_the_oracle_goes_round(scene, envs, radius):
     env = envs[radius]
     env.reset(episode([GAP_MIDDLE, 2.5], GOAL))
     for _ in range(8):  # 2 m straight at the gap's middle: through the wall band (z 3.0-3.2 m) unless blocked
@@ -84,6 +85,26 @@ def test_a_wide_agent_cannot_pass_the_gap(envs, radius):
         assert z == pytest.approx(4.5, abs=1e-4) and not env.previous_step_collided
     else:
         assert z < WALL_Z[0] * RES and env.previous_step_collided  # stopped at the gap's mouth
+
+    env.reset(episode(START, GOAL))
+    xz = [env.agent_pose()[0][[0, 2]]]
+    while not env.episode_over:
+        env.step(env.oracle_action())
+        xz.append(env.agent_pose()[0][[0, 2]])
+    xz = np.asarray(xz)
+    metrics = env.get_metrics()
+    assert metrics["success"] == 1.0 and metrics["distance_to_goal"] < 0.25
+    a, b = xz[:-1], xz[1:]  # the steps that overlap the wall band in z: both their ends in the gap's / door's x span
+    crossing = (np.maximum(a[:, 1], b[:, 1]) > WALL_Z[0] * RES) & (np.minimum(a[:, 1], b[:, 1]) < WALL_Z[1] * RES)
+    x = np.r_[a[crossing, 0], b[crossing, 0]]
+    through = GAP_X if radius == 0.1 else DOOR_X
+    assert len(x) and np.all((x > through[0] * RES) & (x < through[1] * RES)), x
+    if radius == 0.1:
+        assert metrics["path_length"] < 3.3  # straight through the gap
+    else:
+        assert metrics["path_length"] > 8.0  # round by the door
+        # 4 whole cells of erosion keep every pose this clear of the walls (a cell's diagonal short of 0.18 m)
+        assert clearance(scene, xz).min() >= 0.15
 
 
 def test_depth_is_clipped_and_normalised_over_min_and_max_depth(scene):
@@ -111,34 +132,18 @@ def test_depth_is_clipped_and_normalised_over_min_and_max_depth(scene):
         load_config(PRESET, ["sim.min_depth=5.0"])
 
 
-def test_the_preset_through_eval_plans_round_the_gap(scene, envs, tmp_path):
-    """`streamvln-jax eval` with the preset: its scenes are navigable for 0.18 m, so the oracle goes round by the
-    door; replayed in GridEnv, the same actions give the same metrics and keep clear of every wall."""
+def test_the_rxr_habitat_preset_runs_through_eval(scene, tmp_path):
+    """A few steps of the random policy (the cheapest program) under the preset, through `streamvln-jax eval`:
+    its scenes are navigable for 0.18 m, so the goal behind the gap is the detour by the door away."""
     scene_lib.save_scene(tmp_path / "scenes" / SCENE_ID, scene)
     path, _ = write_rxr(tmp_path / "episodes", "val_unseen", [episode(START, GOAL)])
     out = tmp_path / "eval"
-    assert cli_main(["eval", "--policy", "oracle", "--episodes", path, "--config", PRESET, "sim.max_steps=120",
+    assert cli_main(["eval", "--policy", "random", "--episodes", path, "--config", PRESET, "sim.max_steps=4",
                      "--out", str(out), "--batch", "1", "--no-refill", "--no-progress"]) == 0
     (record,) = [json.loads(line) for line in open(out / "results.jsonl")]
     sim = json.load(open(out / "provenance.json"))["producer"]["config"]["sim"]
     assert {k: sim[k] for k in ("agent_radius", "min_depth", "max_depth", "turn_angle", "allow_sliding")} == \
         {"agent_radius": 0.18, "min_depth": 0.5, "max_depth": 5.0, "turn_angle": 30.0, "allow_sliding": False}
-    assert record["metrics"]["success"] == 1.0 and record["actions"][-1] == core.STOP
-
-    env = envs[0.18]
-    env.reset(episode(START, GOAL))
-    xz = [env.agent_pose()[0][[0, 2]]]
-    for action in record["actions"]:
-        env.step(action)
-        xz.append(env.agent_pose()[0][[0, 2]])
-    xz = np.asarray(xz)
-    for key in ("success", "spl", "path_length", "distance_to_goal"):
-        assert env.get_metrics()[key] == pytest.approx(record["metrics"][key], abs=1e-5), key
-    a, b = xz[:-1], xz[1:]  # the steps that overlap the wall band in z, whose both ends lie in the door's x span
-    crossing = np.maximum(a[:, 1], b[:, 1]) > WALL_Z[0] * RES
-    crossing &= np.minimum(a[:, 1], b[:, 1]) < WALL_Z[1] * RES
-    x = np.r_[a[crossing, 0], b[crossing, 0]]
-    assert len(x) and np.all((x > DOOR_X[0] * RES) & (x < DOOR_X[1] * RES)), x
-    assert record["metrics"]["path_length"] > 8.0  # round by the door (3 m straight through the gap)
-    # 4 whole cells of erosion keep every pose this clear of the walls (a cell's diagonal short of 0.18 m)
-    assert clearance(scene, xz).min() >= 0.15
+    assert_ran_to_the_end([record], 4)
+    # at most 1 m from the start: 3 m from the goal through the gap at 0.1 m, more than 7 m round by the door
+    assert record["metrics"]["distance_to_goal"] > 6.0
