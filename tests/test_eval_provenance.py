@@ -55,6 +55,15 @@ def test_another_producer_is_refused_overwrite_moves_the_old_results_aside(tmp_p
     assert note in capsys.readouterr().out
     assert strict_json(os.path.join(out, "summary.json"))["note"] == note
 
+    provenance = os.path.join(out, "provenance.json")  # as an older version wrote it: no sim.agent_radius yet
+    record = strict_json(provenance)
+    del record["producer"]["config"]["sim"]["agent_radius"]
+    with open(provenance, "w") as f:
+        json.dump(record, f)
+    assert cli.main([*base, "--seed", "1"]) == 0  # the setting it lacks is the default that run used
+    assert cli.main([*base, "--seed", "1", "sim.agent_radius=0.18"]) == 2
+    assert "sim.agent_radius (0.1 there, 0.18 now)" in capsys.readouterr().err
+
 
 def test_a_summary_over_no_episodes_is_strict_json_and_counts_its_undefined_values(tmp_path):
     out = str(tmp_path / "none")

@@ -13,6 +13,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from streamvln_jax.config import Config
 from streamvln_jax.errors import UserError
 from streamvln_jax.vlnce.metrics import format_summary, summarize
 from streamvln_jax.vlnce.provenance import checkpoint_hash, file_hash
@@ -88,13 +89,13 @@ def _checkpoint_policy(path: str, config, batch_size: int, mesh=None) -> PolicyB
 SPEED_ONLY_AGENT_KEYS = ("start_lanes", "auto_lanes", "prefill_buckets", "slot_buckets", "reuse_instruction_prefix")
 
 
-def result_config(bundle: PolicyBundle) -> dict:
+def result_config(config: Config, looks: bool) -> dict:
     """The config sections a policy's results depend on: the simulator's, and the agent's and model's for a
-    checkpoint (the oracle and random read only agent.actions_per_turn)."""
+    checkpoint, which `looks` (the oracle and random read only agent.actions_per_turn)."""
     from streamvln_jax.config import to_dict
 
-    config = to_dict(bundle.config)
-    if bundle.jitted.needs_rgb:  # a model that looks: the agent and model sections matter
+    config = to_dict(config)
+    if looks:  # a model that looks: the agent and model sections matter
         agent = {k: v for k, v in config["agent"].items() if k not in SPEED_ONLY_AGENT_KEYS}
         return {"sim": config["sim"], "agent": agent, "model": config["model"]}
     return {"sim": config["sim"], "agent": {"actions_per_turn": config["agent"]["actions_per_turn"]}}
@@ -104,7 +105,7 @@ def eval_producer(bundle: PolicyBundle, options: "EvalOptions") -> dict:
     """What the results of this run depend on (vlnce.provenance): the policy, its params, the config, the episode
     file, the seed of the random policy."""
     producer = {"policy": bundle.name if bundle.name in ("oracle", "random") else os.path.abspath(bundle.name),
-                **bundle.identity, "config": result_config(bundle),
+                **bundle.identity, "config": result_config(bundle.config, bundle.jitted.needs_rgb),
                 "episodes": file_hash(options.episodes_file) if options.episodes_file else None}
     if bundle.name == "random":
         producer["seed"] = options.seed
@@ -149,7 +150,8 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     from streamvln_jax.eval.rollout import SceneStore
 
     mine = shard_episodes(episodes, options.rank, options.world_size)
-    claim_results(options.out_dir, eval_producer(bundle, options), options.overwrite)
+    claim_results(options.out_dir, eval_producer(bundle, options), options.overwrite,
+                  defaults={"config": result_config(Config(), bundle.jitted.needs_rgb)})
     done = {episode_key(r["scene_id"], r["episode_id"]) for r in read_results(options.out_dir)}
     todo = [e for e in mine if episode_key(e.scene_id, e.episode_id) not in done]
     video_keys = {episode_key(e.scene_id, e.episode_id) for e in mine[: options.videos]}

@@ -108,15 +108,29 @@ def move_aside(folder: str) -> str:
     return target
 
 
-def claim(folder: str, producer: Dict, holds_results, overwrite: bool = False, flag: str = "--overwrite") -> Dict:
+def with_defaults(recorded: Dict, defaults: Dict) -> Dict:
+    """`recorded` with every key it lacks (at any depth) taken from `defaults`: a setting added to the code since
+    the record was written is the default the recorded run used."""
+    out = dict(recorded)
+    for key, value in defaults.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(out[key], dict) and isinstance(value, dict):
+            out[key] = with_defaults(out[key], value)
+    return out
+
+
+def claim(folder: str, producer: Dict, holds_results, overwrite: bool = False, flag: str = "--overwrite",
+          defaults: Optional[Dict] = None) -> Dict:
     """Claims `folder` for `producer` (see the module docstring) and returns its provenance record.
     `holds_results(folder)` says whether the folder already has results (a folder without provenance but with
-    results is another producer's). With `overwrite`, a folder of another producer is moved aside first."""
+    results is another producer's). With `overwrite`, a folder of another producer is moved aside first.
+    `defaults` (shaped like `producer`) fills what a record written by an older version of the code lacks."""
     lock = FolderLock(os.path.join(folder.rstrip(os.sep) + ".provenance.lock"))
     lock.acquire(blocking=True)  # ranks starting together: one checks and writes at a time
     try:
         record = read_provenance(folder) if os.path.isdir(folder) else None
-        theirs = record["producer"] if record else None
+        theirs = with_defaults(record["producer"], defaults or {}) if record else None
         if theirs != producer and (record is not None or (os.path.isdir(folder) and holds_results(folder))):
             if not overwrite:
                 what = (f"the results of another run (policy {theirs.get('policy')}); this run differs in "

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Dict, Iterable, List, Sequence, Set
+from typing import Dict, Iterable, List, Optional, Sequence, Set
 
 from streamvln_jax.errors import UserError
 from streamvln_jax.vlnce.files import FolderLock, fsync_dir, strict_json, write_json_atomic
@@ -65,12 +65,12 @@ def _holds_results(folder: str) -> bool:
     return any(_is_results_file(n) or n.startswith("summary") for n in os.listdir(folder))
 
 
-def claim_results(out_dir: str, producer: dict, overwrite: bool = False) -> dict:
+def claim_results(out_dir: str, producer: dict, overwrite: bool = False, defaults: Optional[dict] = None) -> dict:
     """Claims a results folder for `producer` (vlnce.provenance.claim): another producer's folder is refused,
     or moved aside with `overwrite`."""
     from streamvln_jax.vlnce.provenance import claim
 
-    return claim(out_dir, producer, _holds_results, overwrite)
+    return claim(out_dir, producer, _holds_results, overwrite, defaults=defaults)
 
 
 def is_failed(record: dict) -> bool:
