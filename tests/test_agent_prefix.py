@@ -64,7 +64,8 @@ def play(setup, reuse, pruning, start_lanes):
             log[r].append(np.asarray(aux["action_logits"][r]))
             taken[r] += 1
         compiles.append(step._cache_size())
-    return log, np.asarray(state.prefill_tokens), compiles
+    tokens = state.prefill_tokens
+    return log, np.array([tokens.computed, tokens.needed]), compiles
 
 
 @pytest.mark.parametrize("pruning,start_lanes", [("none", ()), ("memory", (1, 2)), ("all", (1, 2))])

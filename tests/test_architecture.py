@@ -23,6 +23,7 @@ LAYERS = [
     {"config"},
     {"text", "model"},
     {"sharding"},  # the mesh and the one rules table from the model's logical axes to it
+    {"protocols"},  # the Simulator and Policy interfaces of the rollouts and collection
     {"data", "sim", "convert"},
     {"agent"},
     {"train", "eval", "serve"},

@@ -9,6 +9,7 @@ import pytest
 from eval_helpers import all_episodes, assert_ran_to_the_end, checkpoint, scenes_dir, tiny_config
 from streamvln_jax.eval import refill, rollout, runner
 from streamvln_jax.sim.gridenv import GridEnv
+from streamvln_jax.sim.gridworld import GridWorld
 from test_eval_rollout import assert_same
 
 PRUNE = ["agent.voxel_size=0.5"]  # as tests/test_eval_rollout_pruning.py
@@ -17,9 +18,9 @@ PRUNE = ["agent.voxel_size=0.5"]  # as tests/test_eval_rollout_pruning.py
 def setup(spec, overrides, batch_size, records_per_call):
     config = tiny_config(*overrides)
     bundle = runner.build_policy(spec, config, batch_size)
-    env = runner.env_params_for(bundle.config, spec, bundle.jitted.needs_rgb)
-    store = rollout.SceneStore(scenes_dir(), [e.scene_id for e in all_episodes()])
-    program = refill.RefillRollout(env, bundle.jitted, bundle.params, batch_size=batch_size,
+    env = runner.sim_params_for(GridWorld(), bundle.config, bundle.jitted.needs_rgb)
+    store = GridWorld().scene_store(scenes_dir(), [e.scene_id for e in all_episodes()])
+    program = refill.RefillRollout(GridWorld(), env, bundle.jitted, bundle.params, batch_size=batch_size,
                                    records_per_call=records_per_call)
     return bundle, env, store, program
 
@@ -31,7 +32,7 @@ def test_oracle_refill_equals_fixed_scan_and_streams_per_call():
     assert all(1 <= len(c) <= 2 + 3 for c in chunks) and len(chunks) >= 3  # bounded output per call
     order = [(e.scene_id, e.episode_id) for e in episodes]
     got = sorted((r for c in chunks for r in c), key=lambda r: order.index((r["scene_id"], r["episode_id"])))
-    fixed = rollout.Rollout(env, bundle.jitted, bundle.params)
+    fixed = rollout.Rollout(GridWorld(), env, bundle.jitted, bundle.params)
     want = []
     for start in range(0, len(episodes), 3):
         want += fixed(rollout.make_batch(store, episodes[start: start + 3], 3))
@@ -74,7 +75,7 @@ def test_tiny_agent_refill_equals_batch1(pruning, lanes):
     assert_ran_to_the_end(got, 36)
     if lanes != "[]":  # the fixed scan would leave the rows that waited short of the step limit: it refuses
         with pytest.raises(ValueError, match="window-start lanes"):
-            rollout.Rollout(env, bundle.jitted, bundle.params)
+            rollout.Rollout(GridWorld(), env, bundle.jitted, bundle.params)
     if pruning != "none":
         assert [r["pruning"] for r in got] == [r["pruning"] for r in reference]
     assert program.compiles == 1

@@ -8,6 +8,7 @@ from eval_helpers import all_episodes, assert_ran_to_the_end, checkpoint, scenes
 from streamvln_jax.eval import policies, rollout, runner
 from streamvln_jax.vlnce.metrics import METRIC_KEYS
 from streamvln_jax.sim.gridenv import GridEnv
+from streamvln_jax.sim.gridworld import GridWorld
 
 POSITION_TOL = 1e-5  # the same jitted float32 step, vmapped or not
 METRIC_TOL = 1e-4  # float32 in-graph metrics vs the float64 NumPy ones of GridEnv.get_metrics
@@ -16,9 +17,9 @@ METRIC_TOL = 1e-4  # float32 in-graph metrics vs the float64 NumPy ones of GridE
 def run_both(spec, overrides, episodes, batch_size):
     config = tiny_config(*overrides)
     bundle = runner.build_policy(spec, config, batch_size)
-    env = runner.env_params_for(bundle.config, spec, bundle.jitted.needs_rgb)
-    store = rollout.SceneStore(scenes_dir(), [e.scene_id for e in episodes])
-    program = rollout.Rollout(env, bundle.jitted, bundle.params)
+    env = runner.sim_params_for(GridWorld(), bundle.config, bundle.jitted.needs_rgb)
+    store = GridWorld().scene_store(scenes_dir(), [e.scene_id for e in episodes])
+    program = rollout.Rollout(GridWorld(), env, bundle.jitted, bundle.params)
     jitted = []
     for start in range(0, len(episodes), batch_size):
         jitted += program(rollout.make_batch(store, episodes[start: start + batch_size], batch_size))

@@ -12,6 +12,7 @@ import pytest
 from eval_helpers import all_episodes, checkpoint, episodes_path, scenes_dir, tiny_config
 from streamvln_jax.eval import policies, rollout, runner
 from streamvln_jax.sim.gridenv import GridEnv
+from streamvln_jax.sim.gridworld import GridWorld
 
 TURNS = 9  # turn 8 starts the second window, with 8 memory frames
 # 0.5 m voxels prune at the tiny 112 px frames (configs/tiny.yaml runs one prefill length: compaction is the
@@ -64,7 +65,7 @@ def test_eval_cli_with_memory_pruning_equals_imperative(tmp_path):
 
     bundle = runner.build_policy(checkpoint(True), tiny_config(*overrides), 2)
     assert bundle.jitted.needs_depth and bundle.make_imperative().needs_depth
-    env = runner.env_params_for(bundle.config, bundle.name, True)
+    env = runner.sim_params_for(GridWorld(), bundle.config, True)
     by_id = {e.episode_id: e for e in all_episodes() if e.scene_id == jitted[0]["scene_id"]}
     reference = imperative(bundle, env, [by_id[r["episode_id"]] for r in jitted])
     check_against_imperative(jitted, reference, bundle.config)
@@ -78,7 +79,7 @@ def test_eval_cli_with_memory_pruning_equals_imperative(tmp_path):
     # the CLI's program: episode refill (configs/tiny.yaml has no default lanes; tests/test_eval_refill.py runs
     # refill with lanes)
     cli_bundle = runner.build_policy(checkpoint(True), with_default_lanes(tiny_config(*overrides), 2), 2)
-    program = refill.RefillRollout(env, cli_bundle.jitted, cli_bundle.params, batch_size=2)
+    program = refill.RefillRollout(GridWorld(), env, cli_bundle.jitted, cli_bundle.params, batch_size=2)
     assert program.compiles == 1
 
 
@@ -88,9 +89,9 @@ def test_all_pruning_jitted_equals_imperative_and_compiles_once():
     overrides = PRUNE + ["agent.pruning=all"]
     episodes = [all_episodes()[i] for i in (0, 5, 6)]
     bundle = runner.build_policy(checkpoint(True), tiny_config(*overrides), 2)
-    env = runner.env_params_for(bundle.config, bundle.name, True)
-    store = rollout.SceneStore(scenes_dir(), [e.scene_id for e in episodes])
-    program = rollout.Rollout(env, bundle.jitted, bundle.params)
+    env = runner.sim_params_for(GridWorld(), bundle.config, True)
+    store = GridWorld().scene_store(scenes_dir(), [e.scene_id for e in episodes])
+    program = rollout.Rollout(GridWorld(), env, bundle.jitted, bundle.params)
     jitted = program(rollout.make_batch(store, episodes[:2], 2)) + program(rollout.make_batch(store, episodes[2:], 2))
     assert program.compiles == 1
     genv = GridEnv(episodes, scenes_dir(), env)
@@ -117,12 +118,11 @@ def check_geometry(genv, env, episode):
     state = genv._state  # the simulator state GridEnv is at
     _, metres = jax.jit(core.render, static_argnums=0)(env, core.to_device(genv._scene_np), state.position, state.yaw)
     np.testing.assert_allclose(np.asarray(metres)[..., 0], depth, rtol=DEPTH_TOL)
-    sim = jax.tree.map(lambda x: jnp.asarray(x)[None], state)
-    np.testing.assert_allclose(np.asarray(rollout.camera_poses(env, sim))[0], pose, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(GridWorld().camera_pose(env, state)), pose, atol=1e-6)
     yaw = float(state.yaw)
     np.testing.assert_allclose(pose[:3, 3], np.asarray(state.position) + [0, env.camera_height, 0], atol=1e-6)
     np.testing.assert_allclose(pose[:3, 2], [-np.sin(yaw), 0, -np.cos(yaw)], atol=1e-6)
-    np.testing.assert_array_equal(k, np.asarray(rollout.intrinsics_matrix(env)))
+    np.testing.assert_array_equal(k, np.asarray(GridWorld().intrinsics(env)))
 
 
 @pytest.mark.parametrize("turns,memory,window,tpf,want",

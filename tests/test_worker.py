@@ -68,6 +68,9 @@ class RowZeroPolicy:
         self.state, actions = self.agent.act(self.state, rgb, rows=np.arange(self.agent.batch_size) == 0)
         return play_chunk(env, obs, actions[0])
 
+    def stats(self):
+        return {}
+
 
 def reference_records(agent, dataset):
     episodes = load_episodes(os.path.join(dataset, "episodes", "val_unseen", "val_unseen.json.gz"))

@@ -48,6 +48,7 @@ from streamvln_jax.eval import policies, refill, rollout, runner  # noqa: E402
 from streamvln_jax.vlnce.episodes import load_episodes  # noqa: E402
 from streamvln_jax.sim.episodes_gen import make_dataset  # noqa: E402
 from streamvln_jax.sim.gridenv import GridEnv  # noqa: E402
+from streamvln_jax.sim.gridworld import GridWorld  # noqa: E402
 from streamvln_jax.testing import never_stop_head, write_tiny_checkpoint  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -65,9 +66,9 @@ def cycle(episodes: list, count: int) -> list:
 
 
 def time_jitted(bundle, config, episodes, scenes_dir, batch: int, max_steps: int) -> dict:
-    env = runner.env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb)
-    store = rollout.SceneStore(scenes_dir, [e.scene_id for e in episodes])
-    program = rollout.Rollout(env, bundle.jitted, bundle.params, max_steps)
+    env = runner.sim_params_for(GridWorld(), bundle.config, bundle.jitted.needs_rgb)
+    store = GridWorld().scene_store(scenes_dir, [e.scene_id for e in episodes])
+    program = rollout.Rollout(GridWorld(), env, bundle.jitted, bundle.params, max_steps)
     batch_eps = cycle(episodes, batch)
     began = time.perf_counter()
     program(rollout.make_batch(store, batch_eps, batch))  # compile + first run
@@ -82,7 +83,7 @@ def time_jitted(bundle, config, episodes, scenes_dir, batch: int, max_steps: int
 
 
 def time_imperative(bundle, episodes, scenes_dir, count: int, params=None) -> dict:
-    env = GridEnv(episodes, scenes_dir, runner.env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb))
+    env = GridEnv(episodes, scenes_dir, runner.sim_params_for(GridWorld(), bundle.config, bundle.jitted.needs_rgb))
     policy = bundle.make_imperative()
     if params is not None:  # the agent with other weights
         policy.agent.params = params
@@ -107,8 +108,8 @@ def stopping_params(bundle, scale: float) -> dict:
 
 def time_fixed(bundle, params, store, episodes, batch: int, max_steps: int) -> dict:
     """The old path: fixed batches of `batch` episodes, each scanned for the whole step limit."""
-    env = runner.env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb)
-    program = rollout.Rollout(env, bundle.jitted, params, max_steps)
+    env = runner.sim_params_for(GridWorld(), bundle.config, bundle.jitted.needs_rgb)
+    program = rollout.Rollout(GridWorld(), env, bundle.jitted, params, max_steps)
     program(rollout.make_batch(store, episodes[:batch], batch))  # compile + first run
     began = time.perf_counter()
     records, prefill = [], np.zeros(2, np.int64)
@@ -116,7 +117,7 @@ def time_fixed(bundle, params, store, episodes, batch: int, max_steps: int) -> d
         prepared = rollout.make_batch(store, episodes[start: start + batch], batch)
         out = program.run_arrays(prepared)
         records += rollout.records_from_arrays(prepared, out)
-        prefill += out["prefill_tokens"]
+        prefill += [out["prefill_tokens"].computed, out["prefill_tokens"].needed]
     seconds = time.perf_counter() - began
     chunk = bundle.jitted.chunk
     useful = sum(math.ceil(r["steps"] / chunk) for r in records)
@@ -128,8 +129,8 @@ def time_fixed(bundle, params, store, episodes, batch: int, max_steps: int) -> d
 
 def time_refill(bundle, params, store, episodes, batch: int, max_steps: int) -> dict:
     """The new path: continuous batching over the whole list."""
-    env = runner.env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb)
-    program = refill.RefillRollout(env, bundle.jitted, params, max_steps, batch_size=batch)
+    env = runner.sim_params_for(GridWorld(), bundle.config, bundle.jitted.needs_rgb)
+    program = refill.RefillRollout(GridWorld(), env, bundle.jitted, params, max_steps, batch_size=batch)
     program(store, episodes[:batch], table_size=len(episodes))  # compile + first run, the same table shapes
     began = time.perf_counter()
     records = program(store, episodes)
@@ -178,7 +179,7 @@ def cpu_mode(args) -> dict:
             bundle = runner.build_policy(spec, old_config, batch)
             params = stopping_params(bundle, args.stop_scale) if spec == ckpt else bundle.params
             episodes = cycle(base, args.episodes_per_row * batch)
-            store = rollout.SceneStore(scenes_dir, [e.scene_id for e in episodes])
+            store = GridWorld().scene_store(scenes_dir, [e.scene_id for e in episodes])
             old = time_fixed(bundle, params, store, episodes, batch, args.max_steps)
             rows.append({"policy": name, "runner": "fixed batches (old)", "batch": batch, **old, "ratio": 1.0})
             variants = [("refill", None)]
@@ -250,7 +251,7 @@ def gpu_7b_mode(args) -> dict:
         rows.append({"policy": "StreamVLN 7B", "runner": "jitted", "batch": batch, **res,
                      "ratio": res["episodes_per_hour"] / paper})
         if batch > 1:  # never-STOP weights: every episode runs to the limit, so this measures refill's overhead
-            store = rollout.SceneStore(scenes_dir, [e.scene_id for e in episodes])
+            store = GridWorld().scene_store(scenes_dir, [e.scene_id for e in episodes])
             res = time_refill(bundle, params, store, cycle(episodes, 2 * batch), batch, args.max_steps)
             rows.append({"policy": "StreamVLN 7B", "runner": "refill", "batch": batch, **res,
                          "ratio": res["episodes_per_hour"] / paper})
@@ -283,7 +284,7 @@ def lane_step_mode(args) -> None:
             state, actions, _ = step(agent.static, agent.params, state, pixels, np.arange(b) // 2 <= k)
             actions.block_until_ready()
             times.append(time.perf_counter() - began)
-        computed, needed = np.asarray(state.prefill_tokens)
+        computed, needed = int(state.prefill_tokens.computed), int(state.prefill_tokens.needed)
         print(f"reuse {reuse}: {np.mean(times[16:]):.3f} s per turn, prefill computed {computed} needed {needed}, "
               f"temp {temp.temp_size_in_bytes / 1e6:.1f} MB")
 

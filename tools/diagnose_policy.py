@@ -221,7 +221,7 @@ def wall_probe(config, run: str, model_cfg, params, train_scenes, val_scenes, sc
     import jax
     import jax.numpy as jnp
 
-    from streamvln_jax.eval.rollout import SceneStore
+    from streamvln_jax.sim.gridworld import SceneStore
     from streamvln_jax.model import encode_frames
     from streamvln_jax.sim import core
 
@@ -269,7 +269,7 @@ def rollout_report(config, episodes, scenes_dir: str, eval_dir: str, sheet_dir: 
     of the turn frames of the first failing episodes."""
     import jax
 
-    from streamvln_jax.eval.rollout import SceneStore
+    from streamvln_jax.sim.gridworld import SceneStore
     from streamvln_jax.sim import core
     from streamvln_jax.vlnce.results import read_results
 

@@ -17,6 +17,7 @@ import numpy as np
 from streamvln_jax.agent.prompts import NUM_PHRASES, PromptLayout
 from streamvln_jax.config import AgentConfig, ModelConfig
 from streamvln_jax.model import kv_cache as kvc
+from streamvln_jax.protocols import PrefillTokens
 
 F32 = jnp.float32
 PRUNING_MODES = ("none", "memory", "all")
@@ -93,10 +94,9 @@ class AgentState:
     context_voxels: jax.Array  # [B, context_frames, tpf] int32 voxel ids of the window's memory + streaming frames
     context_slots: jax.Array  # [B, context_frames, tpf] int32 cache slot of each of those tokens (-1: none)
     origin: jax.Array  # [B, 3] float32 camera position at the episode's first turn (voxels are relative to it)
-    # [2] int32 prefill tokens since init_state, all rows: computed (rows x static chunk length of every prefill
-    # pass that ran) and needed (the real, kept tokens; at a later window start without the instruction prefix,
-    # which a reusing engine need not compute). Benchmark counters; they wrap past 2^31.
-    prefill_tokens: jax.Array
+    # prefill tokens since init_state, all rows (needed: at a later window start without the instruction prefix,
+    # which a reusing engine need not compute)
+    prefill_tokens: PrefillTokens
 
 
 @jax.tree_util.register_dataclass
@@ -142,7 +142,7 @@ def init_state(st: AgentStatic, turn_ids: np.ndarray, turn_len: np.ndarray) -> A
         context_voxels=jnp.full((b, st.context_frames, st.tpf), -1, jnp.int32),
         context_slots=jnp.full((b, st.context_frames, st.tpf), -1, jnp.int32),
         origin=jnp.zeros((b, 3), F32),
-        prefill_tokens=jnp.zeros((2,), jnp.int32),
+        prefill_tokens=PrefillTokens.zeros(),
     )
 
 

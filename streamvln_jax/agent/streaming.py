@@ -130,19 +130,37 @@ class StreamingAgent:
         start_ids = np.full((b, 2, core.NUM_PHRASES, lay.start_text), lay.pad, np.int32)
         start_len = np.zeros((b, 2, core.NUM_PHRASES), np.int32)
         seed_arr = np.zeros((b,), np.uint32)
-        for i, (row, text) in enumerate(zip(rows, instructions)):
-            if not isinstance(text, str) or not text.strip():
-                raise ValueError(f"row {row}: the instruction must be a non-empty string")
-            text, _ = self.fit_instruction(text)
-            variants = [v for per_memory in start_variants(self.tokenizer, text, lay.style) for v in per_memory]
-            ids, lengths = pad_ids(variants, lay.start_text, lay.pad,
-                                   f"row {row}: instruction too long for agent.max_instruction_tokens")
-            start_ids[row] = ids.reshape(2, core.NUM_PHRASES, -1)
-            start_len[row] = lengths.reshape(2, core.NUM_PHRASES)
-            seed_arr[row] = seeds[i] if seeds is not None else self._default_seed(text)
+        ids, lengths, default_seeds = self.episode_starts(instructions, [f"row {row}" for row in rows])
+        start_ids[rows], start_len[rows] = ids, lengths
+        for i, row in enumerate(rows):
+            seed_arr[row] = seeds[i] if seeds is not None else default_seeds[i]
         mask = np.zeros((b,), bool)
         mask[rows] = True
         return self._reset(self.static, state, mask, start_ids, start_len, seed_arr)
+
+    def episode_starts(self, instructions: Sequence[str], names: Sequence[str] | None = None) -> tuple:
+        """(start_ids int32 [N, 2, P, start_text], start_len [N, 2, P], seed uint32 [N]) of N instructions, as
+        `reset_rows` takes them: each cut as `fit_instruction` cuts it, its default seed from the cut text and
+        agent.seed. names: how an error names each instruction (default "episode i")."""
+        lay = self.static.layout
+        n = len(instructions)
+        start_ids = np.full((n, 2, core.NUM_PHRASES, lay.start_text), lay.pad, np.int32)
+        start_len = np.zeros((n, 2, core.NUM_PHRASES), np.int32)
+        seed = np.zeros((n,), np.uint32)
+        done: dict = {}  # a split repeats instructions (one per trajectory, several episodes each)
+        for i, text in enumerate(instructions):
+            name = names[i] if names is not None else f"episode {i}"
+            if not isinstance(text, str) or not text.strip():
+                raise ValueError(f"{name}: the instruction must be a non-empty string")
+            if text not in done:
+                fitted, _ = self.fit_instruction(text)
+                variants = [v for per_memory in start_variants(self.tokenizer, fitted, lay.style) for v in per_memory]
+                ids, lengths = pad_ids(variants, lay.start_text, lay.pad,
+                                       f"{name}: instruction too long for agent.max_instruction_tokens")
+                done[text] = (ids.reshape(2, core.NUM_PHRASES, -1), lengths.reshape(2, core.NUM_PHRASES),
+                              (zlib.crc32(fitted.encode()) ^ self.config.agent.seed) & 0xFFFFFFFF)
+            start_ids[i], start_len[i], seed[i] = done[text]
+        return start_ids, start_len, seed
 
     def fit_instruction(self, instruction: str) -> tuple[str, bool]:
         """(instruction, False) if every window start with it fits agent.max_instruction_tokens, else its longest
@@ -163,9 +181,6 @@ class StreamingAgent:
                 return cut, True
             keep -= 1
         raise ValueError("agent.max_instruction_tokens leaves no room for any instruction text")
-
-    def _default_seed(self, instruction: str) -> int:
-        return (zlib.crc32(instruction.encode()) ^ self.config.agent.seed) & 0xFFFFFFFF
 
     # ------------------------------------------------------------------------------------------ turns
 

@@ -35,6 +35,7 @@ from streamvln_jax.agent.state import F32, PRUNING_MODES, AgentState, AgentStati
 from streamvln_jax.model import kv_cache as kvc
 from streamvln_jax.model.llava import encode_frames, splice_visual
 from streamvln_jax.model.qwen2 import cached_forward, embed_tokens
+from streamvln_jax.protocols import PrefillTokens
 from streamvln_jax.text.dialogue import IMAGE_PLACEHOLDER, MEMORY_PLACEHOLDER
 
 
@@ -43,24 +44,24 @@ from streamvln_jax.text.dialogue import IMAGE_PLACEHOLDER, MEMORY_PLACEHOLDER
 class Chunk:
     """What `prefill` leaves: the cache with the chunk written, the next RoPE position, the hidden state at each
     row's last written token [B, D], the cache slot of each visual token of the chunk [B, M] (-1: none), and
-    tokens int32 [2]: (computed: rows x the static length of each pass that ran, needed: real kept tokens)."""
+    the tokens it computed (rows x the static length of each pass that ran) and needed (real kept tokens)."""
 
     cache: kvc.KVCache
     next_pos: jax.Array
     last: jax.Array
     visual_slots: jax.Array
-    tokens: jax.Array
+    tokens: PrefillTokens
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass
 class Prefilled:
     """A turn's prompt prefilled: the rewritten window, the hidden state at the prompt's last token [B, D] and
-    the prefill's (computed, needed) token counts [2] (`Chunk.tokens`)."""
+    the prefill's token counts (`Chunk.tokens`)."""
 
     window: Window
     last: jax.Array
-    tokens: jax.Array
+    tokens: PrefillTokens
 
 
 @jax.tree_util.register_dataclass
@@ -184,7 +185,7 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     else:
         cache, last, passes = _prefill_in_passes(st, params, cache, ids, vidx, visual, positions, real, written, c)
         computed = b * c * passes
-    tokens = jnp.stack([computed, real.sum()]).astype(jnp.int32)
+    tokens = PrefillTokens(computed.astype(jnp.int32), real.sum().astype(jnp.int32))
     return Chunk(cache=cache, next_pos=next_pos + count, last=last, visual_slots=slots, tokens=tokens)
 
 
@@ -267,7 +268,8 @@ def window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Arr
     compact = st.agent.prefill_buckets > 1  # prefill_buckets=1: pruned tokens stay in their slots, masked
 
     def done(chunk: Chunk, window: Window) -> Prefilled:
-        return Prefilled(window, chunk.last, chunk.tokens - jnp.stack([0, unsaved]).astype(jnp.int32))
+        tokens = chunk.tokens
+        return Prefilled(window, chunk.last, PrefillTokens(tokens.computed, tokens.needed - unsaved.astype(jnp.int32)))
 
     if st.agent.pruning == "none":
         chunk = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk, lengths=lengths,
@@ -392,7 +394,7 @@ def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Arr
 
     def skip(_):
         return Prefilled(Window.of(state), jnp.zeros((st.batch_size, st.model.llm.hidden_size), frame.dtype),
-                         jnp.zeros((2,), jnp.int32))
+                         PrefillTokens.zeros())
 
     start_fn = start_fn or window_start
     started = jax.lax.cond(starts.any(), lambda _: start_fn(st, params, state, starts, phrase, frame, frame_vox),
@@ -401,7 +403,8 @@ def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Arr
     prompted = jax.lax.cond(turns.any(), lambda _: later_turn(st, params, state, turns, phrase, frame, frame_vox),
                             lambda _: started, None)
     hidden = jnp.where(starts[:, None], started.last, prompted.last)
-    tokens = started.tokens + jnp.where(turns.any(), prompted.tokens, 0)  # no later turn: prompted is started
+    later = jax.tree.map(lambda n: jnp.where(turns.any(), n, 0), prompted.tokens)  # no later turn: prompted is started
+    tokens = started.tokens + later
     state = dataclasses.replace(prompted.window.into(state), prefill_tokens=state.prefill_tokens + tokens)
     decoded = decode_actions(st, params, state.cache, state.next_pos, hidden, state.active)
     actions = decoded.actions

@@ -21,7 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", required=True, help="episode file (R2R-CE json.gz; RxR with {role})")
     parser.add_argument("--scenes", default=None,
                         help="scene folder (default: the 'scenes' folder beside the episodes' 'episodes' folder)")
-    parser.add_argument("--sim", choices=("gridworld",), default="gridworld", help="simulator back-end")
+    parser.add_argument("--sim", default="gridworld",
+                        help="simulator, by its registered name (eval.simulators; default gridworld: GridWorld-CE)")
     parser.add_argument("--batch", type=int, default=8, help="episodes per jitted batch")
     parser.add_argument("--out", default="runs/eval", help="output folder (results.jsonl, summary.json, videos/)")
     parser.add_argument("--config", default=None, help=f"YAML config for agent/sim settings (default {DEFAULT_CONFIG})")
@@ -93,9 +94,11 @@ def run(args) -> int:
     from streamvln_jax.config import load_config
     from streamvln_jax.errors import UserError
     from streamvln_jax.eval import runner
+    from streamvln_jax.eval.simulators import get_simulator
 
     if args.batch < 1:
         raise UserError(f"--batch must be >= 1, got {args.batch}")
+    get_simulator(args.sim)  # an unknown name fails before anything loads
     config = load_config(args.config or DEFAULT_CONFIG, args.overrides)
     episodes = select_episodes(args)
     scenes_dir = args.scenes or default_scenes_dir(args.episodes)
@@ -116,7 +119,7 @@ def run(args) -> int:
     bundle = runner.build_policy(args.policy, config, args.batch, mesh=mesh)
     options = runner.EvalOptions(out_dir=args.out, batch_size=args.batch, rank=rank, world_size=world_size,
                                  videos=args.video, seed=args.seed, progress=not args.no_progress,
-                                 refill=not args.no_refill, records_per_call=args.records_per_call,
+                                 refill=not args.no_refill, sim=args.sim, records_per_call=args.records_per_call,
                                  episodes_file=args.episodes, overwrite=args.overwrite)
     summary = runner.run_eval(bundle, episodes, scenes_dir, options)
     runner.print_summary(summary)

@@ -1,8 +1,8 @@
 """Policies for evaluation, each in two forms that must agree step for step:
 
-* a pure, batched form for the jitted rollout (`eval.rollout`): a hashable dataclass (the static argument) with
-  `turn(params, state, inputs) -> (state, chunk int32 [B, chunk])`, up to `chunk` actions per turn, -1 = no
-  action (only after a STOP). Its state is a pytree built on the host by `initial_state`.
+* a pure, batched form for the jitted rollouts (`eval.rollout`, `eval.refill`): a `protocols.Policy`, a hashable
+  dataclass (the static argument) whose `turn(policy_params, state, inputs)` gives up to `chunk` actions per
+  row and turn, -1 = no action (only after a STOP).
 * an imperative form for the Python loop over `GridEnv` (`eval.runner.run_imperative`), one episode at a time.
 
 Policies: the streaming agent (one agent turn = up to agent.actions_per_turn actions), the oracle (habitat's greedy geodesic follower,
@@ -14,33 +14,20 @@ from __future__ import annotations
 
 import dataclasses
 import zlib
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from streamvln_jax.agent.state import AgentState
 from streamvln_jax.config import AgentConfig
+from streamvln_jax.protocols import PrefillTokens, TurnInputs
 from streamvln_jax.sim import core, oracle
 
 # Actions per turn (a policy's `chunk`): config.agent.actions_per_turn, whose default is the paper's 4.
 DEFAULT_CHUNK = AgentConfig.actions_per_turn
 NO_ACTION = -1
-
-
-class TurnInputs(NamedTuple):
-    """What a policy sees at the start of a turn (batched over B rows)."""
-
-    rgb: Any  # uint8 [B, H, W, 3], or None when the policy does not look (needs_rgb False)
-    sim: core.State  # [B] simulator states
-    scenes: Any  # Scene [B]
-    episodes: core.EpisodeArrays  # [B]
-    turn: jax.Array  # i32 [] turn index
-    # Geometry for voxel pruning, None unless the policy needs it (needs_depth True); float32
-    # (docs/streamvln_facts.md, "Camera, pose and intrinsics")
-    depth: Any = None  # [B, H, W] metres, planar z-depth of the rendered frame
-    pose: Any = None  # [B, 4, 4] camera-to-world, OpenCV camera axes
-    intrinsics: Any = None  # [B, 4, 4] of the rendered frame
 
 
 def episode_seed(seed: int, scene_id: str, episode_id: str) -> int:
@@ -54,11 +41,26 @@ def mask_after_stop(chunk: jax.Array) -> jax.Array:
     return jnp.where(stopped_before > 0, NO_ACTION, chunk)
 
 
+def where_rows(rows: jax.Array, new, old):
+    """The pytree `new` in the rows where rows [B] is True, `old` elsewhere."""
+    return jax.tree.map(lambda n, o: jnp.where(rows.reshape(rows.shape + (1,) * (n.ndim - 1)), n, o), new, old)
+
+
+class NoCounts:
+    """`stats` and `prefill_tokens` of a policy without a model: none."""
+
+    def stats(self, state) -> dict:
+        return {}
+
+    def prefill_tokens(self, state) -> PrefillTokens:
+        return PrefillTokens.zeros()
+
+
 # ------------------------------------------------------------------------------------------------ oracle
 
 
 @dataclasses.dataclass(frozen=True)
-class OraclePolicy:
+class OraclePolicy(NoCounts):
     """Greedy geodesic follower toward the goal (STOP within `goal_radius`). Its chunk is planned by stepping a
     copy of the simulator state without rendering, so it equals querying the follower before every step."""
 
@@ -69,8 +71,14 @@ class OraclePolicy:
     needs_depth = False
     waits = False  # every row acts every turn
 
+    def episode_starts(self, episodes: Sequence, seeds: np.ndarray) -> np.ndarray:
+        return np.zeros((len(episodes),), np.int32)  # it starts from the episode arrays alone
+
     def initial_state(self, episodes: core.EpisodeArrays, seeds: np.ndarray, instructions: Sequence[str]):
         return jax.vmap(oracle.init_oracle_state)(episodes)
+
+    def reset_rows(self, state, rows: jax.Array, starts, episodes: core.EpisodeArrays):
+        return where_rows(rows, jax.vmap(oracle.init_oracle_state)(episodes), state)
 
     def turn(self, params, state, inputs: TurnInputs):
         quiet = dataclasses.replace(self.env, render=False)
@@ -101,7 +109,7 @@ def random_chunk(seed: jax.Array, turn: jax.Array, length: int = DEFAULT_CHUNK) 
 
 
 @dataclasses.dataclass(frozen=True)
-class RandomPolicy:
+class RandomPolicy(NoCounts):
     """Uniform random actions, STOP allowed, seeded per episode (`episode_seed`) and turn."""
 
     chunk: int = DEFAULT_CHUNK
@@ -109,8 +117,14 @@ class RandomPolicy:
     needs_depth = False
     waits = False
 
+    def episode_starts(self, episodes: Sequence, seeds: np.ndarray) -> np.ndarray:
+        return np.asarray(seeds, np.uint32)
+
     def initial_state(self, episodes, seeds: np.ndarray, instructions: Sequence[str]):
         return jnp.asarray(seeds, jnp.uint32)
+
+    def reset_rows(self, state, rows: jax.Array, starts, episodes):
+        return jnp.where(rows, starts, state)
 
     def turn(self, params, state, inputs: TurnInputs):
         per_row = 0 if jnp.ndim(inputs.turn) else None  # the refill rollout's rows are at different turns
@@ -120,12 +134,23 @@ class RandomPolicy:
 # ------------------------------------------------------------------------------------------------ agent
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class AgentPolicyState:
+    """The agent policy's state: the agent's, and what pruning kept so far per row (`pruning_counts`; zeros
+    without pruning)."""
+
+    agent: AgentState
+    pruning: dict  # PRUNING_COUNTS -> int32 [B]
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class AgentPolicy:
-    """The streaming agent: one `agent_step` per turn over all rows; finished rows are not stepped.
+    """The streaming agent: one `lane_step` (`agent_step` with window-start lanes when agent.start_lanes is set)
+    per turn over all rows; finished rows are not stepped.
 
-    With agent.pruning != "none" it needs depth, pose and intrinsics every turn (`needs_depth`), and its state
-    also counts the visual tokens pruning keeps (`stats`)."""
+    With agent.pruning != "none" it needs depth, pose and intrinsics every turn (`needs_depth`), and it counts
+    the visual tokens pruning keeps (`stats`)."""
 
     agent: Any  # StreamingAgent (not part of the hash: `static` carries everything static)
     needs_rgb = True
@@ -149,32 +174,40 @@ class AgentPolicy:
     def chunk(self) -> int:
         return self.agent.static.agent.actions_per_turn
 
-    def initial_state(self, episodes, seeds, instructions: Sequence[str]):
-        state = self.agent.reset(list(instructions))
-        if not self.needs_depth:
-            return state
-        zeros = jnp.zeros((self.agent.batch_size,), jnp.int32)
-        return state, {key: zeros for key in PRUNING_COUNTS}
+    def episode_starts(self, episodes: Sequence, seeds: np.ndarray) -> tuple:
+        """(start_ids, start_len, seed) of each episode's instruction (`StreamingAgent.episode_starts`)."""
+        return self.agent.episode_starts([e.instruction for e in episodes])
 
-    def turn(self, params, state, inputs: TurnInputs):
-        # agent_step, with window-start lanes when agent.start_lanes is set (a waiting row gets no action: the
-        # rollout does not advance it this turn)
+    def initial_state(self, episodes, seeds, instructions: Sequence[str]) -> AgentPolicyState:
+        zeros = jnp.zeros((self.agent.batch_size,), jnp.int32)
+        return AgentPolicyState(self.agent.reset(list(instructions)), {key: zeros for key in PRUNING_COUNTS})
+
+    def reset_rows(self, state: AgentPolicyState, rows: jax.Array, starts, episodes) -> AgentPolicyState:
+        from streamvln_jax.agent.state import reset_rows
+
+        return AgentPolicyState(reset_rows(self.agent.static, state.agent, rows, *starts),
+                                {k: jnp.where(rows, 0, v) for k, v in state.pruning.items()})
+
+    def turn(self, policy_params, state: AgentPolicyState, inputs: TurnInputs):
+        # a row waiting for a window-start lane gets no action: the rollout does not advance it this turn
         from streamvln_jax.agent.lanes import lane_step
 
         rows = ~inputs.sim.done
-        if not self.needs_depth:
-            state, actions, _ = lane_step(self.agent.static, params, state, inputs.rgb, rows)
-            return state, actions
-        agent_state, counts = state
-        agent_state, actions, aux = lane_step(self.agent.static, params, agent_state, inputs.rgb, rows,
-                                              inputs.depth, inputs.pose, inputs.intrinsics)
-        stepped = state[0].active & rows & ~aux["waiting"]
-        counts = {k: counts[k] + v for k, v in pruning_counts(self.agent.static, agent_state, stepped).items()}
-        return (agent_state, counts), actions
+        geometry = (inputs.depth, inputs.pose, inputs.intrinsics) if self.needs_depth else ()
+        agent_state, actions, aux = lane_step(self.agent.static, policy_params, state.agent, inputs.rgb, rows,
+                                              *geometry)
+        counts = state.pruning
+        if self.needs_depth:
+            stepped = state.agent.active & rows & ~aux["waiting"]
+            counts = {k: counts[k] + v for k, v in pruning_counts(self.agent.static, agent_state, stepped).items()}
+        return AgentPolicyState(agent_state, counts), actions
 
-    def stats(self, state) -> dict:
+    def stats(self, state: AgentPolicyState) -> dict:
         """Per-row pruning counts (int32 [B], see `pruning_counts`), or {} without pruning."""
-        return dict(state[1]) if self.needs_depth else {}
+        return dict(state.pruning) if self.needs_depth else {}
+
+    def prefill_tokens(self, state: AgentPolicyState) -> PrefillTokens:
+        return state.agent.prefill_tokens
 
 
 PRUNING_COUNTS = ("memory_tokens", "memory_kept", "visual_tokens", "visual_kept")
@@ -186,7 +219,7 @@ def pruning_counts(st, agent_state, stepped: jax.Array) -> dict:
     share, docs/streamvln_facts.md, "Voxel pruning"), visual_tokens / visual_kept over the memory and streaming frames
     the context holds at every turn (Prune-All's share of visual tokens). Recomputes the agent's own keep mask
     (`context_keep`) from the context's voxel map."""
-    from streamvln_jax.agent.core import context_keep
+    from streamvln_jax.agent.context import context_keep
 
     m, w, tpf = st.agent.memory_frames, st.agent.window_turns, st.tpf
     turn = agent_state.turn - 1  # the turn just taken
@@ -225,6 +258,9 @@ class ImperativeOracle:
             done.append(action)
         return obs, done
 
+    def stats(self) -> dict:
+        return {}
+
 
 def play_chunk(env, obs, chunk) -> tuple[dict, list]:
     """Executes a chunk's actions until -1 or the end of the episode."""
@@ -249,6 +285,9 @@ class ImperativeRandom:
     def play_turn(self, env, obs, turn: int):
         chunk = np.asarray(self._chunk(jnp.uint32(self._seed), jnp.int32(turn), self._length))
         return play_chunk(env, obs, chunk)
+
+    def stats(self) -> dict:
+        return {}
 
 
 class ImperativeAgent:

@@ -38,27 +38,23 @@ class PolicyBundle:
     truncates: object = lambda instruction: False  # noqa: E731
 
 
-def env_params_for(config, policy_name: str, needs_rgb: bool):
-    """The simulator parameters of a run: SimConfig, rendering at the model's image size for the agent
-    (the frames go straight to the model,
-    docs/streamvln_facts.md, "GridWorld-CE design"), no rendering for oracle/random."""
-    from streamvln_jax.sim import core
-
-    if needs_rgb:
-        size = config.model.vision.image_size
-        return core.EnvParams.from_config(config.sim, height=size, width=size, render=True)
-    return core.EnvParams.from_config(config.sim, render=False)
+def sim_params_for(sim, config, needs_rgb: bool):
+    """The simulator settings of a run from the config, rendering at the model's image size for a policy that
+    looks (the frames go straight to the model, docs/streamvln_facts.md, "GridWorld-CE design"), no rendering
+    for oracle/random."""
+    return sim.params_from_config(config, config.model.vision.image_size if needs_rgb else None)
 
 
 def build_policy(spec: str, config, batch_size: int, oracle_radius: float = 0.25, mesh=None) -> PolicyBundle:
     """`oracle`, `random` or a checkpoint folder (model.yaml + params/ + tokenizer files); a checkpoint's agent
     is sharded over `mesh` when one is given (agent.sharding)."""
     from streamvln_jax.eval import policies
+    from streamvln_jax.sim.gridworld import GridWorld
 
     chunk = config.agent.actions_per_turn
-    if spec == "oracle":
-        env = env_params_for(config, spec, False)
-        return PolicyBundle(spec, policies.OraclePolicy(env, oracle_radius, chunk), None, config,
+    if spec == "oracle":  # GridWorld-CE's geodesic follower
+        sim_params = sim_params_for(GridWorld(), config, False)
+        return PolicyBundle(spec, policies.OraclePolicy(sim_params, oracle_radius, chunk), None, config,
                             functools.partial(policies.ImperativeOracle, chunk))
     if spec == "random":
         return PolicyBundle(spec, policies.RandomPolicy(chunk), None, config,
@@ -132,6 +128,7 @@ class EvalOptions:
     progress: bool = True
     fail_after: int | None = None  # raise after writing this many records (tests of resuming)
     refill: bool = True  # continuous batching (eval.refill); False: fixed batches of a whole scan each
+    sim: str = "gridworld"  # the simulator, by its name in eval.simulators
     records_per_call: int | None = None  # refill: records per device call (default 4 x batch): what a crash can lose
     episodes_file: str | None = None  # hashed into the folder's provenance
     overwrite: bool = False  # a folder of another producer is moved aside (else refused)
@@ -146,23 +143,24 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     """Evaluates this rank's share of `episodes`; returns the summary of every record in the results files."""
     from tqdm import tqdm
 
-    from streamvln_jax.eval.rollout import SceneStore
+    from streamvln_jax.eval.simulators import get_simulator
 
+    sim = get_simulator(options.sim)
     mine = shard_episodes(episodes, options.rank, options.world_size)
     claim_results(options.out_dir, eval_producer(bundle, options), options.overwrite)
     done = {episode_key(r["scene_id"], r["episode_id"]) for r in read_results(options.out_dir)}
     todo = [e for e in mine if episode_key(e.scene_id, e.episode_id) not in done]
     video_keys = {episode_key(e.scene_id, e.episode_id) for e in mine[: options.videos]}
-    env = env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb)
+    sim_params = sim_params_for(sim, bundle.config, bundle.jitted.needs_rgb)
     writer = ResultWriter(results_path(options.out_dir, options.rank, options.world_size))
     written = []
     try:
         if todo:
-            store = SceneStore(scenes_dir, [e.scene_id for e in todo])
+            store = sim.scene_store(scenes_dir, [e.scene_id for e in todo])
             by_key = {episode_key(e.scene_id, e.episode_id): e for e in todo}
             bar = tqdm(total=len(todo), desc=f"eval {os.path.basename(bundle.name.rstrip('/'))}", unit="episode",
                        disable=not options.progress)
-            for records in _record_chunks(bundle, env, store, todo, options):
+            for records in _record_chunks(bundle, sim, sim_params, store, todo, options):
                 for record in records:
                     episode = by_key[episode_key(record["scene_id"], record["episode_id"])]
                     if bundle.truncates(episode.instruction):
@@ -170,7 +168,7 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
                     writer.write(public_record(record))
                     written.append(record)
                     if episode_key(episode.scene_id, episode.episode_id) in video_keys:
-                        write_video(options.out_dir, env, store, episode, record)
+                        write_video(options.out_dir, sim, sim_params, store, episode, record)
                     bar.update(1)
                     running = summarize(written)
                     bar.set_postfix(SR=f"{100 * running['success']:.1f}", SPL=f"{100 * running['spl']:.1f}")
@@ -189,18 +187,18 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     return summary
 
 
-def _record_chunks(bundle, env, store, todo: list, options: EvalOptions) -> Iterable[list]:
+def _record_chunks(bundle, sim, sim_params, store, todo: list, options: EvalOptions) -> Iterable[list]:
     """Lists of records as the device hands them over: with refill, as episodes finish (at most
     records_per_call + batch per list); without, one fixed batch at a time."""
     from streamvln_jax.eval.refill import RefillRollout
     from streamvln_jax.eval.rollout import Rollout, make_batch
 
     if options.refill:
-        program = RefillRollout(env, bundle.jitted, bundle.params, batch_size=options.batch_size,
+        program = RefillRollout(sim, sim_params, bundle.jitted, bundle.params, batch_size=options.batch_size,
                                 records_per_call=options.records_per_call)
         yield from program.chunks(store, todo, options.seed)
         return
-    program = Rollout(env, bundle.jitted, bundle.params)
+    program = Rollout(sim, sim_params, bundle.jitted, bundle.params)
     for chunk in _batches(todo, options.batch_size):
         yield program(make_batch(store, chunk, options.batch_size, options.seed))
 
@@ -217,32 +215,36 @@ def pruning_summary(records: Sequence[dict]) -> dict:
     return {k: shares[k] for k in ("memory_pruned", "visual_pruned")}
 
 
-def write_video(out_dir: str, env, store, episode, record: dict) -> str:
-    """Replays the episode's actions with rendering and writes videos/<scene>_<episode>.gif: frames beside the
-    top-down map (reference path, agent path, goal), actions on the frames."""
-    import jax
-
+def write_video(out_dir: str, sim, sim_params, store, episode, record: dict) -> str:
+    """Replays the episode's actions and writes videos/<scene>_<episode>.gif: the simulator's frames (rendered at
+    the run's size) beside the top-down map (reference path, agent path, goal), actions on the frames."""
+    from streamvln_jax.eval.rollout import to_device
     from streamvln_jax.eval.video import write_episode_video
-    from streamvln_jax.sim import core
 
-    frames_env = dataclasses.replace(env, render=True)
     scene = store[episode.scene_id]
-    arrays = core.to_device(store.episode_arrays(episode))
-    dev_scene = core.to_device(scene)
-    step = jax.jit(core.step, static_argnums=0)
-    state, obs = jax.jit(core.reset, static_argnums=0)(frames_env, dev_scene, arrays)  # op by op: ~13 s on a CPU
-    frames, positions, headings = [np.asarray(obs["rgb"])], [np.asarray(state.position)], [float(state.yaw)]
+    arrays = to_device(store.episode_arrays(episode))
+    dev_scene = to_device(scene)
+    reset, step, render = _replay_programs(sim)
+    state = reset(sim_params, dev_scene, arrays)
+    states = [state]
     for action in record["actions"]:
-        state, obs, _ = step(frames_env, dev_scene, arrays, state, action)
-        frames.append(np.asarray(obs["rgb"]))
-        positions.append(np.asarray(state.position))
-        headings.append(float(state.yaw))
+        states.append(step(sim_params, dev_scene, arrays, states[-1], action))
+    frames = [np.asarray(render(sim_params, dev_scene, s)[0]) for s in states]
     top_down = {"grid": np.asarray(scene.navigable), "origin_xz": np.asarray(scene.origin), "res": float(scene.res),
                 "reference_path": np.asarray(episode.reference_path), "goal": np.asarray(episode.goal_position),
-                "agent_path": np.stack(positions), "headings": np.asarray(headings)}
+                "agent_path": np.stack([np.asarray(s.position) for s in states]),
+                "headings": np.asarray([float(s.yaw) for s in states])}
     name = f"{episode.scene_name}_{episode.episode_id}.gif"
     return write_episode_video(os.path.join(out_dir, "videos", name), np.stack(frames),
                                list(record["actions"]) + [None], top_down)
+
+
+@functools.lru_cache(maxsize=None)
+def _replay_programs(sim) -> tuple:
+    """The simulator's jitted reset, step and render (compiled once per process; op by op, a video took ~13 s)."""
+    import jax
+
+    return tuple(jax.jit(f, static_argnums=0) for f in (sim.reset, sim.step, sim.render))
 
 
 # ------------------------------------------------------------------------------------------------ imperative
@@ -272,7 +274,7 @@ def run_imperative(env, policy, episodes: Sequence, seed: int = 0, max_steps: in
             "metrics": metrics, "steps": len(actions), "actions": actions,
             "positions": np.stack(env.positions),
         })
-        counts = policy.stats() if hasattr(policy, "stats") else {}
+        counts = policy.stats()
         if counts:
             records[-1]["pruning"] = pruning_record(counts)
     return records
