@@ -23,7 +23,7 @@ SUBCOMMANDS = {
     "train": ("streamvln_jax.train.cli", "train or fine-tune from a YAML config with key=value overrides"),
     "make-episodes": ("streamvln_jax.sim.cli", "generate GridWorld-CE scenes and R2R-CE / RxR-CE episode files"),
     "eval": ("streamvln_jax.eval.cli", "evaluate a policy on episodes (jitted rollouts on GridWorld-CE)"),
-    "collect": ("streamvln_jax.eval.collect", "collect oracle or DAgger trajectories in the StreamVLN format"),
+    "collect": ("streamvln_jax.collection.cli", "collect oracle or DAgger trajectories in the StreamVLN format"),
     "make-qa": ("streamvln_jax.eval.gridworld_qa", "write GridWorld-QA video QA (LLaVA-Video layout) from trajectories"),
     "serve": ("streamvln_jax.serve.cli", "run the websocket policy server"),
 }

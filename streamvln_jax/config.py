@@ -21,6 +21,7 @@ class ConfigError(ValueError):
 
 # The allowed values of the enum-like keys, checked when a config loads (`from_dict`); the modules that use a
 # value take its tuple from here.
+DEFAULT_CONFIG_FILE = os.path.join("configs", "tiny.yaml")  # what eval and collect load without --config
 DTYPES = ("bfloat16", "float16", "float32")
 REMAT_POLICIES = ("none", "full", "dots")  # model.layers.remat_policy
 PROMPT_STYLES = ("train", "official_eval")  # the keys of the dialogue's MEMORY_PHRASES

@@ -224,7 +224,7 @@ def _collect(episodes, scenes_dir: str, out: str, config, policy: str = "oracle"
              seed: int = 0, noise: float = 0.0) -> None:
     import os
 
-    from streamvln_jax.eval.collect import collect
+    from streamvln_jax.collection.collect import collect
 
     if os.path.exists(os.path.join(out, "annotations.json")):
         print(f"reusing {out}")

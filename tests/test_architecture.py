@@ -27,6 +27,7 @@ LAYERS = [
     {"data", "sim", "convert"},
     {"agent"},
     {"train", "eval", "serve"},
+    {"collection"},  # training data from the simulator: the expert, the evaluation's policies and the data format
     {"quickstart", "testing", "nnx"},  # nnx: StreamVLN as a Flax NNX module, the only importer of flax
     {"cli"},
 ]

@@ -9,7 +9,7 @@ import pytest
 from eval_helpers import all_episodes, scenes_dir, tiny_config
 from streamvln_jax.data import trajectories
 from streamvln_jax.errors import UserError
-from streamvln_jax.eval.collect import collect
+from streamvln_jax.collection.collect import collect
 
 
 def one_action_moves(poses: np.ndarray) -> np.ndarray:

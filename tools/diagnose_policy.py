@@ -368,7 +368,7 @@ def main(argv=None) -> int:
     from streamvln_jax.config import load_config
     from streamvln_jax.data.pipeline import geometry_from_config
     from streamvln_jax.data.trajectories import load_trajectories
-    from streamvln_jax.eval.collect import collect
+    from streamvln_jax.collection.collect import collect
     from streamvln_jax.text.tokenizer import load_tokenizer
 
     run = os.path.abspath(args.run)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 
-DEFAULT_CONFIG = os.path.join("configs", "tiny.yaml")
+from streamvln_jax.config import DEFAULT_CONFIG_FILE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulator, by its registered name (eval.simulators; default gridworld: GridWorld-CE)")
     parser.add_argument("--batch", type=int, default=8, help="episodes per jitted batch")
     parser.add_argument("--out", default="runs/eval", help="output folder (results.jsonl, summary.json, videos/)")
-    parser.add_argument("--config", default=None, help=f"YAML config for agent/sim settings (default {DEFAULT_CONFIG})")
+    parser.add_argument("--config", default=None, help=f"YAML config for agent/sim settings (default {DEFAULT_CONFIG_FILE})")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. sim.max_steps=200")
     parser.add_argument("--rank", type=int, default=None, help="this process's shard (default: JAX process index)")
     parser.add_argument("--world-size", type=int, default=None, help="shards (default: JAX process count)")
@@ -47,12 +47,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "aside to DIR.old-N and start afresh (default: refuse)")
     parser.add_argument("--records-per-call", type=int, default=None,
                         help="refill: episodes recorded per device call, the most a crash loses (default 4 x batch)")
-
-
-def default_scenes_dir(episodes_path: str) -> str:
-    """make-episodes layout: DIR/episodes/<split>/<file> -> DIR/scenes."""
-    split_dir = os.path.dirname(os.path.abspath(episodes_path))
-    return os.path.join(os.path.dirname(os.path.dirname(split_dir)), "scenes")
 
 
 def resolve_rank(rank, world_size) -> tuple[int, int]:
@@ -99,7 +93,9 @@ def run(args) -> int:
     if args.batch < 1:
         raise UserError(f"--batch must be >= 1, got {args.batch}")
     get_simulator(args.sim)  # an unknown name fails before anything loads
-    config = load_config(args.config or DEFAULT_CONFIG, args.overrides)
+    from streamvln_jax.vlnce.episodes import default_scenes_dir
+
+    config = load_config(args.config or DEFAULT_CONFIG_FILE, args.overrides)
     episodes = select_episodes(args)
     scenes_dir = args.scenes or default_scenes_dir(args.episodes)
     if not os.path.isdir(scenes_dir):

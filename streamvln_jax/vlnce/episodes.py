@@ -189,6 +189,12 @@ def _episodes_from_file(path: str) -> List[Episode]:
     return episodes
 
 
+def default_scenes_dir(episodes_path: str) -> str:
+    """The scene folder of an episode file in make-episodes' layout: DIR/episodes/<split>/<file> -> DIR/scenes."""
+    split_dir = os.path.dirname(os.path.abspath(episodes_path))
+    return os.path.join(os.path.dirname(os.path.dirname(split_dir)), "scenes")
+
+
 def require_goals(episodes: Sequence[Episode], what: str = "metrics") -> None:
     """Raises UserError naming the first episode without goals: `what` needs them (a test split has none)."""
     missing = [e for e in episodes if not e.has_goal]

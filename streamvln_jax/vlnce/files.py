@@ -24,6 +24,15 @@ def fsync_dir(folder: str) -> None:
         os.close(fd)
 
 
+def fsync_tree(folder: str) -> None:
+    """Flushes every file and folder under `folder` to disk (before a log line or a rename announces them)."""
+    for root, _, files in os.walk(folder):
+        for name in files:
+            with open(os.path.join(root, name), "rb") as f:
+                os.fsync(f.fileno())
+        fsync_dir(root)
+
+
 def strict_json(value: Any) -> Tuple[Any, int]:
     """(value with every NaN / infinity replaced by None, how many were replaced): JSON has no NaN."""
     if isinstance(value, float) and not math.isfinite(value):

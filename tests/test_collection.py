@@ -15,7 +15,7 @@ import pytest
 
 from eval_helpers import all_episodes, checkpoint, dataset, scenes_dir, tiny_config
 from streamvln_jax.data import trajectories
-from streamvln_jax.eval.collect import collect
+from streamvln_jax.collection.collect import collect
 from streamvln_jax.sim.gridenv import GridEnv
 from streamvln_jax.testing import ONE_LAYER
 
@@ -105,7 +105,7 @@ sys.path.insert(0, {tests!r})
 import conftest  # the tests' JAX setup, so the frames equal the in-process run's
 from PIL import Image
 from streamvln_jax.data import trajectories
-from streamvln_jax.eval.collect import collect
+from streamvln_jax.collection.collect import collect
 from streamvln_jax.testing import tiny_config
 from streamvln_jax.vlnce.episodes import load_episodes
 
