@@ -106,13 +106,14 @@ def test_cached_turns_equal_full_recomputation_across_windows(params, tokenizer,
     frames = {0: {}, 1: {}}
     for t in range(turns):
         rgb = frames_for(t, 2)
-        state, actions, aux = agent.act_with_aux(state, rgb)
+        turn = agent.turn(state, rgb)
+        state, actions = turn.state, turn.actions
         assert (actions != 0).all() and (actions > 0).all()
         for r in range(2):
             frames[r][t] = rgb[r]
-            logs[r].append((t, int(aux["phrase"][r]), actions[r].tolist()))
-            hidden[r].append(np.asarray(aux["hidden"][r]))
-        assert bool(aux["window_start"][0]) == (t % 8 == 0)
+            logs[r].append((t, int(turn.phrase[r]), actions[r].tolist()))
+            hidden[r].append(np.asarray(turn.hidden[r]))
+        assert bool(turn.window_start[0]) == (t % 8 == 0)
     worst = 0.0
     for r in range(2):
         for first in (0, 8, 16):

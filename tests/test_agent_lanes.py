@@ -1,7 +1,7 @@
-"""Window-start lanes (agent.lanes.lane_step): with at most P window starts per turn, every row takes exactly
-the actions (and action logits) it takes with agent_step's whole-batch window starts, when each row sees the same
-frame at the same turn of its own episode (a row that waits sees its frame again next turn); pruning none,
-memory and all; one executable. The agent is test_agent_prefix.py's small one (1 layer, 2-turn windows, 2 memory
+"""Window-start lanes (agent.lanes, which agent_step runs with agent.start_lanes): with at most P window starts per
+turn, every row takes exactly the actions (and action logits) it takes with whole-batch window starts, when each row
+sees the same frame at the same turn of its own episode (a row that waits sees its frame again next turn); pruning
+none, memory and all; one executable. The agent is test_agent_prefix.py's small one (1 layer, 2-turn windows, 2 memory
 frames, 2 prefill buckets): window starts at turns 0, 2 and 4, the later two with memory, and its lane runs are
 the same programs as that file's reuse runs (one compile per session with the shared compilation cache)."""
 
@@ -13,6 +13,7 @@ import pytest
 
 from streamvln_jax.agent import StreamingAgent
 from streamvln_jax.agent import lanes
+from streamvln_jax.agent.step import agent_step
 from streamvln_jax.config import load_config
 from streamvln_jax.testing import never_stop_head, random_params
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
@@ -41,7 +42,7 @@ def play(setup, start_lanes, pruning):
     agent = StreamingAgent(SMALL, params, tokenizer, batch_size=B, start_lanes=start_lanes, pruning=pruning,
                            **options)
     state = agent.reset(INSTRUCTIONS)
-    step = jax.jit(lanes.lane_step, static_argnums=0, donate_argnums=2)
+    step = jax.jit(agent_step, static_argnums=0, donate_argnums=2)
     taken = np.zeros(B, int)
     log = [[] for _ in range(B)]
     waits = np.zeros(B, int)
@@ -52,12 +53,12 @@ def play(setup, start_lanes, pruning):
         geometry = [geometry_for(int(t) + 3 * r) for r, t in enumerate(taken)]
         depth = np.stack([g[0] for g in geometry])
         pose = np.stack([g[1] for g in geometry]).astype(np.float32)
-        state, actions, aux = step(agent.static, agent.params, state, pixels, taken < TURNS, depth, pose,
-                                   np.broadcast_to(K, (B, 4, 4)))
-        waiting = np.asarray(aux["waiting"])
+        turn = step(agent.static, agent.params, state, pixels, taken < TURNS, depth, pose,
+                    np.broadcast_to(K, (B, 4, 4)))
+        state, waiting = turn.state, np.asarray(turn.waiting)
         for r in range(B):
             if taken[r] < TURNS and not waiting[r]:
-                log[r].append((np.asarray(actions[r]), np.asarray(aux["action_logits"][r])))
+                log[r].append((np.asarray(turn.actions[r]), np.asarray(turn.action_logits[r])))
                 taken[r] += 1
             waits[r] += int(waiting[r])
         compiles.append(step._cache_size())

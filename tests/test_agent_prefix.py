@@ -9,7 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from streamvln_jax.agent import StreamingAgent, lanes
+from streamvln_jax.agent import StreamingAgent
+from streamvln_jax.agent.step import agent_step
 from streamvln_jax.agent.prompts import start_variants
 from streamvln_jax.agent.turn import instruction_prefix_len
 from streamvln_jax.config import load_config
@@ -47,7 +48,7 @@ def play(setup, reuse, pruning, start_lanes):
     agent = StreamingAgent(CFG, params, tokenizer, batch_size=B, start_lanes=start_lanes, pruning=pruning,
                            reuse_instruction_prefix=reuse, **options)
     state = agent.reset(INSTRUCTIONS)
-    step = jax.jit(lanes.lane_step, static_argnums=0, donate_argnums=2)
+    step = jax.jit(agent_step, static_argnums=0, donate_argnums=2)
     taken = np.zeros(B, int)
     log = [[] for _ in range(B)]
     compiles = []
@@ -58,10 +59,11 @@ def play(setup, reuse, pruning, start_lanes):
         pixels = np.stack([np.random.default_rng([r, t]).integers(0, 256, (S, S, 3), dtype=np.uint8)
                            for r, t in enumerate(taken)])
         geometry = [geometry_for(int(t) + 3 * r) for r, t in enumerate(taken)]
-        state, _, aux = step(agent.static, agent.params, state, pixels, rows, np.stack([g[0] for g in geometry]),
+        turn = step(agent.static, agent.params, state, pixels, rows, np.stack([g[0] for g in geometry]),
                              np.stack([g[1] for g in geometry]).astype(np.float32), np.broadcast_to(K, (B, 4, 4)))
-        for r in np.flatnonzero(rows & ~np.asarray(aux["waiting"])):
-            log[r].append(np.asarray(aux["action_logits"][r]))
+        state = turn.state
+        for r in np.flatnonzero(rows & ~np.asarray(turn.waiting)):
+            log[r].append(np.asarray(turn.action_logits[r]))
             taken[r] += 1
         compiles.append(step._cache_size())
     tokens = state.prefill_tokens

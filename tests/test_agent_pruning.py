@@ -79,9 +79,10 @@ def run_agent(params, tokenizer, model_cfg, turns, **options):
     log = []
     for t in range(turns):
         depth, pose = geometry_for(t)
-        state, actions, aux = agent.act_with_aux(state, frame_for(t), depth[None], pose[None], K[None])
-        log.append(dict(phrase=int(aux["phrase"][0]), actions=actions[0].tolist(),
-                        hidden=np.asarray(aux["hidden"][0]), slots=np.asarray(state.context_slots[0]),
+        turn = agent.turn(state, frame_for(t), depth[None], pose[None], K[None])
+        state = turn.state
+        log.append(dict(phrase=int(turn.phrase[0]), actions=turn.actions[0].tolist(),
+                        hidden=np.asarray(turn.hidden[0]), slots=np.asarray(state.context_slots[0]),
                         valid=np.asarray(state.cache.valid[0]), length=int(state.cache.length[0])))
     return agent, log
 

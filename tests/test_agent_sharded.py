@@ -41,10 +41,10 @@ def test_sharded_agent_equals_one_device_and_keeps_its_layout():
         for t in range(4):  # window starts at turns 0 and 2 (the second with memory), later turns 1 and 3
             if t == 2:
                 compiles.clear()  # warm: a window start and a later turn compiled
-            s1, a1, aux1 = one.act_with_aux(s1, frames_for(t, 4))
-            s8, a8, aux8 = sharded.act_with_aux(s8, frames_for(t, 4))
-            np.testing.assert_array_equal(a8, a1)
-            h1, h8 = np.asarray(aux1["hidden"]), np.asarray(aux8["hidden"])
+            turn1, turn8 = one.turn(s1, frames_for(t, 4)), sharded.turn(s8, frames_for(t, 4))
+            s1, s8 = turn1.state, turn8.state
+            np.testing.assert_array_equal(turn8.actions, turn1.actions)
+            h1, h8 = np.asarray(turn1.hidden), np.asarray(turn8.hidden)
             worst = max(worst, float(np.linalg.norm(h8 - h1) / np.linalg.norm(h1)))
     assert worst < TOL, worst
     assert compiles == [], f"{len(compiles)} compilations after warm-up"

@@ -106,7 +106,6 @@ def check_geometry(genv, env, episode):
     """The rollout's depth and pose of a row equal what ImperativeAgent reads from GridEnv's observation, and the
     pose is the camera's: centre at the agent + camera height, optical axis habitat's forward (-z) turned by yaw."""
     import jax
-    import jax.numpy as jnp
 
     from streamvln_jax.sim import core
 

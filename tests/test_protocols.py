@@ -99,7 +99,8 @@ class Corridor:
 
     def observation_spec(self, sim_params):
         s = sim_params.size
-        return {"rgb": jax.ShapeDtypeStruct((s, s, 3), jnp.uint8), "depth": jax.ShapeDtypeStruct((s, s, 1), jnp.float32)}
+        return {"rgb": jax.ShapeDtypeStruct((s, s, 3), jnp.uint8),
+                "depth": jax.ShapeDtypeStruct((s, s, 1), jnp.float32)}
 
     def distance_to_goal(self, scene, episode, position):
         return jnp.abs(episode.goal[0] - position[0])

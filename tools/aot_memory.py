@@ -118,8 +118,8 @@ def rollout_turn(cfg, batch: int, turns: int = 2) -> dict:
 
     def episode(params, state, frames, rows):
         def body(state, pixels):
-            state, actions, _ = core.agent_step(agent.static, params, state, pixels, rows)
-            return state, actions
+            turn = core.agent_step(agent.static, params, state, pixels, rows)
+            return turn.state, turn.actions
 
         return jax.lax.scan(body, state, frames)
 

@@ -209,8 +209,9 @@ def our_turns(agent, frames, turns: int):
     for t in range(turns):
         rgb = np.repeat(frames[t][None], batch, 0)
         began = time.perf_counter()
-        state, acts, aux = agent.act_with_aux(state, rgb)  # returns host numpy actions: synchronised
-        yield 1e3 * (time.perf_counter() - began), acts[0].tolist(), int(aux["phrase"][0])
+        turn = agent.turn(state, rgb)  # returns host numpy actions: synchronised
+        state = turn.state
+        yield 1e3 * (time.perf_counter() - began), turn.actions[0].tolist(), int(turn.phrase[0])
 
 
 def run_ours(cfg, params, tokenizer, frames, batch: int, turns: int) -> tuple[list[float], list, list]:
@@ -578,8 +579,8 @@ def gpu_7b_mode(args) -> dict:
             state = jax.eval_shape(agent.initial_state)
             pixels = jax.ShapeDtypeStruct((batch, size, size, 3), jnp.uint8)
             rows = jax.ShapeDtypeStruct((batch,), jnp.bool_)
-            _, actions, _ = jax.eval_shape(functools.partial(core.agent_step, agent.static), params, state,
-                                           pixels, rows)
+            actions = jax.eval_shape(functools.partial(core.agent_step, agent.static), params, state, pixels,
+                                     rows).actions
             cache_gb = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state.cache)) / 1e9
             out[f"batch{batch}"] = {"actions_shape": list(actions.shape), "cache_gb": cache_gb,
                                     "window_tokens": agent.static.window_tokens}

@@ -261,7 +261,8 @@ def gpu_7b_mode(args) -> dict:
 def lane_step_mode(args) -> None:
     """The lane step alone, without and with prefix reuse: batch args.batch, lanes args.lanes, 40 turns with
     rows joining two per turn (so window starts spread), seconds per turn over the last 24, XLA temp memory."""
-    from streamvln_jax.agent import StreamingAgent, lanes
+    from streamvln_jax.agent import StreamingAgent
+    from streamvln_jax.agent.step import agent_step
     from streamvln_jax.model import init_params
     from streamvln_jax.testing import never_stop_head
     from streamvln_jax.text.tokenizer import build_tiny_tokenizer
@@ -276,13 +277,14 @@ def lane_step_mode(args) -> None:
         agent = StreamingAgent(config, params, tokenizer, batch_size=b, start_lanes=tuple(args.lanes),
                                reuse_instruction_prefix=reuse)
         state = agent.reset(instructions)
-        step = jax.jit(lanes.lane_step, static_argnums=0, donate_argnums=2)
+        step = jax.jit(agent_step, static_argnums=0, donate_argnums=2)
         temp = step.lower(agent.static, agent.params, state, pixels, np.ones(b, bool)).compile().memory_analysis()
         times = []
         for k in range(40):
             began = time.perf_counter()
-            state, actions, _ = step(agent.static, agent.params, state, pixels, np.arange(b) // 2 <= k)
-            actions.block_until_ready()
+            turn = step(agent.static, agent.params, state, pixels, np.arange(b) // 2 <= k)
+            state = turn.state
+            turn.actions.block_until_ready()
             times.append(time.perf_counter() - began)
         computed, needed = int(state.prefill_tokens.computed), int(state.prefill_tokens.needed)
         print(f"reuse {reuse}: {np.mean(times[16:]):.3f} s per turn, prefill computed {computed} needed {needed}, "

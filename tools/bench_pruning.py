@@ -138,7 +138,7 @@ def window_start_times(episode, layers: int, repeats: int = 5):
                     before = jax.tree.map(jnp.copy, state)
                     run = functools.partial(lambda st, s, x: step(st, params, jax.tree.map(jnp.copy, s), x[0], None,
                                                                   *x[1:]), agent.static, before, inputs)
-                    written = int(run()[0].cache.length[0]) - (ACTIONS - 1)  # the window's slots before decoding
+                    written = int(run().state.cache.length[0]) - (ACTIONS - 1)  # the window's slots before decoding
                     chunk = min(n for n in chunk_lengths(agent.static, agent.static.start_chunk) if n >= written)
                     cases.append((dict(pruning=pruning, buckets=buckets, turn=turn, tokens=written, chunk=chunk), run))
                 state, _ = agent.act(state, *[np.asarray(x) for x in inputs])

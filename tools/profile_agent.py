@@ -108,8 +108,9 @@ def build(args):
     state = agent.reset([B.INSTRUCTION])
     phrases = []
     for t in range(args.turn):
-        state, _, aux = agent.act_with_aux(state, frames[t][None])
-        phrases.append(int(aux["phrase"][0]))
+        turn = agent.turn(state, frames[t][None])
+        state = turn.state
+        phrases.append(int(turn.phrase[0]))
     jax.block_until_ready(state)
     return B, cfg, tokenizer, ref, params, frames, agent, state, phrases
 
@@ -129,6 +130,7 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
     import jax.numpy as jnp
 
     from streamvln_jax.agent import turn as T
+    from streamvln_jax.agent.step import agent_step
     from streamvln_jax.agent.state import draw_phrase
     from streamvln_jax.model.llava import encode_frames
     from streamvln_jax.model.qwen2 import cached_forward
@@ -164,11 +166,10 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
 
     hidden = jnp.zeros((1, d), jnp.float32)
     decode = jax.jit(lambda p, c, pos, h: T.decode_actions(st, p, c, pos, h, rows), donate_argnums=1)
-    step = jax.jit(T.agent_step, static_argnums=0, donate_argnums=2)
+    step = jax.jit(agent_step, static_argnums=0, donate_argnums=2)
 
     def act():
-        s, a, _ = agent.act_with_aux(copy_state(state), frame_u8[None])
-        return a
+        return agent.act(copy_state(state), frame_u8[None])[1]
 
     import bench_agent as B
     legacy = B.make_agent(agent.config, params_stacked, agent.tokenizer, 1, legacy=True)
@@ -184,10 +185,10 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
         "decode: 3 cached 1-token steps + 4 action heads": lambda: decode(params, copy_state(cache), state.next_pos,
                                                                           hidden),
         "agent_step on the device (inputs already there)": lambda: step(st, params, copy_state(state), pixels,
-                                                                        rows)[1],
+                                                                        rows).actions,
         "StreamingAgent.act (host + device)": act,
         "agent_step before (5-D attention, every token in the last layer)": lambda: legacy._step(
-            st, legacy.params, copy_state(state), pixels, rows)[1],
+            st, legacy.params, copy_state(state), pixels, rows).actions,
     }, exact, {"step": step, "pixels": pixels, "rows": rows}
 
 

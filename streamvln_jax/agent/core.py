@@ -13,8 +13,10 @@ The parts, bottom up:
     agent.state    AgentStatic (hashable), AgentState (the pytree carried between turns), Window (the part of
                    the state a turn's prefill and decode rewrite), init_state, reset_rows, draw_phrase
     agent.context  the frame store and memory sampling (slow context); the pruning context map and keep masks
-    agent.turn     prefill -> Chunk, window_start / later_turn -> Prefilled, decode_actions -> Decoded, and
-                   agent_step, one turn for all B rows (two lax.conds run each prefill only when a row needs it)
+    agent.turn     prefill -> Chunk, window_start / later_turn -> Prefilled, decode_actions -> Decoded
+    agent.lanes    window starts in lanes (agent.start_lanes)
+    agent.step     agent_step -> AgentTurn, one turn for all B rows (two lax.conds run each prefill only when a
+                   row needs it)
 
 This module re-exports them, so `from streamvln_jax.agent.core import agent_step` keeps working.
 """
@@ -24,12 +26,14 @@ from streamvln_jax.agent.context import (chunk_keep, context_keep, frame_voxels,
 from streamvln_jax.agent.prompts import NUM_PHRASES
 from streamvln_jax.agent.state import (F32, PRUNING_MODES, AgentState, AgentStatic, Window, draw_phrase, init_state,
                                        reset_rows)
-from streamvln_jax.agent.turn import (Chunk, Decoded, Prefilled, action_logits, agent_step, chunk_lengths,
-                                      decode_actions, expand_placeholders, later_turn, prefill, repetition_penalty,
-                                      visual_slots, window_start)
+from streamvln_jax.agent.step import AgentTurn, agent_step
+from streamvln_jax.agent.turn import (Chunk, Decoded, Prefilled, action_logits, chunk_lengths, decode_actions,
+                                      expand_placeholders, later_turn, prefill, repetition_penalty, visual_slots,
+                                      window_start)
 
 __all__ = [
-    "F32", "NUM_PHRASES", "PRUNING_MODES", "AgentState", "AgentStatic", "Chunk", "Decoded", "Prefilled", "Window",
+    "F32", "NUM_PHRASES", "PRUNING_MODES", "AgentState", "AgentStatic", "AgentTurn", "Chunk", "Decoded", "Prefilled",
+    "Window",
     "action_logits", "agent_step", "chunk_keep", "chunk_lengths", "context_keep", "decode_actions", "draw_phrase",
     "expand_placeholders", "frame_voxels", "init_state", "invalidate_pruned", "later_turn", "memory_slots",
     "memory_tokens", "memory_voxels", "prefill", "repetition_penalty", "reset_rows", "store_frame", "visual_slots",

@@ -1,8 +1,8 @@
 """Window-start lanes: a turn prefills at most P window starts, in a small cache, instead of the whole batch.
 
-`agent_step` alone runs `window_start` over all B rows whenever any row starts a window (about 9x the tokens of a
-later turn per row). Once episodes drift out of phase nearly every turn has a starter, so nearly every turn pays
-B window starts. `lane_step` (the engine pattern of serving systems: prefill into a small batch, insert into the
+Without lanes a turn runs `window_start` over all B rows whenever any row starts a window (about 9x the tokens of
+a later turn per row). Once episodes drift out of phase nearly every turn has a starter, so nearly every turn pays
+B window starts. With lanes (the engine pattern of serving systems: prefill into a small batch, insert into the
 decode state's slots, generate for all) instead:
 
     picks the turn's starters, lowest row first, at most P = max(agent.start_lanes); the others wait: they are
@@ -13,9 +13,10 @@ decode state's slots, generate for all) instead:
     prefix reuse it holds the rows' first slots, so a later window start keeps its instruction prefix), and
     inserts that cache into the rows (slots beyond start_chunk left invalid, as a reset leaves them)
 
-Later turns and decoding are agent_step's, over the whole batch as before. In the jitted rollout a waiting row's
-simulator simply does not advance (eval.refill counts no turn for it); in the server its reply comes a turn later.
-Rows that wait are reported in aux["waiting"].
+`agent.step.agent_step` runs them when agent.start_lanes is set; later turns and decoding are over the whole
+batch as without lanes. In the jitted rollout a waiting row's simulator simply does not advance (eval.refill
+counts no turn for it); in the server its reply comes a turn later. Rows that wait are reported in
+`AgentTurn.waiting`.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from streamvln_jax.agent.state import AgentState, AgentStatic, Window
-from streamvln_jax.agent.turn import Prefilled, agent_step, window_start
+from streamvln_jax.agent.turn import Prefilled, window_start
 from streamvln_jax.config import Config
 from streamvln_jax.model import kv_cache as kvc
 
@@ -134,20 +135,3 @@ def waiting_rows(st: AgentStatic, state: AgentState, step_rows: jax.Array | None
     rows = state.active if step_rows is None else state.active & step_rows
     starts = rows & (state.turn % st.agent.window_turns == 0)
     return starts & (jnp.cumsum(starts) > max(lane_counts(st)))
-
-
-def lane_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Array,
-              step_rows: jax.Array | None = None, depth: jax.Array | None = None, pose: jax.Array | None = None,
-              intrinsics: jax.Array | None = None):
-    """`agent_step` with window-start lanes (agent.start_lanes; plain agent_step when empty). Same arguments and
-    results; aux["waiting"] [B] marks the starters that wait a turn (actions -1, state untouched)."""
-    if not lane_counts(st):
-        state, actions, aux = agent_step(st, params, state, pixels, step_rows, depth, pose, intrinsics)
-        return state, actions, {**aux, "waiting": jnp.zeros_like(state.active)}
-    waiting = waiting_rows(st, state, step_rows)
-    step = ~waiting if step_rows is None else step_rows & ~waiting
-    state, actions, aux = agent_step(st, params, state, pixels, step, depth, pose, intrinsics,
-                                     start_fn=lane_window_start)
-    return state, actions, {**aux, "waiting": waiting}
-
-

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from streamvln_jax.agent import core, lanes, sharding
+from streamvln_jax.agent import core, sharding
 from streamvln_jax.agent.pruning import REDUCTIONS
 from streamvln_jax.agent.prompts import make_layout, pad_ids, start_variants, turn_variants
 from streamvln_jax.config import PROMPT_STYLES, AgentConfig, Config
@@ -53,9 +53,8 @@ class StreamingAgent:
         self._state_sh = None
         if mesh is not None:
             self._state_sh = sharding.state_shardings(jax.eval_shape(self._initial_state), mesh)
-        # with agent.start_lanes, window starts run in lanes (agent.lanes; aux["waiting"]: rows to step again)
-        turn_fn = lanes.lane_step if agent_cfg.start_lanes else core.agent_step
-        self._step = jax.jit(turn_fn, static_argnums=0, donate_argnums=2, **self.step_shardings())
+        # with agent.start_lanes, window starts run in lanes (agent.lanes; AgentTurn.waiting: rows to step again)
+        self._step = jax.jit(core.agent_step, static_argnums=0, donate_argnums=2, **self.step_shardings())
         self._reset = jax.jit(core.reset_rows, static_argnums=0, donate_argnums=1,
                               **({} if mesh is None else {"out_shardings": self._state_sh}))
 
@@ -86,11 +85,11 @@ class StreamingAgent:
         return params if abstract else jax.device_put(params)
 
     def step_shardings(self) -> dict:
-        """jax.jit keyword arguments of the turn: the state's layout kept, actions and aux replicated."""
+        """jax.jit keyword arguments of the turn: the state's layout kept, the rest of the AgentTurn replicated."""
         if self.mesh is None:
             return {}
         rep = NamedSharding(self.mesh, PartitionSpec())
-        return {"out_shardings": (self._state_sh, rep, rep)}
+        return {"out_shardings": core.AgentTurn(self._state_sh, *[rep] * (len(dataclasses.fields(core.AgentTurn)) - 1))}
 
     def abstract_params(self):
         """The params as ShapeDtypeStructs with their shardings (ahead-of-time compilation)."""
@@ -205,10 +204,11 @@ class StreamingAgent:
         metres (planar z-depth), pose [B, 4, 4] camera-to-world (OpenCV camera axes: x right, y down, z forward)
         and intrinsics [B, 4, 4] of the depth image as given are used by pruning (agent.pruning != "none") and
         ignored otherwise; they stay float32 (docs/streamvln_facts.md, "Camera, pose and intrinsics")."""
-        state, actions, _ = self.act_with_aux(state, rgb, depth, pose, intrinsics, rows)
-        return state, actions
+        turn = self.turn(state, rgb, depth, pose, intrinsics, rows)
+        return turn.state, turn.actions
 
-    def act_with_aux(self, state, rgb, depth=None, pose=None, intrinsics=None, rows=None):
+    def turn(self, state, rgb, depth=None, pose=None, intrinsics=None, rows=None) -> core.AgentTurn:
+        """`act`'s whole turn (`agent.step.AgentTurn`), its actions on the host."""
         pixels = self.preprocess(rgb)
         step_rows = np.ones(self.batch_size, bool) if rows is None else np.asarray(rows, bool)
         if step_rows.shape != (self.batch_size,):
@@ -224,8 +224,8 @@ class StreamingAgent:
             geometry = tuple(np.asarray(v, np.float32) for v in (depth, pose, intrinsics))
         geometry = tuple(self._rows(g) for g in geometry)
         pixels = jnp.asarray(pixels) if self.mesh is None else self._rows(pixels)
-        state, actions, aux = self._step(self.static, self.params, state, pixels, self._rows(step_rows), *geometry)
-        return state, np.asarray(actions), aux
+        turn = self._step(self.static, self.params, state, pixels, self._rows(step_rows), *geometry)
+        return dataclasses.replace(turn, actions=np.asarray(turn.actions))
 
 
 def _agent_config(base: AgentConfig, options: dict) -> AgentConfig:

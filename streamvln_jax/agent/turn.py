@@ -1,7 +1,6 @@
-"""One agent turn for all B rows, as pieces that take and return named structures.
+"""The pieces of one agent turn (`agent.step.agent_step`) for all B rows, each taking and returning named
+structures:
 
-    agent_step(st, params, state, pixels, ...) -> (state, actions [B, A], aux)
-      encode the frame, store it (agent.context.store_frame), draw the observation phrase, then
       window_start(...) -> Prefilled   under lax.cond, only when some row starts a window:
                                        reset those rows' caches, prefill system + instruction + memory + frame
       later_turn(...)   -> Prefilled   under lax.cond, only when some row continues its window:
@@ -29,11 +28,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from streamvln_jax.agent.context import (chunk_keep, context_keep, frame_voxels, invalidate_pruned, memory_tokens,
-                                         memory_voxels, store_frame)
-from streamvln_jax.agent.state import F32, PRUNING_MODES, AgentState, AgentStatic, Window, draw_phrase
+from streamvln_jax.agent.context import chunk_keep, context_keep, invalidate_pruned, memory_tokens, memory_voxels
+from streamvln_jax.agent.state import F32, AgentState, AgentStatic, Window
 from streamvln_jax.model import kv_cache as kvc
-from streamvln_jax.model.llava import encode_frames, splice_visual
+from streamvln_jax.model.llava import splice_visual
 from streamvln_jax.model.qwen2 import cached_forward, embed_tokens
 from streamvln_jax.protocols import PrefillTokens
 from streamvln_jax.text.dialogue import IMAGE_PLACEHOLDER, MEMORY_PLACEHOLDER
@@ -360,67 +358,3 @@ def decode_actions(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: 
     return Decoded(actions=jnp.concatenate([actions.T, last[:, None]], axis=1), cache=cache, next_pos=next_pos,
                    hidden=jnp.concatenate([jnp.moveaxis(hiddens, 0, 1), hidden[:, None]], axis=1),
                    logits=jnp.concatenate([jnp.moveaxis(logits, 0, 1), last_logits[:, None]], axis=1))
-
-
-# ---------------------------------------------------------------------------------------------- one turn
-
-
-def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Array,
-               step_rows: jax.Array | None = None, depth: jax.Array | None = None, pose: jax.Array | None = None,
-               intrinsics: jax.Array | None = None, start_fn=None):
-    """One turn for every row (or only the rows where step_rows [B] is True; the others keep their state, as
-    a server needs when only some sessions sent a frame). start_fn replaces `window_start` (same arguments and
-    result; agent.lanes passes its lane version). pixels uint8 [B, S, S, 3] already resized
-    (docs/streamvln_facts.md, "Image preprocessing"). With agent.pruning != "none", depth [B, H, W] float32
-    metres (planar z-depth), pose [B, 4, 4] camera-to-world (OpenCV camera axes) and intrinsics [B, 4, 4] of
-    that depth image are required.
-
-    Returns (state, actions int32 [B, A] with -1 after STOP and for rows not stepped, aux dict)."""
-    lay, a = st.layout, st.agent
-    if a.pruning not in PRUNING_MODES:
-        raise ValueError(f"agent.pruning must be one of {PRUNING_MODES}, got {a.pruning!r}")
-    if a.pruning != "none" and (depth is None or pose is None or intrinsics is None):
-        raise ValueError(f"agent.pruning={a.pruning!r} needs depth, pose and intrinsics every turn")
-    idle = jnp.zeros_like(state.active) if step_rows is None else state.active & ~step_rows
-    state = dataclasses.replace(state, active=state.active & ~idle)
-    if pixels.dtype != jnp.uint8:
-        raise ValueError(f"pixels must be uint8 [B, S, S, 3] (encode_frames normalises them), got {pixels.dtype}")
-    frame = encode_frames(st.model, params, pixels)
-    frame_vox, origin = frame_voxels(st, state, depth, pose, intrinsics)
-    state = store_frame(st, dataclasses.replace(state, origin=origin), frame, frame_vox)
-    phrase = draw_phrase(state.seed, state.turn)
-    starts = state.active & (state.turn % a.window_turns == 0)
-    turns = state.active & ~starts
-
-    def skip(_):
-        return Prefilled(Window.of(state), jnp.zeros((st.batch_size, st.model.llm.hidden_size), frame.dtype),
-                         PrefillTokens.zeros())
-
-    start_fn = start_fn or window_start
-    started = jax.lax.cond(starts.any(), lambda _: start_fn(st, params, state, starts, phrase, frame, frame_vox),
-                           skip, None)
-    state = started.window.into(state)
-    prompted = jax.lax.cond(turns.any(), lambda _: later_turn(st, params, state, turns, phrase, frame, frame_vox),
-                            lambda _: started, None)
-    hidden = jnp.where(starts[:, None], started.last, prompted.last)
-    later = jax.tree.map(lambda n: jnp.where(turns.any(), n, 0), prompted.tokens)  # no later turn: prompted is started
-    tokens = started.tokens + later
-    state = dataclasses.replace(prompted.window.into(state), prefill_tokens=state.prefill_tokens + tokens)
-    decoded = decode_actions(st, params, state.cache, state.next_pos, hidden, state.active)
-    actions = decoded.actions
-
-    stopped = (actions == 0).any(axis=1)
-    ids = jnp.asarray(lay.action_ids, jnp.int32)
-    closing = [ids[jnp.maximum(actions[:, -1], 0)], jnp.full_like(actions[:, 0], lay.im_end)]
-    if lay.tail == 3:
-        closing.append(jnp.full_like(actions[:, 0], lay.newline))  # training format: "<|im_end|>\n"
-    state = dataclasses.replace(
-        state, cache=decoded.cache, next_pos=decoded.next_pos,
-        active=(state.active & ~stopped) | idle,
-        turn=state.turn + state.active.astype(jnp.int32),
-        steps=state.steps + (actions >= 0).sum(axis=1).astype(jnp.int32),
-        tail=jnp.where(state.active[:, None], jnp.stack(closing, axis=1), state.tail),
-    )
-    aux = {"phrase": phrase, "window_start": starts, "hidden": decoded.hidden, "action_logits": decoded.logits,
-           "overflow": decoded.cache.overflow}
-    return state, actions, aux

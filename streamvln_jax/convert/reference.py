@@ -129,9 +129,10 @@ def agent_turns(agent, instruction: str, frames) -> tuple[list, list]:
     out = []
     for frame in frames:
         rgb = np.asarray(frame)[None]
-        state, actions, aux = agent.act_with_aux(state, rgb)
-        acts = [a for a in actions[0].tolist() if a >= 0]
-        out.append((agent.preprocess(rgb)[0], int(aux["phrase"][0]), acts))
+        turn = agent.turn(state, rgb)
+        state = turn.state
+        acts = [a for a in turn.actions[0].tolist() if a >= 0]
+        out.append((agent.preprocess(rgb)[0], int(turn.phrase[0]), acts))
         if 0 in acts:
             break
     return out, [a for _, _, acts in out for a in acts]

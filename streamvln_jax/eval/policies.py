@@ -146,8 +146,8 @@ class AgentPolicyState:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class AgentPolicy:
-    """The streaming agent: one `lane_step` (`agent_step` with window-start lanes when agent.start_lanes is set)
-    per turn over all rows; finished rows are not stepped.
+    """The streaming agent: one `agent_step` per turn over all rows (with window-start lanes when
+    agent.start_lanes is set); finished rows are not stepped.
 
     With agent.pruning != "none" it needs depth, pose and intrinsics every turn (`needs_depth`), and it counts
     the visual tokens pruning keeps (`stats`)."""
@@ -190,17 +190,16 @@ class AgentPolicy:
 
     def turn(self, policy_params, state: AgentPolicyState, inputs: TurnInputs):
         # a row waiting for a window-start lane gets no action: the rollout does not advance it this turn
-        from streamvln_jax.agent.lanes import lane_step
+        from streamvln_jax.agent.step import agent_step
 
         rows = ~inputs.sim.done
         geometry = (inputs.depth, inputs.pose, inputs.intrinsics) if self.needs_depth else ()
-        agent_state, actions, aux = lane_step(self.agent.static, policy_params, state.agent, inputs.rgb, rows,
-                                              *geometry)
+        turn = agent_step(self.agent.static, policy_params, state.agent, inputs.rgb, rows, *geometry)
         counts = state.pruning
         if self.needs_depth:
-            stepped = state.agent.active & rows & ~aux["waiting"]
-            counts = {k: counts[k] + v for k, v in pruning_counts(self.agent.static, agent_state, stepped).items()}
-        return AgentPolicyState(agent_state, counts), actions
+            stepped = state.agent.active & rows & ~turn.waiting
+            counts = {k: counts[k] + v for k, v in pruning_counts(self.agent.static, turn.state, stepped).items()}
+        return AgentPolicyState(turn.state, counts), turn.actions
 
     def stats(self, state: AgentPolicyState) -> dict:
         """Per-row pruning counts (int32 [B], see `pruning_counts`), or {} without pruning."""

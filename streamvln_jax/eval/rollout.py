@@ -7,8 +7,8 @@ and takes 4 simulator steps (docs/streamvln_facts.md, "Streaming inference": one
 one). Rows are episodes (possibly of different scenes: every row carries its own padded scene), finished rows are
 masked, and the VLN-CE metrics are computed in the graph (`metrics_jax`, docs/streamvln_facts.md, "Metrics").
 
-Static shapes: turns = ceil(max_steps / 4), the scene shape is fixed per run (`Simulator.scene_store`), a short last batch is
-padded with finished rows, so one executable serves every batch.
+Static shapes: turns = ceil(max_steps / 4), the scene shape is fixed per run (`Simulator.scene_store`), a short
+last batch is padded with finished rows, so one executable serves every batch.
 """
 
 from __future__ import annotations

@@ -248,10 +248,9 @@ class Batcher:
         """One batched turn for the rows in `live`; the other rows keep their state."""
         rgb, depth, pose, intrinsics, rows = self.batch_inputs(live)
         started = time.perf_counter()
-        self.state, actions, aux = self.agent.act_with_aux(self.state, rgb, depth=depth, pose=pose,
-                                                           intrinsics=intrinsics, rows=rows)
-        waiting = np.asarray(aux["waiting"]) if "waiting" in aux else np.zeros(len(rows), bool)
-        return np.asarray(actions), waiting, time.perf_counter() - started
+        turn = self.agent.turn(self.state, rgb, depth=depth, pose=pose, intrinsics=intrinsics, rows=rows)
+        self.state = turn.state
+        return turn.actions, np.asarray(turn.waiting), time.perf_counter() - started
 
     def batch_inputs(self, live: List[Step]):
         """(rgb, depth, pose, intrinsics, rows) of one `agent.act` call: the live rows' frames, zeros elsewhere.

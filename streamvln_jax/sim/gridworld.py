@@ -72,7 +72,8 @@ class GridWorld:
 
     def observation_spec(self, sim_params: core.EnvParams) -> dict:
         h, w = sim_params.height, sim_params.width
-        return {"rgb": jax.ShapeDtypeStruct((h, w, 3), jnp.uint8), "depth": jax.ShapeDtypeStruct((h, w, 1), jnp.float32)}
+        return {"rgb": jax.ShapeDtypeStruct((h, w, 3), jnp.uint8),
+                "depth": jax.ShapeDtypeStruct((h, w, 1), jnp.float32)}
 
     def distance_to_goal(self, scene, episode: core.EpisodeArrays, position):
         return core.distance_to_goal(scene, episode, position)
