@@ -13,7 +13,7 @@ from streamvln_jax.config import load_config
 from streamvln_jax.model import kv_cache as kvc
 from streamvln_jax.model.layers import unstack_layers
 from streamvln_jax.model.llava import encode_frames
-from streamvln_jax.model.qwen2 import cached_forward, decoder_hidden
+from streamvln_jax.model.qwen2 import TokenBlock, cached_forward, decoder_hidden
 from streamvln_jax.testing import random_params
 
 CFG = load_config("configs/tiny.yaml")
@@ -53,7 +53,8 @@ def test_unrolled_layers_equal_the_scan(params):
 
 @functools.partial(jax.jit, static_argnames="buckets")
 def _chunk(params, cache, chunk, pos, token_valid, real, buckets, keep=None):
-    return cached_forward(CFG.model, params, cache, chunk, pos, token_valid, real, slot_buckets=buckets, keep=keep)
+    return cached_forward(CFG.model, params, cache, TokenBlock(chunk, pos, token_valid, real), slot_buckets=buckets,
+                          keep=keep)
 
 
 def _filled_cache(params, counts, cap, seed):

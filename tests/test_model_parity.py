@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from streamvln_jax.config import LLMConfig, ModelConfig, VisionConfig
 from streamvln_jax.convert.mapping import params_from_state_dict
 from streamvln_jax import model as M
+from streamvln_jax.model.qwen2 import TokenBlock
 from torch_reference import Reference, rel_err
 
 TOL = 1e-4
@@ -100,7 +101,7 @@ def _chunked(params, embeds, chunks_per_row, capacity=640):
     cache = M.init_cache(CFG, b, capacity)
     outs = np.zeros((b, t, d), np.float32)
     starts = np.zeros(b, int)
-    step = jax.jit(lambda p, c, e, pos, val, n: M.cached_forward(CFG, p, c, e, pos, val, n))
+    step = jax.jit(lambda p, c, e, pos, val, n: M.cached_forward(CFG, p, c, TokenBlock(e, pos, val, n)))
     for sizes in zip(*chunks_per_row):
         width = max(sizes)
         e = np.zeros((b, width, d), np.float32)
@@ -139,7 +140,8 @@ def test_invalidated_slots_equal_removed_tokens(params):
     cache = M.invalidate(cache, jnp.asarray(np.pad(drop[:150], (0, 106)))[None])
     e = embeds[:, 150:]
     pos = np.arange(150, 200, dtype=np.int32)[None]
-    hidden, _ = M.cached_forward(CFG, params, cache, e, pos, np.ones((1, 50), bool), np.array([50], np.int32))
+    block = TokenBlock(e, pos, np.ones((1, 50), bool), np.array([50], np.int32))
+    hidden, _ = M.cached_forward(CFG, params, cache, block)
     # Reference: the same sequence with the dropped tokens removed, original positions kept.
     keep = ~drop
     full = M.decoder_hidden(CFG, params, embeds[:, keep], positions=jnp.asarray(np.nonzero(keep)[0][None], jnp.int32))
@@ -151,8 +153,8 @@ def test_invalidated_slots_equal_removed_tokens(params):
 def test_cache_capacity_guard(params):
     cache = M.init_cache(CFG, 1, 16)
     e = np.zeros((1, 20, 64), np.float32)
-    _, cache = M.cached_forward(CFG, params, cache, e, np.arange(20, dtype=np.int32)[None], np.ones((1, 20), bool),
-                                np.array([20], np.int32))
+    block = TokenBlock(e, np.arange(20, dtype=np.int32)[None], np.ones((1, 20), bool), np.array([20], np.int32))
+    _, cache = M.cached_forward(CFG, params, cache, block)
     assert bool(cache.overflow[0]) and int(cache.length[0]) == 16
     # Slot 0 is not overwritten by the tokens beyond the capacity (no silent clamping).
     assert int(cache.pos[0, 0]) == 0 and int(cache.pos[0, 15]) == 15

@@ -65,15 +65,15 @@ class _OursCPU:
         @functools.partial(jax.jit, donate_argnums=1)  # the cache is updated in place
         def prefill_cache(p, cache, e):
             pos = jnp.broadcast_to(jnp.arange(p_len, dtype=jnp.int32), (b, p_len))
-            hidden, cache = M.cached_forward(cfg, p, cache, e, pos, jnp.ones((b, p_len), bool),
-                                             jnp.full((b,), p_len, jnp.int32))
+            hidden, cache = M.cached_forward(cfg, p, cache, M.TokenBlock(e, pos, jnp.ones((b, p_len), bool),
+                                                                       jnp.full((b,), p_len, jnp.int32)))
             return jnp.argmax(M.logits_from_hidden(cfg, p, hidden[:, -1]), -1).astype(jnp.int32), cache
 
         @functools.partial(jax.jit, donate_argnums=1)
         def step(p, cache, ids):
             e = M.embed_tokens(cfg, p, ids[:, None])
-            hidden, cache = M.cached_forward(cfg, p, cache, e, cache.length[:, None], jnp.ones((b, 1), bool),
-                                             jnp.ones((b,), jnp.int32))
+            block = M.TokenBlock(e, cache.length[:, None], jnp.ones((b, 1), bool), jnp.ones((b,), jnp.int32))
+            hidden, cache = M.cached_forward(cfg, p, cache, block)
             return jnp.argmax(M.logits_from_hidden(cfg, p, hidden[:, 0]), -1).astype(jnp.int32), cache
 
         self.prefill_cache, self.step = prefill_cache, step
@@ -349,8 +349,8 @@ def bench_gpu_7b(args) -> dict:
     def step(p, cache, ids):
         b = ids.shape[0]
         e = M.embed_tokens(cfg, p, ids[:, None])
-        hidden, cache = M.cached_forward(cfg, p, cache, e, cache.length[:, None], jnp.ones((b, 1), bool),
-                                         jnp.ones((b,), jnp.int32))
+        hidden, cache = M.cached_forward(cfg, p, cache, M.TokenBlock(e, cache.length[:, None], jnp.ones((b, 1), bool),
+                                                                   jnp.ones((b,), jnp.int32)))
         return jnp.argmax(M.logits_from_hidden(cfg, p, hidden[:, 0]), -1).astype(jnp.int32), cache
 
     rows, results = [], {"prefill": {}, "decode": {}}

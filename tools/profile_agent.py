@@ -133,7 +133,7 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
     from streamvln_jax.agent.step import agent_step
     from streamvln_jax.agent.state import draw_phrase
     from streamvln_jax.model.llava import encode_frames
-    from streamvln_jax.model.qwen2 import cached_forward
+    from streamvln_jax.model.qwen2 import TokenBlock, cached_forward
 
     st = agent.static
     params = agent.params  # as the agent runs them (per-layer trees on CPU)
@@ -151,8 +151,8 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
 
     def fwd(p, cache, pos, n):
         positions = pos[:, None] + jnp.arange(n, dtype=jnp.int32)[None]
-        return cached_forward(st.model, p, cache, emb[:, :n], positions, jnp.ones((1, n), bool),
-                              jnp.full((1,), n, jnp.int32))
+        return cached_forward(st.model, p, cache, TokenBlock(emb[:, :n], positions, jnp.ones((1, n), bool),
+                                                             jnp.full((1,), n, jnp.int32)))
 
     exact_fwd = jax.jit(lambda p, c, pos: fwd(p, c, pos, exact), donate_argnums=1)
     chunk_fwd = jax.jit(lambda p, c, pos: fwd_padded(p, c, pos), donate_argnums=1)
@@ -161,8 +161,8 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
         n = st.turn_chunk
         e = jnp.pad(emb, ((0, 0), (0, n - exact), (0, 0)))
         positions = pos[:, None] + jnp.arange(n, dtype=jnp.int32)[None]
-        return cached_forward(st.model, p, cache, e, positions, jnp.arange(n)[None] < exact,
-                              jnp.full((1,), exact, jnp.int32))
+        return cached_forward(st.model, p, cache, TokenBlock(e, positions, jnp.arange(n)[None] < exact,
+                                                             jnp.full((1,), exact, jnp.int32)))
 
     hidden = jnp.zeros((1, d), jnp.float32)
     decode = jax.jit(lambda p, c, pos, h: T.decode_actions(st, p, c, pos, h, rows), donate_argnums=1)

@@ -32,9 +32,34 @@ from streamvln_jax.agent.context import chunk_keep, context_keep, invalidate_pru
 from streamvln_jax.agent.state import F32, AgentState, AgentStatic, Window
 from streamvln_jax.model import kv_cache as kvc
 from streamvln_jax.model.llava import splice_visual
-from streamvln_jax.model.qwen2 import cached_forward, embed_tokens
+from streamvln_jax.model.qwen2 import TokenBlock, cached_forward, embed_tokens
 from streamvln_jax.protocols import PrefillTokens
 from streamvln_jax.text.dialogue import IMAGE_PLACEHOLDER, MEMORY_PLACEHOLDER
+
+
+@dataclasses.dataclass(frozen=True)
+class Prompt:
+    """A prompt to prefill: text ids [B, X] (a MEMORY or IMAGE placeholder counts 1), text_len [B] (0: the row
+    has none), the visual tokens [B, M, D] its placeholders expand into (the memory's, then the current frame's)
+    and visual_keep bool [B, M] (None: all kept; a pruned token is never attended to)."""
+
+    text: jax.Array
+    text_len: jax.Array
+    visual: jax.Array
+    visual_keep: jax.Array | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Expanded:
+    """A prompt expanded into visual slots, in the order its tokens are written: ids [B, T], visual_index [B, T]
+    into the visual tokens (-1: text), RoPE positions [B, T], real [B, T] (written and attended) and written
+    [B] (the slots each row advances)."""
+
+    ids: jax.Array
+    visual_index: jax.Array
+    positions: jax.Array
+    real: jax.Array
+    written: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -139,13 +164,12 @@ def sub_chunk(st: AgentStatic, out_len: int) -> int:
     return min(out_len, max(16, PREFILL_TOKENS // st.batch_size))
 
 
-def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Array, text: jax.Array,
-            text_len: jax.Array, visual: jax.Array, out_len: int, visual_keep: jax.Array | None = None,
+def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Array, prompt: Prompt, out_len: int, *,
             lengths: tuple[int, ...] | None = None, compact: bool | None = None) -> Chunk:
-    """Prefill a chunk for the rows with text_len > 0.
+    """Prefill `prompt` (expanded to out_len slots) for the rows with text_len > 0.
 
-    visual_keep [B, M] (optional) masks visual tokens: a pruned token is never attended to, exactly as if
-    removed with the positions of the rest kept (the cache masks by position and validity only). The chunk runs
+    A pruned visual token (prompt.visual_keep) is never attended to, exactly as if removed with the positions of
+    the rest kept (the cache masks by position and validity only). The chunk runs
     at the shortest of the static `lengths` that holds every row; with `compact` (default: several lengths) the
     kept tokens are first gathered to the front with their own RoPE positions, so pruned and absent tokens cost
     neither compute nor slots; otherwise a pruned token keeps its slot, masked.
@@ -153,11 +177,12 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     When the chunk is too big for one pass (`sub_chunk`), it runs as consecutive sub-chunks of static length in
     a while loop, as many as the longest row needs (this also skips pruned and absent tokens); each sub-chunk is
     written into the cache (carried, updated in place) and attends to the ones before it there."""
-    ids, vidx, count = expand_placeholders(st, text, text_len, out_len)
+    visual = prompt.visual
+    ids, vidx, count = expand_placeholders(st, prompt.text, prompt.text_len, out_len)
     positions = next_pos[:, None] + jnp.arange(out_len, dtype=jnp.int32)[None, :]
     real = jnp.arange(out_len)[None, :] < count[:, None]
-    if visual_keep is not None:
-        kept = jnp.take_along_axis(visual_keep, jnp.maximum(vidx, 0), axis=1)
+    if prompt.visual_keep is not None:
+        kept = jnp.take_along_axis(prompt.visual_keep, jnp.maximum(vidx, 0), axis=1)
         real = real & jnp.where(vidx >= 0, kept, True)
     lengths = lengths or (out_len,)
     compact = len(lengths) > 1 if compact is None else compact
@@ -176,28 +201,32 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     b = st.batch_size
     if c == out_len:
         branch = jnp.minimum(jnp.searchsorted(jnp.asarray(lengths), written.max()), len(lengths) - 1)
-        hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, written, lengths, branch,
-                                       slot_buckets(st), keep=jnp.maximum(written - 1, 0))
+        hidden, cache = cached_forward(st.model, params, cache, TokenBlock(embeds, positions, real, written),
+                                       lengths=lengths, branch=branch, slot_buckets=slot_buckets(st),
+                                       keep=jnp.maximum(written - 1, 0))
         last = hidden[:, 0]
         computed = b * jnp.asarray(lengths, jnp.int32)[branch]
     else:
-        cache, last, passes = _prefill_in_passes(st, params, cache, ids, vidx, visual, positions, real, written, c)
+        expanded = Expanded(ids, vidx, positions, real, written)
+        cache, last, passes = _prefill_in_passes(st, params, cache, expanded, visual, c)
         computed = b * c * passes
     tokens = PrefillTokens(computed.astype(jnp.int32), real.sum().astype(jnp.int32))
     return Chunk(cache=cache, next_pos=next_pos + count, last=last, visual_slots=slots, tokens=tokens)
 
 
-def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, ids, vidx, visual, positions, real,
-                       written, c: int):
+def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, expanded: Expanded, visual: jax.Array,
+                       c: int):
     """`prefill`'s chunk as ceil(max(written) / c) passes of c tokens. Returns (cache, last hidden [B, D], the
     number of passes run)."""
-    b, t = ids.shape
+    written = expanded.written
+    b, t = expanded.ids.shape
     n = -(-t // c)
 
     def pad(x, value):
         return jnp.pad(x, ((0, 0), (0, n * c - t)), constant_values=value)
 
-    ids, vidx, positions, real = pad(ids, st.layout.pad), pad(vidx, -1), pad(positions, 0), pad(real, False)
+    ids, vidx = pad(expanded.ids, st.layout.pad), pad(expanded.visual_index, -1)
+    positions, real = pad(expanded.positions, 0), pad(expanded.real, False)
 
     def one(j, carry):
         cache, last = carry
@@ -206,7 +235,7 @@ def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, ids, v
         counts = jnp.clip(written - j * c, 0, c)
         index = written - 1 - j * c  # each row's last written token, if it is in this pass
         here = (index >= 0) & (index < c)
-        hidden, cache = cached_forward(st.model, params, cache, embeds, part(positions), part(real), counts,
+        hidden, cache = cached_forward(st.model, params, cache, TokenBlock(embeds, part(positions), part(real), counts),
                                        keep=jnp.clip(index, 0, c - 1))
         return cache, jnp.where(here[:, None], hidden[:, 0], last)
 
@@ -270,15 +299,15 @@ def window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Arr
         return Prefilled(window, chunk.last, PrefillTokens(tokens.computed, tokens.needed - unsaved.astype(jnp.int32)))
 
     if st.agent.pruning == "none":
-        chunk = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk, lengths=lengths,
+        chunk = prefill(st, params, cache, next_pos, Prompt(text, text_len, visual), st.start_chunk, lengths=lengths,
                         compact=compact)
         return done(chunk, Window(chunk.cache, chunk.next_pos, state.context_voxels, state.context_slots))
     empty = jnp.full((b, w - 1, tpf), -1, jnp.int32)
     ctx_vox = jnp.concatenate([memory_voxels(st, state), frame_vox[:, None], empty], axis=1)
     ctx_vox = jnp.where(rows[:, None, None], ctx_vox, state.context_voxels)
     keep = context_keep(st, ctx_vox)
-    chunk = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk,
-                    chunk_keep(st, keep, jnp.full((b,), m, jnp.int32)), lengths, compact)
+    prompt = Prompt(text, text_len, visual, chunk_keep(st, keep, jnp.full((b,), m, jnp.int32)))
+    chunk = prefill(st, params, cache, next_pos, prompt, st.start_chunk, lengths=lengths, compact=compact)
     vslots = chunk.visual_slots
     ctx_slots = jnp.concatenate([vslots[:, :st.memory_tokens].reshape(b, m, tpf), vslots[:, None, st.memory_tokens:],
                                  empty], axis=1)
@@ -296,7 +325,7 @@ def later_turn(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array
     text_len = jnp.where(rows, st.layout.tail + state.turn_len[phrase], 0)
     visual = jnp.concatenate([jnp.zeros((b, st.memory_tokens, frame.shape[-1]), frame.dtype), frame], axis=1)
     if st.agent.pruning == "none":
-        chunk = prefill(st, params, state.cache, state.next_pos, text, text_len, visual, st.turn_chunk)
+        chunk = prefill(st, params, state.cache, state.next_pos, Prompt(text, text_len, visual), st.turn_chunk)
         return Prefilled(Window(chunk.cache, chunk.next_pos, state.context_voxels, state.context_slots), chunk.last,
                          chunk.tokens)
     rb = jnp.arange(b)
@@ -307,8 +336,8 @@ def later_turn(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array
     cache = state.cache
     if st.agent.pruning == "all":
         cache = invalidate_pruned(st, cache, rows, keep, state.context_slots)
-    chunk = prefill(st, params, cache, state.next_pos, text, text_len, visual, st.turn_chunk,
-                    chunk_keep(st, keep, index))
+    chunk = prefill(st, params, cache, state.next_pos, Prompt(text, text_len, visual, chunk_keep(st, keep, index)),
+                    st.turn_chunk)
     ctx_slots = state.context_slots.at[rb, index].set(
         jnp.where(rows[:, None], chunk.visual_slots[:, st.memory_tokens:], state.context_slots[rb, index]))
     return Prefilled(Window(chunk.cache, chunk.next_pos, ctx_vox, ctx_slots), chunk.last, chunk.tokens)
@@ -345,8 +374,8 @@ def decode_actions(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: 
         alive = alive & (action != 0)
         token = action_ids[jnp.maximum(action, 0)][:, None]
         embeds = embed_tokens(st.model, params, token)
-        new_hidden, cache = cached_forward(st.model, params, cache, embeds, next_pos[:, None], alive[:, None],
-                                           alive.astype(jnp.int32), slot_buckets=slot_buckets(st))
+        block = TokenBlock(embeds, next_pos[:, None], alive[:, None], alive.astype(jnp.int32))
+        new_hidden, cache = cached_forward(st.model, params, cache, block, slot_buckets=slot_buckets(st))
         return (cache, next_pos + alive, new_hidden[:, 0], alive, generated), (action, hidden, logits)
 
     generated = jnp.zeros((st.batch_size, 4), bool)

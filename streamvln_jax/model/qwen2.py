@@ -5,6 +5,8 @@ RMSNorm, SwiGLU, untied lm_head. Layers are stacked and scanned. Two entry point
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
@@ -89,15 +91,24 @@ def lm_logits(cfg: ModelConfig, params: dict, embeddings: jax.Array, attention_m
     return logits_from_hidden(cfg, params, decoder_hidden(cfg, params, embeddings, attention_mask))
 
 
-def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: jax.Array, positions: jax.Array,
-                   token_valid: jax.Array, counts: jax.Array, lengths: tuple[int, ...] | None = None,
-                   branch: jax.Array | None = None, slot_buckets: tuple[int, ...] | None = None,
-                   keep: jax.Array | None = None) -> tuple[jax.Array, kvc.KVCache]:
-    """Write a right-padded chunk into the cache at each row's length and attend over the whole cache.
+@dataclasses.dataclass(frozen=True)
+class TokenBlock:
+    """A right-padded block of tokens for `cached_forward`: embeds [B, T, D]; positions int [B, T] (RoPE
+    positions); valid bool [B, T] (False for padding and for masked tokens); counts int [B]: how many slots each
+    row advances (its real tokens, a prefix of the block; rows with 0 write nothing that stays)."""
 
-    embeds [B, T, D]; positions int [B, T] (RoPE positions); token_valid bool [B, T] (False for padding and
-    for masked tokens); counts int [B]: how many slots each row advances (its real tokens, a prefix of the chunk;
-    rows with 0 write nothing that stays). Prefill and one-token decode are the same call.
+    embeds: jax.Array
+    positions: jax.Array
+    valid: jax.Array
+    counts: jax.Array
+
+
+def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, block: TokenBlock, *,
+                   lengths: tuple[int, ...] | None = None, branch: jax.Array | None = None,
+                   slot_buckets: tuple[int, ...] | None = None,
+                   keep: jax.Array | None = None) -> tuple[jax.Array, kvc.KVCache]:
+    """Write a right-padded chunk (`block`) into the cache at each row's length and attend over the whole cache.
+    Prefill and one-token decode are the same call.
     `lengths` (static, increasing, the last = T) and `branch` (traced index into them): compute only the first
     lengths[branch] tokens of the chunk (the rest must be padding: token_valid False); their hidden states are
     as if the chunk had that length, the others' are unspecified.
@@ -114,6 +125,7 @@ def cached_forward(cfg: ModelConfig, params: dict, cache: kvc.KVCache, embeds: j
     the per-layer pieces branch on the chunk length (`lax.switch` over small arrays), never the cache: a switch
     whose branches each update the cache makes XLA copy it into every branch.
     """
+    embeds, positions, token_valid, counts = block.embeds, block.positions, block.valid, block.counts
     t = embeds.shape[1]
     lengths = lengths or (t,)
     if lengths[-1] != t or list(lengths) != sorted(lengths):
