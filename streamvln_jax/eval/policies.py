@@ -64,7 +64,7 @@ class OraclePolicy(NoCounts):
     """Greedy geodesic follower toward the goal (STOP within `goal_radius`). Its chunk is planned by stepping a
     copy of the simulator state without rendering, so it equals querying the follower before every step."""
 
-    env: core.EnvParams
+    sim_params: core.EnvParams  # GridWorld-CE's
     goal_radius: float = 0.25
     chunk: int = DEFAULT_CHUNK
     needs_rgb = False
@@ -81,7 +81,7 @@ class OraclePolicy(NoCounts):
         return where_rows(rows, jax.vmap(oracle.init_oracle_state)(episodes), state)
 
     def turn(self, params, state, inputs: TurnInputs):
-        quiet = dataclasses.replace(self.env, render=False)
+        quiet = dataclasses.replace(self.sim_params, render=False)
 
         def plan(scene, episode, sim, ostate):
             def body(carry, _):
