@@ -246,6 +246,8 @@ def test_eval_cli_selects_the_simulator_by_name(dataset, tmp_path, capsys):
         record = records[episode.episode_id]
         assert record["actions"] == actions
         assert_metrics(record, replay(episode, actions, lengths[episode.scene_id]))
+    with open(os.path.join(out, "provenance.json"), encoding="utf-8") as f:
+        assert json.load(f)["producer"]["sim"] == "corridor"  # never resumed as a GridWorld-CE folder
 
     assert cli.main(["eval", "--sim", "habitat", "--policy", "random", "--episodes", path, "--scenes", scenes,
                      "--out", str(tmp_path / "no")]) == 2

@@ -1,10 +1,10 @@
 """Continuous batching for the jitted rollout: B rows play the episodes of a whole split, a row that finishes
 pulls the next episode at once (gymnax-style auto-reset), and the loop runs until every episode is done.
 
-The split's table lives on the device: its scenes [S, ...] (padded to one grid by `SceneStore`), its episodes
+The split's table lives on the device: its scenes [S, ...] (of one shape, `Simulator.scene_store`), its episodes
 [N, ...] (the simulator's episode arrays), the scene of each episode and what the policy needs to start one
-(`Policy.episode_starts`: the agent's window-start ids and seed, the random policy's seed). One call of the compiled
-`advance` is a `lax.while_loop` over turns:
+(`Policy.episode_starts`: the agent's window-start ids and seed, the random policy's seed). One call of the
+compiled `advance` is a `lax.while_loop` over turns:
 
     refill   rows without an episode take the next ones of the table (the simulator's reset, the policy's
              per-row reset `Policy.reset_rows`), under a lax.cond, only when some row needs one

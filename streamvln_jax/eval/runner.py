@@ -98,12 +98,14 @@ def result_config(bundle: PolicyBundle) -> dict:
 
 def eval_producer(bundle: PolicyBundle, options: "EvalOptions") -> dict:
     """What the results of this run depend on (vlnce.provenance): the policy, its params, the config, the episode
-    file, the seed of the random policy."""
+    file, the seed of the random policy, a simulator other than the default."""
     producer = {"policy": bundle.name if bundle.name in ("oracle", "random") else os.path.abspath(bundle.name),
                 **bundle.identity, "config": result_config(bundle),
                 "episodes": file_hash(options.episodes_file) if options.episodes_file else None}
     if bundle.name == "random":
         producer["seed"] = options.seed
+    if options.sim != EvalOptions.sim:  # another simulator's results never join GridWorld-CE's folders
+        producer["sim"] = options.sim
     return producer
 
 
