@@ -89,7 +89,8 @@ class StreamingAgent:
         if self.mesh is None:
             return {}
         rep = NamedSharding(self.mesh, PartitionSpec())
-        return {"out_shardings": core.AgentTurn(self._state_sh, *[rep] * (len(dataclasses.fields(core.AgentTurn)) - 1))}
+        others = {f.name: rep for f in dataclasses.fields(core.AgentTurn) if f.name != "state"}
+        return {"out_shardings": core.AgentTurn(state=self._state_sh, **others)}
 
     def abstract_params(self):
         """The params as ShapeDtypeStructs with their shardings (ahead-of-time compilation)."""

@@ -1,5 +1,5 @@
-"""Jitted batched rollouts: a `protocols.Policy` and a `protocols.Simulator` (GridWorld-CE by default) for a
-whole batch of episodes as one compiled program.
+"""Jitted batched rollouts: a `protocols.Policy` and a `protocols.Simulator` (GridWorld-CE, or another of
+`eval.simulators`) for a whole batch of episodes as one compiled program.
 
 `lax.scan` over turns; each turn renders one frame per row (only if the policy looks; with depth, camera pose
 and intrinsics when the policy prunes by voxels, `needs_depth`), asks the policy for a chunk of up to 4 actions,
