@@ -1,7 +1,7 @@
 """The seams of the jitted evaluation (streamvln_jax.protocols): a second simulator and a fourth policy, written
-here against the `Simulator` and `Policy` protocols alone, run through `eval` (the CLI with --sim, and
-`runner.run_eval` with refill and the fixed scan), and every record equals a plain Python replay of the corridor;
-an unknown --sim is a one-line error naming the registered simulators."""
+here against the `Simulator` and `Policy` protocols alone, run through `eval` (`runner.run_eval` with refill, the
+CLI with --sim and the fixed scan), and every record equals a plain Python replay of the corridor; an unknown
+--sim is a one-line error naming the registered simulators."""
 
 from __future__ import annotations
 
