@@ -23,9 +23,11 @@ LAYERS = [
     {"config"},
     {"text", "model"},
     {"sharding"},  # the mesh and the one rules table from the model's logical axes to it
+    {"protocols"},  # the Simulator and Policy interfaces of the rollouts and collection
     {"data", "sim", "convert"},
     {"agent"},
     {"train", "eval", "serve"},
+    {"collection"},  # training data from the simulator: the expert, the evaluation's policies and the data format
     {"quickstart", "testing", "nnx"},  # nnx: StreamVLN as a Flax NNX module, the only importer of flax
     {"cli"},
 ]

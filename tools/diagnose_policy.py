@@ -221,7 +221,7 @@ def wall_probe(config, run: str, model_cfg, params, train_scenes, val_scenes, sc
     import jax
     import jax.numpy as jnp
 
-    from streamvln_jax.eval.rollout import SceneStore
+    from streamvln_jax.sim.gridworld import SceneStore
     from streamvln_jax.model import encode_frames
     from streamvln_jax.sim import core
 
@@ -269,7 +269,7 @@ def rollout_report(config, episodes, scenes_dir: str, eval_dir: str, sheet_dir: 
     of the turn frames of the first failing episodes."""
     import jax
 
-    from streamvln_jax.eval.rollout import SceneStore
+    from streamvln_jax.sim.gridworld import SceneStore
     from streamvln_jax.sim import core
     from streamvln_jax.vlnce.results import read_results
 
@@ -368,7 +368,7 @@ def main(argv=None) -> int:
     from streamvln_jax.config import load_config
     from streamvln_jax.data.pipeline import geometry_from_config
     from streamvln_jax.data.trajectories import load_trajectories
-    from streamvln_jax.eval.collect import collect
+    from streamvln_jax.collection.collect import collect
     from streamvln_jax.text.tokenizer import load_tokenizer
 
     run = os.path.abspath(args.run)

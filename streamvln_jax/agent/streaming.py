@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from streamvln_jax.agent import core, lanes, sharding
+from streamvln_jax.agent import core, sharding
 from streamvln_jax.agent.pruning import REDUCTIONS
 from streamvln_jax.agent.prompts import make_layout, pad_ids, start_variants, turn_variants
 from streamvln_jax.config import PROMPT_STYLES, AgentConfig, Config
@@ -53,9 +53,8 @@ class StreamingAgent:
         self._state_sh = None
         if mesh is not None:
             self._state_sh = sharding.state_shardings(jax.eval_shape(self._initial_state), mesh)
-        # with agent.start_lanes, window starts run in lanes (agent.lanes; aux["waiting"]: rows to step again)
-        turn_fn = lanes.lane_step if agent_cfg.start_lanes else core.agent_step
-        self._step = jax.jit(turn_fn, static_argnums=0, donate_argnums=2, **self.step_shardings())
+        # with agent.start_lanes, window starts run in lanes (agent.lanes; AgentTurn.waiting: rows to step again)
+        self._step = jax.jit(core.agent_step, static_argnums=0, donate_argnums=2, **self.step_shardings())
         self._reset = jax.jit(core.reset_rows, static_argnums=0, donate_argnums=1,
                               **({} if mesh is None else {"out_shardings": self._state_sh}))
 
@@ -86,11 +85,12 @@ class StreamingAgent:
         return params if abstract else jax.device_put(params)
 
     def step_shardings(self) -> dict:
-        """jax.jit keyword arguments of the turn: the state's layout kept, actions and aux replicated."""
+        """jax.jit keyword arguments of the turn: the state's layout kept, the rest of the AgentTurn replicated."""
         if self.mesh is None:
             return {}
         rep = NamedSharding(self.mesh, PartitionSpec())
-        return {"out_shardings": (self._state_sh, rep, rep)}
+        others = {f.name: rep for f in dataclasses.fields(core.AgentTurn) if f.name != "state"}
+        return {"out_shardings": core.AgentTurn(state=self._state_sh, **others)}
 
     def abstract_params(self):
         """The params as ShapeDtypeStructs with their shardings (ahead-of-time compilation)."""
@@ -130,19 +130,37 @@ class StreamingAgent:
         start_ids = np.full((b, 2, core.NUM_PHRASES, lay.start_text), lay.pad, np.int32)
         start_len = np.zeros((b, 2, core.NUM_PHRASES), np.int32)
         seed_arr = np.zeros((b,), np.uint32)
-        for i, (row, text) in enumerate(zip(rows, instructions)):
-            if not isinstance(text, str) or not text.strip():
-                raise ValueError(f"row {row}: the instruction must be a non-empty string")
-            text, _ = self.fit_instruction(text)
-            variants = [v for per_memory in start_variants(self.tokenizer, text, lay.style) for v in per_memory]
-            ids, lengths = pad_ids(variants, lay.start_text, lay.pad,
-                                   f"row {row}: instruction too long for agent.max_instruction_tokens")
-            start_ids[row] = ids.reshape(2, core.NUM_PHRASES, -1)
-            start_len[row] = lengths.reshape(2, core.NUM_PHRASES)
-            seed_arr[row] = seeds[i] if seeds is not None else self._default_seed(text)
+        ids, lengths, default_seeds = self.episode_starts(instructions, [f"row {row}" for row in rows])
+        start_ids[rows], start_len[rows] = ids, lengths
+        for i, row in enumerate(rows):
+            seed_arr[row] = seeds[i] if seeds is not None else default_seeds[i]
         mask = np.zeros((b,), bool)
         mask[rows] = True
         return self._reset(self.static, state, mask, start_ids, start_len, seed_arr)
+
+    def episode_starts(self, instructions: Sequence[str], names: Sequence[str] | None = None) -> tuple:
+        """(start_ids int32 [N, 2, P, start_text], start_len [N, 2, P], seed uint32 [N]) of N instructions, as
+        `reset_rows` takes them: each cut as `fit_instruction` cuts it, its default seed from the cut text and
+        agent.seed. names: how an error names each instruction (default "episode i")."""
+        lay = self.static.layout
+        n = len(instructions)
+        start_ids = np.full((n, 2, core.NUM_PHRASES, lay.start_text), lay.pad, np.int32)
+        start_len = np.zeros((n, 2, core.NUM_PHRASES), np.int32)
+        seed = np.zeros((n,), np.uint32)
+        done: dict = {}  # a split repeats instructions (one per trajectory, several episodes each)
+        for i, text in enumerate(instructions):
+            name = names[i] if names is not None else f"episode {i}"
+            if not isinstance(text, str) or not text.strip():
+                raise ValueError(f"{name}: the instruction must be a non-empty string")
+            if text not in done:
+                fitted, _ = self.fit_instruction(text)
+                variants = [v for per_memory in start_variants(self.tokenizer, fitted, lay.style) for v in per_memory]
+                ids, lengths = pad_ids(variants, lay.start_text, lay.pad,
+                                       f"{name}: instruction too long for agent.max_instruction_tokens")
+                done[text] = (ids.reshape(2, core.NUM_PHRASES, -1), lengths.reshape(2, core.NUM_PHRASES),
+                              (zlib.crc32(fitted.encode()) ^ self.config.agent.seed) & 0xFFFFFFFF)
+            start_ids[i], start_len[i], seed[i] = done[text]
+        return start_ids, start_len, seed
 
     def fit_instruction(self, instruction: str) -> tuple[str, bool]:
         """(instruction, False) if every window start with it fits agent.max_instruction_tokens, else its longest
@@ -163,9 +181,6 @@ class StreamingAgent:
                 return cut, True
             keep -= 1
         raise ValueError("agent.max_instruction_tokens leaves no room for any instruction text")
-
-    def _default_seed(self, instruction: str) -> int:
-        return (zlib.crc32(instruction.encode()) ^ self.config.agent.seed) & 0xFFFFFFFF
 
     # ------------------------------------------------------------------------------------------ turns
 
@@ -190,10 +205,11 @@ class StreamingAgent:
         metres (planar z-depth), pose [B, 4, 4] camera-to-world (OpenCV camera axes: x right, y down, z forward)
         and intrinsics [B, 4, 4] of the depth image as given are used by pruning (agent.pruning != "none") and
         ignored otherwise; they stay float32 (docs/streamvln_facts.md, "Camera, pose and intrinsics")."""
-        state, actions, _ = self.act_with_aux(state, rgb, depth, pose, intrinsics, rows)
-        return state, actions
+        turn = self.turn(state, rgb, depth, pose, intrinsics, rows)
+        return turn.state, turn.actions
 
-    def act_with_aux(self, state, rgb, depth=None, pose=None, intrinsics=None, rows=None):
+    def turn(self, state, rgb, depth=None, pose=None, intrinsics=None, rows=None) -> core.AgentTurn:
+        """`act`'s whole turn (`agent.step.AgentTurn`), its actions on the host."""
         pixels = self.preprocess(rgb)
         step_rows = np.ones(self.batch_size, bool) if rows is None else np.asarray(rows, bool)
         if step_rows.shape != (self.batch_size,):
@@ -209,8 +225,8 @@ class StreamingAgent:
             geometry = tuple(np.asarray(v, np.float32) for v in (depth, pose, intrinsics))
         geometry = tuple(self._rows(g) for g in geometry)
         pixels = jnp.asarray(pixels) if self.mesh is None else self._rows(pixels)
-        state, actions, aux = self._step(self.static, self.params, state, pixels, self._rows(step_rows), *geometry)
-        return state, np.asarray(actions), aux
+        turn = self._step(self.static, self.params, state, pixels, self._rows(step_rows), *geometry)
+        return dataclasses.replace(turn, actions=np.asarray(turn.actions))
 
 
 def _agent_config(base: AgentConfig, options: dict) -> AgentConfig:

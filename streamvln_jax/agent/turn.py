@@ -1,7 +1,6 @@
-"""One agent turn for all B rows, as pieces that take and return named structures.
+"""The pieces of one agent turn (`agent.step.agent_step`) for all B rows, each taking and returning named
+structures:
 
-    agent_step(st, params, state, pixels, ...) -> (state, actions [B, A], aux)
-      encode the frame, store it (agent.context.store_frame), draw the observation phrase, then
       window_start(...) -> Prefilled   under lax.cond, only when some row starts a window:
                                        reset those rows' caches, prefill system + instruction + memory + frame
       later_turn(...)   -> Prefilled   under lax.cond, only when some row continues its window:
@@ -29,13 +28,38 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from streamvln_jax.agent.context import (chunk_keep, context_keep, frame_voxels, invalidate_pruned, memory_tokens,
-                                         memory_voxels, store_frame)
-from streamvln_jax.agent.state import F32, PRUNING_MODES, AgentState, AgentStatic, Window, draw_phrase
+from streamvln_jax.agent.context import chunk_keep, context_keep, invalidate_pruned, memory_tokens, memory_voxels
+from streamvln_jax.agent.state import F32, AgentState, AgentStatic, Window
 from streamvln_jax.model import kv_cache as kvc
-from streamvln_jax.model.llava import encode_frames, splice_visual
-from streamvln_jax.model.qwen2 import cached_forward, embed_tokens
+from streamvln_jax.model.llava import splice_visual
+from streamvln_jax.model.qwen2 import TokenBlock, cached_forward, embed_tokens
+from streamvln_jax.protocols import PrefillTokens
 from streamvln_jax.text.dialogue import IMAGE_PLACEHOLDER, MEMORY_PLACEHOLDER
+
+
+@dataclasses.dataclass(frozen=True)
+class Prompt:
+    """A prompt to prefill: text ids [B, X] (a MEMORY or IMAGE placeholder counts 1), text_len [B] (0: the row
+    has none), the visual tokens [B, M, D] its placeholders expand into (the memory's, then the current frame's)
+    and visual_keep bool [B, M] (None: all kept; a pruned token is never attended to)."""
+
+    text: jax.Array
+    text_len: jax.Array
+    visual: jax.Array
+    visual_keep: jax.Array | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Expanded:
+    """A prompt expanded into visual slots, in the order its tokens are written: ids [B, T], visual_index [B, T]
+    into the visual tokens (-1: text), RoPE positions [B, T], real [B, T] (written and attended) and written
+    [B] (the slots each row advances)."""
+
+    ids: jax.Array
+    visual_index: jax.Array
+    positions: jax.Array
+    real: jax.Array
+    written: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -43,24 +67,24 @@ from streamvln_jax.text.dialogue import IMAGE_PLACEHOLDER, MEMORY_PLACEHOLDER
 class Chunk:
     """What `prefill` leaves: the cache with the chunk written, the next RoPE position, the hidden state at each
     row's last written token [B, D], the cache slot of each visual token of the chunk [B, M] (-1: none), and
-    tokens int32 [2]: (computed: rows x the static length of each pass that ran, needed: real kept tokens)."""
+    the tokens it computed (rows x the static length of each pass that ran) and needed (real kept tokens)."""
 
     cache: kvc.KVCache
     next_pos: jax.Array
     last: jax.Array
     visual_slots: jax.Array
-    tokens: jax.Array
+    tokens: PrefillTokens
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass
 class Prefilled:
     """A turn's prompt prefilled: the rewritten window, the hidden state at the prompt's last token [B, D] and
-    the prefill's (computed, needed) token counts [2] (`Chunk.tokens`)."""
+    the prefill's token counts (`Chunk.tokens`)."""
 
     window: Window
     last: jax.Array
-    tokens: jax.Array
+    tokens: PrefillTokens
 
 
 @jax.tree_util.register_dataclass
@@ -140,13 +164,12 @@ def sub_chunk(st: AgentStatic, out_len: int) -> int:
     return min(out_len, max(16, PREFILL_TOKENS // st.batch_size))
 
 
-def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Array, text: jax.Array,
-            text_len: jax.Array, visual: jax.Array, out_len: int, visual_keep: jax.Array | None = None,
+def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Array, prompt: Prompt, out_len: int, *,
             lengths: tuple[int, ...] | None = None, compact: bool | None = None) -> Chunk:
-    """Prefill a chunk for the rows with text_len > 0.
+    """Prefill `prompt` (expanded to out_len slots) for the rows with text_len > 0.
 
-    visual_keep [B, M] (optional) masks visual tokens: a pruned token is never attended to, exactly as if
-    removed with the positions of the rest kept (the cache masks by position and validity only). The chunk runs
+    A pruned visual token (prompt.visual_keep) is never attended to, exactly as if removed with the positions of
+    the rest kept (the cache masks by position and validity only). The chunk runs
     at the shortest of the static `lengths` that holds every row; with `compact` (default: several lengths) the
     kept tokens are first gathered to the front with their own RoPE positions, so pruned and absent tokens cost
     neither compute nor slots; otherwise a pruned token keeps its slot, masked.
@@ -154,11 +177,12 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     When the chunk is too big for one pass (`sub_chunk`), it runs as consecutive sub-chunks of static length in
     a while loop, as many as the longest row needs (this also skips pruned and absent tokens); each sub-chunk is
     written into the cache (carried, updated in place) and attends to the ones before it there."""
-    ids, vidx, count = expand_placeholders(st, text, text_len, out_len)
+    visual = prompt.visual
+    ids, vidx, count = expand_placeholders(st, prompt.text, prompt.text_len, out_len)
     positions = next_pos[:, None] + jnp.arange(out_len, dtype=jnp.int32)[None, :]
     real = jnp.arange(out_len)[None, :] < count[:, None]
-    if visual_keep is not None:
-        kept = jnp.take_along_axis(visual_keep, jnp.maximum(vidx, 0), axis=1)
+    if prompt.visual_keep is not None:
+        kept = jnp.take_along_axis(prompt.visual_keep, jnp.maximum(vidx, 0), axis=1)
         real = real & jnp.where(vidx >= 0, kept, True)
     lengths = lengths or (out_len,)
     compact = len(lengths) > 1 if compact is None else compact
@@ -177,28 +201,32 @@ def prefill(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: jax.Arr
     b = st.batch_size
     if c == out_len:
         branch = jnp.minimum(jnp.searchsorted(jnp.asarray(lengths), written.max()), len(lengths) - 1)
-        hidden, cache = cached_forward(st.model, params, cache, embeds, positions, real, written, lengths, branch,
-                                       slot_buckets(st), keep=jnp.maximum(written - 1, 0))
+        hidden, cache = cached_forward(st.model, params, cache, TokenBlock(embeds, positions, real, written),
+                                       lengths=lengths, branch=branch, slot_buckets=slot_buckets(st),
+                                       keep=jnp.maximum(written - 1, 0))
         last = hidden[:, 0]
         computed = b * jnp.asarray(lengths, jnp.int32)[branch]
     else:
-        cache, last, passes = _prefill_in_passes(st, params, cache, ids, vidx, visual, positions, real, written, c)
+        expanded = Expanded(ids, vidx, positions, real, written)
+        cache, last, passes = _prefill_in_passes(st, params, cache, expanded, visual, c)
         computed = b * c * passes
-    tokens = jnp.stack([computed, real.sum()]).astype(jnp.int32)
+    tokens = PrefillTokens(computed.astype(jnp.int32), real.sum().astype(jnp.int32))
     return Chunk(cache=cache, next_pos=next_pos + count, last=last, visual_slots=slots, tokens=tokens)
 
 
-def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, ids, vidx, visual, positions, real,
-                       written, c: int):
+def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, expanded: Expanded, visual: jax.Array,
+                       c: int):
     """`prefill`'s chunk as ceil(max(written) / c) passes of c tokens. Returns (cache, last hidden [B, D], the
     number of passes run)."""
-    b, t = ids.shape
+    written = expanded.written
+    b, t = expanded.ids.shape
     n = -(-t // c)
 
     def pad(x, value):
         return jnp.pad(x, ((0, 0), (0, n * c - t)), constant_values=value)
 
-    ids, vidx, positions, real = pad(ids, st.layout.pad), pad(vidx, -1), pad(positions, 0), pad(real, False)
+    ids, vidx = pad(expanded.ids, st.layout.pad), pad(expanded.visual_index, -1)
+    positions, real = pad(expanded.positions, 0), pad(expanded.real, False)
 
     def one(j, carry):
         cache, last = carry
@@ -207,7 +235,7 @@ def _prefill_in_passes(st: AgentStatic, params: dict, cache: kvc.KVCache, ids, v
         counts = jnp.clip(written - j * c, 0, c)
         index = written - 1 - j * c  # each row's last written token, if it is in this pass
         here = (index >= 0) & (index < c)
-        hidden, cache = cached_forward(st.model, params, cache, embeds, part(positions), part(real), counts,
+        hidden, cache = cached_forward(st.model, params, cache, TokenBlock(embeds, part(positions), part(real), counts),
                                        keep=jnp.clip(index, 0, c - 1))
         return cache, jnp.where(here[:, None], hidden[:, 0], last)
 
@@ -267,18 +295,19 @@ def window_start(st: AgentStatic, params: dict, state: AgentState, rows: jax.Arr
     compact = st.agent.prefill_buckets > 1  # prefill_buckets=1: pruned tokens stay in their slots, masked
 
     def done(chunk: Chunk, window: Window) -> Prefilled:
-        return Prefilled(window, chunk.last, chunk.tokens - jnp.stack([0, unsaved]).astype(jnp.int32))
+        tokens = chunk.tokens
+        return Prefilled(window, chunk.last, PrefillTokens(tokens.computed, tokens.needed - unsaved.astype(jnp.int32)))
 
     if st.agent.pruning == "none":
-        chunk = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk, lengths=lengths,
+        chunk = prefill(st, params, cache, next_pos, Prompt(text, text_len, visual), st.start_chunk, lengths=lengths,
                         compact=compact)
         return done(chunk, Window(chunk.cache, chunk.next_pos, state.context_voxels, state.context_slots))
     empty = jnp.full((b, w - 1, tpf), -1, jnp.int32)
     ctx_vox = jnp.concatenate([memory_voxels(st, state), frame_vox[:, None], empty], axis=1)
     ctx_vox = jnp.where(rows[:, None, None], ctx_vox, state.context_voxels)
     keep = context_keep(st, ctx_vox)
-    chunk = prefill(st, params, cache, next_pos, text, text_len, visual, st.start_chunk,
-                    chunk_keep(st, keep, jnp.full((b,), m, jnp.int32)), lengths, compact)
+    prompt = Prompt(text, text_len, visual, chunk_keep(st, keep, jnp.full((b,), m, jnp.int32)))
+    chunk = prefill(st, params, cache, next_pos, prompt, st.start_chunk, lengths=lengths, compact=compact)
     vslots = chunk.visual_slots
     ctx_slots = jnp.concatenate([vslots[:, :st.memory_tokens].reshape(b, m, tpf), vslots[:, None, st.memory_tokens:],
                                  empty], axis=1)
@@ -296,7 +325,7 @@ def later_turn(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array
     text_len = jnp.where(rows, st.layout.tail + state.turn_len[phrase], 0)
     visual = jnp.concatenate([jnp.zeros((b, st.memory_tokens, frame.shape[-1]), frame.dtype), frame], axis=1)
     if st.agent.pruning == "none":
-        chunk = prefill(st, params, state.cache, state.next_pos, text, text_len, visual, st.turn_chunk)
+        chunk = prefill(st, params, state.cache, state.next_pos, Prompt(text, text_len, visual), st.turn_chunk)
         return Prefilled(Window(chunk.cache, chunk.next_pos, state.context_voxels, state.context_slots), chunk.last,
                          chunk.tokens)
     rb = jnp.arange(b)
@@ -307,8 +336,8 @@ def later_turn(st: AgentStatic, params: dict, state: AgentState, rows: jax.Array
     cache = state.cache
     if st.agent.pruning == "all":
         cache = invalidate_pruned(st, cache, rows, keep, state.context_slots)
-    chunk = prefill(st, params, cache, state.next_pos, text, text_len, visual, st.turn_chunk,
-                    chunk_keep(st, keep, index))
+    chunk = prefill(st, params, cache, state.next_pos, Prompt(text, text_len, visual, chunk_keep(st, keep, index)),
+                    st.turn_chunk)
     ctx_slots = state.context_slots.at[rb, index].set(
         jnp.where(rows[:, None], chunk.visual_slots[:, st.memory_tokens:], state.context_slots[rb, index]))
     return Prefilled(Window(chunk.cache, chunk.next_pos, ctx_vox, ctx_slots), chunk.last, chunk.tokens)
@@ -345,8 +374,8 @@ def decode_actions(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: 
         alive = alive & (action != 0)
         token = action_ids[jnp.maximum(action, 0)][:, None]
         embeds = embed_tokens(st.model, params, token)
-        new_hidden, cache = cached_forward(st.model, params, cache, embeds, next_pos[:, None], alive[:, None],
-                                           alive.astype(jnp.int32), slot_buckets=slot_buckets(st))
+        block = TokenBlock(embeds, next_pos[:, None], alive[:, None], alive.astype(jnp.int32))
+        new_hidden, cache = cached_forward(st.model, params, cache, block, slot_buckets=slot_buckets(st))
         return (cache, next_pos + alive, new_hidden[:, 0], alive, generated), (action, hidden, logits)
 
     generated = jnp.zeros((st.batch_size, 4), bool)
@@ -358,66 +387,3 @@ def decode_actions(st: AgentStatic, params: dict, cache: kvc.KVCache, next_pos: 
     return Decoded(actions=jnp.concatenate([actions.T, last[:, None]], axis=1), cache=cache, next_pos=next_pos,
                    hidden=jnp.concatenate([jnp.moveaxis(hiddens, 0, 1), hidden[:, None]], axis=1),
                    logits=jnp.concatenate([jnp.moveaxis(logits, 0, 1), last_logits[:, None]], axis=1))
-
-
-# ---------------------------------------------------------------------------------------------- one turn
-
-
-def agent_step(st: AgentStatic, params: dict, state: AgentState, pixels: jax.Array,
-               step_rows: jax.Array | None = None, depth: jax.Array | None = None, pose: jax.Array | None = None,
-               intrinsics: jax.Array | None = None, start_fn=None):
-    """One turn for every row (or only the rows where step_rows [B] is True; the others keep their state, as
-    a server needs when only some sessions sent a frame). start_fn replaces `window_start` (same arguments and
-    result; agent.lanes passes its lane version). pixels uint8 [B, S, S, 3] already resized
-    (docs/streamvln_facts.md, "Image preprocessing"). With agent.pruning != "none", depth [B, H, W] float32
-    metres (planar z-depth), pose [B, 4, 4] camera-to-world (OpenCV camera axes) and intrinsics [B, 4, 4] of
-    that depth image are required.
-
-    Returns (state, actions int32 [B, A] with -1 after STOP and for rows not stepped, aux dict)."""
-    lay, a = st.layout, st.agent
-    if a.pruning not in PRUNING_MODES:
-        raise ValueError(f"agent.pruning must be one of {PRUNING_MODES}, got {a.pruning!r}")
-    if a.pruning != "none" and (depth is None or pose is None or intrinsics is None):
-        raise ValueError(f"agent.pruning={a.pruning!r} needs depth, pose and intrinsics every turn")
-    idle = jnp.zeros_like(state.active) if step_rows is None else state.active & ~step_rows
-    state = dataclasses.replace(state, active=state.active & ~idle)
-    if pixels.dtype != jnp.uint8:
-        raise ValueError(f"pixels must be uint8 [B, S, S, 3] (encode_frames normalises them), got {pixels.dtype}")
-    frame = encode_frames(st.model, params, pixels)
-    frame_vox, origin = frame_voxels(st, state, depth, pose, intrinsics)
-    state = store_frame(st, dataclasses.replace(state, origin=origin), frame, frame_vox)
-    phrase = draw_phrase(state.seed, state.turn)
-    starts = state.active & (state.turn % a.window_turns == 0)
-    turns = state.active & ~starts
-
-    def skip(_):
-        return Prefilled(Window.of(state), jnp.zeros((st.batch_size, st.model.llm.hidden_size), frame.dtype),
-                         jnp.zeros((2,), jnp.int32))
-
-    start_fn = start_fn or window_start
-    started = jax.lax.cond(starts.any(), lambda _: start_fn(st, params, state, starts, phrase, frame, frame_vox),
-                           skip, None)
-    state = started.window.into(state)
-    prompted = jax.lax.cond(turns.any(), lambda _: later_turn(st, params, state, turns, phrase, frame, frame_vox),
-                            lambda _: started, None)
-    hidden = jnp.where(starts[:, None], started.last, prompted.last)
-    tokens = started.tokens + jnp.where(turns.any(), prompted.tokens, 0)  # no later turn: prompted is started
-    state = dataclasses.replace(prompted.window.into(state), prefill_tokens=state.prefill_tokens + tokens)
-    decoded = decode_actions(st, params, state.cache, state.next_pos, hidden, state.active)
-    actions = decoded.actions
-
-    stopped = (actions == 0).any(axis=1)
-    ids = jnp.asarray(lay.action_ids, jnp.int32)
-    closing = [ids[jnp.maximum(actions[:, -1], 0)], jnp.full_like(actions[:, 0], lay.im_end)]
-    if lay.tail == 3:
-        closing.append(jnp.full_like(actions[:, 0], lay.newline))  # training format: "<|im_end|>\n"
-    state = dataclasses.replace(
-        state, cache=decoded.cache, next_pos=decoded.next_pos,
-        active=(state.active & ~stopped) | idle,
-        turn=state.turn + state.active.astype(jnp.int32),
-        steps=state.steps + (actions >= 0).sum(axis=1).astype(jnp.int32),
-        tail=jnp.where(state.active[:, None], jnp.stack(closing, axis=1), state.tail),
-    )
-    aux = {"phrase": phrase, "window_start": starts, "hidden": decoded.hidden, "action_logits": decoded.logits,
-           "overflow": decoded.cache.overflow}
-    return state, actions, aux

@@ -110,7 +110,7 @@ def move_aside(folder: str) -> str:
 
 def with_defaults(recorded: Dict, defaults: Dict) -> Dict:
     """`recorded` with every key it lacks (at any depth) taken from `defaults`: a setting added to the code since
-    the record was written is the default the recorded run used."""
+    the record was written is the default the recorded run used. Records are compared with both sides filled."""
     out = dict(recorded)
     for key, value in defaults.items():
         if key not in out:
@@ -131,7 +131,7 @@ def claim(folder: str, producer: Dict, holds_results, overwrite: bool = False, f
     try:
         record = read_provenance(folder) if os.path.isdir(folder) else None
         theirs = with_defaults(record["producer"], defaults or {}) if record else None
-        if theirs != producer and (record is not None or (os.path.isdir(folder) and holds_results(folder))):
+        if theirs != with_defaults(producer, defaults or {}) and (record is not None or (os.path.isdir(folder) and holds_results(folder))):
             if not overwrite:
                 what = (f"the results of another run (policy {theirs.get('policy')}); this run differs in "
                         f"{differences(theirs, producer)}"
