@@ -9,11 +9,16 @@ JPEGs (every 10th, 32 kept) and an MMC4 document with 6 1024x768 JPEGs. The fram
 fine noise, so that JPEG and H.264 work as on camera images.
 
     ours       the pipeline's own builders (data/pipeline.WindowBuilder, data/sources.ConversationSource): uint8
-               frames (normalised on the device), video frames converted only when sampled and scaled straight
-               from YUV by FFmpeg, JPEGs decoded at a reduced DCT scale when still >= 384 px
+               frames (normalised on the device); navigation frames through PIL decode + bicubic resize, the
+               inference preprocessing (data/image.py), the messages every window shares tokenised once; video
+               frames converted only when sampled and scaled straight from YUV by FFmpeg; document JPEGs decoded
+               at a reduced DCT scale when still >= 384 px
     official   every frame decoded to full-size RGB (every video frame decoded, the sampled ones converted), then
                transformers' SigLIP image processor (PIL bicubic resize, rescale, normalise, float32), as the
-               official loaders call it; the same tokenisation as ours
+               official loaders call it; every message of a sample tokenised
+
+A last line gives the navigation window's bound: its frames through PIL decode + resize alone, against the
+official approach.
 
 The process is pinned to one core (os.sched_setaffinity), so the figures are per core. Prints a table and writes
 JSON; docs/training.md, "Co-training" turns it into host cores per 7B step.
@@ -34,7 +39,8 @@ from PIL import Image
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from streamvln_jax.config import AnnotationConfig, SourceConfig, load_config  # noqa: E402
-from streamvln_jax.data import pipeline, sources, trajectories, video  # noqa: E402
+from streamvln_jax.data import pipeline, sources, trajectories, video, windows  # noqa: E402
+from streamvln_jax.text import dialogue  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 # ../shared/real next to the repository (a worktree one level deeper sees it at ../../shared)
@@ -127,8 +133,10 @@ def official(name: str, source, processor, tokenizer):
         spec = next(s for s in source.specs if s[2] == 32)
         episode = build.episodes[spec[0]]
 
-        def run():
-            _, plan = build.tokens(pipeline.windows.WindowSpec(*map(int, spec)), [0] * 8)
+        def run():  # every message tokenised, as upstream does per sample
+            plan = windows.plan_window(episode.actions, int(spec[2]), build.geometry)
+            dialogue.encode_window_dialogue(tokenizer, episode.instructions[0], plan.turn_actions,
+                                            bool(plan.memory_frames), [0] * len(plan.turn_frames))
             return official_frames(processor, [Image.open(episode.frame_paths[t]).convert("RGB") for t in plan.frames])
         return run
     item = source.items[0]
@@ -144,6 +152,17 @@ def official(name: str, source, processor, tokenizer):
         sources.encode_conversation(tokenizer, turns, True)
         return pixels
     return run
+
+
+def pixels_only(source):
+    """The nav window's frames through PIL decode + bicubic resize and nothing else: the pixels training must
+    share with inference (data/image.py), so no loader that keeps them can beat this rate."""
+    build = source.build
+    spec = next(s for s in source.specs if s[2] == 32)
+    episode = build.episodes[spec[0]]
+    plan = windows.plan_window(episode.actions, int(spec[2]), build.geometry)
+    paths = [episode.frame_paths[t] for t in plan.frames]
+    return lambda: [build.frame(p, None) for p in paths]
 
 
 def timed(fn, n: int) -> float:
@@ -175,6 +194,7 @@ def main() -> int:
         ours = builders(media, tokenizer)
         theirs = {name: official(name, src, processor, tokenizer) for name, (_, src) in ours.items()}
         rates = {name: {"ours": [], "official": []} for name in ours}
+        bound, bound_rates = pixels_only(ours["nav"][1]), []
         for name, (fn, _) in ours.items():  # warm-up (imports, first decode)
             sample = fn()
             assert sources.SKIPPED not in sample, sample
@@ -185,6 +205,7 @@ def main() -> int:
             for name, (fn, _) in ours.items():
                 rates[name]["official"].append(timed(theirs[name], args.samples))
                 rates[name]["ours"].append(timed(fn, args.samples))
+            bound_rates.append(timed(bound, args.samples))
     print("| source | frames | tokens | official samples/s/core | ours samples/s/core | ratio |")
     print("|---|---|---|---|---|---|")
     result = {}
@@ -193,6 +214,12 @@ def main() -> int:
         ratio = float(np.median(np.asarray(r["ours"]) / np.asarray(r["official"])))
         result[name] = {"frames": r["frames"], "tokens": r["tokens"], "official": o, "ours": t, "ratio": ratio}
         print(f"| {name} | {r['frames']} | {r['tokens']} | {o:.2f} | {t:.2f} | {ratio:.2f}x |")
+    nav_official = np.asarray(rates["nav"]["official"])
+    result["nav_pixels_only"] = {"rate": float(np.median(bound_rates)),
+                                 "ratio": float(np.median(np.asarray(bound_rates) / nav_official))}
+    print(f"nav window, PIL decode + bicubic resize of its frames alone: {result['nav_pixels_only']['rate']:.2f} "
+          f"samples/s/core, {result['nav_pixels_only']['ratio']:.2f}x the official approach (the most a loader "
+          "that keeps the inference pixels can reach)")
     with open(args.out, "w") as f:
         json.dump(result, f, indent=1)
     return 0

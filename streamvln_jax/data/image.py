@@ -15,7 +15,7 @@ from streamvln_jax.model.llava import normalize_pixels  # noqa: F401  (the one d
 
 def to_pil_rgb(image) -> Image.Image:
     if isinstance(image, Image.Image):
-        return image.convert("RGB")
+        return image if image.mode == "RGB" else image.convert("RGB")  # callers never modify it in place
     array = np.asarray(image)
     if array.dtype != np.uint8 or array.ndim != 3 or array.shape[-1] != 3:
         raise ValueError(f"expected a uint8 [H,W,3] image, got {array.dtype} {array.shape}")

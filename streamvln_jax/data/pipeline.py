@@ -32,7 +32,7 @@ import collections
 import functools
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -58,6 +58,9 @@ class WindowBuilder:
     max_tokens: int
     augment: bool = False
     unmask_special_in_user: bool = True
+    # The ids of the messages every window shares (dialogue.encode_window_dialogue's memo), filled as windows are
+    # built; each worker process fills its own copy.
+    message_ids: dict = field(default_factory=dict, repr=False)
 
     def tokens(self, spec: windows.WindowSpec, phrase_indices: Sequence[int]) -> tuple[windows.ExpandedTokens, windows.WindowPlan]:
         episode = self.episodes[spec.episode]
@@ -69,6 +72,7 @@ class WindowBuilder:
             has_memory=bool(plan.memory_frames),
             phrase_indices=phrase_indices,
             unmask_special_in_user=self.unmask_special_in_user,
+            memo=self.message_ids,
         )
         expanded = windows.expand_placeholders(
             text.input_ids,

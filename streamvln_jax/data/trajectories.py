@@ -194,7 +194,8 @@ def load_frame(path: str) -> Image.Image:
     """A fully decoded RGB frame; raises BadEpisode('unreadable frame') on a truncated or corrupt file."""
     try:
         with Image.open(path) as im:
-            return im.convert("RGB")
+            im.load()
+            return im if im.mode == "RGB" else im.convert("RGB")  # an RGB JPEG as decoded, not copied
     except (OSError, ValueError) as e:
         raise BadEpisode("unreadable frame", f"frame {path} is unreadable ({e})") from None
 

@@ -128,30 +128,30 @@ def expand_placeholders(
     input_ids: Sequence[int], labels: Sequence[int], num_memory: int, num_images: int, tokens_per_frame: int, pad_id: int
 ) -> ExpandedTokens:
     """Reserve visual slots: the k-th <image> takes frame num_memory + k, <memory> takes frames 0..num_memory-1."""
-    ids = np.asarray(input_ids, dtype=np.int64)
-    n_img = int(np.sum(ids == IMAGE_PLACEHOLDER))
-    n_mem = int(np.sum(ids == MEMORY_PLACEHOLDER))
+    ids, labels = np.asarray(input_ids, dtype=np.int64), np.asarray(labels, dtype=np.int64)
+    if len(labels) != len(ids):
+        raise ValueError(f"{len(ids)} tokens but {len(labels)} labels")
+    is_image, is_memory = ids == IMAGE_PLACEHOLDER, ids == MEMORY_PLACEHOLDER
+    n_img, n_mem = int(is_image.sum()), int(is_memory.sum())
     if n_img != num_images or n_mem != (1 if num_memory else 0):
         raise ValueError(f"found {n_img} <image> and {n_mem} <memory> placeholders for {num_images} images, {num_memory} memory frames")
-    out_ids, out_labels, out_visual = [], [], []
-    image_k = 0
-    slots = np.arange(tokens_per_frame, dtype=np.int32)
-    for token, label in zip(input_ids, labels, strict=True):
-        if token == IMAGE_PLACEHOLDER:
-            rows = (num_memory + image_k) * tokens_per_frame + slots
-            image_k += 1
-        elif token == MEMORY_PLACEHOLDER:
-            rows = np.arange(num_memory * tokens_per_frame, dtype=np.int32)
-        else:
-            out_ids.append(np.array([token], np.int32))
-            out_labels.append(np.array([label], np.int32))
-            out_visual.append(np.array([-1], np.int32))
-            continue
-        out_ids.append(np.full(len(rows), pad_id, np.int32))
-        # docs/streamvln_facts.md, "Dialogue template and labels": inserted positions are unsupervised
-        out_labels.append(np.full(len(rows), IGNORE_INDEX, np.int32))
-        out_visual.append(rows.astype(np.int32))
-    return ExpandedTokens(np.concatenate(out_ids), np.concatenate(out_labels), np.concatenate(out_visual))
+    width = np.where(is_image, tokens_per_frame, np.where(is_memory, num_memory * tokens_per_frame, 1))
+    starts = np.cumsum(width) - width  # where each input token's span begins in the expanded sequence
+    total = int(width.sum())
+    # docs/streamvln_facts.md, "Dialogue template and labels": inserted positions are unsupervised
+    out_ids = np.full(total, pad_id, np.int32)
+    out_labels = np.full(total, IGNORE_INDEX, np.int32)
+    out_visual = np.full(total, -1, np.int32)
+    text = ~(is_image | is_memory)
+    out_ids[starts[text]] = ids[text]
+    out_labels[starts[text]] = labels[text]
+    slots = np.arange(tokens_per_frame)
+    image_rows = (num_memory + np.arange(n_img))[:, None] * tokens_per_frame + slots
+    out_visual[(starts[is_image][:, None] + slots).ravel()] = image_rows.ravel()
+    if n_mem:
+        first = int(starts[is_memory][0])
+        out_visual[first:first + num_memory * tokens_per_frame] = np.arange(num_memory * tokens_per_frame)
+    return ExpandedTokens(out_ids, out_labels, out_visual)
 
 
 def pick_bucket(length: int, buckets: Sequence[int]) -> int | None:

@@ -27,6 +27,8 @@ from __future__ import annotations
 import re
 from typing import NamedTuple, Sequence
 
+import numpy as np
+
 from streamvln_jax.text.strings import (
     CONJUNCTIONS,
     INSTRUCTION_PROMPT,
@@ -170,12 +172,14 @@ def mask_labels(tokenizer, input_ids: Sequence[int], supervised: Sequence[bool],
     `unmask_special_in_user` (the official behaviour, docs/streamvln_facts.md, "Quirks of the official code") every
     "\\n", <|im_start|> and <|im_end|> is unmasked everywhere."""
     ids = special_ids(tokenizer)
-    unmasked = {ids.newline, ids.im_start, ids.im_end} if unmask_special_in_user else set()
-    labels = []
-    for token, sup in zip(input_ids, supervised, strict=True):
-        keep = (sup or token in unmasked) and token >= 0  # placeholders are never labels
-        labels.append(token if keep else IGNORE_INDEX)
-    return labels
+    tokens = np.asarray(input_ids, np.int64)
+    keep = np.asarray(supervised, bool)
+    if len(keep) != len(tokens):
+        raise ValueError(f"{len(tokens)} tokens but {len(keep)} supervision flags")
+    if unmask_special_in_user:
+        keep = keep | np.isin(tokens, [ids.newline, ids.im_start, ids.im_end])
+    keep &= tokens >= 0  # placeholders are never labels
+    return np.where(keep, tokens, IGNORE_INDEX).tolist()
 
 
 def encode_window_dialogue(
@@ -185,9 +189,14 @@ def encode_window_dialogue(
     has_memory: bool,
     phrase_indices: Sequence[int],
     unmask_special_in_user: bool = True,
+    memo: dict | None = None,
 ) -> WindowTokens:
     """The training sample of one window (train style): system, then user/assistant turns, every message
-    encoded on its own; system and user turns unsupervised, assistant turns fully supervised."""
+    encoded on its own; system and user turns unsupervised, assistant turns fully supervised.
+
+    `memo` (a dict the caller keeps across windows) holds the ids of the messages without the instruction: the
+    system turn, the later turn prompts and the action replies, a few hundred distinct strings in a whole
+    dataset, so that a window tokenises only its first user turn. The ids are the same with or without it."""
     if len(turn_actions) != len(phrase_indices) or not turn_actions:
         raise ValueError(f"need one phrase index per turn, got {len(phrase_indices)} for {len(turn_actions)} turns")
     messages = [("system", SYSTEM_MESSAGE)]
@@ -196,8 +205,13 @@ def encode_window_dialogue(
         messages += [("user", user), ("assistant", actions_to_text(actions))]
     input_ids: list[int] = []
     supervised: list[bool] = []
-    for role, content in messages:
-        piece = encode_message(tokenizer, role, content)
+    for k, (role, content) in enumerate(messages):
+        if memo is None or k == 1:  # messages[1] holds the instruction: not memoised (unbounded)
+            piece = encode_message(tokenizer, role, content)
+        else:
+            piece = memo.get((role, content))
+            if piece is None:
+                piece = memo[role, content] = encode_message(tokenizer, role, content)
         input_ids += piece
         supervised += [role == "assistant"] * len(piece)
     return WindowTokens(input_ids, mask_labels(tokenizer, input_ids, supervised, unmask_special_in_user))

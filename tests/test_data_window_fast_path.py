@@ -1,0 +1,84 @@
+"""A navigation window built by the pipeline (memoised shared messages, vectorised labels and placeholder expansion,
+frames decoded without copies) equals the same window built plainly here: every message tokenised, labels masked
+and placeholders expanded token by token, each frame opened, converted and resized with PIL as inference does."""
+
+import numpy as np
+import pytest
+from data_helpers import INSTRUCTIONS, tiny_config, tiny_tokenizer
+from PIL import Image
+
+from streamvln_jax.data import pipeline, trajectories, windows
+from streamvln_jax.text import dialogue
+from streamvln_jax.text.strings import SYSTEM_MESSAGE
+from streamvln_jax.text.tokenizer import special_ids
+
+LENGTH = 20  # 8-step windows at 0, 8 and 16; the last two have memory frames
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("traj"))
+    rng = np.random.default_rng(0)
+    # 4:3 camera-sized frames with detail, so the resize to 56 px really filters
+    frames = [rng.integers(0, 256, (120, 160, 3), dtype=np.uint8) for _ in range(LENGTH)]
+    actions = [-1] + rng.integers(0, 4, LENGTH - 1).tolist()
+    record = trajectories.write_episode(root, 0, "images/scene_R2R_000000", frames, actions, INSTRUCTIONS[:2])
+    trajectories.write_annotations(root, [record])
+    return trajectories.load_trajectories([root]).episodes
+
+
+def plain_window(episode, spec, geometry, tokenizer, phrases, unmask: bool) -> dict:
+    plan = windows.plan_window(episode.actions, spec.start, geometry)
+    messages = [("system", SYSTEM_MESSAGE)]
+    for k, (actions, phrase) in enumerate(zip(plan.turn_actions, phrases)):
+        user = (dialogue.first_user_content(episode.instructions[spec.instruction], bool(plan.memory_frames), phrase)
+                if k == 0 else dialogue.turn_user_content(phrase))
+        messages += [("user", user), ("assistant", dialogue.actions_to_text(actions))]
+    ids, supervised = [], []
+    for role, content in messages:
+        piece = dialogue.encode_message(tokenizer, role, content)
+        ids += piece
+        supervised += [role == "assistant"] * len(piece)
+    special = special_ids(tokenizer)
+    unmasked = {special.newline, special.im_start, special.im_end} if unmask else set()
+    labels = [t if (s or t in unmasked) and t >= 0 else dialogue.IGNORE_INDEX for t, s in zip(ids, supervised)]
+    tpf, memory = geometry.tokens_per_frame, len(plan.memory_frames)
+    out = {"input_ids": [], "labels": [], "visual_index": []}
+    image_k = 0
+    for token, label in zip(ids, labels):
+        if token == dialogue.IMAGE_PLACEHOLDER:
+            rows = list(range((memory + image_k) * tpf, (memory + image_k + 1) * tpf))
+            image_k += 1
+        elif token == dialogue.MEMORY_PLACEHOLDER:
+            rows = list(range(memory * tpf))
+        else:
+            out["input_ids"].append(token)
+            out["labels"].append(label)
+            out["visual_index"].append(-1)
+            continue
+        out["input_ids"] += [special.pad] * len(rows)
+        out["labels"] += [dialogue.IGNORE_INDEX] * len(rows)
+        out["visual_index"] += rows
+    size = geometry.image_size
+    out["frames"] = np.stack([np.asarray(Image.open(episode.frame_paths[t]).convert("RGB").resize(
+        (size, size), Image.BICUBIC)) for t in plan.frames])
+    return out
+
+
+@pytest.mark.parametrize("unmask", [True, False])
+def test_pipeline_windows_equal_the_plain_construction(episodes, unmask):
+    config = tiny_config("data.augment=false", f"data.unmask_special_in_user={str(unmask).lower()}")
+    tokenizer = tiny_tokenizer()
+    source = pipeline.navigation_source(config, tokenizer, "nav", [episodes[0].folder])
+    geometry = source.build.geometry
+    assert {int(s[2]) for s in source.specs} == {0, 8, 16}
+    for repeat in range(2):  # the second pass reads every shared message from the memo
+        for k, element in enumerate(source.specs):
+            spec = windows.WindowSpec(*map(int, element))
+            turns = len(windows.plan_window(episodes[0].actions, spec.start, geometry).turn_frames)
+            phrases = np.random.default_rng([repeat, k]).integers(0, len(dialogue.CONJUNCTIONS), turns).tolist()
+            built = source(element, np.random.default_rng([repeat, k]))
+            want = plain_window(episodes[0], spec, geometry, tokenizer, phrases, unmask)
+            for key, value in want.items():
+                np.testing.assert_array_equal(built[key], value, err_msg=f"{key} of window {tuple(element)}")
+    assert source.build.message_ids  # the memo was used
