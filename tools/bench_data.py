@@ -20,8 +20,10 @@ fine noise, so that JPEG and H.264 work as on camera images.
 A last line gives the navigation window's bound: its frames through PIL decode + resize alone, against the
 official approach.
 
-The process is pinned to one core (os.sched_setaffinity), so the figures are per core. Prints a table and writes
-JSON; docs/training.md, "Co-training" turns it into host cores per 7B step.
+The process is pinned to one core (os.sched_setaffinity) and timed in CPU seconds (time.process_time: every
+thread of this process, so a decoder's threads count), so the figures are per core and a loaded machine's other
+processes do not enter them. Prints a table and writes JSON; docs/training.md, "Co-training" turns it into host
+cores per 7B step.
 """
 
 from __future__ import annotations
@@ -166,10 +168,10 @@ def pixels_only(source):
 
 
 def timed(fn, n: int) -> float:
-    start = time.perf_counter()
+    start = time.process_time()
     for _ in range(n):
         fn()
-    return n / (time.perf_counter() - start)
+    return n / (time.process_time() - start)
 
 
 def main() -> int:
