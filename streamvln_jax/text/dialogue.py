@@ -178,7 +178,7 @@ def mask_labels(tokenizer, input_ids: Sequence[int], supervised: Sequence[bool],
         raise ValueError(f"{len(tokens)} tokens but {len(keep)} supervision flags")
     if unmask_special_in_user:
         keep = keep | np.isin(tokens, [ids.newline, ids.im_start, ids.im_end])
-    keep &= tokens >= 0  # placeholders are never labels
+    keep = keep & (tokens >= 0)  # placeholders are never labels
     return np.where(keep, tokens, IGNORE_INDEX).tolist()
 
 
