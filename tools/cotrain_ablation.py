@@ -1,6 +1,6 @@
 """The co-training ablation of the quickstart (docs/training.md, "Co-training"): nav only vs nav + GridWorld-QA.
 
-    python tools/cotrain_ablation.py step-cost --run runs/cot [--blocks 6 --steps 15]
+    python tools/cotrain_ablation.py step-cost --run runs/cot [--blocks 6 --steps 10]
     python tools/cotrain_ablation.py probe runs/nav runs/cot runs/cot_time [--val DIR]
 
 step-cost: the wall time of a nav-only training step and of a mixture step (the quickstart's config, batch 8, the
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
     cost = sub.add_parser("step-cost", help="alternating per-step cost: nav-only vs the mixture")
     cost.add_argument("--run", required=True, help="a quickstart --cotrain folder (trajectories, gridworld_qa)")
     cost.add_argument("--blocks", type=int, default=6, help="timed blocks per kind, alternating")
-    cost.add_argument("--steps", type=int, default=15, help="steps per block")
+    cost.add_argument("--steps", type=int, default=10, help="steps per block")
     pr = sub.add_parser("probe", help="eval row, first-of-turn accuracy and frame-swap sensitivity per run")
     pr.add_argument("runs", nargs="+", help="quickstart --out folders")
     pr.add_argument("--val", default=None, help="folder of the val_unseen oracle trajectories")
