@@ -29,6 +29,7 @@ import numpy as np
 from streamvln_jax.vlnce.actions import STOP
 from streamvln_jax.vlnce.camera import camera_to_world, pinhole
 from streamvln_jax.vlnce.episodes import DEFAULT_RXR_ROLES, filter_episodes, load_episodes
+from streamvln_jax.vlnce.files import write_json_atomic
 from streamvln_jax.vlnce.metrics import episode_metrics, format_summary, json_metrics, summarize
 from streamvln_jax.vlnce.provenance import file_hash
 from streamvln_jax.vlnce.results import (RESULTS, SUMMARY, ResultWriter, claim_results, done_keys,  # noqa: F401
@@ -387,9 +388,7 @@ def habitat_loadable_copy(path: str, out_dir: str) -> str:
         raw.setdefault("reference_path", [])
     copy = os.path.join(out_dir, "habitat_dataset", os.path.basename(path))
     os.makedirs(os.path.dirname(copy), exist_ok=True)
-    with gzip.open(copy + ".tmp", "wt", encoding="utf-8") as handle:
-        json.dump(data, handle)
-    os.replace(copy + ".tmp", copy)
+    write_json_atomic(copy, data, compress=True)
     return copy
 
 

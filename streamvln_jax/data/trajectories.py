@@ -25,6 +25,7 @@ from PIL import Image
 
 from streamvln_jax.errors import UserError
 from streamvln_jax.text.dialogue import check_instruction
+from streamvln_jax.vlnce.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -256,19 +257,10 @@ def write_episode(
 
 
 def write_annotations(folder: str, records: Sequence[dict]) -> str:
-    """Write annotations.json atomically and durably (a reader, or a run after a crash, never sees a
-    half-written file: the new file is flushed to disk before it replaces the old one)."""
+    """Writes annotations.json with `atomic_write` (a reader, or a run after a crash, never sees a half-written
+    file)."""
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, ANNOTATIONS)
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
+    with atomic_write(path) as f:
         f.write(json.dumps(list(records), ensure_ascii=False))  # one C-encoded string: ~4x json.dump's speed
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)  # the rename itself
-    finally:
-        os.close(fd)
     return path

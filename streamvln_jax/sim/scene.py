@@ -15,6 +15,7 @@ import numpy as np
 from scipy import ndimage
 
 from streamvln_jax.errors import UserError
+from streamvln_jax.vlnce.files import atomic_write
 
 RESOLUTION = 0.05
 MAX_CLIMB = 0.2  # docs/streamvln_facts.md, "Habitat settings": agentMaxClimb
@@ -313,9 +314,8 @@ def save_scene(path: str | os.PathLike, scene: Scene) -> None:
     path = os.fspath(path)
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     arrays = {name: np.asarray(value) for name, value in zip(Scene._fields, scene)}
-    tmp = path + ".tmp.npz"
-    np.savez_compressed(tmp, format=np.int32(SCENE_FORMAT), **arrays)
-    os.replace(tmp, path)
+    with atomic_write(path, binary=True) as handle:
+        np.savez_compressed(handle, format=np.int32(SCENE_FORMAT), **arrays)
 
 
 def load_scene(path: str | os.PathLike) -> Scene:

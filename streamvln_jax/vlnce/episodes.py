@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, Iterable, List, Optional, Sequence
 
 from streamvln_jax.errors import UserError
+from streamvln_jax.vlnce.files import write_json_atomic
 
 RXR_ROLES = ("guide", "follower")
 DEFAULT_RXR_ROLES = ("guide",)  # VLN-CE's RxR loader reads the guide annotations unless told otherwise
@@ -393,14 +394,6 @@ def _gt_record(episodes: Sequence[Episode]) -> dict:
     return out
 
 
-def _write_json_gz(path: str, payload: Any) -> None:
-    """Writes through a temporary file so a crash never leaves a truncated episode file."""
-    tmp = path + ".tmp"
-    with gzip.open(tmp, "wt", encoding="utf-8") as handle:
-        json.dump(payload, handle)
-    os.replace(tmp, path)
-
-
 def write_r2r(out_dir: str, split: str, episodes: Sequence[Episode], word_list: Sequence[str]) -> tuple:
     """Writes `{out_dir}/{split}/{split}.json.gz` and `{split}_gt.json.gz` in the R2R-CE schema; returns both paths."""
     folder = os.path.join(os.fspath(out_dir), split)
@@ -408,8 +401,8 @@ def write_r2r(out_dir: str, split: str, episodes: Sequence[Episode], word_list: 
     episode_path = os.path.join(folder, f"{split}.json.gz")
     gt_path = os.path.join(folder, f"{split}_gt.json.gz")
     payload = {"episodes": [_r2r_record(e) for e in episodes], "instruction_vocab": vocab_dict(word_list)}
-    _write_json_gz(episode_path, payload)
-    _write_json_gz(gt_path, _gt_record(episodes))
+    write_json_atomic(episode_path, payload, compress=True)
+    write_json_atomic(gt_path, _gt_record(episodes), compress=True)
     return episode_path, gt_path
 
 
@@ -422,6 +415,6 @@ def write_rxr(out_dir: str, split: str, episodes: Sequence[Episode], role: str =
     os.makedirs(folder, exist_ok=True)
     episode_path = os.path.join(folder, f"{split}_{role}.json.gz")
     gt_path = os.path.join(folder, f"{split}_{role}_gt.json.gz")
-    _write_json_gz(episode_path, {"episodes": [_rxr_record(e, role) for e in episodes]})
-    _write_json_gz(gt_path, _gt_record(episodes))
+    write_json_atomic(episode_path, {"episodes": [_rxr_record(e, role) for e in episodes]}, compress=True)
+    write_json_atomic(gt_path, _gt_record(episodes), compress=True)
     return episode_path, gt_path

@@ -1,4 +1,5 @@
-"""Durable writes and writer locks, shared by every command that writes a folder (stdlib only, Python >= 3.9).
+"""Durable writes (`atomic_write` and its JSON forms) and writer locks, shared by every writer of a file or folder
+(stdlib only, Python >= 3.9).
 
 A lock is a file held with an exclusive POSIX `flock` (released by the kernel when its process dies, so a killed
 writer never leaves a stale lock) that names its holder as `pid@host`; a second writer is refused with that name.
@@ -6,12 +7,15 @@ writer never leaves a stale lock) that names its holder as `pid@host`; a second 
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
+import gzip
+import io
 import json
 import math
 import os
 import socket
-from typing import Any, Tuple
+from typing import Any, Iterator, Tuple
 
 from streamvln_jax.errors import UserError
 
@@ -37,17 +41,44 @@ def strict_json(value: Any) -> Tuple[Any, int]:
     return value, 0
 
 
-def write_json_atomic(path: str, payload, indent=None) -> None:
-    """Writes `path` as strict JSON (a NaN is an error: convert with `strict_json` first) through a temporary
-    file that is fsynced before it replaces `path` (and the folder after), so a crash leaves either the old file
-    or the new one, never a part."""
+@contextlib.contextmanager
+def atomic_write(path: str, binary: bool = False, compress: bool = False) -> Iterator[Any]:
+    """A handle (UTF-8 text, or bytes with `binary`; gzip-compressed with `compress`) on a temporary file beside
+    `path` that, once the block ends, is fsynced and replaces `path`, and the folder is fsynced after: a crash
+    leaves either the old file or the new one, never a part. An error in the block leaves `path` as it was."""
     tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as handle:
-        json.dump(payload, handle, indent=indent, allow_nan=False)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as raw:
+            zipped = gzip.GzipFile(os.path.basename(path), "wb", fileobj=raw) if compress else None
+            stream = zipped or raw
+            handle = stream if binary else io.TextIOWrapper(stream, encoding="utf-8")
+            yield handle
+            if not binary:
+                handle.flush()
+                handle.detach()
+            if zipped is not None:
+                zipped.close()
+            raw.flush()
+            os.fsync(raw.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(tmp)
+        raise
     fsync_dir(os.path.dirname(path) or ".")
+
+
+def write_json_atomic(path: str, payload, indent=None, compress: bool = False) -> None:
+    """Writes `path` as strict JSON (a NaN is an error: convert with `strict_json` first) with `atomic_write`."""
+    with atomic_write(path, compress=compress) as handle:
+        json.dump(payload, handle, indent=indent, allow_nan=False)
+
+
+def write_lines_atomic(path: str, lines, allow_nan: bool = False) -> None:
+    """Writes `path` as JSON lines, one object a line (strict JSON unless `allow_nan`), with `atomic_write`."""
+    with atomic_write(path) as handle:
+        for line in lines:
+            handle.write(json.dumps(line, allow_nan=allow_nan) + "\n")
 
 
 def holder_name() -> str:

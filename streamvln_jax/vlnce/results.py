@@ -16,7 +16,7 @@ import os
 from typing import Dict, Iterable, List, Sequence, Set
 
 from streamvln_jax.errors import UserError
-from streamvln_jax.vlnce.files import FolderLock, fsync_dir, strict_json, write_json_atomic
+from streamvln_jax.vlnce.files import FolderLock, strict_json, write_json_atomic, write_lines_atomic
 from streamvln_jax.vlnce.metrics import summarize
 
 RESULTS = "results.jsonl"
@@ -170,14 +170,7 @@ def merge_results(out_dir: str) -> dict:
                                 f"holds {lock.path}); merge once every rank has finished")
             locks.append(lock)
         merged = merge_records(read_results(out_dir))
-        tmp = os.path.join(out_dir, f"{RESULTS}.tmp{os.getpid()}")
-        with open(tmp, "w", encoding="utf-8") as handle:
-            for record in merged.values():
-                handle.write(json.dumps(record) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, os.path.join(out_dir, RESULTS))
-        fsync_dir(out_dir)
+        write_lines_atomic(os.path.join(out_dir, RESULTS), merged.values(), allow_nan=True)  # as ResultWriter
         for name in names:
             if name != RESULTS:
                 os.remove(os.path.join(out_dir, name))

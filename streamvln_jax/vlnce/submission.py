@@ -21,7 +21,7 @@ from typing import Dict, Iterable, List, Sequence
 import numpy as np
 
 from streamvln_jax.vlnce.camera import quaternion_matrix
-from streamvln_jax.vlnce.files import write_json_atomic
+from streamvln_jax.vlnce.files import write_json_atomic, write_lines_atomic
 from streamvln_jax.vlnce.metrics import dedup_positions
 from streamvln_jax.vlnce.results import is_failed, merge_records, read_results
 
@@ -57,16 +57,6 @@ def rxr_predictions(records: Iterable[dict]) -> List[dict]:
     return sorted(lines, key=lambda line: line["instruction_id"])
 
 
-def _write_lines_atomic(path: str, lines: Sequence[dict]) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as handle:
-        for line in lines:
-            handle.write(json.dumps(line, allow_nan=False) + "\n")
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-
-
 def write_leaderboard_files(out_dir: str) -> List[str]:
     """Writes `predictions.json` from the results files of `out_dir` when any episode has a pose log, and
     `predictions.jsonl` too when all those episodes are RxR ones (an instruction_id each); returns the paths."""
@@ -77,5 +67,5 @@ def write_leaderboard_files(out_dir: str) -> List[str]:
     write_json_atomic(written[0], r2r_predictions(records))
     if all(r.get("instruction_id") is not None for r in records):
         written.append(os.path.join(out_dir, RXR_PREDICTIONS))
-        _write_lines_atomic(written[1], rxr_predictions(records))
+        write_lines_atomic(written[1], rxr_predictions(records))
     return written
