@@ -94,6 +94,16 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
+def fitted_sharding(mesh: Mesh, shape: Sequence[int], axes: Sequence[str | None]) -> NamedSharding:
+    """The sharding of one array from its logical axes (`spec_for`: a rule that does not fit is dropped)."""
+    return NamedSharding(mesh, spec_for(shape, axes, mesh))
+
+
+def rows_sharding(mesh: Mesh, shape: Sequence[int]) -> NamedSharding:
+    """Per-row arrays (agent state fields, pixels, depth, poses): rows over (data, fsdp) when they divide."""
+    return fitted_sharding(mesh, shape, ("batch",) + (None,) * (len(shape) - 1))
+
+
 def batch_sharding(mesh: Mesh, ndim: int) -> NamedSharding:
     """Leading (batch) dim over (data, fsdp), the rest replicated."""
     return NamedSharding(mesh, P(BATCH_AXES, *([None] * (ndim - 1))))

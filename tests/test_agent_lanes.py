@@ -88,7 +88,7 @@ def test_lane_counts():
 
 
 def StreamingAgentStatic():
-    from streamvln_jax.agent.core import AgentStatic
+    from streamvln_jax.agent.state import AgentStatic
 
     return AgentStatic(model=CFG.model, agent=CFG.agent, layout=None, batch_size=1)
 

@@ -10,7 +10,7 @@ import numpy as np
 from jax.sharding import PartitionSpec as P
 
 from streamvln_jax.agent import StreamingAgent
-from streamvln_jax.agent.sharding import make_mesh
+from streamvln_jax.sharding import make_mesh
 from streamvln_jax.config import MeshConfig, load_config
 from streamvln_jax.testing import random_params
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer

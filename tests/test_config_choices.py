@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import pytest
 
 from streamvln_jax import config as C
-from streamvln_jax.agent import core, pruning
+from streamvln_jax.agent import pruning
 from streamvln_jax.model.layers import remat_policy
 from streamvln_jax.text import dialogue
 from streamvln_jax.train import optimizer
@@ -57,7 +57,6 @@ def test_every_allowed_value_loads_and_tuple_values_are_checked_element_by_eleme
 
 def test_the_config_choices_are_what_the_modules_accept():
     assert set(C.PROMPT_STYLES) == set(dialogue.PROMPT_STYLES)
-    assert C.PRUNING_MODES == core.PRUNING_MODES
     assert C.DEPTH_REDUCTIONS == pruning.REDUCTIONS
     assert set(C.TUNABLE_PARTS) == set(optimizer.TUNABLE_PARTS)
     for name in C.REMAT_POLICIES:

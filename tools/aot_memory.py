@@ -95,12 +95,12 @@ def agent_inputs(agent):
 def agent_turn(cfg, batch: int, mesh=None) -> dict:
     import jax
 
-    from streamvln_jax.agent import core
+    from streamvln_jax.agent import agent_step
 
     agent = make_agent(cfg, batch, mesh)
     params, state, pixels, rows = agent_inputs(agent)
     began = time.perf_counter()
-    step = jax.jit(functools.partial(core.agent_step, agent.static), donate_argnums=1,
+    step = jax.jit(functools.partial(agent_step, agent.static), donate_argnums=1,
                    **agent.step_shardings())
     compiled = step.lower(params, state, pixels, rows).compile()
     return analysis_row("agent turn", batch, compiled, nbytes(state.cache), time.perf_counter() - began, mesh)
@@ -110,7 +110,7 @@ def rollout_turn(cfg, batch: int, turns: int = 2) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from streamvln_jax.agent import core
+    from streamvln_jax.agent import agent_step
 
     agent = make_agent(cfg, batch)
     params, state, pixels, rows = agent_inputs(agent)
@@ -118,7 +118,7 @@ def rollout_turn(cfg, batch: int, turns: int = 2) -> dict:
 
     def episode(params, state, frames, rows):
         def body(state, pixels):
-            state, actions, _ = core.agent_step(agent.static, params, state, pixels, rows)
+            state, actions, _ = agent_step(agent.static, params, state, pixels, rows)
             return state, actions
 
         return jax.lax.scan(body, state, frames)

@@ -75,7 +75,7 @@ def mid_config(layers: int, image_size: int):
 
 def cache_slots(cfg, tokenizer=None) -> int:
     """The smallest multiple of 256 slots that holds one window: our agent's attention spans the whole cache."""
-    from streamvln_jax.agent.core import AgentStatic
+    from streamvln_jax.agent.state import AgentStatic
     from streamvln_jax.agent.prompts import make_layout
     from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 
@@ -171,7 +171,7 @@ def make_agent(cfg, params, tokenizer, batch: int, legacy: bool = False):
     import jax
     import jax.numpy as jnp
 
-    from streamvln_jax.agent import StreamingAgent, core
+    from streamvln_jax.agent import StreamingAgent, agent_step
     from streamvln_jax.agent import turn as agent_turn
     from streamvln_jax.model import layers, qwen2
 
@@ -192,7 +192,7 @@ def make_agent(cfg, params, tokenizer, batch: int, legacy: bool = False):
 
         def step(st, p, state, *inputs):
             with before():  # read while tracing, so only this executable runs the old code
-                return core.agent_step(st, p, state, *inputs)
+                return agent_step(st, p, state, *inputs)
 
         agent._step = jax.jit(step, static_argnums=0, donate_argnums=2)
     return agent
@@ -558,7 +558,7 @@ def gpu_7b_mode(args) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from streamvln_jax.agent import StreamingAgent, core
+    from streamvln_jax.agent import StreamingAgent, agent_step
     from streamvln_jax.config import load_config
     from streamvln_jax.model import abstract_params, count_params, init_params
     from streamvln_jax.text.tokenizer import build_tiny_tokenizer
@@ -578,7 +578,7 @@ def gpu_7b_mode(args) -> dict:
             state = jax.eval_shape(agent.initial_state)
             pixels = jax.ShapeDtypeStruct((batch, size, size, 3), jnp.uint8)
             rows = jax.ShapeDtypeStruct((batch,), jnp.bool_)
-            _, actions, _ = jax.eval_shape(functools.partial(core.agent_step, agent.static), params, state,
+            _, actions, _ = jax.eval_shape(functools.partial(agent_step, agent.static), params, state,
                                            pixels, rows)
             cache_gb = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state.cache)) / 1e9
             out[f"batch{batch}"] = {"actions_shape": list(actions.shape), "cache_gb": cache_gb,

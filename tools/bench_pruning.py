@@ -114,7 +114,7 @@ def window_start_times(episode, layers: int, repeats: int = 5):
 
     from streamvln_jax import model as M
     from streamvln_jax.agent import StreamingAgent
-    from streamvln_jax.agent.core import agent_step, chunk_lengths
+    from streamvln_jax.agent.turn import agent_step, chunk_lengths
     from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer
 
     depth, pose, k = episode

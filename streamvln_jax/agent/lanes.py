@@ -25,12 +25,11 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from streamvln_jax.agent.state import AgentState, AgentStatic, Window
+from streamvln_jax.agent.state import SHARED_FIELDS, AgentState, AgentStatic, Window
 from streamvln_jax.agent.turn import Prefilled, agent_step, window_start
 from streamvln_jax.config import Config
 from streamvln_jax.model import kv_cache as kvc
 
-SHARED_FIELDS = ("turn_ids", "turn_len", "prefill_tokens")  # AgentState fields without a batch axis
 
 
 def default_lanes(batch_size: int) -> tuple[int, ...]:

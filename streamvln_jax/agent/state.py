@@ -14,12 +14,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax.sharding import Mesh
+
+from streamvln_jax import sharding as shd
 from streamvln_jax.agent.prompts import NUM_PHRASES, PromptLayout
 from streamvln_jax.config import AgentConfig, ModelConfig
 from streamvln_jax.model import kv_cache as kvc
 
 F32 = jnp.float32
-PRUNING_MODES = ("none", "memory", "all")
+SHARED_FIELDS = ("turn_ids", "turn_len", "prefill_tokens")  # AgentState fields without a batch axis
+# Logical axes of the cache arrays; every other state field is (batch, ...) or one of SHARED_FIELDS.
+CACHE_AXES = {"k": ("layers", "batch", "seq", "kv_heads", "head_dim"),
+              "v": ("layers", "batch", "seq", "kv_heads", "head_dim")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +123,21 @@ class Window:
     def into(self, state: AgentState) -> AgentState:
         return dataclasses.replace(state, cache=self.cache, next_pos=self.next_pos,
                                    context_voxels=self.context_voxels, context_slots=self.context_slots)
+
+
+def state_shardings(state: AgentState, mesh: Mesh) -> AgentState:
+    """NamedShardings for an AgentState (or its abstract shapes) on `mesh`, by the trainer's rules table: the
+    per-row fields put their batch axis over (data, fsdp), the KV cache also its kv heads over `tensor` (as the
+    k/v projections that write it); a dimension that does not divide by its mesh axes is replicated."""
+    def field(path, leaf):
+        names = [getattr(k, "name", None) for k in path]
+        if names[-1] in SHARED_FIELDS or not leaf.shape:
+            return shd.replicated(mesh)
+        if names[0] == "cache" and names[-1] in CACHE_AXES:
+            return shd.fitted_sharding(mesh, leaf.shape, CACHE_AXES[names[-1]])
+        return shd.rows_sharding(mesh, leaf.shape)
+
+    return jax.tree_util.tree_map_with_path(field, state)
 
 
 def init_state(st: AgentStatic, turn_ids: np.ndarray, turn_len: np.ndarray) -> AgentState:

@@ -1,4 +1,4 @@
-"""`StreamingAgent`: the host-side wrapper around the pure agent functions of `agent.core`.
+"""`StreamingAgent`: the host-side wrapper around the pure agent functions (`agent.state`, `agent.turn`).
 
     agent = StreamingAgent(config, params, tokenizer, batch_size=B)
     state = agent.reset(instructions)                  # B strings
@@ -22,10 +22,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from streamvln_jax.agent import core, lanes, sharding
+from streamvln_jax import sharding as shd
+from streamvln_jax.agent import lanes
+from streamvln_jax.agent.state import AgentState, AgentStatic, init_state, reset_rows, state_shardings
+from streamvln_jax.agent.turn import agent_step
 from streamvln_jax.agent.pruning import REDUCTIONS
-from streamvln_jax.agent.prompts import make_layout, pad_ids, start_variants, turn_variants
-from streamvln_jax.config import PROMPT_STYLES, AgentConfig, Config
+from streamvln_jax.agent.prompts import NUM_PHRASES, make_layout, pad_ids, start_variants, turn_variants
+from streamvln_jax.config import PROMPT_STYLES, PRUNING_MODES, AgentConfig, Config
 from streamvln_jax.data.image import preprocess_rgb
 from streamvln_jax.model.layers import unstack_layers
 
@@ -41,7 +44,7 @@ class StreamingAgent:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         layout = make_layout(tokenizer, agent_cfg.prompt_style, agent_cfg.max_instruction_tokens)
-        self.static = core.AgentStatic(model=config.model, agent=agent_cfg, layout=layout, batch_size=batch_size)
+        self.static = AgentStatic(model=config.model, agent=agent_cfg, layout=layout, batch_size=batch_size)
         if self.static.window_tokens > agent_cfg.cache_capacity:
             raise ValueError(
                 f"agent.cache_capacity={agent_cfg.cache_capacity} is too small: one window can use "
@@ -52,11 +55,11 @@ class StreamingAgent:
         self._turn_ids, self._turn_len = pad_ids(turn, layout.turn_text - layout.tail, layout.pad, "turn prompt")
         self._state_sh = None
         if mesh is not None:
-            self._state_sh = sharding.state_shardings(jax.eval_shape(self._initial_state), mesh)
+            self._state_sh = state_shardings(jax.eval_shape(self._initial_state), mesh)
         # with agent.start_lanes, window starts run in lanes (agent.lanes; aux["waiting"]: rows to step again)
-        turn_fn = lanes.lane_step if agent_cfg.start_lanes else core.agent_step
+        turn_fn = lanes.lane_step if agent_cfg.start_lanes else agent_step
         self._step = jax.jit(turn_fn, static_argnums=0, donate_argnums=2, **self.step_shardings())
-        self._reset = jax.jit(core.reset_rows, static_argnums=0, donate_argnums=1,
+        self._reset = jax.jit(reset_rows, static_argnums=0, donate_argnums=1,
                               **({} if mesh is None else {"out_shardings": self._state_sh}))
 
     @property
@@ -65,12 +68,12 @@ class StreamingAgent:
 
     # ------------------------------------------------------------------------------------------ episodes
 
-    def initial_state(self) -> core.AgentState:
+    def initial_state(self) -> AgentState:
         state = self._initial_state()
         return state if self.mesh is None else jax.device_put(state, self._state_sh)
 
-    def _initial_state(self) -> core.AgentState:
-        return core.init_state(self.static, self._turn_ids, self._turn_len)
+    def _initial_state(self) -> AgentState:
+        return init_state(self.static, self._turn_ids, self._turn_len)
 
     # ------------------------------------------------------------------------------------------ sharding
 
@@ -79,7 +82,7 @@ class StreamingAgent:
         as jnp.asarray places them) with every layer its own array on CPU. Abstract params stay abstract."""
         abstract = any(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(params))
         if self.mesh is not None:
-            return params if abstract else jax.device_put(params, sharding.param_shardings(self.config.model,
+            return params if abstract else jax.device_put(params, shd.param_shardings(self.config.model,
                                                                                           self.mesh))
         if jax.default_backend() == "cpu":  # measured on CPU only (tools/profile_agent.py); sliced on the host
             params = unstack_layers(params)
@@ -94,7 +97,7 @@ class StreamingAgent:
 
     def abstract_params(self):
         """The params as ShapeDtypeStructs with their shardings (ahead-of-time compilation)."""
-        shardings = (None if self.mesh is None else sharding.param_shardings(self.config.model, self.mesh))
+        shardings = (None if self.mesh is None else shd.param_shardings(self.config.model, self.mesh))
         if shardings is None:
             return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), self.params)
         return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), self.params, shardings)
@@ -110,25 +113,25 @@ class StreamingAgent:
         if self.mesh is None:
             return x
         x = np.asarray(x)
-        return jax.device_put(x, sharding.batch_sharding(self.mesh, x.shape))
+        return jax.device_put(x, shd.rows_sharding(self.mesh, x.shape))
 
-    def reset(self, instructions: Sequence[str], seeds: Sequence[int] | None = None) -> core.AgentState:
+    def reset(self, instructions: Sequence[str], seeds: Sequence[int] | None = None) -> AgentState:
         """A fresh state with a new episode in every row."""
         if isinstance(instructions, str) or len(instructions) != self.batch_size:
             raise ValueError(f"reset needs a list of {self.batch_size} instructions (one per row)")
         return self._reset_rows(self.initial_state(), list(range(self.batch_size)), list(instructions), seeds)
 
-    def reset_row(self, state: core.AgentState, row: int, instruction: str, seed: int | None = None) -> core.AgentState:
+    def reset_row(self, state: AgentState, row: int, instruction: str, seed: int | None = None) -> AgentState:
         """A new episode in `row`; the other rows are untouched."""
         if not isinstance(row, (int, np.integer)) or not 0 <= row < self.batch_size:
             raise IndexError(f"row {row!r} is out of range for batch size {self.batch_size}")
         return self._reset_rows(state, [int(row)], [instruction], None if seed is None else [seed])
 
-    def _reset_rows(self, state, rows: list[int], instructions: list[str], seeds) -> core.AgentState:
+    def _reset_rows(self, state, rows: list[int], instructions: list[str], seeds) -> AgentState:
         lay = self.static.layout
         b = self.batch_size
-        start_ids = np.full((b, 2, core.NUM_PHRASES, lay.start_text), lay.pad, np.int32)
-        start_len = np.zeros((b, 2, core.NUM_PHRASES), np.int32)
+        start_ids = np.full((b, 2, NUM_PHRASES, lay.start_text), lay.pad, np.int32)
+        start_len = np.zeros((b, 2, NUM_PHRASES), np.int32)
         seed_arr = np.zeros((b,), np.uint32)
         for i, (row, text) in enumerate(zip(rows, instructions)):
             if not isinstance(text, str) or not text.strip():
@@ -137,8 +140,8 @@ class StreamingAgent:
             variants = [v for per_memory in start_variants(self.tokenizer, text, lay.style) for v in per_memory]
             ids, lengths = pad_ids(variants, lay.start_text, lay.pad,
                                    f"row {row}: instruction too long for agent.max_instruction_tokens")
-            start_ids[row] = ids.reshape(2, core.NUM_PHRASES, -1)
-            start_len[row] = lengths.reshape(2, core.NUM_PHRASES)
+            start_ids[row] = ids.reshape(2, NUM_PHRASES, -1)
+            start_len[row] = lengths.reshape(2, NUM_PHRASES)
             seed_arr[row] = seeds[i] if seeds is not None else self._default_seed(text)
         mask = np.zeros((b,), bool)
         mask[rows] = True
@@ -183,7 +186,7 @@ class StreamingAgent:
             return rgb
         return np.stack([preprocess_rgb(frame, size) for frame in rgb])
 
-    def act(self, state: core.AgentState, rgb, depth=None, pose=None, intrinsics=None, rows=None):
+    def act(self, state: AgentState, rgb, depth=None, pose=None, intrinsics=None, rows=None):
         """One turn: returns (state, actions int32 [B, 4]); ids 0 STOP, 1 forward, 2 left, 3 right, -1 none.
 
         `rows` (bool [B]) steps only those rows; the others keep their state and get -1. depth [B, H, W] float
@@ -221,8 +224,8 @@ def _agent_config(base: AgentConfig, options: dict) -> AgentConfig:
     cfg = dataclasses.replace(base, **options)
     if cfg.prompt_style not in PROMPT_STYLES:
         raise ValueError(f"agent.prompt_style must be one of {PROMPT_STYLES}, got {cfg.prompt_style!r}")
-    if cfg.pruning not in core.PRUNING_MODES:
-        raise ValueError(f"agent.pruning must be one of {core.PRUNING_MODES}, got {cfg.pruning!r}")
+    if cfg.pruning not in PRUNING_MODES:
+        raise ValueError(f"agent.pruning must be one of {PRUNING_MODES}, got {cfg.pruning!r}")
     if cfg.depth_reduce not in REDUCTIONS:
         raise ValueError(f"agent.depth_reduce must be one of {REDUCTIONS}, got {cfg.depth_reduce!r}")
     if cfg.pruning != "none" and not (cfg.voxel_size > 0 and cfg.prune_stride >= 1 and 0 <= cfg.prune_threshold <= 1):

@@ -31,7 +31,8 @@ import jax.numpy as jnp
 
 from streamvln_jax.agent.context import (chunk_keep, context_keep, frame_voxels, invalidate_pruned, memory_tokens,
                                          memory_voxels, store_frame)
-from streamvln_jax.agent.state import F32, PRUNING_MODES, AgentState, AgentStatic, Window, draw_phrase
+from streamvln_jax.agent.state import F32, AgentState, AgentStatic, Window, draw_phrase
+from streamvln_jax.config import PRUNING_MODES
 from streamvln_jax.model import kv_cache as kvc
 from streamvln_jax.model.llava import encode_frames, splice_visual
 from streamvln_jax.model.qwen2 import cached_forward, embed_tokens

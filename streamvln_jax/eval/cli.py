@@ -104,7 +104,7 @@ def run(args) -> int:
     rank, world_size = resolve_rank(args.rank, args.world_size)
     mesh = None
     if args.mesh:
-        from streamvln_jax.agent.sharding import make_mesh
+        from streamvln_jax.sharding import make_mesh
 
         mesh = make_mesh(config.mesh)
     if not args.no_refill:  # window starts in lanes unless agent.auto_lanes=false (the fixed scan has none)

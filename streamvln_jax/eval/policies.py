@@ -186,7 +186,7 @@ def pruning_counts(st, agent_state, stepped: jax.Array) -> dict:
     share, docs/streamvln_facts.md, "Voxel pruning"), visual_tokens / visual_kept over the memory and streaming frames
     the context holds at every turn (Prune-All's share of visual tokens). Recomputes the agent's own keep mask
     (`context_keep`) from the context's voxel map."""
-    from streamvln_jax.agent.core import context_keep
+    from streamvln_jax.agent.context import context_keep
 
     m, w, tpf = st.agent.memory_frames, st.agent.window_turns, st.tpf
     turn = agent_state.turn - 1  # the turn just taken

@@ -7,7 +7,7 @@ needs to start one (the agent's window-start ids and seed, the random policy's s
 `advance` is a `lax.while_loop` over turns:
 
     refill   rows without an episode take the next ones of the table (the simulator's reset, the policy's
-             per-row reset: `core.reset_rows` for the agent), under a lax.cond, only when some row needs one
+             per-row reset: `agent.state.reset_rows` for the agent), under a lax.cond, only when some row needs one
     turn     the policy's turn for all rows, then its actions step the simulator (finished/empty rows are masked)
     record   a row whose episode ended (STOP, the step limit, or the turn limit of the fixed-scan path) writes
              its actions, path, metrics (metrics_jax) and pruning counts to an output buffer and is emptied
@@ -57,9 +57,9 @@ def policy_table(policy, episodes: Sequence, seeds: np.ndarray):
 
 
 def agent_start_table(agent, instructions: Sequence[str]) -> tuple:
-    """(start_ids [N, 2, P, start_text], start_len [N, 2, P], seed [N]) for `core.reset_rows`, tokenised as
+    """(start_ids [N, 2, P, start_text], start_len [N, 2, P], seed [N]) for `agent.state.reset_rows`, tokenised as
     `StreamingAgent.reset` does (the same cut of long instructions, the same default seed)."""
-    from streamvln_jax.agent.core import NUM_PHRASES
+    from streamvln_jax.agent.prompts import NUM_PHRASES
     from streamvln_jax.agent.prompts import pad_ids, start_variants
 
     lay = agent.static.layout
@@ -87,7 +87,7 @@ def reset_policy_rows(policy, state, rows: jax.Array, entry, episodes: core.Epis
     if isinstance(policy, policies.RandomPolicy):
         return jnp.where(rows, entry, state)
     if isinstance(policy, policies.AgentPolicy):
-        from streamvln_jax.agent.core import reset_rows
+        from streamvln_jax.agent.state import reset_rows
 
         st = policy.agent.static
         if not policy.needs_depth:

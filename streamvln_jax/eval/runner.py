@@ -52,7 +52,7 @@ def env_params_for(config, policy_name: str, needs_rgb: bool):
 
 def build_policy(spec: str, config, batch_size: int, oracle_radius: float = 0.25, mesh=None) -> PolicyBundle:
     """`oracle`, `random` or a checkpoint folder (model.yaml + params/ + tokenizer files); a checkpoint's agent
-    is sharded over `mesh` when one is given (agent.sharding)."""
+    is sharded over `mesh` when one is given (agent.state.state_shardings)."""
     from streamvln_jax.eval import policies
 
     chunk = config.agent.actions_per_turn

@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load_agent(checkpoint: str, config_path, overrides, max_sessions: int, mesh: bool = False):
     """A StreamingAgent of B = max_sessions rows from a checkpoint folder and an agent config; with `mesh`,
-    sharded over the devices by the config's mesh.* (agent.sharding)."""
+    sharded over the devices by the config's mesh.* (agent.state.state_shardings)."""
     import dataclasses
 
     from streamvln_jax.agent import StreamingAgent
@@ -58,7 +58,7 @@ def load_agent(checkpoint: str, config_path, overrides, max_sessions: int, mesh:
     tokenizer = load_tokenizer(checkpoint)
     try:
         if mesh:
-            from streamvln_jax.agent.sharding import make_mesh
+            from streamvln_jax.sharding import make_mesh
 
             return StreamingAgent(config, params, tokenizer, batch_size=max_sessions, mesh=make_mesh(config.mesh))
         return StreamingAgent(config, params, tokenizer, batch_size=max_sessions)
