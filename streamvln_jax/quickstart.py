@@ -273,7 +273,7 @@ def _untrained(out: str, config, tokenizer) -> None:
     import os
 
     from streamvln_jax.model import save_pretrained
-    from streamvln_jax.train.step import host_init_params
+    from streamvln_jax.model.params import host_init_params
 
     if os.path.exists(os.path.join(out, "model.yaml")):
         return

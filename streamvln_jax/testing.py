@@ -24,22 +24,6 @@ def tiny_config(*overrides: str) -> Config:
     return load_config(str(TINY_CONFIG), list(overrides))
 
 
-def random_params(model_config: ModelConfig, seed: int = 0, scale: float = 0.1) -> dict:
-    """model.init_params' distribution (normal * scale; ones / zeros where the spec says), float32 NumPy leaves
-    drawn on the host: jax.random per leaf costs tens of seconds of compiles on a busy 2-core machine."""
-    from streamvln_jax.model.params import _is_spec, param_specs
-
-    rng = np.random.default_rng(seed)
-    leaves, treedef = jax.tree.flatten(param_specs(model_config), is_leaf=_is_spec)
-
-    def make(spec):
-        if spec.init in ("zeros", "ones"):
-            return np.full(spec.shape, 1.0 if spec.init == "ones" else 0.0, np.float32)
-        return (scale * rng.standard_normal(spec.shape)).astype(np.float32)
-
-    return jax.tree.unflatten(treedef, [make(s) for s in leaves])
-
-
 def never_stop_head(params: dict, tokenizer) -> dict:
     """The same model with a head whose greedy choice is never STOP: STOP's lm_head column is 0 and LEFT's minus
     FORWARD's, so max(FORWARD, LEFT) >= 0 = STOP's logit. Episodes run to the step limit (window starts, memory,
@@ -60,13 +44,13 @@ def never_stop_head(params: dict, tokenizer) -> dict:
 def write_tiny_checkpoint(path: str, model_config: ModelConfig, never_stop: bool = True, seed: int = 0,
                           scale: float = 0.1) -> str:
     """model.yaml + params/ (model.save_pretrained) + a tiny tokenizer trained on the GridWorld-CE instruction
-    corpus; random_params(seed, scale), with never_stop_head unless never_stop=False."""
-    from streamvln_jax.model import save_pretrained
+    corpus; float32 host_init_params(seed, scale), with never_stop_head unless never_stop=False."""
+    from streamvln_jax.model import host_init_params, save_pretrained
     from streamvln_jax.sim.episodes_gen import instruction_corpus
     from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 
     tokenizer = build_tiny_tokenizer(instruction_corpus(), vocab_size=model_config.llm.vocab_size, out_dir=path)
-    params = random_params(model_config, seed, scale)
+    params = host_init_params(model_config, seed, "float32", scale)
     if never_stop:
         params = never_stop_head(params, tokenizer)
     save_pretrained(path, model_config, params)

@@ -11,7 +11,8 @@ from streamvln_jax import model as M
 from streamvln_jax.agent import StreamingAgent
 from streamvln_jax.agent import turn as agent_turn
 from streamvln_jax.config import load_config
-from streamvln_jax.testing import never_stop_head as never_stop, random_params
+from streamvln_jax.model.params import host_init_params
+from streamvln_jax.testing import never_stop_head as never_stop
 from streamvln_jax.text import dialogue
 from streamvln_jax.text.tokenizer import action_token_ids, build_tiny_tokenizer, special_ids
 
@@ -28,7 +29,7 @@ def tokenizer():
 
 @pytest.fixture(scope="module")
 def params(tokenizer):
-    return never_stop(random_params(CFG.model, 0, 0.1), tokenizer)
+    return never_stop(host_init_params(CFG.model, 0, "float32", 0.1), tokenizer)
 
 
 def frames_for(turn, batch, seed=0):
@@ -182,7 +183,7 @@ def test_memory_is_bounded_and_store_keeps_uniform_coverage(params, tokenizer):
 def test_actions_are_valid_with_a_random_model(tokenizer):
     # An unmodified random model: it emits STOP sometimes; -1 must follow a STOP and nothing else. Batch 2, as
     # test_no_recompiles_across_episodes_windows_and_row_resets: the same program.
-    params = random_params(CFG.model, 1, 0.5)
+    params = host_init_params(CFG.model, 1, "float32", 0.5)
     agent = StreamingAgent(CFG, params, tokenizer, batch_size=2)
     state = agent.reset(INSTRUCTIONS)
     stopped = np.zeros(2, bool)

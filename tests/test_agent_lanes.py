@@ -14,7 +14,8 @@ import pytest
 from streamvln_jax.agent import StreamingAgent
 from streamvln_jax.agent import lanes
 from streamvln_jax.config import load_config
-from streamvln_jax.testing import never_stop_head, random_params
+from streamvln_jax.model.params import host_init_params
+from streamvln_jax.testing import never_stop_head
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 from test_agent_prefix import CFG as SMALL
 from test_agent_prefix import INSTRUCTIONS
@@ -30,7 +31,7 @@ LOGIT_TOL = 1e-4  # float32; a P-row prefill vs the B-row one: the same sums, ot
 @pytest.fixture(scope="module")
 def setup():
     tokenizer = build_tiny_tokenizer(INSTRUCTIONS, vocab_size=SMALL.model.llm.vocab_size)
-    params = never_stop_head(random_params(SMALL.model, 0, 0.1), tokenizer)
+    params = never_stop_head(host_init_params(SMALL.model, 0, "float32", 0.1), tokenizer)
     return tokenizer, params
 
 

@@ -14,7 +14,8 @@ from streamvln_jax.agent.prompts import start_variants
 from streamvln_jax.agent.turn import instruction_prefix_len
 from streamvln_jax.config import load_config
 from streamvln_jax.model import kv_cache as kvc
-from streamvln_jax.testing import never_stop_head, random_params
+from streamvln_jax.model.params import host_init_params
+from streamvln_jax.testing import never_stop_head
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 from test_agent_pruning import K, PRUNE, geometry_for
 
@@ -35,7 +36,7 @@ LOGIT_TOL = 1e-5  # float32: the prefix's KV computed in the first window vs aga
 @pytest.fixture(scope="module")
 def setup():
     tokenizer = build_tiny_tokenizer(INSTRUCTIONS, vocab_size=CFG.model.llm.vocab_size)
-    params = never_stop_head(random_params(CFG.model, 0, 0.1), tokenizer)
+    params = never_stop_head(host_init_params(CFG.model, 0, "float32", 0.1), tokenizer)
     return tokenizer, params
 
 

@@ -12,7 +12,8 @@ import pytest
 from streamvln_jax import model as M
 from streamvln_jax.agent import StreamingAgent, token_voxel_ids
 from streamvln_jax.config import load_config
-from streamvln_jax.testing import never_stop_head as never_stop, random_params
+from streamvln_jax.model.params import host_init_params
+from streamvln_jax.testing import never_stop_head as never_stop
 from streamvln_jax.sim import camera_to_world
 from streamvln_jax.vlnce.camera import intrinsics_values
 from streamvln_jax.text import dialogue
@@ -169,7 +170,7 @@ def check_cache_validity(entry, keep):
 
 def test_memory_pruning_equals_removing_the_pruned_tokens(tokenizer):
     model_cfg = model_with_layers(2)
-    params = never_stop(random_params(model_cfg, 0, 0.1), tokenizer)
+    params = never_stop(host_init_params(model_cfg, 0, "float32", 0.1), tokenizer)
     turns, stride = 12, 4  # windows at 0 and 8; two groups among the 8 memory frames
     _, log = run_agent(params, tokenizer, model_cfg, turns, pruning="memory", prune_stride=stride, **PRUNE)
     origin = geometry_for(0)[1][:3, 3]
@@ -193,7 +194,7 @@ def test_compacted_window_start_equals_the_full_length_chunk(tokenizer):
     chunk, pruned tokens masked in place): same actions and decision states, fewer slots. (Without pruning the
     short chunks are covered by test_agent.py's comparison with full recomputation.)"""
     model_cfg = model_with_layers(2)
-    params = never_stop(random_params(model_cfg, 3, 0.1), tokenizer)
+    params = never_stop(host_init_params(model_cfg, 3, "float32", 0.1), tokenizer)
     options = dict(PRUNE, pruning="memory", prune_stride=4)
     _, short = run_agent(params, tokenizer, model_cfg, 10, **options)
     _, full = run_agent(params, tokenizer, model_cfg, 10, **{**options, "prefill_buckets": 1})
@@ -209,7 +210,7 @@ def test_all_pruning_invalidates_superseded_tokens_and_equals_removal(tokenizer)
     # were invalidated later must equal the full sequence without them (with more layers, the K/V of tokens
     # kept were computed while the now-pruned ones were visible, as in any KV-cache pruning).
     model_cfg = model_with_layers(1)
-    params = never_stop(random_params(model_cfg, 2, 0.1), tokenizer)
+    params = never_stop(host_init_params(model_cfg, 2, "float32", 0.1), tokenizer)
     turns, stride = 10, 16  # one group over memory + window: new frames also prune memory tokens
     _, log = run_agent(params, tokenizer, model_cfg, turns, pruning="all", prune_stride=stride, **PRUNE)
     origin = geometry_for(0)[1][:3, 3]
@@ -228,7 +229,7 @@ def test_all_pruning_invalidates_superseded_tokens_and_equals_removal(tokenizer)
 def test_pruning_agent_no_recompiles_bounded_memory_and_store_thinning(tokenizer):
     from test_agent import count_compilations, state_bytes
 
-    params = never_stop(random_params(CFG.model, 1, 0.1), tokenizer)
+    params = never_stop(host_init_params(CFG.model, 1, "float32", 0.1), tokenizer)
     agent = StreamingAgent(CFG, params, tokenizer, batch_size=2, pruning="all", frame_store_capacity=16, **PRUNE)
 
     def act(state, t, rows=None):
@@ -267,7 +268,7 @@ def test_pruning_agent_no_recompiles_bounded_memory_and_store_thinning(tokenizer
 
 
 def test_pruning_needs_geometry_and_valid_options(tokenizer):
-    params = random_params(CFG.model, 0, 0.1)
+    params = host_init_params(CFG.model, 0, "float32", 0.1)
     agent = StreamingAgent(CFG, params, tokenizer, batch_size=1, pruning="memory")
     state = agent.reset([INSTRUCTION])
     with pytest.raises(ValueError, match="agent.pruning='memory' needs depth, pose, intrinsics"):

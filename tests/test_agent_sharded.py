@@ -12,7 +12,7 @@ from jax.sharding import PartitionSpec as P
 from streamvln_jax.agent import StreamingAgent
 from streamvln_jax.sharding import make_mesh
 from streamvln_jax.config import MeshConfig, load_config
-from streamvln_jax.testing import random_params
+from streamvln_jax.model.params import host_init_params
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 from test_agent import count_compilations, frames_for, never_stop
 from test_agent_prefix import CFG as SMALL  # 1 layer, 2-turn windows, 2 memory frames, 2 prefill buckets
@@ -30,7 +30,7 @@ TOL = 1e-4  # relative L2 of the decision hidden states; float32, only the reduc
 def test_sharded_agent_equals_one_device_and_keeps_its_layout():
     assert len(jax.devices()) == 8, "conftest.py provides 8 fake CPU devices"
     tokenizer = build_tiny_tokenizer(INSTRUCTIONS, vocab_size=SMALL.model.llm.vocab_size)
-    params = never_stop(random_params(SMALL.model, 0, 0.1), tokenizer)
+    params = never_stop(host_init_params(SMALL.model, 0, "float32", 0.1), tokenizer)
     mesh = make_mesh(MESH)
     one = StreamingAgent(SMALL, params, tokenizer, batch_size=4)
     sharded = StreamingAgent(SMALL, params, tokenizer, batch_size=4, mesh=mesh)

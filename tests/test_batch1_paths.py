@@ -14,7 +14,7 @@ from streamvln_jax.model import kv_cache as kvc
 from streamvln_jax.model.layers import unstack_layers
 from streamvln_jax.model.llava import encode_frames
 from streamvln_jax.model.qwen2 import cached_forward, decoder_hidden
-from streamvln_jax.testing import random_params
+from streamvln_jax.model.params import host_init_params
 
 CFG = load_config("configs/tiny.yaml")
 TOL = 1e-5
@@ -22,7 +22,7 @@ TOL = 1e-5
 
 @pytest.fixture(scope="module")
 def params():
-    return jax.device_put(random_params(CFG.model, 0, 0.1))
+    return jax.device_put(host_init_params(CFG.model, 0, "float32", 0.1))
 
 
 def test_unstack_layers_splits_every_stack_once(params):

@@ -20,7 +20,7 @@ from streamvln_jax.cli import main as cli_main
 from streamvln_jax.config import load_config
 from streamvln_jax.convert.converter import convert
 from streamvln_jax.convert.mapping import detect_layout, params_from_state_dict, to_llava_name
-from streamvln_jax.convert.tiny_writer import padded_vocab, write_tiny_checkpoint
+from streamvln_jax.convert.tiny_writer import padded_vocab, write_tiny_torch_checkpoint
 from streamvln_jax.errors import UserError
 from torch_reference import Reference, rel_err
 
@@ -36,7 +36,7 @@ logits_fn = jax.jit(M.lm_logits, static_argnums=0)
 def sources(tmp_path_factory):
     root = tmp_path_factory.mktemp("src")
     for layout, shards in LAYOUTS.items():
-        write_tiny_checkpoint(root / layout, layout=layout, shards=shards, seed=1)
+        write_tiny_torch_checkpoint(root / layout, layout=layout, shards=shards, seed=1)
     return root
 
 
@@ -147,7 +147,7 @@ def test_make_tiny_layout_styles(sources):
 
 def test_llava_config_without_vision_heads_defaults_to_so400m(sources, tmp_path):
     src = tmp_path / "src"
-    write_tiny_checkpoint(src, layout="llava", tokenizer=False)
+    write_tiny_torch_checkpoint(src, layout="llava", tokenizer=False)
     config = json.loads((src / "config.json").read_text())
     del config["vision_config"]
     (src / "config.json").write_text(json.dumps(config))
@@ -159,7 +159,7 @@ def test_frame_size_from_the_vision_tower_name(tmp_path):
     """SigLIP so400m sees 384 px frames as 27 patches of 14 px: the size comes from the config when it gives the
     position embedding's grid (here 8 patches: 112..125 px), else grid x patch with a note."""
     src = tmp_path / "src"
-    write_tiny_checkpoint(src, layout="llava", tokenizer=False)
+    write_tiny_torch_checkpoint(src, layout="llava", tokenizer=False)
     config = json.loads((src / "config.json").read_text())
     sizes = {}
     for tower in ("google/siglip-so400m-patch14-120", "google/siglip-so400m-patch14-384"):
@@ -177,7 +177,7 @@ def test_frame_size_from_the_vision_tower_name(tmp_path):
 
 def _fresh_source(tmp_path: Path, layout="llava", shards=1) -> Path:
     src = tmp_path / "src"
-    write_tiny_checkpoint(src, layout=layout, shards=shards, tokenizer=False)
+    write_tiny_torch_checkpoint(src, layout=layout, shards=shards, tokenizer=False)
     return src
 
 
@@ -315,7 +315,7 @@ def test_failure_while_writing_removes_temp_dir(tmp_path, monkeypatch):
 
 def test_bfloat16_source_tensors(tmp_path):
     src = tmp_path / "src"
-    write_tiny_checkpoint(src, layout="hf5_state_dict", dtype="bfloat16", tokenizer=False)
+    write_tiny_torch_checkpoint(src, layout="hf5_state_dict", dtype="bfloat16", tokenizer=False)
     assert load_file(str(src / "model.safetensors"))["lm_head.weight"].dtype == ml_dtypes.bfloat16
     convert(src, tmp_path / "dst", dtype="float32", progress=False)
     cfg, params = M.load_pretrained(tmp_path / "dst")
@@ -344,6 +344,6 @@ def test_cli_make_tiny_then_parity_passes(tmp_path, capsys):
 def test_parity_detects_other_weights(sources, converted, capsys):
     # The converted llava checkpoint against a source written with another seed: must fail (exit 1).
     other = sources.parent / "other-seed"
-    write_tiny_checkpoint(other, layout="llava", seed=2, tokenizer=False)
+    write_tiny_torch_checkpoint(other, layout="llava", seed=2, tokenizer=False)
     assert cli_main(["parity", str(other), str(converted[0] / "llava")]) == 1
     assert " NO" in capsys.readouterr().out

@@ -30,7 +30,7 @@ from streamvln_jax.convert.converter import _set_path, _spec_shapes, convert, pl
 from streamvln_jax.convert.mapping import LAYOUTS, PREFIXES, detect_layout
 from streamvln_jax.convert.reference import rel_err
 from streamvln_jax.convert.source import infer_model_config, open_source
-from streamvln_jax.convert.tiny_writer import write_tiny_checkpoint
+from streamvln_jax.convert.tiny_writer import write_tiny_torch_checkpoint
 from streamvln_jax.errors import UserError
 from streamvln_jax.text.tokenizer import build_qwen2_tokenizer
 
@@ -201,7 +201,7 @@ def test_make_tiny_transformers_4_layouts_have_the_names_transformers_4_wrote(la
     def names(folder: Path) -> set[str]:
         return {re.sub(r"\.\d+\.", ".N.", info.name) for info in open_source(folder).tensors.values()}
 
-    write_tiny_checkpoint(tmp_path / layout, layout=layout, tokenizer=False)
+    write_tiny_torch_checkpoint(tmp_path / layout, layout=layout, tokenizer=False)
     for case in fixtures:
         version, sub = case.split("/")
         assert names(tmp_path / layout) == names(DATA / f"transformers_{version}" / sub), case

@@ -32,9 +32,10 @@ from streamvln_jax.convert.export import export
 from streamvln_jax.convert.mapping import VISION_PREFIX, to_llava_name
 from streamvln_jax.convert.reference import rel_err
 from streamvln_jax.convert.source import open_source
-from streamvln_jax.convert.tiny_writer import write_tiny_checkpoint as write_torch_checkpoint
+from streamvln_jax.convert.tiny_writer import write_tiny_torch_checkpoint
 from streamvln_jax.errors import UserError
-from streamvln_jax.testing import ONE_LAYER, random_params, tiny_config, write_tiny_checkpoint
+from streamvln_jax.model.params import host_init_params
+from streamvln_jax.testing import ONE_LAYER, tiny_config, write_tiny_checkpoint
 from streamvln_jax.text.tokenizer import copy_tokenizer_files
 
 TOL = 1e-4
@@ -76,7 +77,7 @@ def ckpt_f32(root):
 def ckpt_bf16_tied(root, ckpt_f32):
     """bfloat16 params with lm_head equal to the transposed embedding (a tied source, converted)."""
     cfg = dataclasses.replace(CFG.model, param_dtype="bfloat16")
-    params = jax.tree.map(lambda x: x.astype(ml_dtypes.bfloat16), random_params(cfg, seed=5))
+    params = jax.tree.map(lambda x: x.astype(ml_dtypes.bfloat16), host_init_params(cfg, 5, "float32", 0.1))
     params["llm"]["lm_head"] = np.ascontiguousarray(params["llm"]["embed"].T)
     M.save_pretrained(root / "bf16", cfg, params)
     copy_tokenizer_files(ckpt_f32, root / "bf16")
@@ -137,7 +138,7 @@ def test_convert_of_export_gives_back_the_checkpoint_bit_for_bit(layout, source,
 def test_export_of_convert_gives_back_transformers_tensors_bit_for_bit(case, root):
     if case.startswith("installed"):  # written by the installed transformers' save_pretrained (hf5 names)
         src = root / "hf5"
-        write_torch_checkpoint(src, layout="hf5", seed=3, dtype="float32")
+        write_tiny_torch_checkpoint(src, layout="hf5", seed=3, dtype="float32")
     else:
         src = DATA / "transformers_4.57.1" / "save_pretrained"
     layout, name = open_source(src).layout, case.replace("/", "-")

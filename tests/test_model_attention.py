@@ -219,12 +219,12 @@ def test_decoder_hidden_declares_its_causal_mask(monkeypatch):
 
     from streamvln_jax.config import load_config
     from streamvln_jax.model import decoder_hidden
-    from streamvln_jax.testing import random_params
+    from streamvln_jax.model.params import host_init_params
 
     cfg = load_config("configs/tiny.yaml").model
     llm = dataclasses.replace(cfg.llm, head_dim=128, num_heads=2, num_kv_heads=1)
     cfg = dataclasses.replace(cfg, llm=llm)
-    params = random_params(cfg, 0, 0.1)
+    params = host_init_params(cfg, 0, "float32", 0.1)
     embeds = jax.random.normal(jax.random.key(1), (2, 128, cfg.llm.hidden_size))
     attention_mask = jnp.arange(128)[None, :] < jnp.asarray([[128], [90]])
     def hidden():  # a new function per call: each is traced (and reads the attention choice) anew

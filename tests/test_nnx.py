@@ -16,7 +16,8 @@ from streamvln_jax import model as M
 from streamvln_jax.config import to_dict
 from streamvln_jax.model.params import _is_spec
 from streamvln_jax.nnx import StreamVLN, over_state
-from streamvln_jax.testing import ONE_LAYER, random_params, tiny_config
+from streamvln_jax.model.params import host_init_params
+from streamvln_jax.testing import ONE_LAYER, tiny_config
 from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.optimizer import PARTS, make_optimizer, trainable_parts
 from streamvln_jax.train.synthetic import SyntheticWindows
@@ -34,7 +35,7 @@ def paths(tree) -> list[tuple[str, ...]]:
 
 @pytest.fixture(scope="module")
 def params():
-    return jax.tree.map(jax.numpy.asarray, random_params(CFG, seed=1))
+    return jax.tree.map(jax.numpy.asarray, host_init_params(CFG, 1, "float32", 0.1))
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,8 @@ import pytest
 
 from streamvln_jax.agent import StreamingAgent, agent_step
 from streamvln_jax.model import llava
-from streamvln_jax.testing import random_params, tiny_config
+from streamvln_jax.model.params import host_init_params
+from streamvln_jax.testing import tiny_config
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 from streamvln_jax.train.step import forward_hidden
 
@@ -50,7 +51,7 @@ def test_the_table_is_the_processors_value_for_every_byte_in_numpy_and_jax():
 def test_training_and_inference_feed_the_tower_bit_identical_pixels(capture):
     frames = np.random.default_rng(0).integers(0, 256, (2, S, S, 3), dtype=np.uint8)
     frames.reshape(-1)[:256] = np.arange(256, dtype=np.uint8)  # every byte value appears
-    params = random_params(CFG.model)
+    params = host_init_params(CFG.model, 0, "float32", 0.1)
 
     trained = tower_input(lambda: forward_hidden(  # two rows of one frame slot: one tower call
         CFG.model, params, {"frames": frames[:, None], "frame_mask": np.ones((2, 1), bool)}))
@@ -66,7 +67,7 @@ def test_training_and_inference_feed_the_tower_bit_identical_pixels(capture):
 
 
 def test_the_agent_step_refuses_float_pixels():
-    params = random_params(CFG.model)
+    params = host_init_params(CFG.model, 0, "float32", 0.1)
     tokenizer = build_tiny_tokenizer(["go"], vocab_size=CFG.model.llm.vocab_size)
     agent = StreamingAgent(CFG, params, tokenizer, batch_size=1)
     with pytest.raises(ValueError, match="pixels must be uint8"):

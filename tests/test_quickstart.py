@@ -12,7 +12,7 @@ from streamvln_jax import quickstart
 from streamvln_jax.config import load_config
 from streamvln_jax.errors import UserError
 from streamvln_jax.model import load_pretrained
-from streamvln_jax.train.step import host_init_params
+from streamvln_jax.model.params import host_init_params
 
 # `streamvln-jax quickstart --size small` at the README table's commit, with the versions of constraints.txt
 PINNED_LOSSES = {1: 7.0593414306640625, 2: 7.057660102844238}

@@ -10,6 +10,7 @@ import pytest
 from streamvln_jax.errors import UserError
 from streamvln_jax.model import save_pretrained
 from streamvln_jax.train import checkpoints as ckpt_lib
+from streamvln_jax.model.params import host_init_params
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
 from streamvln_jax.train import step as step_lib
@@ -19,7 +20,7 @@ from train_helpers import tiny_config
 
 
 def _init_from(tmp_path, config, saved_cfg):
-    params = step_lib.host_init_params(saved_cfg.model, 7, "bfloat16")
+    params = host_init_params(saved_cfg.model, 7, "bfloat16")
     save_pretrained(tmp_path / "converted", saved_cfg.model, params)
     config = dataclasses.replace(config, train=dataclasses.replace(config.train,
                                                                    init_checkpoint=str(tmp_path / "converted")))

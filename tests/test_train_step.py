@@ -5,6 +5,7 @@ import jax
 import numpy as np
 import pytest
 
+from streamvln_jax.model.params import host_init_params
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
 from streamvln_jax.train import step as step_lib
@@ -34,7 +35,7 @@ def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray, weights: dict 
 def test_chunked_loss_matches_full_logits_reference():
     config = tiny_config()
     batch = next(SyntheticWindows(config, batch_size=2, num_windows=2, frames=2))
-    params = step_lib.host_init_params(config.model, 0, "float32")
+    params = host_init_params(config.model, 0, "float32")
 
     @jax.jit
     def both(params, batch):
@@ -56,7 +57,7 @@ def test_weighted_tokens_give_the_weighted_mean_and_the_step_reports_the_plain_c
     """train.stop_loss_weight's mechanism: one token id's CE counts w times in the sum and in the denominator."""
     config = tiny_config("train.batch_size=2", *ONE_LAYER)
     batch = next(SyntheticWindows(config, batch_size=2, num_windows=2, frames=2))
-    params = step_lib.host_init_params(config.model, 0, "float32")
+    params = host_init_params(config.model, 0, "float32")
     targets = batch["labels"][:, 1:]
     token = int(np.bincount(targets[targets >= 0]).argmax())  # the most frequent supervised token
     weighted = ((token, 4.0),)
@@ -112,7 +113,7 @@ def test_mesh_222_with_accumulation_equals_single_device_step():
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-4 * lr,
                                    err_msg=jax.tree_util.keystr(path))
     moved = max(float(np.abs(a - b).max()) for a, b in
-                zip(jax.tree.leaves(p1), jax.tree.leaves(step_lib.host_init_params(single.model, 42, "float32"))))
+                zip(jax.tree.leaves(p1), jax.tree.leaves(host_init_params(single.model, 42, "float32"))))
     assert moved > 0.5 * lr  # the step really updated the params
 
 

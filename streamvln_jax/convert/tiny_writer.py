@@ -246,9 +246,11 @@ def write_with_transformers(dst: Path, cfg: ModelConfig, layout: str, seed: int,
     model.config.save_pretrained(dst)
 
 
-def write_tiny_checkpoint(dst, layout: str = "llava", size: str = "tiny", seed: int = 0, dtype: str = "float32",
-                          shards: int = 1, overwrite: bool = False, tokenizer: bool = True) -> ModelConfig:
-    """Write a random checkpoint folder at dst (atomically); returns its model config."""
+def write_tiny_torch_checkpoint(dst, layout: str = "llava", size: str = "tiny", seed: int = 0,
+                                dtype: str = "float32", shards: int = 1, overwrite: bool = False,
+                                tokenizer: bool = True) -> ModelConfig:
+    """Write a random checkpoint folder in a PyTorch (safetensors) layout at dst (atomically); returns its model
+    config. `streamvln_jax.testing.write_tiny_checkpoint` writes our own (orbax) checkpoint folder instead."""
     from streamvln_jax.convert.converter import make_temp_dir, replace_dir
 
     if layout not in LAYOUTS:

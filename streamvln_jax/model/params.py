@@ -115,21 +115,33 @@ def logical_axes(cfg: ModelConfig) -> dict:
     return map_specs(lambda s: s.axes, param_specs(cfg))
 
 
+def _initialised(cfg: ModelConfig, dtype, scale: float, normal, full) -> dict:
+    """Every parameter of `cfg`: `full(shape, 0 or 1, dtype)` where its spec says zeros / ones, else
+    scale * normal(i, shape) (float32 draws for the i-th leaf) cast to `dtype`."""
+    leaves, treedef = jax.tree.flatten(param_specs(cfg), is_leaf=_is_spec)
+
+    def make(i: int, spec: ParamSpec):
+        if spec.init in ("zeros", "ones"):
+            return full(spec.shape, float(spec.init == "ones"), dtype)
+        return (scale * normal(i, spec.shape)).astype(dtype)
+
+    return jax.tree.unflatten(treedef, [make(i, s) for i, s in enumerate(leaves)])
+
+
 def init_params(cfg: ModelConfig, key: jax.Array, dtype: str | None = None, scale: float = 0.02) -> dict:
-    """Random params (normal * scale for matrices) for tests, benchmarks and training from scratch."""
-    dt = jnp.dtype(dtype or cfg.param_dtype)
-    specs = param_specs(cfg)
-    leaves, treedef = jax.tree.flatten(specs, is_leaf=_is_spec)
-    keys = jax.random.split(key, len(leaves))
+    """Random params (normal * scale for matrices) drawn with jax.random from `key`, on the device: jit it to
+    initialise a model too large for the host."""
+    keys = jax.random.split(key, len(jax.tree.leaves(param_specs(cfg), is_leaf=_is_spec)))
+    return _initialised(cfg, jnp.dtype(dtype or cfg.param_dtype), scale,
+                        lambda i, shape: jax.random.normal(keys[i], shape, jnp.float32), jnp.full)
 
-    def make(spec: ParamSpec, k):
-        if spec.init == "zeros":
-            return jnp.zeros(spec.shape, dt)
-        if spec.init == "ones":
-            return jnp.ones(spec.shape, dt)
-        return (scale * jax.random.normal(k, spec.shape, jnp.float32)).astype(dt)
 
-    return jax.tree.unflatten(treedef, [make(s, k) for s, k in zip(leaves, keys)])
+def host_init_params(cfg: ModelConfig, seed: int = 0, dtype: str | None = None, scale: float = 0.02) -> dict:
+    """`init_params`' distribution drawn with NumPy from `seed`: the same on every process, and no RNG kernel
+    compiled per parameter shape (seconds each on CPU). For training from scratch, tests and tools/."""
+    rng = np.random.default_rng(seed)
+    return _initialised(cfg, jnp.dtype(dtype or cfg.param_dtype), scale,
+                        lambda i, shape: rng.standard_normal(shape, np.float32), np.full)
 
 
 def count_params(params: Any) -> int:

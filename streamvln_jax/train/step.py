@@ -24,7 +24,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from streamvln_jax.config import Config, ModelConfig
 from streamvln_jax.model import decoder_hidden, embed_tokens, encode_frames, logits_from_hidden, splice_visual
-from streamvln_jax.model.params import abstract_params
+from streamvln_jax.model.params import abstract_params, host_init_params
 from streamvln_jax.text.dialogue import IGNORE_INDEX
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
@@ -324,24 +324,6 @@ def init_state(config: Config, mesh: Mesh, optimizer: optax.GradientTransformati
         params = host_init_params(config.model, config.train.seed, master)
     params = place(cast_tree(params, master), shardings.params)
     return jax.jit(build, in_shardings=(shardings.params,), out_shardings=shardings)(params)
-
-
-def host_init_params(cfg: ModelConfig, seed: int, dtype: str, scale: float = 0.02) -> dict:
-    """Random params drawn with NumPy (the same on every process for a seed): normal * scale for matrices, as
-    model.init_params, without compiling one RNG kernel per parameter shape (seconds each on CPU)."""
-    from streamvln_jax.model.params import ParamSpec, param_specs
-
-    rng = np.random.default_rng(seed)
-    dt = jnp.dtype(dtype)
-
-    def make(spec: ParamSpec):
-        if spec.init == "zeros":
-            return np.zeros(spec.shape, dt)
-        if spec.init == "ones":
-            return np.ones(spec.shape, dt)
-        return (scale * rng.standard_normal(spec.shape, np.float32)).astype(dt)
-
-    return jax.tree.map(make, param_specs(cfg), is_leaf=lambda x: isinstance(x, ParamSpec))
 
 
 def place(tree: Any, shardings: Any) -> Any:
