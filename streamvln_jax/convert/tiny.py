@@ -35,8 +35,8 @@ def run(args: argparse.Namespace) -> int:
     from streamvln_jax.convert.tiny_writer import write_tiny_torch_checkpoint
 
     shards = args.shards if args.shards is not None else DEFAULT_SHARDS[args.size]
-    cfg = write_tiny_torch_checkpoint(args.dst, layout=args.layout, size=args.size, seed=args.seed, dtype=args.dtype,
-                                shards=shards, overwrite=args.overwrite)
+    cfg = write_tiny_torch_checkpoint(args.dst, layout=args.layout, size=args.size, seed=args.seed,
+                                      dtype=args.dtype, shards=shards, overwrite=args.overwrite)
     v, c = cfg.vision, cfg.llm
     files = len(list(Path(args.dst).glob("*.safetensors")))
     print(f"wrote {args.dst}: {args.layout} layout, {args.size} size, {files} file(s), {args.dtype}; "
