@@ -10,8 +10,7 @@ import argparse
 import importlib
 import sys
 
-from streamvln_jax.config import ConfigError
-from streamvln_jax.errors import UserError
+from streamvln_jax.errors import UserError, run_command
 
 # name -> (module, one-line help)
 SUBCOMMANDS = {
@@ -65,21 +64,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    return run_command(lambda: _run(modules[args.command], args))
+
+
+def _run(module, args: argparse.Namespace) -> int | None:
     try:
-        code = modules[args.command].run(args)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except (UserError, ConfigError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return module.run(args)
     except ModuleNotFoundError as e:
         if e.name and e.name.split(".")[0] in FULL_INSTALL_MODULES:
-            print(f"error: `streamvln-jax {args.command}` needs the full install ({e.name} is missing): "
-                  "pip install 'streamvln-jax[jax]'", file=sys.stderr)
-            return 2
+            raise UserError(f"`streamvln-jax {args.command}` needs the full install ({e.name} is missing): "
+                            "pip install 'streamvln-jax[jax]'") from None
         raise
-    return int(code or 0)
 
 
 if __name__ == "__main__":

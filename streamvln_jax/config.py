@@ -14,8 +14,10 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
+from streamvln_jax.errors import UserError
 
-class ConfigError(ValueError):
+
+class ConfigError(UserError, ValueError):
     """A config file or override is malformed; the message names the file and key."""
 
 

@@ -35,7 +35,7 @@ VENV_BIN = os.path.dirname(sys.executable)
 
 
 def gridworld_data(tmp_path_factory) -> tuple[str, str]:
-    """(trajectory folder, tokenizer folder): make-episodes --scenes 3 --episodes-per-scene 3, then collect. Made
+    """(trajectory folder, tokenizer folder): make-episodes --num-scenes 3 --episodes-per-scene 3, then collect. Made
     once per session: pytest-xdist's workers share it (their temp folders are subfolders of the session's), the
     first one to need it builds it under a lock while the other waits."""
     base = tmp_path_factory.getbasetemp()
@@ -52,7 +52,7 @@ def _build_gridworld_data(root: Path) -> tuple[str, str]:
         return str(traj), str(tok)
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     cli = [sys.executable, "-m", "streamvln_jax.cli"]
-    for cmd in (["make-episodes", "--out", str(root / "episodes"), "--scenes", "3", "--episodes-per-scene", "3"],
+    for cmd in (["make-episodes", "--out", str(root / "episodes"), "--num-scenes", "3", "--episodes-per-scene", "3"],
                 ["collect", "--config", TINY, "--episodes", str(root / "episodes/episodes/train/train.json.gz"),
                  "--out", str(traj), "--no-progress"]):
         proc = subprocess.run(cli + cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)

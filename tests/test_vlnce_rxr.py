@@ -42,7 +42,7 @@ def test_the_worker_reads_the_guide_role_by_default_and_filters_languages(tmp_pa
     path, _ = write_rxr(tmp_path, "val_unseen", followers, role="follower")
     pattern = str(tmp_path / "{split}" / "{split}_{role}.json.gz")
     assert [e.role for e in loaded(["--episodes", pattern])] == ["guide"] * 4
-    with pytest.raises(SystemExit, match="no episodes.*guide role only unless --roles"):  # a follower file
+    with pytest.raises(UserError, match="no episodes.*guide role only unless --roles"):  # a follower file
         loaded(["--episodes", path])
     assert len(loaded(["--episodes", path, "--roles", "follower"])) == 4
     indic = loaded(["--episodes", pattern, "--roles", "guide,follower", "--languages", "hi-IN,te-IN"])

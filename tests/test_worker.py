@@ -48,7 +48,7 @@ def agent(tmp_path_factory):
 def worker_args(dataset, out, *extra):
     return ["--episodes", os.path.join(dataset, "episodes", "{split}", "{split}.json.gz"), "--split", "val_unseen",
             "--sim", "gridworld", "--scenes", os.path.join(dataset, "scenes"), "--sim-config",
-            "configs/sim/tiny.yaml", *[a for o in SIM_OVERRIDES for a in ("--set", o)], "--out", out, "--quiet",
+            "configs/sim/tiny.yaml", *SIM_OVERRIDES, "--out", out, "--no-progress",
             "--timeout", "600", *extra]  # the first step compiles the server's batch: over 120 s on a loaded machine
 
 

@@ -9,6 +9,7 @@ with habitat-lab installed; elsewhere it skips."""
 
 import gzip
 import json
+import re
 import math
 import os
 import signal
@@ -149,6 +150,12 @@ def expected_end(episode, turn_degrees=15.0):
     return position, yaw
 
 
+def refused(code, capsys, pattern):
+    """The worker returned the user-error exit code with one `error:` line matching `pattern` on stderr."""
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and re.match("error: " + pattern, lines[0]), (code, lines)
+
+
 def strict_json(text):
     """json.loads that refuses NaN and Infinity, as a strict JSON reader does."""
     def refuse(constant):
@@ -236,7 +243,7 @@ def test_a_measure_no_module_registers_stops_the_worker_before_the_first_episode
                                                  "      ndtw:\n        type: NDTW")
     config = tmp_path / "vln_r2r_ndtw.yaml"
     config.write_text(text)
-    with pytest.raises(SystemExit) as raised:
+    with pytest.raises(UserError) as raised:
         make_adapter(first_episodes(1), config=str(config))
     message = str(raised.value)
     assert "\n" not in message and "habitat.task.measurements.ndtw.type is the measure 'NDTW'" in message
@@ -263,7 +270,7 @@ def test_an_unreachable_goal_scores_zero_counts_apart_and_every_file_stays_stric
     out = str(tmp_path / "out")
     ids = ",".join(e.episode_id for e in episodes)
     assert worker.main(args_for(out, server.url, "--episode-ids", ids, "--habitat-config", STREAMVLN_CONFIG,
-                                "--quiet", split_dir=small_split)) == 0
+                                "--no-progress", split_dir=small_split)) == 0
     for name in os.listdir(out):
         if name.endswith(".jsonl"):
             records = [strict_json(line) for line in open(os.path.join(out, name))]
@@ -279,7 +286,7 @@ def test_failures_are_recorded_the_rank_goes_on_and_reruns_never_crash(server, t
     out = str(tmp_path / "out")
     episodes = first_episodes(3)
     server.fail_text = episodes[1].instruction
-    assert worker.main(args_for(out, server.url, "--max-episodes", "3", split_dir=small_split)) == 0
+    assert worker.main(args_for(out, server.url, "--limit", "3", split_dir=small_split)) == 0
     records = worker.read_results(out)
     assert [r["episode_id"] for r in records] == [e.episode_id for e in episodes]
     assert records[1]["metrics"] is None and "ServerError" in records[1]["error"] and "scripted failure" in \
@@ -288,11 +295,11 @@ def test_failures_are_recorded_the_rank_goes_on_and_reruns_never_crash(server, t
     err = capsys.readouterr().err
     assert err.count("[rank 0] ") == 4 and "2/3 episode" in err and "FAILED" in err  # a line per episode
     # A rerun of the finished rank: nothing to do, no crash; --retry-failed runs only the failed one.
-    assert worker.main(args_for(out, server.url, "--max-episodes", "3", split_dir=small_split)) == 0
+    assert worker.main(args_for(out, server.url, "--limit", "3", split_dir=small_split)) == 0
     assert len(worker.read_results(out)) == 3
     assert "0 to run" in capsys.readouterr().err
     server.fail_text = None
-    assert worker.main(args_for(out, server.url, "--max-episodes", "3", "--retry-failed",
+    assert worker.main(args_for(out, server.url, "--limit", "3", "--retry-failed",
                                 split_dir=small_split)) == 0
     assert len(worker.read_results(out)) == 4
     summary = worker.merge_results(out)
@@ -306,8 +313,8 @@ def test_scene_names_restrict_what_the_simulator_loads(server, tmp_path):
     scenes = sorted({e.scene_name for e in load_episodes(VAL_SEEN)})
     wanted = scenes[-1]
     del stub_simulator.LOADED_SCENES[:]
-    assert worker.main(args_for(str(tmp_path / "out"), server.url, "--scene-names", wanted, "--max-episodes", "2",
-                                "--quiet")) == 0
+    assert worker.main(args_for(str(tmp_path / "out"), server.url, "--scene-names", wanted, "--limit", "2",
+                                "--no-progress")) == 0
     assert stub_simulator.LOADED_SCENES and {os.path.basename(os.path.dirname(s))
                                              for s in stub_simulator.LOADED_SCENES} == {wanted}
 
@@ -334,7 +341,7 @@ def test_merge_refuses_while_a_rank_is_writing_and_fsyncs(tmp_path, monkeypatch)
 def run_worker_subprocess(out, url, split_dir, *extra):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([STUB, os.path.dirname(HERE)]))
     return subprocess.Popen([sys.executable, "-m", "streamvln_jax.client.habitat_worker",
-                             *args_for(out, url, "--quiet", "--habitat-import", "stub_simulator", *extra,
+                             *args_for(out, url, "--no-progress", "--habitat-import", "stub_simulator", *extra,
                                        split_dir=split_dir)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -344,7 +351,7 @@ def test_a_killed_worker_resumes_without_repeating_or_losing_an_episode(tmp_path
     out = str(tmp_path / "out")
     path = os.path.join(out, worker.RESULTS)
     try:
-        process = run_worker_subprocess(out, server.url, small_split, "--max-episodes", "6")
+        process = run_worker_subprocess(out, server.url, small_split, "--limit", "6")
         deadline = time.time() + 120
         while time.time() < deadline and process.poll() is None:
             if os.path.isfile(path) and open(path).read().count("\n") >= 2:
@@ -355,7 +362,7 @@ def test_a_killed_worker_resumes_without_repeating_or_losing_an_episode(tmp_path
         process.wait()
         killed_with = [r["episode_id"] for r in worker.read_results(out)]
         assert 2 <= len(killed_with) < 6
-        process = run_worker_subprocess(out, server.url, small_split, "--max-episodes", "6")
+        process = run_worker_subprocess(out, server.url, small_split, "--limit", "6")
         stdout, stderr = process.communicate(timeout=120)
         assert process.returncode == 0, stderr
     finally:
@@ -379,7 +386,7 @@ def write_test_split(tmp_path, n):
     return path, episodes
 
 
-def test_the_test_split_loads_without_goals_and_runs_to_the_leaderboard_file(server, tmp_path):
+def test_the_test_split_loads_without_goals_and_runs_to_the_leaderboard_file(server, tmp_path, capsys):
     path, episodes = write_test_split(tmp_path, 3)
     with gzip.open(path, "rt") as handle:
         raw = json.load(handle)["episodes"]
@@ -391,7 +398,7 @@ def test_the_test_split_loads_without_goals_and_runs_to_the_leaderboard_file(ser
         make_adapter(loaded, path=path, scored=False)
     out = str(tmp_path / "out")
     args = ["--episodes", os.path.join(os.path.dirname(path), "{split}.json.gz"), "--split", "test",
-            "--server", server.url, "--out", out, "--reconnect", "0", "--quiet"]
+            "--server", server.url, "--out", out, "--reconnect", "0", "--no-progress"]
     assert worker.main(args) == 0
     records = worker.read_results(out)
     assert [r["metrics"] for r in records] == [None] * 3
@@ -414,8 +421,9 @@ def test_the_test_split_loads_without_goals_and_runs_to_the_leaderboard_file(ser
     # distribution; the main suite runs this part).
     gridworld_worker = pytest.importorskip("streamvln_jax.sim.worker",
                                            reason="streamvln_jax.sim is not in the client distribution")
-    with pytest.raises(SystemExit, match="has no 'goals'.*cannot be computed"):
-        gridworld_worker.main(args[:-1] + ["--sim", "gridworld", "--scenes", str(tmp_path)])
+    capsys.readouterr()
+    refused(gridworld_worker.main(args[:-1] + ["--sim", "gridworld", "--scenes", str(tmp_path)]), capsys,
+            ".*has no 'goals'.*cannot be computed")
 
 
 def test_heading_is_the_left_positive_yaw_from_minus_z():
@@ -428,26 +436,28 @@ def test_heading_is_the_left_positive_yaw_from_minus_z():
 def test_a_lost_connection_reconnects_and_resumes(server, tmp_path, capsys, small_split):
     out = str(tmp_path / "out")
     server.drop_at_step = 5  # in the second episode (3 model calls per episode)
-    assert worker.main(args_for(out, server.url, "--max-episodes", "3", "--reconnect", "1", "--reconnect-wait",
+    assert worker.main(args_for(out, server.url, "--limit", "3", "--reconnect", "1", "--reconnect-wait",
                                 "0", split_dir=small_split)) == 0
     assert "lost the server" in capsys.readouterr().err
     records = worker.read_results(out)
     assert [r["episode_id"] for r in records] == [e.episode_id for e in first_episodes(3)]  # none twice
     assert all(r["steps"] == 9 and not r.get("error") for r in records)
     server.close()
-    with pytest.raises(SystemExit, match="unreachable.*rerun the same command to resume"):
-        worker.main(args_for(str(tmp_path / "other"), server.url, "--max-episodes", "1", split_dir=small_split))
+    capsys.readouterr()
+    refused(worker.main(args_for(str(tmp_path / "other"), server.url, "--limit", "1", split_dir=small_split)),
+            capsys, ".*unreachable.*rerun the same command to resume")
 
 
 def test_a_rerun_by_another_producer_is_refused_and_overwrite_moves_the_old_results_aside(server, tmp_path,
                                                                                          capsys, small_split):
     out = str(tmp_path / "out")
-    assert worker.main(args_for(out, server.url, "--max-episodes", "1", split_dir=small_split)) == 0
-    with pytest.raises(SystemExit, match=r"holds the results of another run \(policy scripted\); this run differs "
-                                         r"in settings\.max_steps \(None there, 5 now\)"):
-        worker.main(args_for(out, server.url, "--max-episodes", "2", "--max-steps", "5", split_dir=small_split))
+    assert worker.main(args_for(out, server.url, "--limit", "1", split_dir=small_split)) == 0
+    capsys.readouterr()
+    refused(worker.main(args_for(out, server.url, "--limit", "2", "--max-steps", "5", split_dir=small_split)), capsys,
+            r".*holds the results of another run \(policy scripted\); this run differs in settings\.max_steps "
+            r"\(None there, 5 now\)")
     assert len(worker.read_results(out)) == 1  # nothing written by the refused run
-    assert worker.main(args_for(out, server.url, "--max-episodes", "1", "--max-steps", "5", "--overwrite",
+    assert worker.main(args_for(out, server.url, "--limit", "1", "--max-steps", "5", "--overwrite",
                                 split_dir=small_split)) == 0
     with open(os.path.join(str(tmp_path), "out.old-1", "provenance.json")) as f:
         assert json.load(f)["producer"]["settings"]["max_steps"] is None  # the old results, moved aside whole

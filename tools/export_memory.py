@@ -59,7 +59,7 @@ def main() -> None:
     if not ckpt.is_dir():
         subprocess.run([*cli, "make-tiny", str(src), "--size", "mid", "--dtype", "bfloat16", "--overwrite"],
                        check=True)
-        subprocess.run([*cli, "convert", str(src), str(ckpt), "--quiet", "--overwrite"], check=True)
+        subprocess.run([*cli, "convert", str(src), str(ckpt), "--no-progress", "--overwrite"], check=True)
     base = run_measured([sys.executable, "-c", IMPORTS])
     leaf, tensor = largest_leaf_and_tensor(ckpt)
     print(f"checkpoint {ckpt}: largest param leaf {leaf:.3f} GB, largest tensor {tensor:.3f} GB; "
@@ -68,7 +68,7 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for layout, shard_gb in (("onevision", 5.0), ("streamvln", 0.3)):
         dst = work / f"out-{layout}"
-        argv = ["export", str(ckpt), str(dst), "--layout", layout, "--max-shard-gb", str(shard_gb), "--quiet",
+        argv = ["export", str(ckpt), str(dst), "--layout", layout, "--max-shard-gb", str(shard_gb), "--no-progress",
                 "--overwrite"]
         peak = run_measured([*cli, *argv])
         shards = sorted(dst.glob("*.safetensors"))

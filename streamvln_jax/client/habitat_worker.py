@@ -26,6 +26,7 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
+from streamvln_jax.errors import UserError, run_command
 from streamvln_jax.vlnce.actions import STOP
 from streamvln_jax.vlnce.camera import camera_to_world, pinhole
 from streamvln_jax.vlnce.episodes import DEFAULT_RXR_ROLES, filter_episodes, load_episodes
@@ -71,13 +72,13 @@ def _import_habitat(extensions: Sequence[str]):
     try:
         import habitat
     except ImportError as err:
-        raise SystemExit(f"error: --sim habitat needs habitat-lab 0.2.4 and habitat-sim 0.2.4 in this Python "
-                         f"({err}); see docs/habitat_evaluation.md") from None
+        raise UserError(f"--sim habitat needs habitat-lab 0.2.4 and habitat-sim 0.2.4 in this Python "
+                        f"({err}); see docs/habitat_evaluation.md") from None
     for name in extensions:
         try:
             importlib.import_module(name)
         except ImportError as err:
-            raise SystemExit(f"error: --habitat-import {name}: {err}") from None
+            raise UserError(f"--habitat-import {name}: {err}") from None
     from streamvln_jax.client.habitat_measures import register_measures
 
     register_measures()
@@ -90,10 +91,10 @@ def _require_registered(hab, config_path: str) -> None:
     habitat-sim")."""
     from habitat.core.registry import registry
 
-    def missing(kind: str, key: str, type_name: str) -> SystemExit:
-        return SystemExit(f"error: {config_path}: {key} is {kind} {type_name!r}, which habitat-lab 0.2.4 does not "
-                          f"register; pass --habitat-import MODULE naming the module that registers it (StreamVLN's and "
-                          f"VLN-CE's habitat_extensions register theirs)")
+    def missing(kind: str, key: str, type_name: str) -> UserError:
+        return UserError(f"{config_path}: {key} is {kind} {type_name!r}, which habitat-lab 0.2.4 does not "
+                         f"register; pass --habitat-import MODULE naming the module that registers it (StreamVLN's and "
+                         f"VLN-CE's habitat_extensions register theirs)")
 
     if registry.get_dataset(hab.dataset.type) is None:
         raise missing("the dataset type", "habitat.dataset.type", hab.dataset.type)
@@ -158,8 +159,8 @@ class HabitatAdapter:
         missing = [e.episode_id for e in episodes if e.episode_id not in self._by_id]
         if missing:
             self.env.close()
-            raise SystemExit(f"error: {len(missing)} episode(s) (e.g. {missing[0]!r}) are not in habitat's "
-                             f"dataset {episodes_path} (split {split}, type {dataset_type})")
+            raise UserError(f"{len(missing)} episode(s) (e.g. {missing[0]!r}) are not in habitat's "
+                            f"dataset {episodes_path} (split {split}, type {dataset_type})")
         self.image_size = (s["height"], s["width"])
         self.intrinsics = pinhole(s["height"], s["width"], s["hfov"])
         self._positions: List[np.ndarray] = []
@@ -275,14 +276,14 @@ def _progress_line(rank: int, index: int, total: int, record: dict, seconds: flo
 
 
 def evaluate(client, sim, episodes: Sequence, out_dir: str, rank: int = 0, world_size: int = 1,
-             max_episodes: Optional[int] = None, progress: bool = True, retry_failed: bool = False,
+             limit: Optional[int] = None, progress: bool = True, retry_failed: bool = False,
              producer: Optional[dict] = None, overwrite: bool = False) -> List[dict]:
-    """This rank's share of `episodes` (its first `max_episodes`), skipping those already in the results files
+    """This rank's share of `episodes` (its first `limit`), skipping those already in the results files
     (resume; failed ones too unless `retry_failed`); appends to the rank's results file and returns the new
     records. An episode that fails (a server error reply, a timeout, a simulator exception) is recorded with its
     reason and the rank goes on; a lost connection propagates (nothing recorded: the rerun redoes it).
     With a `producer` (worker_producer), the folder is claimed for it first (vlnce.provenance)."""
-    mine = shard_episodes(episodes, rank, world_size)[:max_episodes]
+    mine = shard_episodes(episodes, rank, world_size)[:limit]
     if producer is not None:
         claim_results(out_dir, producer, overwrite)
     done = done_keys(read_results(out_dir), retry_failed)
@@ -321,7 +322,7 @@ def build_parser(simulators: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser.add_argument("--roles", help="RxR roles to keep, comma-separated: guide, follower (default guide)")
     parser.add_argument("--languages", help="RxR languages to keep, comma-separated, of en-US, en-IN, hi-IN, te-IN "
                         "(default all)")
-    parser.add_argument("--max-episodes", type=int, help="only the first N episodes of this rank (smoke tests)")
+    parser.add_argument("--limit", type=int, help="only the first N episodes of this rank (smoke tests)")
     parser.add_argument("--episode-ids", help="only these episode ids, comma-separated")
     parser.add_argument("--scene-names", help="only these scenes (scan names or scene_ids), comma-separated")
     parser.add_argument("--retry-failed", action="store_true",
@@ -344,8 +345,8 @@ def build_parser(simulators: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser.add_argument("--max-steps", type=int, help="habitat: the step limit (default 500, StreamVLN's)")
     parser.add_argument("--dataset-type", default="R2RVLN-v1", help="habitat dataset type (default R2RVLN-v1)")
     parser.add_argument("--sim-config", help="gridworld: YAML with a sim: section (e.g. configs/sim/tiny.yaml)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="gridworld: config override, e.g. --set sim.max_steps=100 (repeatable)")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                        help="gridworld: config overrides, e.g. sim.max_steps=100")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for each reply (default 120)")
     parser.add_argument("--rgb-encoding", choices=("raw", "jpeg", "png"), default="raw",
                         help="how frames travel (default raw: lossless, no Pillow needed)")
@@ -353,7 +354,7 @@ def build_parser(simulators: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser.add_argument("--overwrite", action="store_true",
                         help="--out holds results of another server model, config, episode file or simulator: "
                              "move them aside to OUT.old-N and start afresh (default: refuse)")
-    parser.add_argument("--quiet", action="store_true", help="no per-episode lines")
+    parser.add_argument("--no-progress", action="store_true", help="no per-episode lines")
     return parser
 
 
@@ -368,10 +369,10 @@ def _load_episodes(args) -> list:
         episodes = [e for e in episodes if e.role is None or e.role in DEFAULT_RXR_ROLES]
     episodes = filter_episodes(episodes, _csv(args.episode_ids), _csv(args.scene_names))
     if not episodes:
-        raise SystemExit(f"error: {path}: no episodes (after the --roles / --languages filters; RxR: the guide "
-                         "role only unless --roles says otherwise)")
+        raise UserError(f"{path}: no episodes (after the --roles / --languages filters; RxR: the guide "
+                        "role only unless --roles says otherwise)")
     if len({e.has_goal for e in episodes}) > 1:
-        raise SystemExit(f"error: {path}: some episodes have goals and some have none; split the file")
+        raise UserError(f"{path}: some episodes have goals and some have none; split the file")
     return episodes
 
 
@@ -413,7 +414,7 @@ def worker_producer(args, info: dict) -> dict:
     """What this worker's results depend on (vlnce.provenance): the server's model and config (its info reply),
     the episode file, the simulator and its settings."""
     settings = {"max_steps": args.max_steps, "habitat_config": args.habitat_config, "sim_config": args.sim_config,
-                "set": args.set, "dataset_type": args.dataset_type, "settings": args.settings,
+                "set": args.overrides, "dataset_type": args.dataset_type, "settings": args.settings,
                 "roles": args.roles, "languages": args.languages}
     return {"policy": info.get("model"), "config": info.get("config"),
             "episodes": file_hash(args.episodes.replace("{split}", args.split)), "simulator": args.sim,
@@ -428,8 +429,8 @@ def _run_with_reconnects(args, sim, episodes) -> List[dict]:
     for attempt in range(args.reconnect + 1):
         try:
             with PolicyClient(args.server, timeout=args.timeout, rgb_encoding=args.rgb_encoding) as client:
-                records += evaluate(client, sim, episodes, args.out, args.rank, args.world_size, args.max_episodes,
-                                    not args.quiet, args.retry_failed, worker_producer(args, client.info()),
+                records += evaluate(client, sim, episodes, args.out, args.rank, args.world_size, args.limit,
+                                    not args.no_progress, args.retry_failed, worker_producer(args, client.info()),
                                     args.overwrite)
             return records
         except ConnectionError as err:
@@ -438,40 +439,38 @@ def _run_with_reconnects(args, sim, episodes) -> List[dict]:
                   + (f"reconnecting in {args.reconnect_wait:.0f} s ({left} tries left)" if left else "giving up"),
                   file=sys.stderr, flush=True)
             if not left:
-                raise SystemExit(f"error: the server {args.server} is unreachable; {len(records)} new episodes are "
-                                 f"in {args.out}; rerun the same command to resume") from None
+                raise UserError(f"the server {args.server} is unreachable; {len(records)} new episodes are "
+                                f"in {args.out}; rerun the same command to resume") from None
             time.sleep(args.reconnect_wait)
     return records
 
 
 def main(argv: Optional[Sequence[str]] = None, simulators: Optional[dict] = None) -> int:
-    """The worker; `simulators` adds back-ends to `--sim` (name -> factory(args, episodes) -> adapter)."""
-    from streamvln_jax.errors import UserError
-
+    """The worker; `simulators` adds back-ends to `--sim` (name -> factory(args, episodes) -> adapter). Exit
+    codes are every command's (streamvln_jax.errors): a user error prints one line and returns 2."""
     simulators = simulators or {}
-    args = build_parser(tuple(simulators)).parse_args(argv)
+    args = build_parser(tuple(simulators)).parse_intermixed_args(argv)
+    return run_command(lambda: _work(args, simulators))
+
+
+def _work(args, simulators: dict) -> int:
     try:
         if args.merge:
             print(format_summary(merge_results(args.out)))
             _finish_outputs(args.out)
             return 0
         if not args.episodes:
-            raise SystemExit("error: --episodes is required (or --merge)")
+            raise UserError("--episodes is required (or --merge)")
         episodes = _load_episodes(args)
-        mine = shard_episodes(episodes, args.rank, args.world_size)[: args.max_episodes]
-    except (UserError, ValueError) as err:
-        raise SystemExit(f"error: {err}") from None
+        mine = shard_episodes(episodes, args.rank, args.world_size)[: args.limit]
+    except ValueError as err:
+        raise UserError(str(err)) from None
     if not mine:
         print(f"rank {args.rank}: no episodes in this shard")
         return 0
-    try:
-        sim = make_sim(args, mine, simulators)
-    except UserError as err:
-        raise SystemExit(f"error: {err}") from None
+    sim = make_sim(args, mine, simulators)
     try:
         records = _run_with_reconnects(args, sim, episodes)
-    except UserError as err:
-        raise SystemExit(f"error: {err}") from None
     finally:
         sim.close()
     failed = sum(1 for r in records if r.get("error"))
@@ -482,7 +481,6 @@ def main(argv: Optional[Sequence[str]] = None, simulators: Optional[dict] = None
               "with --retry-failed to try them again)", file=sys.stderr)
     _finish_outputs(args.out)
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16",
                         help="dtype of the stored params (default bfloat16, as the model runs)")
     parser.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _summary(report, dst: str) -> list[str]:
@@ -43,7 +43,7 @@ def _summary(report, dst: str) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     from streamvln_jax.convert.converter import convert
 
-    report = convert(args.src, args.dst, dtype=args.dtype, overwrite=args.overwrite, progress=not args.quiet,
+    report = convert(args.src, args.dst, dtype=args.dtype, overwrite=args.overwrite, progress=not args.no_progress,
                      log=print)
     print("\n".join(_summary(report, args.dst)))
     return 0

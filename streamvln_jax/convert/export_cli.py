@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-shard-gb", type=float, default=MAX_SHARD_GB,
                         help=f"largest safetensors file, in GB (default {MAX_SHARD_GB:g})")
     parser.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     if args.max_shard_gb <= 0:
         raise UserError(f"--max-shard-gb {args.max_shard_gb:g}: must be > 0")
     report = export(args.checkpoint, args.dst, args.layout, dtype=args.dtype, overwrite=args.overwrite,
-                    max_shard_bytes=int(args.max_shard_gb * 1e9), progress=not args.quiet)
+                    max_shard_bytes=int(args.max_shard_gb * 1e9), progress=not args.no_progress)
     c = report.config.llm
     print(f"exported {report.num_tensors} tensors ({args.layout} layout, {report.dtype}) -> {args.dst}: "
           f"{len(report.files)} file(s); vocab {c.vocab_size} rows; "

@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, default=8, help="episodes per jitted batch")
     parser.add_argument("--out", default="runs/eval", help="output folder (results.jsonl, summary.json, videos/)")
     parser.add_argument("--config", default=None, help=f"YAML config for agent/sim settings (default {DEFAULT_CONFIG})")
-    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. sim.max_steps=200")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. sim.max_steps=200")
     parser.add_argument("--rank", type=int, default=None, help="this process's shard (default: JAX process index)")
     parser.add_argument("--world-size", type=int, default=None, help="shards (default: JAX process count)")
     parser.add_argument("--video", type=int, default=0, metavar="N", help="write GIFs of this rank's first N episodes")

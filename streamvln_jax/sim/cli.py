@@ -7,7 +7,7 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output directory (scenes/ and episodes/ are written under it)")
-    parser.add_argument("--scenes", type=int, default=10, help="number of scenes (default 10)")
+    parser.add_argument("--num-scenes", type=int, default=10, help="number of scenes (default 10)")
     parser.add_argument("--episodes-per-scene", type=int, default=10, help="episodes per scene (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--val-fraction", type=float, default=0.2,
@@ -19,15 +19,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from streamvln_jax.errors import UserError
 
-    if args.scenes < 1 or args.episodes_per_scene < 1:
-        raise UserError("--scenes and --episodes-per-scene must be at least 1")
+    if args.num_scenes < 1 or args.episodes_per_scene < 1:
+        raise UserError("--num-scenes and --episodes-per-scene must be at least 1")
     if not 0.0 <= args.val_fraction < 1.0:
         raise UserError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
     if not 0.5 <= args.geodesic[0] < args.geodesic[1]:
         raise UserError(f"--geodesic MIN MAX needs 0.5 <= MIN < MAX, got {args.geodesic[0]} {args.geodesic[1]}")
     from streamvln_jax.sim.episodes_gen import make_dataset
 
-    summary = make_dataset(args.out, args.scenes, args.episodes_per_scene, args.seed, args.val_fraction,
+    summary = make_dataset(args.out, args.num_scenes, args.episodes_per_scene, args.seed, args.val_fraction,
                            geodesic_range=tuple(args.geodesic))
     print(
         f"wrote {summary['scenes']} scenes, {summary['train']} train and {summary['val_unseen']} val_unseen episodes "

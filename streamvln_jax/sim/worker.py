@@ -1,7 +1,7 @@
 """The Habitat worker's loop over GridWorld-CE (imports JAX): the client's worker with a `gridworld` back-end.
 
     python -m streamvln_jax.sim.worker --sim gridworld --scenes /tmp/gw/scenes \\
-        --episodes '/tmp/gw/episodes/{split}/{split}.json.gz' --sim-config configs/sim/tiny.yaml --set sim.max_steps=100 --server ws://127.0.0.1:8000 --out /tmp/gw/results
+        --episodes '/tmp/gw/episodes/{split}/{split}.json.gz' --sim-config configs/sim/tiny.yaml sim.max_steps=100 --server ws://127.0.0.1:8000 --out /tmp/gw/results
 
 The JAX-free client cannot import the simulator (it sits below it), so the simulator plugs itself into the
 client's `habitat_worker.main`; every other option is the worker's own.
@@ -16,6 +16,7 @@ import numpy as np
 
 from streamvln_jax.client import habitat_worker
 from streamvln_jax.config import load_config
+from streamvln_jax.errors import UserError
 from streamvln_jax.sim import core
 from streamvln_jax.sim.gridenv import GridEnv
 from streamvln_jax.vlnce.camera import camera_to_world, intrinsics_values
@@ -63,11 +64,11 @@ class GridWorldAdapter:
 
 
 def gridworld(args, episodes) -> GridWorldAdapter:
-    """`--sim gridworld`: the adapter over `--scenes`, with `--sim-config` and `--set` overrides."""
+    """`--sim gridworld`: the adapter over `--scenes`, with `--sim-config` and the KEY=VALUE overrides."""
     require_goals(episodes, "GridWorld-CE episodes")
     if not args.scenes:
-        raise SystemExit("error: --sim gridworld needs --scenes DIR")
-    return GridWorldAdapter(episodes, args.scenes, args.sim_config, args.set)
+        raise UserError("--sim gridworld needs --scenes DIR")
+    return GridWorldAdapter(episodes, args.scenes, args.sim_config, args.overrides)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
