@@ -1,6 +1,6 @@
 """Errors that reach the user as one line (no traceback), and the exit codes of every command (the
-`streamvln-jax` subcommands and the Habitat worker): 0 done, 2 a user error (argparse's code for a bad command
-line), 130 interrupted."""
+`streamvln-jax` subcommands and the Habitat worker): 0 done, 1 a check that failed (a command's own result),
+2 a user error (argparse's code for a bad command line), 130 interrupted."""
 
 from __future__ import annotations
 
