@@ -21,13 +21,10 @@ so greedy decoding never picks STOP (as streamvln_jax.testing.never_stop_head), 
       LLM context is what is recomputed).
 Greedy choice among the 4 action ids in all three (our agent's constrained decoding), so the three run the same
 token stream; the table reports how many actions (b) and (c) share with (a).
-  (a0) ours before the second batch-1 profile (`make_agent(legacy=True)`: per-layer weights and 4 slot buckets as
-      now, but the earlier one-shot attention over [B, KV, G, T, S] scores and every chunk token through the last
-      layer), for old vs new in one run (--no-legacy skips it).
-(a), (a0) and (b) run in lockstep, one turn of each in turn, so load drifts on a shared machine hit all three alike;
+(a) and (b) run in lockstep, one turn of each in turn, so load drifts on a shared machine hit both alike;
 the table gives p50 of all turns, of the window starts and of the later turns. torch gets as many threads as the
 process has cores (`taskset -c 1 python tools/bench_agent.py ...` pins both sides to one core).
-Warm-up (untimed): 2 turns (a window start and a later turn) of a throwaway episode for (a), (a0) and (b); for (c)
+Warm-up (untimed): 2 turns (a window start and a later turn) of a throwaway episode for (a) and (b); for (c)
 one forward per bucket length (--skip-no-cache skips (c)). Then 24 timed turns = 3 windows (the 2nd and 3rd start with memory). Turns/s at
 batch 8: our agent over one 8-turn window after the same warm-up.
 
@@ -150,7 +147,8 @@ class Dialogue:
 # ---------------------------------------------------------------------------------------------- (a) ours
 
 def einsum_5d_attention(q, k, v, mask):
-    """The one-shot attention before the second batch-1 profile: float32 scores [B, KV, G, T, S]."""
+    """One-shot attention as two 5-D einsums over float32 scores [B, KV, G, T, S]: a formulation that
+    tools/profile_agent.py times against layers.attention and torch's SDPA."""
     import jax
     import jax.numpy as jnp
 
@@ -161,41 +159,6 @@ def einsum_5d_attention(q, k, v, mask):
         s = jnp.where(mask[:, None, None], s, -1e30)
     p = jax.nn.softmax(s, axis=-1).astype(v.dtype)
     return jnp.einsum("bkgts,bskd->btkgd", p, v).reshape(b, t, h, d)
-
-
-def make_agent(cfg, params, tokenizer, batch: int, legacy: bool = False):
-    """Our agent; `legacy`: as before the second batch-1 profile (tools/profile_agent.py): `einsum_5d_attention`
-    and every chunk token through the last layer (cached_forward without `keep`), for old-vs-new in one run."""
-    import contextlib
-
-    import jax
-    import jax.numpy as jnp
-
-    from streamvln_jax.agent import StreamingAgent, agent_step
-    from streamvln_jax.agent import turn as agent_turn
-    from streamvln_jax.model import layers, qwen2
-
-    agent = StreamingAgent(cfg, params, tokenizer, batch_size=batch)
-    if legacy:
-        def every_token(*args, keep=None, **kwargs):
-            hidden, cache = qwen2.cached_forward(*args, **kwargs)
-            return (hidden if keep is None else jnp.take_along_axis(hidden, keep[:, None, None], axis=1)), cache
-
-        @contextlib.contextmanager
-        def before():
-            saved = layers.one_shot_attention, agent_turn.cached_forward
-            layers.one_shot_attention, agent_turn.cached_forward = einsum_5d_attention, every_token
-            try:
-                yield
-            finally:
-                layers.one_shot_attention, agent_turn.cached_forward = saved
-
-        def step(st, p, state, *inputs):
-            with before():  # read while tracing, so only this executable runs the old code
-                return agent_step(st, p, state, *inputs)
-
-        agent._step = jax.jit(step, static_argnums=0, donate_argnums=2)
-    return agent
 
 
 def our_turns(agent, frames, turns: int):
@@ -215,7 +178,9 @@ def our_turns(agent, frames, turns: int):
 
 def run_ours(cfg, params, tokenizer, frames, batch: int, turns: int) -> tuple[list[float], list, list]:
     """Per-turn wall ms of agent.act after a 2-turn warm-up episode; also the actions and phrases of row 0."""
-    gen = our_turns(make_agent(cfg, params, tokenizer, batch), frames, turns)
+    from streamvln_jax.agent import StreamingAgent
+
+    gen = our_turns(StreamingAgent(cfg, params, tokenizer, batch_size=batch), frames, turns)
     next(gen)
     ms, actions, phrases = (list(x) for x in zip(*gen))
     return ms, actions, phrases
@@ -427,15 +392,11 @@ def cpu_mode(args) -> dict:
     frames = make_frames(cfg.model.vision.image_size, TIMED_TURNS)
     results = {}
 
-    print("(a) ours, (a0) ours before the 2nd profile, (b) official (torch): one turn each in turn ...", file=sys.stderr,
-          flush=True)
-    ms, actions, phrases = lockstep(cfg, params, ref, tokenizer, frames, TIMED_TURNS, legacy=not args.no_legacy)
+    print("(a) ours, (b) official (torch): one turn each in turn ...", file=sys.stderr, flush=True)
+    ms, actions, phrases = lockstep(cfg, params, ref, tokenizer, frames, TIMED_TURNS)
     ours_actions = actions["a"]
     results["a_ours"] = percentiles(ms["a"])
     results["b_official_torch"] = {**percentiles(ms["b"]), "actions_equal_to_a": agreement(ours_actions, actions["b"])}
-    if "a0" in ms:
-        results["a0_ours_before"] = {**percentiles(ms["a0"]), "actions_equal_to_a": agreement(ours_actions,
-                                                                                               actions["a0"])}
     results["by_kind"] = {k: turn_kinds(v) for k, v in ms.items()}
     results["load_avg"] = os.getloadavg()
     if not args.skip_no_cache:
@@ -456,12 +417,12 @@ def cpu_mode(args) -> dict:
     return cpu_result(args, cfg, results)
 
 
-def lockstep(cfg, params, ref, tokenizer, frames, turns: int, legacy: bool):
-    """Per-turn ms and actions of (a) ours, (a0) ours before the 2nd profile (`make_agent(legacy=True)`) and (b) the
-    official approach, one turn of each in turn, so load drifts on a shared machine hit all three alike."""
-    agents = {"a": our_turns(make_agent(cfg, params, tokenizer, 1), frames, turns)}
-    if legacy:
-        agents["a0"] = our_turns(make_agent(cfg, params, tokenizer, 1, legacy=True), frames, turns)
+def lockstep(cfg, params, ref, tokenizer, frames, turns: int):
+    """Per-turn ms and actions of (a) ours and (b) the official approach, one turn of each in turn, so load drifts
+    on a shared machine hit both alike."""
+    from streamvln_jax.agent import StreamingAgent
+
+    agents = {"a": our_turns(StreamingAgent(cfg, params, tokenizer, batch_size=1), frames, turns)}
     for gen in agents.values():
         next(gen)  # compiled and warmed up
     official = OfficialTorch(ref, cfg, tokenizer)
@@ -501,10 +462,6 @@ def cpu_result(args, cfg, results: dict) -> dict:
     kinds = results["by_kind"]
     ratios["a_over_b_later_p50"] = kinds["a"]["later_p50_ms"] / kinds["b"]["later_p50_ms"]
     ratios["a_over_b_start_p50"] = kinds["a"]["window_start_p50_ms"] / kinds["b"]["window_start_p50_ms"]
-    if "a0" in kinds:
-        for kind in ("whole", "later", "window_start"):
-            ratios[f"a_over_a0_{kind}_p50"] = kinds["a"][f"{kind}_p50_ms"] / kinds["a0"][f"{kind}_p50_ms"]
-            ratios[f"a0_over_b_{kind}_p50"] = kinds["a0"][f"{kind}_p50_ms"] / kinds["b"][f"{kind}_p50_ms"]
     if "c_no_cache" in results:
         c, c90 = results["c_no_cache"]["p50_ms"], results["c_no_cache"]["p90_ms"]
         ratios.update({"a_over_c_p50": a / c, "a_over_c_p90": a90 / c90})
@@ -524,10 +481,9 @@ def print_cpu_table(res: dict) -> None:
           f"(torch threads {res['torch_threads']})")
     print(f"{res['timed_turns']} timed turns = 3 windows; warm-up: {res['warm_up']}; our KV cache "
           f"{res['cache_capacity']} slots; (c) padded to multiples of {res['bucket']}")
-    print(f"load average at the end of (a)/(a0)/(b): {r['load_avg'][0]:.1f}")
+    print(f"load average at the end of (a)/(b): {r['load_avg'][0]:.1f}")
     print(f"{'implementation':<48}{'p50 ms':>8}{'p90 ms':>8}{'starts':>8}{'later':>8}{'same actions':>14}")
     names = {"a_ours": ("a", "(a) ours: StreamingAgent.act (jitted, KV cache)"),
-             "a0_ours_before": ("a0", "(a0) ours before the 2nd batch-1 profile"),
              "b_official_torch": ("b", "(b) official: torch DynamicCache + re-embed"),
              "c_no_cache": (None, "(c) no cache reuse: 4 full forwards/turn")}
     for key, (kind, name) in names.items():
@@ -540,10 +496,6 @@ def print_cpu_table(res: dict) -> None:
     q = r["ratios"]
     print(f"a/b: p50 {q['a_over_b_p50']:.2f}  p90 {q['a_over_b_p90']:.2f}  later turns p50 {q['a_over_b_later_p50']:.2f}"
           f"  window starts p50 {q['a_over_b_start_p50']:.2f}")
-    if "a_over_a0_whole_p50" in q:
-        print(f"a/a0 (new/old, same run): p50 {q['a_over_a0_whole_p50']:.2f}  later {q['a_over_a0_later_p50']:.2f}  "
-              f"starts {q['a_over_a0_window_start_p50']:.2f};  a0/b: p50 {q['a0_over_b_whole_p50']:.2f}  later "
-              f"{q['a0_over_b_later_p50']:.2f}")
     if "a_over_c_p50" in q:
         print(f"a/c: p50 {q['a_over_c_p50']:.2f}  p90 {q['a_over_c_p90']:.2f}")
     if "a_ours_batch" in r:
@@ -616,7 +568,6 @@ def main(argv=None) -> int:
     parser.add_argument("--image-size", type=int, default=224, help="SigLIP input px (14 px patches)")
     parser.add_argument("--bucket", type=int, default=256, help="(c): pad the context to multiples of this")
     parser.add_argument("--batch8", type=int, default=8, help="batch for our agent's turns/s (0: skip)")
-    parser.add_argument("--no-legacy", action="store_true", help="skip (a0), ours before the 2nd batch-1 profile")
     parser.add_argument("--skip-no-cache", action="store_true", help="skip (c), the no-cache-reuse baseline")
     parser.add_argument("--gpu-7b", action="store_true", help="7B shapes, random bf16 weights on the device")
     parser.add_argument("--batch", type=int, default=32, help="--gpu-7b: batch for turns/s")

@@ -15,12 +15,11 @@ later-turn prefill (`agent.turn.later_turn`, the fixed `turn_chunk` tokens, the 
 only) and `cached_forward` with every token through every layer (as torch), at `turn_chunk` and at exactly the
 turn's real token count (the padding's cost); the decode (`decode_actions`: 3 cached one-token forwards + 4 action
 heads); the whole device step (`agent_step` jitted, inputs already on the device); `StreamingAgent.act` (host
-checks, transfer, dispatch, the state pytree, the actions back to the host); `agent_step` as before the second
-profile (bench_agent.make_agent(legacy=True)). torch: the same vision, the tail
+checks, transfer, dispatch, the state pytree, the actions back to the host). torch: the same vision, the tail
 prefill at its exact length with the growing cache, 3 one-token steps, and the whole turn.
 Kernels at the same shapes: the LLM's MLP matmul [T, 896] x [896, 4864] and attention of the turn's T queries
-(14 heads, 2 kv heads, head_dim 64) over the cache's valid length and over all cache_capacity slots, now and
-before (5-D einsums). --candidates: attention formulations and the MLP with gate/up fused or not, vs torch.
+(14 heads, 2 kv heads, head_dim 64) over the cache's valid length and over all cache_capacity slots, with
+layers.attention and as 5-D einsums. --candidates: attention formulations and the MLP with gate/up fused or not, vs torch.
 """
 
 from __future__ import annotations
@@ -123,7 +122,7 @@ def copy_state(state):
 
 # ---------------------------------------------------------------------------------------------- ours
 
-def our_pieces(cfg, params_stacked, agent, state, frame_u8):
+def our_pieces(cfg, agent, state, frame_u8):
     """name -> zero-arg callable returning something to block on, at the later turn's shapes."""
     import jax
     import jax.numpy as jnp
@@ -170,10 +169,6 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
         s, a, _ = agent.act_with_aux(copy_state(state), frame_u8[None])
         return a
 
-    import bench_agent as B
-    legacy = B.make_agent(agent.config, params_stacked, agent.tokenizer, 1, legacy=True)
-    del params_stacked  # the legacy agent splits its own copy of the layers
-
     cache = state.cache
     return {
         "vision tower + projector + pool, 1 frame": lambda: encode(params, pixels),
@@ -186,8 +181,6 @@ def our_pieces(cfg, params_stacked, agent, state, frame_u8):
         "agent_step on the device (inputs already there)": lambda: step(st, params, copy_state(state), pixels,
                                                                         rows)[1],
         "StreamingAgent.act (host + device)": act,
-        "agent_step before (5-D attention, every token in the last layer)": lambda: legacy._step(
-            st, legacy.params, copy_state(state), pixels, rows)[1],
     }, exact, {"step": step, "pixels": pixels, "rows": rows}
 
 
@@ -343,7 +336,7 @@ def kernel_pieces(t: int, length: int, capacity: int):
 
         out.append((f"attention {t} q over {s} slots (layers.attention)",
                     lambda e=entry, a=(qj, kj, vj, mj): e(*a), sdpa))
-        out.append((f"attention {t} q over {s} slots (before: 5-D einsums)", lambda e=one, a=(qj, kj, vj, mj): e(*a),
+        out.append((f"attention {t} q over {s} slots (5-D einsums)", lambda e=one, a=(qj, kj, vj, mj): e(*a),
                     sdpa))
     return out
 
@@ -398,7 +391,7 @@ def attention_candidates():
         return jnp.concatenate(outs, axis=2)
 
     return {
-        "einsum [B,KV,G,T,S] (one-shot before)": B.einsum_5d_attention,
+        "einsum [B,KV,G,T,S] (one-shot)": B.einsum_5d_attention,
         "einsum [B,KV,G,T,S], additive mask bias": additive_bias,
         "jax.nn.dot_product_attention (xla)": lambda q, k, v, m: jax.nn.dot_product_attention(
             q, k, v, mask=m[:, None], implementation="xla"),
@@ -500,7 +493,7 @@ def run_profile(args) -> dict:
     B, cfg, tokenizer, ref, params, frames, agent, state, phrases = build(args)
     st = agent.static
     length = int(state.cache.length[0])
-    ours, exact, extra = our_pieces(cfg, params, agent, state, frames[args.turn])
+    ours, exact, extra = our_pieces(cfg, agent, state, frames[args.turn])
     if args.ours_only:  # the flag sweep: XLA flags do not touch torch
         theirs = dict.fromkeys(("vision", "prefill", "decode", "whole"), lambda: 0.0)
         tail_len = None

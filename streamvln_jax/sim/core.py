@@ -93,7 +93,7 @@ def _pad_points(points, length: int, name: str):
 
 
 def episode_arrays(scene: Scene, episode, waypoint_fields: bool = False, graph=None) -> EpisodeArrays:
-    """EpisodeArrays of an `eval.episodes.Episode` in its scene: the goal distance field (16-neighbour Dijkstra),
+    """EpisodeArrays of a `vlnce.episodes.Episode` in its scene: the goal distance field (16-neighbour Dijkstra),
     the padded reference path and gt locations, and with `waypoint_fields` one field per reference point (for the
     waypoint oracle)."""
     navigable = np.asarray(scene.navigable)
