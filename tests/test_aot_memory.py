@@ -16,9 +16,9 @@ def test_agent_turn_scratch_is_well_under_one_cache_copy():
                                   ["agent.cache_capacity=16384", "model.llm.num_layers=8"])
     row = aot_memory.agent_turn(cfg, 32)
     assert row["cache"] > 2e9
-    # Scanning the cache as xs and rebuilding it as ys, and a lax.switch whose branches each rewrote the cache,
-    # gave 1.36 here. What is left: one layer's K/V read per layer (1/8 of the cache) and the activations: 0.32
-    # measured at commit b9f0084. The bound is the 7B target (at most 0.5x the cache at batch 32).
+    # The cache is carried through the layer scan and written in place; what the turn holds besides it is one
+    # layer's K/V read per layer (1/8 of the cache here) and the activations. The bound is the 7B target (at most
+    # 0.5x the cache at batch 32).
     assert row["temp_over_cache"] <= 0.5, row
     # The donated state comes back in the same buffers (the cache is most of the outputs).
     assert row["alias"] >= row["cache"]

@@ -1,4 +1,4 @@
-"""Evaluation throughput: episodes per hour of the jitted rollout, the old path (fixed batches that each scan to
+"""Evaluation throughput: episodes per hour of the jitted rollout, the fixed-scan path (fixed batches that each scan to
 the step limit, `eval.rollout.Rollout`; for the agent every window start over the whole batch with the whole
 prompt: no lanes, no prefix reuse) against continuous batching (a finished row pulls the next episode,
 `eval.refill.RefillRollout`; for the agent with window-start lanes, without and with instruction-prefix reuse),
@@ -106,7 +106,7 @@ def stopping_params(bundle, scale: float) -> dict:
 
 
 def time_fixed(bundle, params, store, episodes, batch: int, max_steps: int) -> dict:
-    """The old path: fixed batches of `batch` episodes, each scanned for the whole step limit."""
+    """The fixed-scan path: fixed batches of `batch` episodes, each scanned for the whole step limit."""
     env = runner.env_params_for(bundle.config, bundle.name, bundle.jitted.needs_rgb)
     program = rollout.Rollout(env, bundle.jitted, params, max_steps)
     program(rollout.make_batch(store, episodes[:batch], batch))  # compile + first run
@@ -173,7 +173,7 @@ def cpu_mode(args) -> dict:
     rows = []
     for name, spec in [(n, s) for n, s in (("oracle", "oracle"), ("agent", ckpt)) if n in args.policies]:
         for batch in args.batches:
-            # the old path: fixed batches, every window start over the whole batch, the whole prompt each time
+            # the fixed-scan path: fixed batches, every window start over the whole batch, the whole prompt each time
             old_config = agent_variant(config, (), False) if spec == ckpt else config
             bundle = runner.build_policy(spec, old_config, batch)
             params = stopping_params(bundle, args.stop_scale) if spec == ckpt else bundle.params

@@ -39,8 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="shard a checkpoint's agent over this process's devices by mesh.* (data x fsdp x "
                              "tensor, as training: e.g. mesh.tensor=2 mesh.fsdp=1); default: one device")
     parser.add_argument("--no-refill", action="store_true",
-                        help="fixed batches, each scanned to the step limit (the old path; default: a finished row "
-                             "pulls the next episode at once)")
+                        help="fixed batches, each scanned to the step limit (default: a finished row pulls the next "
+                             "episode at once)")
     parser.add_argument("--overwrite", action="store_true",
                         help="--out holds another policy's (or config's, or episode file's) results: move them "
                              "aside to DIR.old-N and start afresh (default: refuse)")
