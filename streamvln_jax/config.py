@@ -14,7 +14,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from streamvln_jax.errors import UserError
+from streamvln_jax.errors import UserError, comma_list
 
 
 class ConfigError(UserError, ValueError):
@@ -259,7 +259,7 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
         return from_dict(typ, value, where)
     if origin is tuple:
         if isinstance(value, str):
-            value = [v for v in value.split(",") if v]
+            value = comma_list(value) or []
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, found {value!r}")
         args = typing.get_args(typ)

@@ -26,7 +26,7 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
-from streamvln_jax.errors import UserError, run_command
+from streamvln_jax.errors import UserError, comma_list, run_command
 from streamvln_jax.vlnce.actions import STOP
 from streamvln_jax.vlnce.camera import camera_to_world, pinhole
 from streamvln_jax.vlnce.episodes import DEFAULT_RXR_ROLES, filter_episodes, load_episodes
@@ -358,16 +358,12 @@ def build_parser(simulators: Sequence[str] = ()) -> argparse.ArgumentParser:
     return parser
 
 
-def _csv(value: Optional[str]) -> Optional[List[str]]:
-    return [v for v in value.split(",") if v] if value else None
-
-
 def _load_episodes(args) -> list:
     path = args.episodes.replace("{split}", args.split)
-    episodes = load_episodes(path, gt_path=args.gt, languages=_csv(args.languages), roles=_csv(args.roles))
+    episodes = load_episodes(path, gt_path=args.gt, languages=comma_list(args.languages), roles=comma_list(args.roles))
     if args.roles is None:  # RxR's guide annotations only, as VLN-CE's RxR loader by default
         episodes = [e for e in episodes if e.role is None or e.role in DEFAULT_RXR_ROLES]
-    episodes = filter_episodes(episodes, _csv(args.episode_ids), _csv(args.scene_names))
+    episodes = filter_episodes(episodes, comma_list(args.episode_ids), comma_list(args.scene_names))
     if not episodes:
         raise UserError(f"{path}: no episodes (after the --roles / --languages filters; RxR: the guide "
                         "role only unless --roles says otherwise)")

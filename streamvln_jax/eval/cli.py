@@ -66,12 +66,11 @@ def resolve_rank(rank, world_size) -> tuple[int, int]:
 def select_episodes(args) -> list:
     """The episodes `args` ask for: the file, then --episode-ids / --scene-names, then --limit; they must have
     goals (a test split cannot be scored)."""
+    from streamvln_jax.errors import comma_list
     from streamvln_jax.vlnce.episodes import filter_episodes, load_episodes, require_goals
 
-    def csv(value):
-        return [v for v in value.split(",") if v] if value else None
-
-    episodes = filter_episodes(load_episodes(args.episodes), csv(args.episode_ids), csv(args.scene_names))
+    episodes = filter_episodes(load_episodes(args.episodes), comma_list(args.episode_ids),
+                               comma_list(args.scene_names))
     if args.limit is not None:
         episodes = episodes[: args.limit]
     require_goals(episodes, "streamvln-jax eval")

@@ -5,6 +5,7 @@ schemas through `streamvln_jax.vlnce.episodes`."""
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import re
@@ -298,19 +299,15 @@ def attach_oracle_gt(params, scene, episodes: list, goal_radius: float = 0.25) -
     return scores
 
 
-_ORACLE_CACHE: dict = {}
-
-
+@functools.lru_cache(maxsize=None)
 def _batched_oracle(params, goal_radius: float):
+    """The jitted oracle rollout over a batch of episodes of one scene, one per (params, goal_radius)."""
     import jax
 
     from streamvln_jax.sim import oracle
 
-    key = (params, goal_radius)
-    if key not in _ORACLE_CACHE:
-        one = lambda s, e: oracle.rollout_oracle(params, s, e, "greedy", goal_radius)  # noqa: E731
-        _ORACLE_CACHE[key] = jax.jit(jax.vmap(one, in_axes=(None, 0)))
-    return _ORACLE_CACHE[key]
+    one = lambda s, e: oracle.rollout_oracle(params, s, e, "greedy", goal_radius)  # noqa: E731
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
 
 
 def make_dataset(out_dir: str, num_scenes: int = 10, episodes_per_scene: int = 10, seed: int = 0,

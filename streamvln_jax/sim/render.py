@@ -185,7 +185,7 @@ class _RenderScene(NamedTuple):
     res: jax.Array
 
 
-@functools.cache
+@functools.lru_cache(maxsize=None)
 def _frame_by_frame(params):
     @jax.custom_batching.custom_vmap
     def render_one(scene, position, yaw):
