@@ -1,82 +1,41 @@
 """PolicyClient against a small in-test websocket server that speaks the protocol (the real server is elsewhere)."""
 
 import importlib.util
-import threading
 import time
 
 import numpy as np
 import pytest
-from websockets.sync.server import serve
 
 from streamvln_jax.client import protocol
 from streamvln_jax.client.policy_client import PolicyClient, ServerError, ServerTimeout
 
+from policy_servers import ProtocolServer
 
-class FakeServer:
-    """Answers each request by the protocol; the 'policy' turns left when the frame is dark, else goes forward.
-    `silent` makes it drop step requests (to test the client's timeout)."""
+
+class FakeServer(ProtocolServer):
+    """Turns left when the frame is dark, else goes forward. `silent` makes it drop step requests (to test the
+    client's timeout), `drop` close the connection at a step."""
 
     def __init__(self):
-        self.sessions = {}
-        self.received = []
         self.silent = False
         self.drop = False
-        self._server = serve(self._handle, "127.0.0.1", 0, max_size=protocol.MAX_MESSAGE_BYTES, compression=None)
-        self.url = f"ws://127.0.0.1:{self._server.socket.getsockname()[1]}"
-        threading.Thread(target=self._server.serve_forever, daemon=True).start()
+        super().__init__()
 
-    def _handle(self, connection):
-        for data in connection:
-            request = None
-            try:
-                request = protocol.decode_message(data)
-                self.received.append(request)
-                if request["type"] == "step" and self.silent:
-                    continue
-                if request["type"] == "step" and self.drop:
-                    connection.close()
-                    return
-                reply = self._answer(request)
-            except protocol.ProtocolError as err:
-                reply = protocol.error_from_exception(err, request)
-            connection.send(protocol.encode_message(reply))
+    def withhold(self):
+        return "silent" if self.silent else "drop" if self.drop else None
 
-    def _answer(self, request):
-        kind, rid = request["type"], request.get("id")
-        if kind == "open":
-            session = f"s{len(self.sessions)}"
-            self.sessions[session] = {"size": request["image_size"], "steps": 0}
-            return {"type": "open_reply", "id": rid, "session": session, "image_size": request["image_size"]}
-        if kind == "info":
-            return {"type": "info_reply", "id": rid, "model": "fake", "sessions_in_use": len(self.sessions),
-                    "max_sessions": 4}
-        state = self.sessions.get(request["session"])
-        if state is None:
-            return protocol.error_message(protocol.UNKNOWN_SESSION, f"no session {request['session']!r}",
-                                          f"{kind}.session", kind, rid)
-        if kind == "step":
-            rgb = protocol.decode_image(request["rgb"], "step.rgb", state["size"])
-            if request.get("depth") is not None:
-                protocol.decode_depth(request["depth"], "step.depth", state["size"])
-            state["steps"] += 1
-            actions = [2] if rgb.mean() < 100 else [1, 1, 1, 1]
-            return {"type": "step_reply", "id": rid, "session": request["session"], "actions": actions,
-                    "step": state["steps"] - 1, "timings": {"queue_ms": 0.0, "model_ms": 1.0}}
-        if kind == "reset":
-            state["steps"] = 0
-            return {"type": "reset_reply", "id": rid, "session": request["session"], "episode": 1}
-        del self.sessions[request["session"]]
-        return {"type": "close_reply", "id": rid, "session": request["session"]}
-
-    def shutdown(self):
-        self._server.shutdown()
+    def actions(self, state, request):
+        rgb = protocol.decode_image(request["rgb"], "step.rgb", state["size"])
+        if request.get("depth") is not None:
+            protocol.decode_depth(request["depth"], "step.depth", state["size"])
+        return [2] if rgb.mean() < 100 else [1, 1, 1, 1]
 
 
 @pytest.fixture
 def server():
     fake = FakeServer()
     yield fake
-    fake.shutdown()
+    fake.close()
 
 
 def test_open_step_reset_close_info(server):

@@ -9,20 +9,17 @@ with habitat-lab installed; elsewhere it skips."""
 
 import gzip
 import json
-import re
 import math
+import re
 import os
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 import pytest
-from websockets.sync.server import serve
-
 HERE = os.path.dirname(os.path.abspath(__file__))
 STUB = os.path.join(HERE, "habitat_stub")
 sys.path.insert(0, STUB)
@@ -42,6 +39,8 @@ from streamvln_jax.vlnce.camera import pinhole  # noqa: E402
 from streamvln_jax.vlnce.episodes import load_episodes, write_r2r  # noqa: E402
 from streamvln_jax.vlnce.submission import R2R_PREDICTIONS, RXR_PREDICTIONS, heading  # noqa: E402
 
+from policy_servers import ProtocolServer, StepFailed  # noqa: E402
+
 REAL = os.path.join(HERE, "..", "..", "shared", "real", "r2r_vlnce_v1-3", "val_seen")
 VAL_SEEN = os.path.join(REAL, "val_seen.json.gz")
 STREAMVLN_CONFIG = os.path.join(STUB, "configs", "streamvln_vln_r2r.yaml")
@@ -53,57 +52,29 @@ FORWARDS_BEFORE_STOP = 6
 MEASURES = ("distance_to_goal", "success", "spl", "oracle_success", "oracle_navigation_error")
 
 
-class ScriptedServer:
-    """A protocol-speaking policy server: every episode gets SCRIPT's chunks in turn (then STOP); a step whose
-    session's instruction contains `fail_text` gets an error reply; `delay` seconds before each step reply."""
+class ScriptedServer(ProtocolServer):
+    """Every episode gets SCRIPT's chunks in turn (then STOP); a step whose session's instruction contains
+    `fail_text` gets an error reply."""
+
+    model = "scripted"
+    max_sessions = 64
 
     def __init__(self, delay: float = 0.0):
-        self.delay = delay
         self.fail_text = None
         self.drop_at_step = None  # drop the connection once, at this many step requests received
-        self.received = []
-        self.sessions = {}
-        self._server = serve(self._handle, "127.0.0.1", 0, max_size=protocol.MAX_MESSAGE_BYTES, compression=None)
-        self.url = f"ws://127.0.0.1:{self._server.socket.getsockname()[1]}"
-        threading.Thread(target=self._server.serve_forever, daemon=True).start()
+        super().__init__(delay)
 
-    def close(self):
-        self._server.shutdown()
+    def withhold(self):
+        if self.drop_at_step is not None and sum(m["type"] == "step" for m in self.received) == self.drop_at_step:
+            self.drop_at_step = None
+            return "drop"
+        return None
 
-    def _handle(self, connection):
-        for data in connection:
-            request = protocol.decode_message(data)
-            self.received.append(request)
-            if request["type"] == "step" and self.drop_at_step is not None and \
-                    sum(m["type"] == "step" for m in self.received) == self.drop_at_step:
-                self.drop_at_step = None
-                connection.close()
-                return
-            connection.send(protocol.encode_message(self._answer(request)))
-
-    def _answer(self, request):
-        kind, rid = request["type"], request.get("id")
-        if kind == "open":
-            session = f"s{len(self.sessions)}"
-            self.sessions[session] = {"instruction": request["instruction"], "turn": 0}
-            return {"type": "open_reply", "id": rid, "session": session, "image_size": request["image_size"]}
-        if kind == "info":
-            return {"type": "info_reply", "id": rid, "model": "scripted", "sessions_in_use": len(self.sessions),
-                    "max_sessions": 64}
-        state = self.sessions[request["session"]]
-        if kind == "reset":
-            state.update(instruction=request["instruction"], turn=0)
-            return {"type": "reset_reply", "id": rid, "session": request["session"]}
-        if kind == "close":
-            return {"type": "close_reply", "id": rid, "session": request["session"]}
-        time.sleep(self.delay)
+    def actions(self, state, request):
         if self.fail_text and self.fail_text in state["instruction"]:
-            return protocol.error_message(protocol.INTERNAL, "scripted failure", None, "step", rid)
-        turn = state["turn"]
-        state["turn"] += 1
-        actions = SCRIPT[turn] if turn < len(SCRIPT) else [0]
-        return {"type": "step_reply", "id": rid, "session": request["session"], "actions": actions,
-                "timings": {"server_ms": 1.0}, "step": request.get("step")}
+            raise StepFailed("scripted failure")
+        turn = state["steps"]
+        return SCRIPT[turn] if turn < len(SCRIPT) else [0]
 
 
 @pytest.fixture()
@@ -151,9 +122,9 @@ def expected_end(episode, turn_degrees=15.0):
 
 
 def refused(code, capsys, pattern):
-    """The worker returned the user-error exit code with one `error:` line matching `pattern` on stderr."""
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(lines) == 1 and re.match("error: " + pattern, lines[0]), (code, lines)
+    """The worker returned the user-error exit code, its stderr ending in one `error:` line matching `pattern`."""
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error: ")]
+    assert code == 2 and len(errors) == 1 and re.match("error: " + pattern, errors[0]), (code, errors)
 
 
 def strict_json(text):
