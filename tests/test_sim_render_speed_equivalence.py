@@ -14,6 +14,7 @@ import pytest
 
 from streamvln_jax.sim import core
 from streamvln_jax.sim import render as fast
+from streamvln_jax.sim.render import _column_rays, _range_cells, _surface  # shared with the reference
 from streamvln_jax.sim import scene as scene_lib
 from streamvln_jax.sim.geometry import forward_xz, right_xz
 from streamvln_jax.vlnce.camera import intrinsics_values
@@ -23,22 +24,6 @@ TOP, FACE_X, FACE_Z, CEILING, MISS = range(5)
 SHADE = jnp.array([1.0, 0.82, 0.66, 0.92, 0.0], jnp.float32)
 
 # ---- reference: the previous renderer (scatter merge of crossings, searchsorted per pixel, 5 textures per pixel)
-
-
-def _range_cells(params, res: float) -> int:
-    """Horizontal ray length in cells that covers max_depth at the widest column."""
-    fx, _, cx, _ = intrinsics_values(params.height, params.width, params.hfov, params.squash_from)
-    a_max = max(abs(0 - cx), abs(params.width - 1 - cx)) / fx
-    return math.ceil(params.max_depth * math.sqrt(1 + a_max**2) / res) + 2
-
-
-def _column_rays(params, yaw):
-    """Unit horizontal world directions [W, 2] and planar factors [W] (planar depth = distance * factor)."""
-    fx, _, cx, _ = intrinsics_values(params.height, params.width, params.hfov, params.squash_from)
-    a = (jnp.arange(params.width, dtype=jnp.float32) - cx) / fx
-    d = forward_xz(yaw)[None, :] + a[:, None] * right_xz(yaw)[None, :]
-    norm = jnp.sqrt(1.0 + a * a)
-    return d / norm[:, None], 1.0 / norm
 
 
 def _traverse(cell_xz, direction, n: int):
@@ -128,14 +113,7 @@ def render(params, scene, position, yaw):
     h_hit, t_hit, kind_hit = take(h), take(t_in), take(kind)
     ci_hit, cj_hit = take(ci), take(cj)
     mm = m[:, None]
-    top_t = (h_hit - cam_h) / jnp.where(mm < 0, mm, -1e-9)
-    on_top = (mm < 0) & (top_t > t_hit)
-    depth = jnp.where(on_top, top_t, t_hit)
-    face = jnp.where(on_top, TOP, kind_hit)
-    ceiling_t = jnp.where(mm > 0, (scene.ceiling - cam_h) / jnp.where(mm > 0, mm, 1.0), jnp.inf)
-    to_ceiling = ceiling_t < jnp.where(hit, depth, jnp.inf)
-    depth = jnp.where(to_ceiling, ceiling_t, jnp.where(hit, depth, jnp.inf))
-    face = jnp.where(to_ceiling, CEILING, jnp.where(hit, face, MISS))
+    depth, face = _surface(scene, h_hit, t_hit, kind_hit, hit, mm, cam_h)
 
     material = jnp.where(face == CEILING, scene_lib.CEILING_MATERIAL, _gather(scene.material, ci_hit, cj_hit, scene_lib.FIRST_WALL))
     rgb = _shade(params, scene, position, yaw, directions, planar, depth, face, material, mm, cam_h)

@@ -207,6 +207,19 @@ def _frame_by_frame(params):
     return render_one
 
 
+def _surface(scene, h_hit, t_hit, kind_hit, hit, mm, cam_h):
+    """(depth, face kind) of each pixel from its ray's first blocking cell: the cell's top where the ray meets it
+    above the wall face, the ceiling where that is nearer, MISS where nothing is hit."""
+    top_t = (h_hit - cam_h) / jnp.where(mm < 0, mm, -1e-9)
+    on_top = (mm < 0) & (top_t > t_hit)
+    depth = jnp.where(on_top, top_t, t_hit)
+    face = jnp.where(on_top, TOP, kind_hit)
+    ceiling_t = jnp.where(mm > 0, (scene.ceiling - cam_h) / jnp.where(mm > 0, mm, 1.0), jnp.inf)
+    to_ceiling = ceiling_t < jnp.where(hit, depth, jnp.inf)
+    depth = jnp.where(to_ceiling, ceiling_t, jnp.where(hit, depth, jnp.inf))
+    return depth, jnp.where(to_ceiling, CEILING, jnp.where(hit, face, MISS))
+
+
 def _render_frame(params, scene, position, yaw):
     n = _range_cells(params, scene_lib.RESOLUTION)
     res = scene.res
@@ -218,14 +231,7 @@ def _render_frame(params, scene, position, yaw):
     hit = before_all < 2 * n + 1
     h_hit, t_hit, kind_hit, ci_hit, cj_hit = _hit_cells(scene, rays, planar, before_all, before_x, n)
     mm = m[:, None]
-    top_t = (h_hit - cam_h) / jnp.where(mm < 0, mm, -1e-9)
-    on_top = (mm < 0) & (top_t > t_hit)
-    depth = jnp.where(on_top, top_t, t_hit)
-    face = jnp.where(on_top, TOP, kind_hit)
-    ceiling_t = jnp.where(mm > 0, (scene.ceiling - cam_h) / jnp.where(mm > 0, mm, 1.0), jnp.inf)
-    to_ceiling = ceiling_t < jnp.where(hit, depth, jnp.inf)
-    depth = jnp.where(to_ceiling, ceiling_t, jnp.where(hit, depth, jnp.inf))
-    face = jnp.where(to_ceiling, CEILING, jnp.where(hit, face, MISS))
+    depth, face = _surface(scene, h_hit, t_hit, kind_hit, hit, mm, cam_h)
 
     material = jnp.where(face == CEILING, scene_lib.CEILING_MATERIAL, _gather(scene.material, ci_hit, cj_hit, scene_lib.FIRST_WALL))
     rgb = _shade(params, position, directions, planar, depth, face, material, mm, cam_h)
