@@ -113,7 +113,7 @@ def test_unused_keys_are_listed(converted):
 def test_cli_convert_prints_unused_and_copies_tokenizer(sources, tmp_path, capsys):
     from streamvln_jax.text.tokenizer import load_tokenizer
 
-    assert cli_main(["convert", str(sources / "hf4_state_dict"), str(tmp_path / "out"), "--quiet"]) == 0
+    assert cli_main(["convert", str(sources / "hf4_state_dict"), str(tmp_path / "out"), "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "hf4_state_dict layout" in out and "model.image_newline" in out and "padded vocabulary" in out
     tok = load_tokenizer(tmp_path / "out")
@@ -194,7 +194,7 @@ def _assert_fails_cleanly(src: Path, dst: Path, pattern: str, capsys, existing: 
     assert sorted(p.name for p in dst.parent.iterdir()) == before  # no DST, no DST.tmp-*
     assert dst.exists() == existing
     # The CLI prints it as one line and exits 2.
-    assert cli_main(["convert", str(src), str(dst), "--quiet"]) == 2
+    assert cli_main(["convert", str(src), str(dst), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err and re.search(pattern, err)
     assert sorted(p.name for p in dst.parent.iterdir()) == before
@@ -332,7 +332,7 @@ def test_cli_make_tiny_then_parity_passes(tmp_path, capsys):
     src, dst = tmp_path / "t", tmp_path / "t-jax"
     assert cli_main(["make-tiny", str(src), "--layout", "hf5", "--shards", "2"]) == 0
     assert (src / "model.safetensors.index.json").is_file()
-    assert cli_main(["convert", str(src), str(dst), "--dtype", "float32", "--quiet"]) == 0
+    assert cli_main(["convert", str(src), str(dst), "--dtype", "float32", "--no-progress"]) == 0
     capsys.readouterr()
     assert cli_main(["parity", str(src), str(dst)]) == 0
     table = capsys.readouterr().out

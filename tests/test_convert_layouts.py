@@ -179,7 +179,7 @@ def test_make_tiny_writes_transformers_names_and_the_same_weights(layout, tmp_pa
     for lay in (layout, "llava"):
         assert cli_main(["make-tiny", str(tmp_path / lay), "--layout", lay, "--seed", "4"]) == 0
         assert cli_main(["convert", str(tmp_path / lay), str(tmp_path / f"{lay}-jax"), "--dtype", "float32",
-                         "--quiet"]) == 0
+                         "--no-progress"]) == 0
     assert f"({layout} layout)" in capsys.readouterr().out
     src = open_source(tmp_path / layout)
     model = LlavaOnevisionForConditionalGeneration.from_pretrained(tmp_path / layout, dtype=torch.float32)

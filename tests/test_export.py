@@ -87,7 +87,7 @@ def ckpt_bf16_tied(root, ckpt_f32):
 @pytest.fixture(scope="module")
 def onevision(root, ckpt_f32):
     dst = root / "onevision"
-    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "onevision", "--quiet"]) == 0
+    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "onevision", "--no-progress"]) == 0
     model, info = LlavaOnevisionForConditionalGeneration.from_pretrained(dst, dtype=torch.float32,
                                                                          output_loading_info=True)
     return dst, model.eval(), info
@@ -176,7 +176,7 @@ RELEASE_CONFIG = {"mm_hidden_size", "mm_vision_tower", "mm_projector_type", "mm_
 
 def test_streamvln_export_has_the_release_names_and_config_keys(root, ckpt_f32):
     dst = root / "streamvln"
-    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "streamvln", "--quiet"]) == 0
+    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "streamvln", "--no-progress"]) == 0
     cfg = M.load_model_config(ckpt_f32)
     v, c = cfg.vision, cfg.llm
     expected = set(RELEASE_OTHER) | {VISION_PREFIX + n for n in RELEASE_VISION}

@@ -112,7 +112,7 @@ def test_ranks_split_the_episodes_and_merge(agent, dataset, tmp_path):
     with BackgroundServer(PolicyServer(agent, "tiny")) as server:
         for rank in range(2):
             gridworld_worker.main(worker_args(dataset, out, "--server", server.url, "--rank", str(rank), "--world-size", "2",
-                                    "--max-episodes", "1"))
+                                    "--limit", "1"))
     assert sorted(os.listdir(out)) == ["provenance.json", "results.rank0.jsonl", "results.rank1.jsonl"]
     summary = worker.merge_results(out)
     assert sorted(os.listdir(out)) == ["provenance.json", "results.jsonl", "summary.json"]
@@ -190,8 +190,8 @@ def test_habitat_adapter_through_the_real_server_on_real_r2r_episodes(agent, mon
         # kill: the first test here with this server, test_worker_habitat with a SIGKILL).
         out = str(tmp_path / "results")
         assert worker.main(["--episodes", os.path.join(REAL_VAL_SEEN, "{split}.json.gz"), "--split", "val_seen",
-                            "--server", server.url, "--out", out, "--max-episodes", "1", "--max-steps", "24",
-                            "--reconnect", "0", "--quiet"]) == 0
+                            "--server", server.url, "--out", out, "--limit", "1", "--max-steps", "24",
+                            "--reconnect", "0", "--no-progress"]) == 0
         assert_same_records(worker.read_results(out), records[:1])
         long_text = " ".join(["walk past the red sofa and stop at the door."] * 60)  # ~600 words
         short = worker.HabitatAdapter(episodes[:1], path, "val_seen", None, None, "R2RVLN-v1", True, max_steps=4)
