@@ -1,4 +1,4 @@
-"""The train step: chunked, shifted, masked CE against a plain full-logits reference; a (2,2,2) mesh with gradient
+"""The train step: blockwise, shifted, masked CE against a plain full-logits reference; a (2,2,2) mesh with gradient
 accumulation equals the single-device step."""
 
 import jax
@@ -32,7 +32,7 @@ def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray, weights: dict 
     return total / count, count
 
 
-def test_chunked_loss_matches_full_logits_reference():
+def test_blocked_loss_matches_full_logits_reference():
     config = tiny_config()
     batch = next(SyntheticWindows(config, batch_size=2, num_windows=2, frames=2))
     params = host_init_params(config.model, 0, "float32")
@@ -43,14 +43,14 @@ def test_chunked_loss_matches_full_logits_reference():
         from streamvln_jax.model import logits_from_hidden
 
         full = logits_from_hidden(config.model, params, hidden)
-        chunked = step_lib.loss_sum(config.model, params, batch, chunk=8)
-        return full, chunked, step_lib.supervised_count(batch["labels"])
+        blocked = step_lib.loss_sum(config.model, params, batch, block=8)
+        return full, blocked, step_lib.supervised_count(batch["labels"])
 
-    full, chunked, count = jax.device_get(both(params, step_lib.select_batch(batch)))
+    full, blocked, count = jax.device_get(both(params, step_lib.select_batch(batch)))
     want, want_count = reference_loss(np.asarray(full), batch["labels"])
-    assert step_lib.chunk_size(batch["labels"].shape[1], 8) < batch["labels"].shape[1]  # several chunks ran
+    assert step_lib.block_size(batch["labels"].shape[1], 8) < batch["labels"].shape[1]  # several blocks ran
     assert int(count) == want_count
-    assert float(chunked) / float(count) == pytest.approx(want, rel=1e-5)  # float32 logsumexp vs float64
+    assert float(blocked) / float(count) == pytest.approx(want, rel=1e-5)  # float32 logsumexp vs float64
 
 
 def test_weighted_tokens_give_the_weighted_mean_and_the_step_reports_the_plain_count():
@@ -68,7 +68,7 @@ def test_weighted_tokens_give_the_weighted_mean_and_the_step_reports_the_plain_c
         from streamvln_jax.model import logits_from_hidden
 
         return (logits_from_hidden(config.model, params, hidden),
-                step_lib.loss_sum(config.model, params, batch, chunk=8, weighted_tokens=weighted),
+                step_lib.loss_sum(config.model, params, batch, block=8, weighted_tokens=weighted),
                 step_lib.supervised_count(batch["labels"], weighted))
 
     full, total, count = jax.device_get(both(params, step_lib.select_batch(batch)))

@@ -80,10 +80,10 @@ def _choices(forward, params, samples: Sequence[dict], tokenizer, config, batch_
     lookup[action_ids] = np.arange(4)
     pad = special_ids(tokenizer).pad
     for i in range(0, len(samples), batch_size):
-        chunk = list(samples[i: i + batch_size])
-        real = len(chunk)
-        chunk += [chunk[-1]] * (batch_size - real)  # one batch shape; the repeats are dropped below
-        batch = collate(chunk, config.data.length_buckets, config.data.max_frames_per_sample,
+        group = list(samples[i: i + batch_size])
+        real = len(group)
+        group += [group[-1]] * (batch_size - real)  # one batch shape; the repeats are dropped below
+        batch = collate(group, config.data.length_buckets, config.data.max_frames_per_sample,
                         config.model.vision.image_size, pad)
         ce, targets, choice = map(np.asarray, forward(params, {k: jnp.asarray(v) for k, v in select_batch(batch).items()},
                                                       jnp.asarray(action_ids)))

@@ -1,5 +1,5 @@
 """The train step: the inference model functions (encode_frames, splice_visual, decoder_hidden,
-logits_from_hidden), a chunked float32 cross-entropy, gradient accumulation, AdamW; jitted with explicit
+logits_from_hidden), a blockwise float32 cross-entropy, gradient accumulation, AdamW; jitted with explicit
 shardings and a donated state.
 
 Loss normalisation: the summed token cross-entropy over the supervised tokens of the GLOBAL batch (all
@@ -29,10 +29,10 @@ from streamvln_jax.text.dialogue import IGNORE_INDEX
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
 
-# Sequence positions per float32 logits chunk (B * 128 * 152064 * 4 bytes at 7B). Supervised positions come
+# Sequence positions per float32 logits block (B * 128 * 152064 * 4 bytes at 7B). Supervised positions come
 # first, so it is also the granularity of the skipping: the collected windows supervise 72 tokens on average
 # (tools/bench_train.py --padding).
-LOGITS_CHUNK = 128
+LOGITS_BLOCK = 128
 
 # The batch contract of the data pipeline: key -> ndim (fixed shapes per bucket).
 BATCH_KEYS = {"input_ids": 2, "labels": 2, "attention_mask": 2, "positions": 2, "visual_index": 2, "frames": 5,
@@ -90,53 +90,53 @@ def shift_labels(labels: jax.Array) -> jax.Array:
     return jnp.concatenate([labels[:, 1:], pad], axis=1)
 
 
-def chunk_size(length: int, limit: int = LOGITS_CHUNK) -> int:
+def block_size(length: int, limit: int = LOGITS_BLOCK) -> int:
     """The largest divisor of the sequence length that is at most `limit`."""
     return max(c for c in range(1, min(length, limit) + 1) if length % c == 0)
 
 
 def cross_entropy_rows(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
-                       chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()) -> jax.Array:
+                       block: int = LOGITS_BLOCK, weighted_tokens: tuple = ()) -> jax.Array:
     """Summed float32 token CE over targets != IGNORE_INDEX (each weighted by `token_weights`), logits built one
-    sequence chunk at a time and recomputed in the backward pass, so the [B, T, vocab] logits never exist at
+    sequence block at a time and recomputed in the backward pass, so the [B, T, vocab] logits never exist at
     once. float32 [B], one sum per row.
 
     Each row's supervised positions are first moved to its front (a stable sort; the sum does not depend on the
-    order). The first chunk always runs; the others (a plain scan) only when some row supervises more than one
-    chunk's worth of tokens (one lax.cond): a window supervises its few reply tokens, so the lm_head usually
-    runs on one chunk instead of the whole window. One cond around the rest, not one per chunk: with a cond per chunk
+    order). The first block always runs; the others (a plain scan) only when some row supervises more than one
+    block's worth of tokens (one lax.cond): a window supervises its few reply tokens, so the lm_head usually
+    runs on one block instead of the whole window. One cond around the rest, not one per block: with a cond per block
     and one per frame slot, XLA:CPU's step at Qwen2-0.5B widths held 12.7 GiB of temporaries instead of 4.8 (a
     cond inside a loop keeps what it closes over, the weights, once per iteration for the backward pass)."""
     b, t, d = hidden.shape
-    c = chunk_size(t, chunk)
+    c = block_size(t, block)
     order = jnp.argsort(targets == IGNORE_INDEX, axis=1, stable=True)  # supervised (False) first
     hidden = jnp.take_along_axis(hidden, order[..., None], axis=1)
     targets = jnp.take_along_axis(targets, order, axis=1)
 
     @jax.checkpoint
-    def chunk_loss(h, tgt):
+    def block_loss(h, tgt):
         logits = logits_from_hidden(cfg, params, h)  # float32
         picked = jnp.take_along_axis(logits, jnp.maximum(tgt, 0)[..., None], axis=-1)[..., 0]
         per_token = jax.nn.logsumexp(logits, axis=-1) - picked
         return jnp.sum(token_weights(tgt, weighted_tokens) * per_token, axis=-1)
 
-    def chunks_loss(h, tgt):
+    def blocks_loss(h, tgt):
         n = h.shape[1] // c
         xs = (h.reshape(b, n, c, d).swapaxes(0, 1), tgt.reshape(b, n, c).swapaxes(0, 1))
-        total, _ = jax.lax.scan(lambda acc, x: (acc + chunk_loss(*x), None), jnp.zeros((b,), jnp.float32), xs)
+        total, _ = jax.lax.scan(lambda acc, x: (acc + block_loss(*x), None), jnp.zeros((b,), jnp.float32), xs)
         return total
 
-    first = chunk_loss(hidden[:, :c], targets[:, :c])
+    first = block_loss(hidden[:, :c], targets[:, :c])
     if c == t:
         return first
-    rest = jax.lax.cond(jnp.any(targets[:, c:] != IGNORE_INDEX), chunks_loss,
+    rest = jax.lax.cond(jnp.any(targets[:, c:] != IGNORE_INDEX), blocks_loss,
                         lambda h, tgt: jnp.zeros((b,), jnp.float32), hidden[:, c:], targets[:, c:])
     return first + rest
 
 
 def cross_entropy_sum(cfg: ModelConfig, params: dict, hidden: jax.Array, targets: jax.Array,
-                      chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = ()) -> jax.Array:
-    return jnp.sum(cross_entropy_rows(cfg, params, hidden, targets, chunk, weighted_tokens))
+                      block: int = LOGITS_BLOCK, weighted_tokens: tuple = ()) -> jax.Array:
+    return jnp.sum(cross_entropy_rows(cfg, params, hidden, targets, block, weighted_tokens))
 
 
 def token_weights(targets: jax.Array, weighted_tokens: tuple = ()) -> jax.Array:
@@ -148,16 +148,16 @@ def token_weights(targets: jax.Array, weighted_tokens: tuple = ()) -> jax.Array:
     return weights
 
 
-def loss_rows(cfg: ModelConfig, params: dict, batch: dict, chunk: int = LOGITS_CHUNK,
+def loss_rows(cfg: ModelConfig, params: dict, batch: dict, block: int = LOGITS_BLOCK,
               constrain=_no_constraint, weighted_tokens: tuple = ()) -> jax.Array:
     """The summed CE of every row, float32 [B]."""
     hidden = forward_hidden(cfg, params, batch, constrain)
-    return cross_entropy_rows(cfg, params, hidden, shift_labels(batch["labels"]), chunk, weighted_tokens)
+    return cross_entropy_rows(cfg, params, hidden, shift_labels(batch["labels"]), block, weighted_tokens)
 
 
-def loss_sum(cfg: ModelConfig, params: dict, batch: dict, chunk: int = LOGITS_CHUNK,
+def loss_sum(cfg: ModelConfig, params: dict, batch: dict, block: int = LOGITS_BLOCK,
              constrain=_no_constraint, weighted_tokens: tuple = ()) -> jax.Array:
-    return jnp.sum(loss_rows(cfg, params, batch, chunk, constrain, weighted_tokens))
+    return jnp.sum(loss_rows(cfg, params, batch, block, constrain, weighted_tokens))
 
 
 def source_metrics(batch: dict, row_loss: jax.Array, weighted_tokens: tuple, num_sources: int) -> dict:
@@ -198,7 +198,7 @@ def split_micro_batches(batch: dict, accum: int, mesh: Mesh | None) -> dict:
 
 
 def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: optax.GradientTransformation,
-               total_steps: int, mesh: Mesh | None = None, chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = (),
+               total_steps: int, mesh: Mesh | None = None, block: int = LOGITS_BLOCK, weighted_tokens: tuple = (),
                num_sources: int = 1):
     """One update. weighted_tokens: (token id, loss weight) pairs (train.stop_loss_weight); the loss is the
     weighted mean over the global batch's supervised tokens. num_sources > 1: the batch has "source" [B] and the
@@ -211,7 +211,7 @@ def train_step(state: TrainState, batch: dict, *, config: Config, optimizer: opt
 
     def micro_loss(train_params, micro):
         params = {**cast_tree(train_params, cfg.dtype), **frozen}  # bf16 compute, float32 grads
-        rows = loss_rows(cfg, params, micro, chunk, constrain, weighted_tokens)
+        rows = loss_rows(cfg, params, micro, block, constrain, weighted_tokens)
         return jnp.sum(rows) / count, rows
 
     grad_fn = jax.value_and_grad(micro_loss, has_aux=True)
@@ -300,13 +300,13 @@ def check_batch_size(config: Config, mesh: Mesh) -> None:
 
 
 def make_train_step(config: Config, mesh: Mesh, optimizer: optax.GradientTransformation, total_steps: int,
-                    shardings: TrainState | None = None, chunk: int = LOGITS_CHUNK, weighted_tokens: tuple = (),
+                    shardings: TrainState | None = None, block: int = LOGITS_BLOCK, weighted_tokens: tuple = (),
                     num_sources: int = 1):
     """jit(train_step) with explicit in/out shardings; the state argument is donated."""
     check_batch_size(config, mesh)
     shardings = shardings or state_shardings(config, mesh, optimizer)
     fn = functools.partial(train_step, config=config, optimizer=optimizer, total_steps=total_steps, mesh=mesh,
-                           chunk=chunk, weighted_tokens=tuple(weighted_tokens), num_sources=num_sources)
+                           block=block, weighted_tokens=tuple(weighted_tokens), num_sources=num_sources)
     return jax.jit(fn, in_shardings=(shardings, batch_shardings(mesh, num_sources)),
                    out_shardings=(shardings, shd.replicated(mesh)), donate_argnums=0)
 
