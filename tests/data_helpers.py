@@ -33,7 +33,7 @@ def tiny_tokenizer():
     return build_tiny_tokenizer(INSTRUCTIONS, vocab_size=600)
 
 
-def tiny_config(*overrides: str):
+def small_frame_config(*overrides: str):
     """The one tiny config (streamvln_jax.testing) with the short windows and small frames above."""
     return testing.tiny_config(*TINY_OVERRIDES, *overrides)
 
@@ -44,7 +44,8 @@ def solid_frames(num: int, height: int = 24, width: int = 32, seed: int = 0) -> 
     return [np.broadcast_to(c.astype(np.uint8), (height, width, 3)).copy() for c in colours]
 
 
-def write_dataset(root, episode_lengths, seed: int = 0, instructions_per_episode: int = 1, scene: str = "scene"):
+def write_flat_colour_dataset(root, episode_lengths, seed: int = 0, instructions_per_episode: int = 1,
+                              scene: str = "scene"):
     """A folder in the release format: one episode per raw length, random actions in 1..3, flat-colour JPEGs."""
     rng = np.random.default_rng(seed)
     records = []

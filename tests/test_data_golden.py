@@ -16,7 +16,7 @@ Visual slots: <memory> -> rows 0..15 (4 frames x 4 tokens); 1st <image> -> frame
 
 import numpy as np
 from PIL import Image
-from data_helpers import solid_frames, tiny_config, tiny_tokenizer
+from data_helpers import solid_frames, small_frame_config, tiny_tokenizer
 
 from streamvln_jax.data import pipeline, trajectories, windows
 from streamvln_jax.data.image import preprocess_rgb
@@ -66,7 +66,7 @@ def _write_episode(root):
 
 
 def _builder(root, unmask=True):
-    cfg = tiny_config(f"data.unmask_special_in_user={unmask}")
+    cfg = small_frame_config(f"data.unmask_special_in_user={unmask}")
     data = trajectories.load_trajectories([str(root)])
     return pipeline.WindowBuilder(
         data.episodes, tiny_tokenizer(), pipeline.geometry_from_config(cfg), max_tokens=512, unmask_special_in_user=unmask

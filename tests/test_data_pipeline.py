@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 import pytest
-from data_helpers import tiny_config, tiny_tokenizer, write_dataset
+from data_helpers import small_frame_config, tiny_tokenizer, write_flat_colour_dataset
 
 from streamvln_jax.data import pipeline, windows
 from streamvln_jax.errors import UserError
@@ -16,7 +16,7 @@ LENGTHS = [5, 9, 17, 4, 3, 12, 20, 8]  # 3 raw actions: no window (counted); 8 =
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("traj")
-    write_dataset(root, LENGTHS, instructions_per_episode=2)
+    write_flat_colour_dataset(root, LENGTHS, instructions_per_episode=2)
     return str(root)
 
 
@@ -25,7 +25,7 @@ def _all_specs():
 
 
 def _pipe(dataset, batch_size=2, seed=1, shard=(0, 1), *overrides):
-    cfg = tiny_config(*overrides)
+    cfg = small_frame_config(*overrides)
     return pipeline.make_train_pipeline(cfg, tiny_tokenizer(), [dataset], batch_size, seed, shard[0], shard[1])
 
 
@@ -122,12 +122,13 @@ def test_augmentation_is_deterministic_in_the_pipeline(dataset):
 
 
 def test_undecodable_frame_skips_its_windows_and_counts_them(tmp_path, caplog):
-    records = write_dataset(tmp_path, [9, 9, 9])
+    records = write_flat_colour_dataset(tmp_path, [9, 9, 9])
     path = os.path.join(tmp_path, records[1]["video"], "rgb", "001.jpg")
     data = open(path, "rb").read()
     with open(path, "wb") as f:  # truncated: found when decoding (the index-time header check is off here)
         f.write(data[: len(data) // 2])
-    pipe = pipeline.make_train_pipeline(tiny_config(), tiny_tokenizer(), [str(tmp_path)], 1, 1, 0, 1, verify_frames=False)
+    pipe = pipeline.make_train_pipeline(small_frame_config(), tiny_tokenizer(), [str(tmp_path)], 1, 1, 0, 1,
+                                        verify_frames=False)
     assert pipe.num_windows == 6
     with caplog.at_level("WARNING", logger="streamvln_jax.data.pipeline"):
         seen = [tuple(b["sample_ids"][0]) for b in _take(iter(pipe.dataset), 4)]

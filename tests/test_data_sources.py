@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 from cotrain_helpers import QA_FRAMES, VIDEO_FRAMES, mixture_overrides
-from data_helpers import tiny_config, tiny_tokenizer, write_dataset
+from data_helpers import small_frame_config, tiny_tokenizer, write_flat_colour_dataset
 
 from streamvln_jax.config import AnnotationConfig, SourceConfig
 from streamvln_jax.data import pipeline, selection, sources, video, windows
@@ -24,7 +24,7 @@ TPF = 4  # visual tokens per frame of data_helpers' 56 px tiny config
 def files(tmp_path_factory):
     root = str(tmp_path_factory.mktemp("cotrain"))
     nav = os.path.join(root, "nav")
-    write_dataset(nav, [9, 17, 12, 20, 8, 5], instructions_per_episode=2)
+    write_flat_colour_dataset(nav, [9, 17, 12, 20, 8, 5], instructions_per_episode=2)
     return root, nav, mixture_overrides(root, nav)
 
 
@@ -37,7 +37,7 @@ def _source(files, kind, **fields):
     path, media = os.path.join(root, path), os.path.join(root, media)
     cfg = SourceConfig(name=kind, kind=kind, media=media, num_frames=QA_FRAMES,
                        annotations=(AnnotationConfig(path=path, **fields),))
-    return pipeline.conversation_source(tiny_config(), tiny_tokenizer(), cfg, seed=0)
+    return pipeline.conversation_source(small_frame_config(), tiny_tokenizer(), cfg, seed=0)
 
 
 def _mean_grey(frames):
@@ -132,7 +132,7 @@ def test_selection_specs_are_deterministic_numeric_and_the_same_for_every_seed_h
 def test_bad_data_is_counted_per_source_named_once_and_an_empty_source_is_an_error(files, caplog):
     root, nav, overrides = files
     with caplog.at_level(logging.WARNING):
-        pipe = pipeline.make_train_pipeline(tiny_config(*overrides), tiny_tokenizer(), [], 4, 0, 0, 1)
+        pipe = pipeline.make_train_pipeline(small_frame_config(*overrides), tiny_tokenizer(), [], 4, 0, 0, 1)
     assert pipe.read_skipped["video_qa"] == {"missing video": 1, "placeholder count": 1}
     assert pipe.read_skipped["mmc4"] == {"no images": 1} and pipe.read_skipped["scanqa"] == {"missing frames": 1}
     assert sum("missing video" in r.message for r in caplog.records) == 1
@@ -151,7 +151,7 @@ def test_bad_data_is_counted_per_source_named_once_and_an_empty_source_is_an_err
         json.dump([{"id": 1, "video": "x.mp4", "data_source": "d", "conversations": []}], f)
     only_bad = [f"mixture.sources=[{{name: qa, kind: llava_video, media: {root}, annotations: [{{path: {empty}}}]}}]"]
     with pytest.raises(UserError, match="'qa'.*no usable items.*malformed record"):
-        pipeline.make_train_pipeline(tiny_config(*only_bad), tiny_tokenizer(), [], 1, 0, 0, 1)
+        pipeline.make_train_pipeline(small_frame_config(*only_bad), tiny_tokenizer(), [], 1, 0, 0, 1)
 
 
 def _sources_of(pipe, batches):
@@ -160,7 +160,7 @@ def _sources_of(pipe, batches):
 
 def test_the_proportional_mixture_follows_the_sizes(files):
     _, _, overrides = files
-    pipe = pipeline.make_train_pipeline(tiny_config(*overrides), tiny_tokenizer(), [], 4, 0, 0, 1)
+    pipe = pipeline.make_train_pipeline(small_frame_config(*overrides), tiny_tokenizer(), [], 4, 0, 0, 1)
     it = iter(pipe.dataset)
     drawn = _sources_of(pipe, [next(it) for _ in range(2 * pipe.batches_per_epoch)])
     total = sum(drawn.values())
@@ -170,7 +170,7 @@ def test_the_proportional_mixture_follows_the_sizes(files):
 
 def test_task_grouped_steps_are_single_source_and_resume_exactly(files):
     _, _, overrides = files
-    config = tiny_config(*overrides, "mixture.order=task_grouped")
+    config = small_frame_config(*overrides, "mixture.order=task_grouped")
     pipe = pipeline.make_train_pipeline(config, tiny_tokenizer(), [], 2, 0, 0, 1)
     it = iter(pipe.dataset)
     batches = [next(it) for _ in range(pipe.batches_per_epoch)]

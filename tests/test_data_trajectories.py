@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 import pytest
-from data_helpers import solid_frames, write_dataset
+from data_helpers import solid_frames, write_flat_colour_dataset
 
 from streamvln_jax.data import trajectories as tr
 from streamvln_jax.errors import UserError
@@ -14,7 +14,7 @@ from streamvln_jax.errors import UserError
 
 def _bad_dataset(root):
     """Episode 0 is good; each other episode has one defect."""
-    records = write_dataset(root, [6, 6, 6, 6, 6, 6, 6])
+    records = write_flat_colour_dataset(root, [6, 6, 6, 6, 6, 6, 6])
     rgb = lambda e: os.path.join(root, records[e]["video"], "rgb")  # noqa: E731
     os.remove(os.path.join(rgb(1), "004.jpg"))  # a missing frame -> frames != actions
     with open(os.path.join(rgb(2), "002.jpg"), "wb") as f:  # an unreadable frame
@@ -44,8 +44,8 @@ def test_bad_episodes_are_skipped_counted_and_named_once(tmp_path, caplog):
 
 
 def test_several_folders_are_mixed(tmp_path):
-    write_dataset(tmp_path / "R2R", [5, 9])
-    write_dataset(tmp_path / "RxR", [7], scene="other")
+    write_flat_colour_dataset(tmp_path / "R2R", [5, 9])
+    write_flat_colour_dataset(tmp_path / "RxR", [7], scene="other")
     data = tr.load_trajectories([str(tmp_path / "R2R"), str(tmp_path / "RxR")])
     assert [(os.path.basename(e.folder), len(e.actions)) for e in data.episodes] == [("R2R", 5), ("R2R", 9), ("RxR", 7)]
 
@@ -73,7 +73,7 @@ def test_unusable_folders_are_refused_with_the_path(tmp_path):
 
 
 def test_a_folder_of_only_bad_episodes_is_refused(tmp_path):
-    records = write_dataset(tmp_path, [5])
+    records = write_flat_colour_dataset(tmp_path, [5])
     records[0]["actions"][1] = 9
     tr.write_annotations(str(tmp_path), records)
     with pytest.raises(UserError, match="no usable episodes.*bad action"):

@@ -228,7 +228,7 @@ def test_transformers_greedy_actions_equal_our_agent_on_an_episode(onevision, ck
     frames; a turn every actions_per_turn steps, one window, train prompt style); the transformers model, given
     the same dialogue (its own embeddings, its own visual tokens of the same frames), picks the same greedy action
     at every decision. tools/check_export_actions.py runs the same check on a trained model."""
-    from train_helpers import write_dataset
+    from train_helpers import write_action_coded_dataset
 
     from streamvln_jax.agent import StreamingAgent
     from streamvln_jax.convert.reference import agent_turns, transformers_turn_actions
@@ -239,7 +239,7 @@ def test_transformers_greedy_actions_equal_our_agent_on_an_episode(onevision, ck
     cfg, params = M.load_pretrained(ckpt_f32)
     tokenizer = load_tokenizer(ckpt_f32)
     steps = TURNS * CFG.agent.actions_per_turn
-    episode = load_trajectories([write_dataset(tmp_path, episodes=1, length=steps)]).episodes[0]
+    episode = load_trajectories([write_action_coded_dataset(tmp_path, episodes=1, length=steps)]).episodes[0]
     frames = [load_frame(p) for p in episode.frame_paths[::CFG.agent.actions_per_turn]]  # a turn every 4 steps
     turns, ours = agent_turns(StreamingAgent(CFG, params, tokenizer, batch_size=1), episode.instructions[0], frames)
     assert len(ours) == steps and all(a > 0 for a in ours)  # a never-stop head: every turn has 4 actions

@@ -15,7 +15,7 @@ from streamvln_jax.model import load_pretrained
 from streamvln_jax.text.tokenizer import load_tokenizer
 from streamvln_jax.train import probes
 from streamvln_jax.train.trainer import RunOptions, run_training
-from train_helpers import tiny_config, write_dataset, write_tokenizer
+from train_helpers import small_window_config, write_action_coded_dataset, write_tokenizer
 
 STEPS = 60
 
@@ -23,9 +23,9 @@ STEPS = 60
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory):
     root = tmp_path_factory.mktemp("learning")
-    data = write_dataset(root / "data", episodes=8, length=8)  # one 2-turn window each
+    data = write_action_coded_dataset(root / "data", episodes=8, length=8)  # one 2-turn window each
     tokenizer = load_tokenizer(write_tokenizer(root / "tokenizer"))
-    config = tiny_config(*testing.ONE_LAYER, "train.batch_size=8", f"train.steps={STEPS}",
+    config = small_window_config(*testing.ONE_LAYER, "train.batch_size=8", f"train.steps={STEPS}",
                          f"train.checkpoint_every={STEPS}", "train.warmup_ratio=0.1")
     pipeline = make_train_pipeline(config, tokenizer, [data], batch_size=8)
     run_training(config, lambda: iter(pipeline.dataset), root / "run",

@@ -16,7 +16,7 @@ from streamvln_jax import sharding as shd
 from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.synthetic import SyntheticWindows
 from streamvln_jax.train.trainer import _restore_or_init
-from train_helpers import tiny_config
+from train_helpers import small_window_config
 
 
 def _init_from(tmp_path, config, saved_cfg):
@@ -37,7 +37,7 @@ def _init_from(tmp_path, config, saved_cfg):
 
 
 def test_init_checkpoint_gives_params_and_fresh_optimizer(tmp_path):
-    config = tiny_config("mesh.fsdp=2")
+    config = small_window_config("mesh.fsdp=2")
     saved, state, resumed = _init_from(tmp_path, config, config)
     assert resumed is None and int(state.step) == 0
     for a, b in zip(jax.tree.leaves(saved), jax.tree.leaves(state.params)):
@@ -49,7 +49,7 @@ def test_init_checkpoint_gives_params_and_fresh_optimizer(tmp_path):
 
 
 def test_init_checkpoint_of_another_shape_is_refused(tmp_path):
-    config = tiny_config("mesh.fsdp=2")
-    other = tiny_config("model.llm.num_layers=1")
+    config = small_window_config("mesh.fsdp=2")
+    other = small_window_config("model.llm.num_layers=1")
     with pytest.raises(UserError, match="init_checkpoint"):
         _init_from(tmp_path, config, other)

@@ -18,7 +18,7 @@ from streamvln_jax.testing import ONE_LAYER
 from streamvln_jax.text.tokenizer import load_tokenizer
 from streamvln_jax.train.monitor import read_metrics
 from streamvln_jax.train.trainer import RunOptions, run_training
-from train_helpers import ROOT, SMALL_WINDOWS, TINY, tiny_config, write_dataset, write_tokenizer
+from train_helpers import ROOT, SMALL_WINDOWS, TINY, small_window_config, write_action_coded_dataset, write_tokenizer
 
 STEPS = 24
 # One layer each: the run and the CLI's resume compile the same step in two processes (the worker's 8 fake devices
@@ -31,9 +31,9 @@ OVERRIDES = [*ONE_LAYER, "train.batch_size=4", f"train.steps={STEPS}",
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     root = tmp_path_factory.mktemp("train_resume")
-    data = write_dataset(root / "data", episodes=4, length=12)
+    data = write_action_coded_dataset(root / "data", episodes=4, length=12)
     tok_dir = write_tokenizer(root / "tokenizer")
-    config = tiny_config(*OVERRIDES, f"data.folders={data}")  # as the CLI's --data sets it
+    config = small_window_config(*OVERRIDES, f"data.folders={data}")  # as the CLI's --data sets it
     tokenizer = load_tokenizer(tok_dir)
     pipeline = make_train_pipeline(config, tokenizer, [data], batch_size=4, seed=config.data.seed)
     options = RunOptions(total_steps=STEPS, record_batches=True, progress=False, num_devices=1)
@@ -52,7 +52,7 @@ def test_loss_falls_and_outputs_load(uninterrupted):
     assert all(r["tokens_per_s"] > 0 and r["grad_norm"] > 0 for r in records)
     assert (out / "loss.png").stat().st_size > 0 and any((out / "tb").iterdir())
     model_cfg, params = load_pretrained(out)  # what eval loads
-    assert model_cfg == tiny_config(*OVERRIDES).model
+    assert model_cfg == small_window_config(*OVERRIDES).model
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(params))
     # host arrays, not the training mesh's: eval's programs then serve trained and untrained checkpoints alike
     assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(params))
@@ -96,7 +96,7 @@ def test_a_resume_with_a_changed_config_is_refused_unless_the_change_is_allowed(
     root, data, tok_dir, _ = uninterrupted
     run_c = tmp_path / "run_c"
     shutil.copytree(root / "run_a" / "checkpoints", run_c / "checkpoints")
-    other_data = write_dataset(tmp_path / "other_data", episodes=2, length=12, seed=1)
+    other_data = write_action_coded_dataset(tmp_path / "other_data", episodes=2, length=12, seed=1)
     base = ["train", "--config", TINY, "--tokenizer", tok_dir, "--out", str(run_c), "--no-progress", *SMALL_WINDOWS,
             *OVERRIDES, "train.log_every=1", "mesh.fsdp=4", "mesh.tensor=2"]  # logging, mesh: the run is the same
     assert cli.main([*base, "--data", other_data, "train.steps=30", "train.learning_rate=1e-2"]) == 2

@@ -11,7 +11,7 @@ from streamvln_jax import sharding as shd
 from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.synthetic import SyntheticWindows
 from streamvln_jax.testing import ONE_LAYER
-from train_helpers import tiny_config
+from train_helpers import small_window_config
 
 
 def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray, weights: dict | None = None) -> tuple[float, float]:
@@ -33,7 +33,7 @@ def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray, weights: dict 
 
 
 def test_blocked_loss_matches_full_logits_reference():
-    config = tiny_config()
+    config = small_window_config()
     batch = next(SyntheticWindows(config, batch_size=2, num_windows=2, frames=2))
     params = host_init_params(config.model, 0, "float32")
 
@@ -55,7 +55,7 @@ def test_blocked_loss_matches_full_logits_reference():
 
 def test_weighted_tokens_give_the_weighted_mean_and_the_step_reports_the_plain_count():
     """train.stop_loss_weight's mechanism: one token id's CE counts w times in the sum and in the denominator."""
-    config = tiny_config("train.batch_size=2", *ONE_LAYER)
+    config = small_window_config("train.batch_size=2", *ONE_LAYER)
     batch = next(SyntheticWindows(config, batch_size=2, num_windows=2, frames=2))
     params = host_init_params(config.model, 0, "float32")
     targets = batch["labels"][:, 1:]
@@ -98,8 +98,8 @@ def _one_step(config, devices, batch):
 
 def test_mesh_222_with_accumulation_equals_single_device_step():
     common = ["train.batch_size=8", "train.warmup_ratio=0", "train.eps=1e-3", *ONE_LAYER]
-    single = tiny_config(*common, "mesh.data=1", "mesh.fsdp=1", "mesh.tensor=1")
-    sharded = tiny_config(*common, "mesh.data=2", "mesh.fsdp=2", "mesh.tensor=2", "train.grad_accum=2")
+    single = small_window_config(*common, "mesh.data=1", "mesh.fsdp=1", "mesh.tensor=1")
+    sharded = small_window_config(*common, "mesh.data=2", "mesh.fsdp=2", "mesh.tensor=2", "train.grad_accum=2")
     batch = next(SyntheticWindows(single, batch_size=8, num_windows=8, frames=2))
     p1, m1 = _one_step(single, jax.devices()[:1], batch)
     p8, m8 = _one_step(sharded, jax.devices()[:8], batch)
@@ -121,8 +121,8 @@ def test_stop_loss_weight_names_the_key_when_it_cannot_apply():
     from streamvln_jax.errors import UserError
     from streamvln_jax.train.trainer import weighted_tokens
 
-    assert weighted_tokens(tiny_config(), None) == ()  # the default weight needs nothing
+    assert weighted_tokens(small_window_config(), None) == ()  # the default weight needs nothing
     with pytest.raises(UserError, match="train.stop_loss_weight needs the tokenizer"):
-        weighted_tokens(tiny_config("train.stop_loss_weight=3"), None)
+        weighted_tokens(small_window_config("train.stop_loss_weight=3"), None)
     with pytest.raises(UserError, match="train.stop_loss_weight must be > 0"):
-        weighted_tokens(tiny_config("train.stop_loss_weight=0"), None)
+        weighted_tokens(small_window_config("train.stop_loss_weight=0"), None)

@@ -18,7 +18,7 @@ from streamvln_jax.model import load_pretrained
 from streamvln_jax.testing import ONE_LAYER
 from streamvln_jax.text.tokenizer import load_tokenizer
 from streamvln_jax.train import optimizer as opt_lib, step as step_lib, torch_step
-from train_helpers import tiny_config, write_dataset, write_tokenizer
+from train_helpers import small_window_config, write_action_coded_dataset, write_tokenizer
 
 LR = 1e-3  # Adam's first step moves every weight with a clear gradient by about the learning rate
 
@@ -26,11 +26,12 @@ LR = 1e-3  # Adam's first step moves every weight with a clear gradient by about
 @pytest.fixture(scope="module")
 def case(tmp_path_factory):
     root = tmp_path_factory.mktemp("vs_torch")
-    config = tiny_config(*ONE_LAYER, "train.batch_size=2", "train.warmup_ratio=0", "mesh.fsdp=1",
+    config = small_window_config(*ONE_LAYER, "train.batch_size=2", "train.warmup_ratio=0", "mesh.fsdp=1",
                          f"train.learning_rate={LR}", f"train.vision_learning_rate={LR / 2}",
                          f"train.projector_learning_rate={LR / 4}")
     tokenizer = load_tokenizer(write_tokenizer(root / "tok"))
-    batch = next(make_train_iterator(config, tokenizer, [write_dataset(root / "data")], batch_size=2, seed=0))
+    batch = next(make_train_iterator(config, tokenizer, [write_action_coded_dataset(root / "data")], batch_size=2,
+                                     seed=0))
     (root / "torch").mkdir()
     write_with_transformers(Path(root / "torch"), config.model, "hf5", 0, "float32", 1, {})
     convert(root / "torch", root / "ours", dtype="float32", progress=False)
