@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 from streamvln_jax.errors import UserError, comma_list
+from streamvln_jax.vlnce.files import atomic_write
 
 
 class ConfigError(UserError, ValueError):
@@ -371,7 +372,7 @@ def load_config(path: str | os.PathLike | None = None, overrides: Sequence[str] 
 def save_config(cfg: Config, path: str | os.PathLike) -> None:
     import yaml
 
-    with open(path, "w") as f:
+    with atomic_write(os.fspath(path)) as f:
         yaml.safe_dump(to_dict(cfg), f, sort_keys=False, allow_unicode=True)
 
 

@@ -60,6 +60,8 @@ def run(args) -> int:
     import os
     import time
 
+    from streamvln_jax.vlnce.files import atomic_write
+
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     began = time.perf_counter()
     size = _size(args)
@@ -116,9 +118,9 @@ def run(args) -> int:
               "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
               "video": video, "loss_plot": loss_png, "size": args.size, "train_episodes": len(train_eps),
               "val_episodes": len(val_eps)}
-    with open(os.path.join(out, "quickstart.json"), "w") as f:
+    with atomic_write(os.path.join(out, "quickstart.json")) as f:
         json.dump(report, f, indent=1)
-    with open(os.path.join(out, "results.md"), "w") as f:
+    with atomic_write(os.path.join(out, "results.md")) as f:
         f.write(table + "\n")
     print(f"\nvideo of an evaluated episode: {video}\ntraining loss plot: {loss_png}\n"
           f"table: {os.path.join(out, 'results.md')}\n"

@@ -20,7 +20,6 @@ writes them). Its questions are answered from the scene and the clip alone, neve
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import numpy as np
@@ -122,6 +121,7 @@ def write_gridworld_qa(trajectories: str, scenes_dir: str, out: str, clip_steps:
     from streamvln_jax.data.video import write_mp4
     from streamvln_jax.errors import UserError
     from streamvln_jax.sim.scene import load_scene
+    from streamvln_jax.vlnce.files import write_json_atomic
 
     data = traj_lib.load_trajectories([trajectories], verify_frames=False)
     os.makedirs(os.path.join(out, DATA_SOURCE), exist_ok=True)
@@ -142,6 +142,5 @@ def write_gridworld_qa(trajectories: str, scenes_dir: str, out: str, clip_steps:
         # actions[t] is taken after frame t (windows.shifted_actions): the clip's turns are actions 1..n-1
         answers = clip_answers(scenes[path], traj_lib.load_poses(episode)[:n], depth, episode.actions[1:n], hfov_deg)
         records.append(qa_record(name, answers))
-    with open(os.path.join(out, ANNOTATIONS), "w") as f:
-        json.dump(records, f, indent=0)
+    write_json_atomic(os.path.join(out, ANNOTATIONS), records, indent=0)
     return len(records)

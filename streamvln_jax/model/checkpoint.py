@@ -13,6 +13,7 @@ import yaml
 from streamvln_jax.config import ConfigError, ModelConfig, model_config_from_dict, to_dict
 from streamvln_jax.errors import UserError
 from streamvln_jax.model.params import abstract_params
+from streamvln_jax.vlnce.files import atomic_write
 
 MODEL_CONFIG_FILE = "model.yaml"
 PARAMS_DIR = "params"
@@ -29,7 +30,7 @@ def save_pretrained(path: str | os.PathLike, cfg: ModelConfig, params: dict) -> 
     """Write model.yaml and params/ under path (which must not hold params yet)."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    with open(path / MODEL_CONFIG_FILE, "w") as f:
+    with atomic_write(str(path / MODEL_CONFIG_FILE)) as f:
         yaml.safe_dump(to_dict(cfg), f, sort_keys=False)
     save_params(path / PARAMS_DIR, params)
 
