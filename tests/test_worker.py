@@ -112,7 +112,7 @@ def test_ranks_split_the_episodes_and_merge(agent, dataset, tmp_path):
     with BackgroundServer(PolicyServer(agent, "tiny")) as server:
         for rank in range(2):
             gridworld_worker.main(worker_args(dataset, out, "--server", server.url, "--rank", str(rank), "--world-size", "2",
-                                    "--limit", "1"))
+                                    "--limit", "2"))  # the ranks share the first 2
     assert sorted(os.listdir(out)) == ["provenance.json", "results.rank0.jsonl", "results.rank1.jsonl"]
     summary = worker.merge_results(out)
     assert sorted(os.listdir(out)) == ["provenance.json", "results.jsonl", "summary.json"]

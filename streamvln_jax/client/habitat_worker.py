@@ -278,12 +278,12 @@ def _progress_line(rank: int, index: int, total: int, record: dict, seconds: flo
 def evaluate(client, sim, episodes: Sequence, out_dir: str, rank: int = 0, world_size: int = 1,
              limit: Optional[int] = None, progress: bool = True, retry_failed: bool = False,
              producer: Optional[dict] = None, overwrite: bool = False) -> List[dict]:
-    """This rank's share of `episodes` (its first `limit`), skipping those already in the results files
-    (resume; failed ones too unless `retry_failed`); appends to the rank's results file and returns the new
-    records. An episode that fails (a server error reply, a timeout, a simulator exception) is recorded with its
-    reason and the rank goes on; a lost connection propagates (nothing recorded: the rerun redoes it).
+    """This rank's share of the first `limit` of `episodes`, skipping those already in the results files (resume;
+    failed ones too unless `retry_failed`); appends to the rank's results file and returns the new records. An
+    episode that fails (a server error reply, a timeout, a simulator exception) is recorded with its reason and the
+    rank goes on; a lost connection propagates (nothing recorded: the rerun redoes it).
     With a `producer` (worker_producer), the folder is claimed for it first (vlnce.provenance)."""
-    mine = shard_episodes(episodes, rank, world_size)[:limit]
+    mine = shard_episodes(episodes[:limit], rank, world_size)
     if producer is not None:
         claim_results(out_dir, producer, overwrite)
     done = done_keys(read_results(out_dir), retry_failed)
@@ -322,7 +322,8 @@ def build_parser(simulators: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser.add_argument("--roles", help="RxR roles to keep, comma-separated: guide, follower (default guide)")
     parser.add_argument("--languages", help="RxR languages to keep, comma-separated, of en-US, en-IN, hi-IN, te-IN "
                         "(default all)")
-    parser.add_argument("--limit", type=int, help="only the first N episodes of this rank (smoke tests)")
+    parser.add_argument("--limit", type=int, help="only the first N episodes of the file, shared among the ranks "
+                        "(smoke tests)")
     parser.add_argument("--episode-ids", help="only these episode ids, comma-separated")
     parser.add_argument("--scene-names", help="only these scenes (scan names or scene_ids), comma-separated")
     parser.add_argument("--retry-failed", action="store_true",
@@ -458,7 +459,7 @@ def _work(args, simulators: dict) -> int:
         if not args.episodes:
             raise UserError("--episodes is required (or --merge)")
         episodes = _load_episodes(args)
-        mine = shard_episodes(episodes, args.rank, args.world_size)[: args.limit]
+        mine = shard_episodes(episodes[: args.limit], args.rank, args.world_size)
     except ValueError as err:
         raise UserError(str(err)) from None
     if not mine:
