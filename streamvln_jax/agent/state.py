@@ -1,4 +1,4 @@
-"""What the agent carries between turns: its static description and its state pytree.
+"""What the agent carries between turns: its static description, its state pytree and how that lies on a mesh.
 
 `AgentStatic` is hashable (the first, static argument of every jitted agent function); `AgentState` holds every
 array, with a leading batch axis B on the per-row fields, so rows start episodes and windows independently.
