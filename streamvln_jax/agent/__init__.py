@@ -1,6 +1,7 @@
-"""The streaming agent: slow-fast context on a fixed-shape KV cache (docs/streamvln_facts.md, "The paper in
-brief", "Streaming inference"), with optional voxel-based spatial pruning (docs/streamvln_facts.md, "Voxel
-pruning"), as pure functions of (params, state, inputs) -> (state, outputs) and a host wrapper.
+"""The streaming agent: slow-fast context on a fixed-shape KV cache
+(docs/streamvln_facts.md, "The paper in brief", "Streaming inference"), with optional voxel-based spatial pruning
+(docs/streamvln_facts.md, "Voxel pruning"), as pure functions of (params, state, inputs) -> (state, outputs) and
+a host wrapper.
 
 A window of `window_turns` dialogue turns lives in the KV cache (fast context); at every window start the row's
 cache is reset and re-prefilled with system + instruction + `memory_frames` memory frames sampled uniformly from
