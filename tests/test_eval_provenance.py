@@ -66,8 +66,9 @@ def test_a_summary_over_no_episodes_is_strict_json_and_counts_its_undefined_valu
 
 
 def test_no_refill_with_lanes_runs_each_episode_to_its_step_limit_and_records_cut_instructions(tmp_path):
-    """A checkpoint that never STOPs: every episode must run to sim.max_steps; with one window-start lane the
-    fixed scan used to leave the rows that waited short of it. The overrides come after the options."""
+    """A checkpoint that never STOPs: every episode must run to sim.max_steps, also with one window-start lane,
+    where a fixed scan that let rows wait for the lane would leave them short of it (eval runs the scan without
+    lanes). The overrides come after the options."""
     out = str(tmp_path / "lanes")
     assert cli.main(["eval", "--policy", checkpoint(True), "--episodes", episodes_path(), "--out", out,
                      "--no-refill", "agent.start_lanes=[1]", "--batch", "4", "sim.max_steps=12", "--no-progress",
