@@ -167,7 +167,7 @@ def test_habitat_adapter_through_the_real_server_on_real_r2r_episodes(agent, mon
         pytest.skip(f"the real R2R-CE val_seen split is not at {REAL_VAL_SEEN} (see shared/real/README.md)")
     monkeypatch.syspath_prepend(os.path.join(os.path.dirname(os.path.abspath(__file__)), "fake_habitat"))
     path = os.path.join(REAL_VAL_SEEN, "val_seen.json.gz")
-    episodes = worker.shard_episodes(load_episodes(path), 0, 1)[:2]
+    episodes = load_episodes(path)[:2]  # the file's first two (`--limit 1` runs the first)
     sim = worker.HabitatAdapter(episodes, path, "val_seen", None, None, "R2RVLN-v1", True, max_steps=24)
     from streamvln_jax.client.policy_client import PolicyClient
 
