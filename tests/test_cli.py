@@ -55,6 +55,14 @@ def test_every_shared_flag_is_in_the_table_with_exactly_its_commands(parsers):
     assert {flag: users.get(flag, set()) for flag in table} == table
 
 
+def test_every_command_has_a_help_listing_its_flags(parsers):
+    top, _, _ = cli.build_parser()
+    assert all(name in top.format_help() for name in cli.SUBCOMMANDS)  # `streamvln-jax --help` lists them
+    for command, parser in parsers.items():
+        text = parser.format_help()
+        assert all(flag in text for flag in actions(parser) if flag.startswith("--")), command
+
+
 def test_no_command_spells_a_convention_another_way(parsers):
     for command, parser in parsers.items():
         for flag in actions(parser):
