@@ -14,8 +14,11 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
+from streamvln_jax.errors import UserError, comma_list
+from streamvln_jax.vlnce.files import atomic_write
 
-class ConfigError(ValueError):
+
+class ConfigError(UserError, ValueError):
     """A config file or override is malformed; the message names the file and key."""
 
 
@@ -274,7 +277,7 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
         return from_dict(typ, value, where)
     if origin is tuple:
         if isinstance(value, str):
-            value = [v for v in value.split(",") if v]
+            value = comma_list(value) or []
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, found {value!r}")
         args = typing.get_args(typ)
@@ -386,7 +389,7 @@ def load_config(path: str | os.PathLike | None = None, overrides: Sequence[str] 
 def save_config(cfg: Config, path: str | os.PathLike) -> None:
     import yaml
 
-    with open(path, "w") as f:
+    with atomic_write(os.fspath(path)) as f:
         yaml.safe_dump(to_dict(cfg), f, sort_keys=False, allow_unicode=True)
 
 

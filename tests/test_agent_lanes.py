@@ -15,7 +15,8 @@ from streamvln_jax.agent import StreamingAgent
 from streamvln_jax.agent import lanes
 from streamvln_jax.agent.step import agent_step
 from streamvln_jax.config import load_config
-from streamvln_jax.testing import never_stop_head, random_params
+from streamvln_jax.model.params import host_init_params
+from streamvln_jax.testing import never_stop_head
 from streamvln_jax.text.tokenizer import build_tiny_tokenizer
 from test_agent_prefix import CFG as SMALL
 from test_agent_prefix import INSTRUCTIONS
@@ -31,7 +32,7 @@ LOGIT_TOL = 1e-4  # float32; a P-row prefill vs the B-row one: the same sums, ot
 @pytest.fixture(scope="module")
 def setup():
     tokenizer = build_tiny_tokenizer(INSTRUCTIONS, vocab_size=SMALL.model.llm.vocab_size)
-    params = never_stop_head(random_params(SMALL.model, 0, 0.1), tokenizer)
+    params = never_stop_head(host_init_params(SMALL.model, 0, "float32", 0.1), tokenizer)
     return tokenizer, params
 
 
@@ -89,7 +90,7 @@ def test_lane_counts():
 
 
 def StreamingAgentStatic():
-    from streamvln_jax.agent.core import AgentStatic
+    from streamvln_jax.agent.state import AgentStatic
 
     return AgentStatic(model=CFG.model, agent=CFG.agent, layout=None, batch_size=1)
 

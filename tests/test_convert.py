@@ -20,7 +20,7 @@ from streamvln_jax.cli import main as cli_main
 from streamvln_jax.config import load_config
 from streamvln_jax.convert.converter import convert
 from streamvln_jax.convert.mapping import detect_layout, params_from_state_dict, to_llava_name
-from streamvln_jax.convert.tiny_writer import padded_vocab, write_tiny_checkpoint
+from streamvln_jax.convert.tiny_writer import padded_vocab, write_tiny_torch_checkpoint
 from streamvln_jax.errors import UserError
 from torch_reference import Reference, rel_err
 
@@ -36,7 +36,7 @@ logits_fn = jax.jit(M.lm_logits, static_argnums=0)
 def sources(tmp_path_factory):
     root = tmp_path_factory.mktemp("src")
     for layout, shards in LAYOUTS.items():
-        write_tiny_checkpoint(root / layout, layout=layout, shards=shards, seed=1)
+        write_tiny_torch_checkpoint(root / layout, layout=layout, shards=shards, seed=1)
     return root
 
 
@@ -113,7 +113,7 @@ def test_unused_keys_are_listed(converted):
 def test_cli_convert_prints_unused_and_copies_tokenizer(sources, tmp_path, capsys):
     from streamvln_jax.text.tokenizer import load_tokenizer
 
-    assert cli_main(["convert", str(sources / "hf4_state_dict"), str(tmp_path / "out"), "--quiet"]) == 0
+    assert cli_main(["convert", str(sources / "hf4_state_dict"), str(tmp_path / "out"), "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "hf4_state_dict layout" in out and "model.image_newline" in out and "padded vocabulary" in out
     tok = load_tokenizer(tmp_path / "out")
@@ -147,7 +147,7 @@ def test_make_tiny_layout_styles(sources):
 
 def test_llava_config_without_vision_heads_defaults_to_so400m(sources, tmp_path):
     src = tmp_path / "src"
-    write_tiny_checkpoint(src, layout="llava", tokenizer=False)
+    write_tiny_torch_checkpoint(src, layout="llava", tokenizer=False)
     config = json.loads((src / "config.json").read_text())
     del config["vision_config"]
     (src / "config.json").write_text(json.dumps(config))
@@ -159,7 +159,7 @@ def test_frame_size_from_the_vision_tower_name(tmp_path):
     """SigLIP so400m sees 384 px frames as 27 patches of 14 px: the size comes from the config when it gives the
     position embedding's grid (here 8 patches: 112..125 px), else grid x patch with a note."""
     src = tmp_path / "src"
-    write_tiny_checkpoint(src, layout="llava", tokenizer=False)
+    write_tiny_torch_checkpoint(src, layout="llava", tokenizer=False)
     config = json.loads((src / "config.json").read_text())
     sizes = {}
     for tower in ("google/siglip-so400m-patch14-120", "google/siglip-so400m-patch14-384"):
@@ -177,7 +177,7 @@ def test_frame_size_from_the_vision_tower_name(tmp_path):
 
 def _fresh_source(tmp_path: Path, layout="llava", shards=1) -> Path:
     src = tmp_path / "src"
-    write_tiny_checkpoint(src, layout=layout, shards=shards, tokenizer=False)
+    write_tiny_torch_checkpoint(src, layout=layout, shards=shards, tokenizer=False)
     return src
 
 
@@ -194,7 +194,7 @@ def _assert_fails_cleanly(src: Path, dst: Path, pattern: str, capsys, existing: 
     assert sorted(p.name for p in dst.parent.iterdir()) == before  # no DST, no DST.tmp-*
     assert dst.exists() == existing
     # The CLI prints it as one line and exits 2.
-    assert cli_main(["convert", str(src), str(dst), "--quiet"]) == 2
+    assert cli_main(["convert", str(src), str(dst), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err and re.search(pattern, err)
     assert sorted(p.name for p in dst.parent.iterdir()) == before
@@ -315,7 +315,7 @@ def test_failure_while_writing_removes_temp_dir(tmp_path, monkeypatch):
 
 def test_bfloat16_source_tensors(tmp_path):
     src = tmp_path / "src"
-    write_tiny_checkpoint(src, layout="hf5_state_dict", dtype="bfloat16", tokenizer=False)
+    write_tiny_torch_checkpoint(src, layout="hf5_state_dict", dtype="bfloat16", tokenizer=False)
     assert load_file(str(src / "model.safetensors"))["lm_head.weight"].dtype == ml_dtypes.bfloat16
     convert(src, tmp_path / "dst", dtype="float32", progress=False)
     cfg, params = M.load_pretrained(tmp_path / "dst")
@@ -332,7 +332,7 @@ def test_cli_make_tiny_then_parity_passes(tmp_path, capsys):
     src, dst = tmp_path / "t", tmp_path / "t-jax"
     assert cli_main(["make-tiny", str(src), "--layout", "hf5", "--shards", "2"]) == 0
     assert (src / "model.safetensors.index.json").is_file()
-    assert cli_main(["convert", str(src), str(dst), "--dtype", "float32", "--quiet"]) == 0
+    assert cli_main(["convert", str(src), str(dst), "--dtype", "float32", "--no-progress"]) == 0
     capsys.readouterr()
     assert cli_main(["parity", str(src), str(dst)]) == 0
     table = capsys.readouterr().out
@@ -344,6 +344,6 @@ def test_cli_make_tiny_then_parity_passes(tmp_path, capsys):
 def test_parity_detects_other_weights(sources, converted, capsys):
     # The converted llava checkpoint against a source written with another seed: must fail (exit 1).
     other = sources.parent / "other-seed"
-    write_tiny_checkpoint(other, layout="llava", seed=2, tokenizer=False)
+    write_tiny_torch_checkpoint(other, layout="llava", seed=2, tokenizer=False)
     assert cli_main(["parity", str(other), str(converted[0] / "llava")]) == 1
     assert " NO" in capsys.readouterr().out

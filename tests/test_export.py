@@ -32,9 +32,10 @@ from streamvln_jax.convert.export import export
 from streamvln_jax.convert.mapping import VISION_PREFIX, to_llava_name
 from streamvln_jax.convert.reference import rel_err
 from streamvln_jax.convert.source import open_source
-from streamvln_jax.convert.tiny_writer import write_tiny_checkpoint as write_torch_checkpoint
+from streamvln_jax.convert.tiny_writer import write_tiny_torch_checkpoint
 from streamvln_jax.errors import UserError
-from streamvln_jax.testing import ONE_LAYER, random_params, tiny_config, write_tiny_checkpoint
+from streamvln_jax.model.params import host_init_params
+from streamvln_jax.testing import ONE_LAYER, tiny_config, write_tiny_checkpoint
 from streamvln_jax.text.tokenizer import copy_tokenizer_files
 
 TOL = 1e-4
@@ -76,7 +77,7 @@ def ckpt_f32(root):
 def ckpt_bf16_tied(root, ckpt_f32):
     """bfloat16 params with lm_head equal to the transposed embedding (a tied source, converted)."""
     cfg = dataclasses.replace(CFG.model, param_dtype="bfloat16")
-    params = jax.tree.map(lambda x: x.astype(ml_dtypes.bfloat16), random_params(cfg, seed=5))
+    params = jax.tree.map(lambda x: x.astype(ml_dtypes.bfloat16), host_init_params(cfg, 5, "float32", 0.1))
     params["llm"]["lm_head"] = np.ascontiguousarray(params["llm"]["embed"].T)
     M.save_pretrained(root / "bf16", cfg, params)
     copy_tokenizer_files(ckpt_f32, root / "bf16")
@@ -86,7 +87,7 @@ def ckpt_bf16_tied(root, ckpt_f32):
 @pytest.fixture(scope="module")
 def onevision(root, ckpt_f32):
     dst = root / "onevision"
-    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "onevision", "--quiet"]) == 0
+    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "onevision", "--no-progress"]) == 0
     model, info = LlavaOnevisionForConditionalGeneration.from_pretrained(dst, dtype=torch.float32,
                                                                          output_loading_info=True)
     return dst, model.eval(), info
@@ -137,7 +138,7 @@ def test_convert_of_export_gives_back_the_checkpoint_bit_for_bit(layout, source,
 def test_export_of_convert_gives_back_transformers_tensors_bit_for_bit(case, root):
     if case.startswith("installed"):  # written by the installed transformers' save_pretrained (hf5 names)
         src = root / "hf5"
-        write_torch_checkpoint(src, layout="hf5", seed=3, dtype="float32")
+        write_tiny_torch_checkpoint(src, layout="hf5", seed=3, dtype="float32")
     else:
         src = DATA / "transformers_4.57.1" / "save_pretrained"
     layout, name = open_source(src).layout, case.replace("/", "-")
@@ -175,7 +176,7 @@ RELEASE_CONFIG = {"mm_hidden_size", "mm_vision_tower", "mm_projector_type", "mm_
 
 def test_streamvln_export_has_the_release_names_and_config_keys(root, ckpt_f32):
     dst = root / "streamvln"
-    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "streamvln", "--quiet"]) == 0
+    assert cli_main(["export", str(ckpt_f32), str(dst), "--layout", "streamvln", "--no-progress"]) == 0
     cfg = M.load_model_config(ckpt_f32)
     v, c = cfg.vision, cfg.llm
     expected = set(RELEASE_OTHER) | {VISION_PREFIX + n for n in RELEASE_VISION}
@@ -227,7 +228,7 @@ def test_transformers_greedy_actions_equal_our_agent_on_an_episode(onevision, ck
     frames; a turn every actions_per_turn steps, one window, train prompt style); the transformers model, given
     the same dialogue (its own embeddings, its own visual tokens of the same frames), picks the same greedy action
     at every decision. tools/check_export_actions.py runs the same check on a trained model."""
-    from train_helpers import write_dataset
+    from train_helpers import write_action_coded_dataset
 
     from streamvln_jax.agent import StreamingAgent
     from streamvln_jax.convert.reference import agent_turns, transformers_turn_actions
@@ -238,7 +239,7 @@ def test_transformers_greedy_actions_equal_our_agent_on_an_episode(onevision, ck
     cfg, params = M.load_pretrained(ckpt_f32)
     tokenizer = load_tokenizer(ckpt_f32)
     steps = TURNS * CFG.agent.actions_per_turn
-    episode = load_trajectories([write_dataset(tmp_path, episodes=1, length=steps)]).episodes[0]
+    episode = load_trajectories([write_action_coded_dataset(tmp_path, episodes=1, length=steps)]).episodes[0]
     frames = [load_frame(p) for p in episode.frame_paths[::CFG.agent.actions_per_turn]]  # a turn every 4 steps
     turns, ours = agent_turns(StreamingAgent(CFG, params, tokenizer, batch_size=1), episode.instructions[0], frames)
     assert len(ours) == steps and all(a > 0 for a in ours)  # a never-stop head: every turn has 4 actions

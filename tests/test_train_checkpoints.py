@@ -10,16 +10,17 @@ import pytest
 from streamvln_jax.errors import UserError
 from streamvln_jax.model import save_pretrained
 from streamvln_jax.train import checkpoints as ckpt_lib
+from streamvln_jax.model.params import host_init_params
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
 from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.synthetic import SyntheticWindows
 from streamvln_jax.train.trainer import _restore_or_init
-from train_helpers import tiny_config
+from train_helpers import small_window_config
 
 
 def _init_from(tmp_path, config, saved_cfg):
-    params = step_lib.host_init_params(saved_cfg.model, 7, "bfloat16")
+    params = host_init_params(saved_cfg.model, 7, "bfloat16")
     save_pretrained(tmp_path / "converted", saved_cfg.model, params)
     config = dataclasses.replace(config, train=dataclasses.replace(config.train,
                                                                    init_checkpoint=str(tmp_path / "converted")))
@@ -36,7 +37,7 @@ def _init_from(tmp_path, config, saved_cfg):
 
 
 def test_init_checkpoint_gives_params_and_fresh_optimizer(tmp_path):
-    config = tiny_config("mesh.fsdp=2")
+    config = small_window_config("mesh.fsdp=2")
     saved, state, resumed = _init_from(tmp_path, config, config)
     assert resumed is None and int(state.step) == 0
     for a, b in zip(jax.tree.leaves(saved), jax.tree.leaves(state.params)):
@@ -48,7 +49,7 @@ def test_init_checkpoint_gives_params_and_fresh_optimizer(tmp_path):
 
 
 def test_init_checkpoint_of_another_shape_is_refused(tmp_path):
-    config = tiny_config("mesh.fsdp=2")
-    other = tiny_config("model.llm.num_layers=1")
+    config = small_window_config("mesh.fsdp=2")
+    other = small_window_config("model.llm.num_layers=1")
     with pytest.raises(UserError, match="init_checkpoint"):
         _init_from(tmp_path, config, other)

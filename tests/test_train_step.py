@@ -1,16 +1,17 @@
-"""The train step: chunked, shifted, masked CE against a plain full-logits reference; a (2,2,2) mesh with gradient
+"""The train step: blockwise, shifted, masked CE against a plain full-logits reference; a (2,2,2) mesh with gradient
 accumulation equals the single-device step."""
 
 import jax
 import numpy as np
 import pytest
 
+from streamvln_jax.model.params import host_init_params
 from streamvln_jax.train import optimizer as opt_lib
 from streamvln_jax import sharding as shd
 from streamvln_jax.train import step as step_lib
 from streamvln_jax.train.synthetic import SyntheticWindows
 from streamvln_jax.testing import ONE_LAYER
-from train_helpers import tiny_config
+from train_helpers import small_window_config
 
 
 def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray, weights: dict | None = None) -> tuple[float, float]:
@@ -31,10 +32,10 @@ def reference_loss(hidden_logits: np.ndarray, labels: np.ndarray, weights: dict 
     return total / count, count
 
 
-def test_chunked_loss_matches_full_logits_reference():
-    config = tiny_config()
+def test_blocked_loss_matches_full_logits_reference():
+    config = small_window_config()
     batch = next(SyntheticWindows(config, batch_size=2, num_windows=2, frames=2))
-    params = step_lib.host_init_params(config.model, 0, "float32")
+    params = host_init_params(config.model, 0, "float32")
 
     @jax.jit
     def both(params, batch):
@@ -42,21 +43,21 @@ def test_chunked_loss_matches_full_logits_reference():
         from streamvln_jax.model import logits_from_hidden
 
         full = logits_from_hidden(config.model, params, hidden)
-        chunked = step_lib.loss_sum(config.model, params, batch, chunk=8)
-        return full, chunked, step_lib.supervised_count(batch["labels"])
+        blocked = step_lib.loss_sum(config.model, params, batch, block=8)
+        return full, blocked, step_lib.supervised_count(batch["labels"])
 
-    full, chunked, count = jax.device_get(both(params, step_lib.select_batch(batch)))
+    full, blocked, count = jax.device_get(both(params, step_lib.select_batch(batch)))
     want, want_count = reference_loss(np.asarray(full), batch["labels"])
-    assert step_lib.chunk_size(batch["labels"].shape[1], 8) < batch["labels"].shape[1]  # several chunks ran
+    assert step_lib.block_size(batch["labels"].shape[1], 8) < batch["labels"].shape[1]  # several blocks ran
     assert int(count) == want_count
-    assert float(chunked) / float(count) == pytest.approx(want, rel=1e-5)  # float32 logsumexp vs float64
+    assert float(blocked) / float(count) == pytest.approx(want, rel=1e-5)  # float32 logsumexp vs float64
 
 
 def test_weighted_tokens_give_the_weighted_mean_and_the_step_reports_the_plain_count():
     """train.stop_loss_weight's mechanism: one token id's CE counts w times in the sum and in the denominator."""
-    config = tiny_config("train.batch_size=2", *ONE_LAYER)
+    config = small_window_config("train.batch_size=2", *ONE_LAYER)
     batch = next(SyntheticWindows(config, batch_size=2, num_windows=2, frames=2))
-    params = step_lib.host_init_params(config.model, 0, "float32")
+    params = host_init_params(config.model, 0, "float32")
     targets = batch["labels"][:, 1:]
     token = int(np.bincount(targets[targets >= 0]).argmax())  # the most frequent supervised token
     weighted = ((token, 4.0),)
@@ -67,7 +68,7 @@ def test_weighted_tokens_give_the_weighted_mean_and_the_step_reports_the_plain_c
         from streamvln_jax.model import logits_from_hidden
 
         return (logits_from_hidden(config.model, params, hidden),
-                step_lib.loss_sum(config.model, params, batch, chunk=8, weighted_tokens=weighted),
+                step_lib.loss_sum(config.model, params, batch, block=8, weighted_tokens=weighted),
                 step_lib.supervised_count(batch["labels"], weighted))
 
     full, total, count = jax.device_get(both(params, step_lib.select_batch(batch)))
@@ -97,8 +98,8 @@ def _one_step(config, devices, batch):
 
 def test_mesh_222_with_accumulation_equals_single_device_step():
     common = ["train.batch_size=8", "train.warmup_ratio=0", "train.eps=1e-3", *ONE_LAYER]
-    single = tiny_config(*common, "mesh.data=1", "mesh.fsdp=1", "mesh.tensor=1")
-    sharded = tiny_config(*common, "mesh.data=2", "mesh.fsdp=2", "mesh.tensor=2", "train.grad_accum=2")
+    single = small_window_config(*common, "mesh.data=1", "mesh.fsdp=1", "mesh.tensor=1")
+    sharded = small_window_config(*common, "mesh.data=2", "mesh.fsdp=2", "mesh.tensor=2", "train.grad_accum=2")
     batch = next(SyntheticWindows(single, batch_size=8, num_windows=8, frames=2))
     p1, m1 = _one_step(single, jax.devices()[:1], batch)
     p8, m8 = _one_step(sharded, jax.devices()[:8], batch)
@@ -112,7 +113,7 @@ def test_mesh_222_with_accumulation_equals_single_device_step():
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-4 * lr,
                                    err_msg=jax.tree_util.keystr(path))
     moved = max(float(np.abs(a - b).max()) for a, b in
-                zip(jax.tree.leaves(p1), jax.tree.leaves(step_lib.host_init_params(single.model, 42, "float32"))))
+                zip(jax.tree.leaves(p1), jax.tree.leaves(host_init_params(single.model, 42, "float32"))))
     assert moved > 0.5 * lr  # the step really updated the params
 
 
@@ -120,8 +121,8 @@ def test_stop_loss_weight_names_the_key_when_it_cannot_apply():
     from streamvln_jax.errors import UserError
     from streamvln_jax.train.trainer import weighted_tokens
 
-    assert weighted_tokens(tiny_config(), None) == ()  # the default weight needs nothing
+    assert weighted_tokens(small_window_config(), None) == ()  # the default weight needs nothing
     with pytest.raises(UserError, match="train.stop_loss_weight needs the tokenizer"):
-        weighted_tokens(tiny_config("train.stop_loss_weight=3"), None)
+        weighted_tokens(small_window_config("train.stop_loss_weight=3"), None)
     with pytest.raises(UserError, match="train.stop_loss_weight must be > 0"):
-        weighted_tokens(tiny_config("train.stop_loss_weight=0"), None)
+        weighted_tokens(small_window_config("train.stop_loss_weight=0"), None)

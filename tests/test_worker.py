@@ -48,7 +48,7 @@ def agent(tmp_path_factory):
 def worker_args(dataset, out, *extra):
     return ["--episodes", os.path.join(dataset, "episodes", "{split}", "{split}.json.gz"), "--split", "val_unseen",
             "--sim", "gridworld", "--scenes", os.path.join(dataset, "scenes"), "--sim-config",
-            "configs/sim/tiny.yaml", *[a for o in SIM_OVERRIDES for a in ("--set", o)], "--out", out, "--quiet",
+            "configs/sim/tiny.yaml", *SIM_OVERRIDES, "--out", out, "--no-progress",
             "--timeout", "600", *extra]  # the first step compiles the server's batch: over 120 s on a loaded machine
 
 
@@ -115,7 +115,7 @@ def test_ranks_split_the_episodes_and_merge(agent, dataset, tmp_path):
     with BackgroundServer(PolicyServer(agent, "tiny")) as server:
         for rank in range(2):
             gridworld_worker.main(worker_args(dataset, out, "--server", server.url, "--rank", str(rank), "--world-size", "2",
-                                    "--max-episodes", "1"))
+                                    "--limit", "2"))  # the ranks share the first 2
     assert sorted(os.listdir(out)) == ["provenance.json", "results.rank0.jsonl", "results.rank1.jsonl"]
     summary = worker.merge_results(out)
     assert sorted(os.listdir(out)) == ["provenance.json", "results.jsonl", "summary.json"]
@@ -170,7 +170,7 @@ def test_habitat_adapter_through_the_real_server_on_real_r2r_episodes(agent, mon
         pytest.skip(f"the real R2R-CE val_seen split is not at {REAL_VAL_SEEN} (see shared/real/README.md)")
     monkeypatch.syspath_prepend(os.path.join(os.path.dirname(os.path.abspath(__file__)), "fake_habitat"))
     path = os.path.join(REAL_VAL_SEEN, "val_seen.json.gz")
-    episodes = worker.shard_episodes(load_episodes(path), 0, 1)[:2]
+    episodes = load_episodes(path)[:2]  # the file's first two (`--limit 1` runs the first)
     sim = worker.HabitatAdapter(episodes, path, "val_seen", None, None, "R2RVLN-v1", True, max_steps=24)
     from streamvln_jax.client.policy_client import PolicyClient
 
@@ -193,8 +193,8 @@ def test_habitat_adapter_through_the_real_server_on_real_r2r_episodes(agent, mon
         # kill: the first test here with this server, test_worker_habitat with a SIGKILL).
         out = str(tmp_path / "results")
         assert worker.main(["--episodes", os.path.join(REAL_VAL_SEEN, "{split}.json.gz"), "--split", "val_seen",
-                            "--server", server.url, "--out", out, "--max-episodes", "1", "--max-steps", "24",
-                            "--reconnect", "0", "--quiet"]) == 0
+                            "--server", server.url, "--out", out, "--limit", "1", "--max-steps", "24",
+                            "--reconnect", "0", "--no-progress"]) == 0
         assert_same_records(worker.read_results(out), records[:1])
         long_text = " ".join(["walk past the red sofa and stop at the door."] * 60)  # ~600 words
         short = worker.HabitatAdapter(episodes[:1], path, "val_seen", None, None, "R2RVLN-v1", True, max_steps=4)

@@ -18,7 +18,8 @@ import jax.numpy as jnp
 
 from streamvln_jax.agent.context import frame_voxels, store_frame
 from streamvln_jax.agent.lanes import lane_counts, lane_window_start, waiting_rows
-from streamvln_jax.agent.state import PRUNING_MODES, AgentState, AgentStatic, Window, draw_phrase
+from streamvln_jax.agent.state import AgentState, AgentStatic, Window, draw_phrase
+from streamvln_jax.config import PRUNING_MODES
 from streamvln_jax.agent.turn import Prefilled, decode_actions, later_turn, window_start
 from streamvln_jax.model.llava import encode_frames
 from streamvln_jax.protocols import PrefillTokens

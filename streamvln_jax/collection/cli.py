@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the beta and noise draws")
     parser.add_argument("--dataset", default="gridworld", help="dataset name in the video folder names")
     parser.add_argument("--config", default=None, help=f"YAML config (default {DEFAULT_CONFIG_FILE})")
-    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
     parser.add_argument("--limit", type=int, default=None, help="only the first N episodes")
     parser.add_argument("--overwrite", action="store_true",
                         help="--out holds another policy's or settings' (or episode file's) trajectories: move "

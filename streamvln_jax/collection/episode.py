@@ -5,6 +5,7 @@ the last point); with DAgger a chunk is driven by the policy; with noise an unre
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Optional
 
 import numpy as np
@@ -47,19 +48,15 @@ class Stepper:
         self.pose = lambda st: jitted["pose"](st.position, st.yaw, sim_params.camera_height)
 
 
-_JITTED: dict = {}
-
-
+@functools.lru_cache(maxsize=None)
 def _jitted() -> dict:
-    if not _JITTED:
-        import jax
+    import jax
 
-        from streamvln_jax.sim import core, geometry, oracle
+    from streamvln_jax.sim import core, geometry, oracle
 
-        _JITTED.update(reset=jax.jit(core.reset, static_argnums=0), step=jax.jit(core.step, static_argnums=0),
-                       expert=jax.jit(oracle.oracle_action, static_argnums=(0, 5)),
-                       pose=jax.jit(geometry.camera_to_world, static_argnums=2))
-    return _JITTED
+    return dict(reset=jax.jit(core.reset, static_argnums=0), step=jax.jit(core.step, static_argnums=0),
+                expert=jax.jit(oracle.oracle_action, static_argnums=(0, 5)),
+                pose=jax.jit(geometry.camera_to_world, static_argnums=2))
 
 
 def collect_episode(stepper: Stepper, scene, arrays, episode, policy=None, beta: float = 1.0, rng=None,

@@ -152,12 +152,10 @@ class CollectionLog:
         self.entries[video] = entry
 
     def _append(self, line: dict) -> None:
-        import json
+        from streamvln_jax.vlnce.files import append_line
 
         with open(self.path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(line, ensure_ascii=False) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+            append_line(f, line, ensure_ascii=False)
 
     def records(self) -> list:
         """annotations.json: the kept records, then the written ones in log order."""

@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, default=8, help="episodes per jitted batch")
     parser.add_argument("--out", default="runs/eval", help="output folder (results.jsonl, summary.json, videos/)")
     parser.add_argument("--config", default=None, help=f"YAML config for agent/sim settings (default {DEFAULT_CONFIG_FILE})")
-    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. sim.max_steps=200")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. sim.max_steps=200")
     parser.add_argument("--rank", type=int, default=None, help="this process's shard (default: JAX process index)")
     parser.add_argument("--world-size", type=int, default=None, help="shards (default: JAX process count)")
     parser.add_argument("--video", type=int, default=0, metavar="N", help="write GIFs of this rank's first N episodes")
@@ -40,8 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="shard a checkpoint's agent over this process's devices by mesh.* (data x fsdp x "
                              "tensor, as training: e.g. mesh.tensor=2 mesh.fsdp=1); default: one device")
     parser.add_argument("--no-refill", action="store_true",
-                        help="fixed batches, each scanned to the step limit (the old path; default: a finished row "
-                             "pulls the next episode at once)")
+                        help="fixed batches, each scanned to the step limit (default: a finished row pulls the next "
+                             "episode at once)")
     parser.add_argument("--overwrite", action="store_true",
                         help="--out holds another policy's (or config's, or episode file's) results: move them "
                              "aside to DIR.old-N and start afresh (default: refuse)")
@@ -61,12 +61,11 @@ def resolve_rank(rank, world_size) -> tuple[int, int]:
 def select_episodes(args) -> list:
     """The episodes `args` ask for: the file, then --episode-ids / --scene-names, then --limit; they must have
     goals (a test split cannot be scored)."""
+    from streamvln_jax.errors import comma_list
     from streamvln_jax.vlnce.episodes import filter_episodes, load_episodes, require_goals
 
-    def csv(value):
-        return [v for v in value.split(",") if v] if value else None
-
-    episodes = filter_episodes(load_episodes(args.episodes), csv(args.episode_ids), csv(args.scene_names))
+    episodes = filter_episodes(load_episodes(args.episodes), comma_list(args.episode_ids),
+                               comma_list(args.scene_names))
     if args.limit is not None:
         episodes = episodes[: args.limit]
     require_goals(episodes, "streamvln-jax eval")
@@ -103,7 +102,7 @@ def run(args) -> int:
     rank, world_size = resolve_rank(args.rank, args.world_size)
     mesh = None
     if args.mesh:
-        from streamvln_jax.agent.sharding import make_mesh
+        from streamvln_jax.sharding import make_mesh
 
         mesh = make_mesh(config.mesh)
     if not args.no_refill:  # window starts in lanes unless agent.auto_lanes=false (the fixed scan has none)

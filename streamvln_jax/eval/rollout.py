@@ -14,6 +14,7 @@ last batch is padded with finished rows, so one executable serves every batch.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Sequence
 
@@ -140,19 +141,14 @@ def rollout(sim: Simulator, sim_params, policy: Policy, turns: int, policy_param
             "metrics": metrics, "policy_stats": policy.stats(state), "prefill_tokens": policy.prefill_tokens(state)}
 
 
-_PROGRAMS: dict = {}
-
-
+@functools.lru_cache(maxsize=None)
 def _program(sim: Simulator, sim_params, policy: Policy, turns: int):
     """The jitted rollout of one (simulator, settings, policy, turns), shared by every Rollout of this process
     (a resumed or repeated run in the same process does not compile again)."""
-    key = (sim, sim_params, policy, turns)
-    if key not in _PROGRAMS:
-        def program(*args):  # a function of its own, so its jit cache counts only this key's executables
-            return rollout(*args)
+    def program(*args):  # a function of its own, so its jit cache counts only this key's executables
+        return rollout(*args)
 
-        _PROGRAMS[key] = jax.jit(program, static_argnums=(0, 1, 2, 3))
-    return _PROGRAMS[key]
+    return jax.jit(program, static_argnums=(0, 1, 2, 3))
 
 
 class Rollout:

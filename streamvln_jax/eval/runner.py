@@ -48,7 +48,7 @@ def sim_params_for(sim, config, needs_rgb: bool):
 
 def build_policy(spec: str, config, batch_size: int, oracle_radius: float = 0.25, mesh=None) -> PolicyBundle:
     """`oracle`, `random` or a checkpoint folder (model.yaml + params/ + tokenizer files); a checkpoint's agent
-    is sharded over `mesh` when one is given (agent.sharding)."""
+    is sharded over `mesh` when one is given (agent.state.state_shardings)."""
     from streamvln_jax.eval import policies
     from streamvln_jax.sim.gridworld import GridWorld
 

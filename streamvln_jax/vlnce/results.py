@@ -16,7 +16,7 @@ import os
 from typing import Dict, Iterable, List, Optional, Sequence, Set
 
 from streamvln_jax.errors import UserError
-from streamvln_jax.vlnce.files import FolderLock, fsync_dir, strict_json, write_json_atomic
+from streamvln_jax.vlnce.files import FolderLock, append_line, strict_json, write_json_atomic, write_lines_atomic
 from streamvln_jax.vlnce.metrics import summarize
 
 RESULTS = "results.jsonl"
@@ -100,9 +100,7 @@ class ResultWriter:
         self.path = path
 
     def write(self, record: dict) -> None:
-        self._file.write(json.dumps(record) + "\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        append_line(self._file, record)
 
     def close(self) -> None:
         if self._file.closed:
@@ -170,14 +168,7 @@ def merge_results(out_dir: str) -> dict:
                                 f"holds {lock.path}); merge once every rank has finished")
             locks.append(lock)
         merged = merge_records(read_results(out_dir))
-        tmp = os.path.join(out_dir, f"{RESULTS}.tmp{os.getpid()}")
-        with open(tmp, "w", encoding="utf-8") as handle:
-            for record in merged.values():
-                handle.write(json.dumps(record) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, os.path.join(out_dir, RESULTS))
-        fsync_dir(out_dir)
+        write_lines_atomic(os.path.join(out_dir, RESULTS), merged.values(), allow_nan=True)  # as ResultWriter
         for name in names:
             if name != RESULTS:
                 os.remove(os.path.join(out_dir, name))
