@@ -7,7 +7,7 @@ between calls (states, scenes, episodes, weights) is an explicit argument.
 
 The simulator follows gymnax's `Environment`: pure `reset` / `step` of one row with explicit settings
 (`sim_params`, hashable and static; never model weights), an observation spec, and the rollouts `vmap` it over
-rows. A policy plays turns of up to `chunk` actions for all B rows at once.
+rows. A policy plays turns of up to `actions_per_turn` actions for all B rows at once.
 
 Implementations: GridWorld-CE (`sim.gridworld.GridWorld`); the oracle, random and agent policies
 (`eval.policies`). `eval.simulators` is the registry `eval --sim` selects from.
@@ -117,13 +117,13 @@ class Simulator(Protocol):
 
 
 class Policy(Protocol):
-    """A batched policy for the jitted rollouts: B rows, one turn of up to `chunk` actions each (-1: no action,
-    only after a STOP, or for a row that waits a turn).
+    """A batched policy for the jitted rollouts: B rows, one turn of up to `actions_per_turn` actions each (-1: no
+    action, only after a STOP, or for a row that waits a turn).
 
     Its state is one pytree type, built on the host by `initial_state` and restarted row by row inside the
     refill loop by `reset_rows` from the entries `episode_starts` prepared for every episode of a split."""
 
-    chunk: int  # actions per turn (config.agent.actions_per_turn)
+    actions_per_turn: int  # config.agent.actions_per_turn
     needs_rgb: bool  # the rollout renders a frame for it every turn (TurnInputs.rgb)
     needs_depth: bool  # it also gets depth, camera pose and intrinsics (TurnInputs.depth / pose / intrinsics)
     waits: bool  # a row may take a turn without acting (its episode does not advance that turn)
@@ -140,7 +140,7 @@ class Policy(Protocol):
         starts: the rows' entries of `episode_starts` [B, ...], episodes: their arrays [B]."""
 
     def turn(self, policy_params, state, inputs: TurnInputs) -> tuple[Any, jax.Array]:
-        """(state, actions int32 [B, chunk]) for every row; finished rows (inputs.sim.done) are ignored."""
+        """(state, actions int32 [B, actions_per_turn]) for every row; finished rows (inputs.sim.done) are ignored."""
 
     def stats(self, state) -> dict:
         """Per-row int32 [B] counts the rollout records with each episode ({}: none)."""

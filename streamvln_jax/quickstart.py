@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", default=None,
                         help="training steps per round, comma-separated (default: the size's); every round after "
                              "the first is preceded by a DAgger collection with the previous round's model")
-    parser.add_argument("--beta", type=float, default=None, help="DAgger: the expert's share of chunks")
+    parser.add_argument("--beta", type=float, default=None, help="DAgger: the expert's share of turns")
     parser.add_argument("--continue-lr", type=float, default=None,
                         help="rounds after the first: peak and minimum learning rates times this, no warm-up "
                              "(default 1: every round starts a fresh warm-up + cosine at the full rates)")
@@ -237,8 +237,8 @@ def _collect(episodes, scenes_dir: str, out: str, config, policy: str = "oracle"
     # (docs/streamvln_facts.md, "Trajectory data": 498).
     config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, max_steps=500))
     stats = collect(episodes, scenes_dir, out, config, policy=policy, beta=beta, seed=seed, noise=noise)
-    print(f"wrote {stats.written} trajectories to {out} (skipped {stats.skipped_long}; chunks driven by the expert "
-          f"{stats.expert_chunks}, by the policy {stats.policy_chunks}; {stats.noise_chunks} random perturbations)")
+    print(f"wrote {stats.written} trajectories to {out} (skipped {stats.skipped_long}; turns driven by the expert "
+          f"{stats.expert_turns}, by the policy {stats.policy_turns}; {stats.perturbations} random perturbations)")
 
 
 QA_FRAMES = 8  # frames per GridWorld-QA sample: 8 x 16 tokens at the tiny config's 112 px

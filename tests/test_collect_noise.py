@@ -28,7 +28,7 @@ def test_perturbations_are_unrecorded_and_labels_stay_the_experts(tmp_path):
     episode = all_episodes()[0]
     stats = collect([episode], scenes_dir(), str(tmp_path), tiny_config(), "oracle", beta=1.0, seed=3,
                     progress=False, noise=0.5)
-    assert stats.written == 1 and stats.noise_chunks > 0 and stats.policy_chunks == 0
+    assert stats.written == 1 and stats.perturbations > 0 and stats.policy_turns == 0
     stored = trajectories.load_trajectories([str(tmp_path)]).episodes[0]
     labels = np.asarray(stored.actions[1:])  # the expert's action at frames 0 .. L-2 (the final STOP unstored)
     poses = trajectories.load_poses(stored)
@@ -38,7 +38,7 @@ def test_perturbations_are_unrecorded_and_labels_stay_the_experts(tmp_path):
     explained = (moves == labels) | ((moves == 0) & (labels == 1))
     assert explained[inside].all(), np.flatnonzero(~explained & inside)
     perturbed = np.flatnonzero(~explained)  # only before a turn, at most one per perturbation
-    assert 0 < len(perturbed) <= stats.noise_chunks and (perturbed % 4 == 3).all()
+    assert 0 < len(perturbed) <= stats.perturbations and (perturbed % 4 == 3).all()
     # The expert recovered: the last camera position is at the goal (its STOP radius is 0.25 m at the last point).
     assert math.dist(poses[-1][[0, 2], 3], np.asarray(episode.goal_position)[[0, 2]]) < 1.0
 

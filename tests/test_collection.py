@@ -34,7 +34,7 @@ def oracle_data(tmp_path_factory):
 def test_oracle_trajectories_replay_to_the_goal(oracle_data):
     """Stored actions = [-1, a_0 .. a_{L-2}], the final STOP not stored (docs/streamvln_facts.md, "Trajectory data")."""
     out, episodes, stats = oracle_data
-    assert stats.written == 2 and stats.policy_chunks == 0
+    assert stats.written == 2 and stats.policy_turns == 0
     data = trajectories.load_trajectories([out])
     env = GridEnv(episodes, scenes_dir(), tiny_config().sim)
     for episode, stored in zip(episodes, data.episodes):
@@ -73,7 +73,7 @@ def test_dagger_collection_trains_through_the_pipeline(tmp_path, oracle_data):
     out = str(tmp_path / "dagger")
     episodes = all_episodes()[:1]
     stats = collect(episodes, scenes_dir(), out, tiny_config(), checkpoint(True), beta=0.5, seed=1, progress=False)
-    assert stats.written >= 1 and stats.policy_chunks > 0 and stats.expert_chunks > 0
+    assert stats.written >= 1 and stats.policy_turns > 0 and stats.expert_turns > 0
     records = json.load(open(os.path.join(out, "annotations.json")))
     oracle_records = json.load(open(os.path.join(oracle_data[0], "annotations.json")))
     assert any(r["actions"] != o["actions"] for r, o in zip(records, oracle_records))  # the policy drove
@@ -254,7 +254,7 @@ def test_dagger_draws_do_not_depend_on_the_episodes_before(tmp_path):
     collect([first], scenes_dir(), alone, tiny_config(), checkpoint(True), beta=0.5, seed=3, progress=False)
     stats = collect([second, first], scenes_dir(), after, tiny_config(), checkpoint(True), beta=0.5, seed=3,
                     progress=False)
-    assert stats.written == 2 and stats.policy_chunks > 0 and stats.expert_chunks > 0
+    assert stats.written == 2 and stats.policy_turns > 0 and stats.expert_turns > 0
     files = tree(after)
     video = json.load(open(os.path.join(alone, "annotations.json")))[0]["video"]
     assert {p: b for p, b in files.items() if p.startswith(video)} == {p: b for p, b in tree(alone).items()

@@ -28,10 +28,10 @@ def setup(spec, overrides, batch_size, records_per_call):
 def test_oracle_refill_equals_fixed_scan_and_streams_per_call():
     episodes = all_episodes()  # 8 episodes over 2 scenes, 34 to 94 steps
     bundle, env, store, program = setup("oracle", ["sim.max_steps=100"], batch_size=3, records_per_call=2)
-    chunks = list(program.chunks(store, episodes))
-    assert all(1 <= len(c) <= 2 + 3 for c in chunks) and len(chunks) >= 3  # bounded output per call
+    batches = list(program.record_batches(store, episodes))
+    assert all(1 <= len(c) <= 2 + 3 for c in batches) and len(batches) >= 3  # bounded output per call
     order = [(e.scene_id, e.episode_id) for e in episodes]
-    got = sorted((r for c in chunks for r in c), key=lambda r: order.index((r["scene_id"], r["episode_id"])))
+    got = sorted((r for c in batches for r in c), key=lambda r: order.index((r["scene_id"], r["episode_id"])))
     fixed = rollout.Rollout(GridWorld(), env, bundle.jitted, bundle.params)
     want = []
     for start in range(0, len(episodes), 3):

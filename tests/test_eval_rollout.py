@@ -61,17 +61,17 @@ def test_random_jitted_equals_imperative():
     assert program.compiles == 1
 
 
-def test_random_chunk_masks_after_stop_and_is_uniform():
+def test_random_actions_mask_after_stop_and_are_uniform():
     import jax.numpy as jnp
 
-    chunks = np.stack([np.asarray(policies.random_chunk(jnp.uint32(s), jnp.int32(t))) for s in range(40)
-                       for t in range(5)])
-    for chunk in chunks:
-        stops = np.flatnonzero(chunk == 0)
+    turns = np.stack([np.asarray(policies.random_actions(jnp.uint32(s), jnp.int32(t))) for s in range(40)
+                      for t in range(5)])
+    for actions in turns:
+        stops = np.flatnonzero(actions == 0)
         if len(stops):
-            assert (chunk[stops[0] + 1:] == -1).all()
-        assert ((chunk >= 0) & (chunk <= 3)).sum() >= 1
-    counts = np.bincount(chunks[:, 0], minlength=4)  # first entries are never masked
+            assert (actions[stops[0] + 1:] == -1).all()
+        assert ((actions >= 0) & (actions <= 3)).sum() >= 1
+    counts = np.bincount(turns[:, 0], minlength=4)  # first entries are never masked
     assert counts.min() >= 25 and counts.sum() == 200  # about 50 each
 
 
@@ -83,16 +83,16 @@ def test_tiny_agent_jitted_equals_imperative():
     jitted, reference, (program, _) = run_both(checkpoint(True), ["sim.max_steps=36", "agent.actions_per_turn=3"],
                                                episodes, batch_size=2)
     assert_same(jitted, reference)
-    assert program.policy.chunk == 3 and program.turns == rollout.num_turns(36, 3) == 12
+    assert program.policy.actions_per_turn == 3 and program.turns == rollout.num_turns(36, 3) == 12
     assert all(r["steps"] == 36 for r in jitted)  # never_stop: runs to the step limit
 
 
 def test_mask_after_stop():
     import jax.numpy as jnp
 
-    chunk = jnp.array([[1, 0, 2, 3], [0, 1, 1, 1], [2, 2, 2, 2], [3, 1, 2, 0]])
+    actions = jnp.array([[1, 0, 2, 3], [0, 1, 1, 1], [2, 2, 2, 2], [3, 1, 2, 0]])
     want = np.array([[1, 0, -1, -1], [0, -1, -1, -1], [2, 2, 2, 2], [3, 1, 2, 0]])
-    np.testing.assert_array_equal(np.asarray(policies.mask_after_stop(chunk)), want)
+    np.testing.assert_array_equal(np.asarray(policies.mask_after_stop(actions)), want)
 
 
 @pytest.mark.parametrize("max_steps,turns", [(500, 125), (40, 10), (41, 11)])
@@ -107,5 +107,5 @@ def test_oracle_actions_per_turn_from_the_config():
     jitted, reference, (program, _) = run_both("oracle", ["sim.max_steps=60", "agent.actions_per_turn=2"], episodes,
                                                batch_size=2)
     assert_same(jitted, reference)
-    assert program.policy.chunk == 2
+    assert program.policy.actions_per_turn == 2
     assert program.turns == rollout.num_turns(60, 2) == 30

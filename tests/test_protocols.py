@@ -119,7 +119,7 @@ class Corridor:
 class WalkN:
     """FORWARD as many times as the instruction's first word says, then STOP."""
 
-    chunk: int = 4
+    actions_per_turn: int = 4
     needs_rgb = False
     needs_depth = False
     waits = False
@@ -134,10 +134,10 @@ class WalkN:
         return jnp.where(rows, starts, state)
 
     def turn(self, policy_params, state, inputs: TurnInputs):
-        k = jnp.arange(self.chunk)[None, :]
+        k = jnp.arange(self.actions_per_turn)[None, :]
         left = state[:, None]
         actions = jnp.where(k < left, 1, jnp.where(k == left, 0, -1)).astype(jnp.int32)
-        return jnp.maximum(state - self.chunk, -1), actions
+        return jnp.maximum(state - self.actions_per_turn, -1), actions
 
     def stats(self, state):
         return {}
@@ -227,7 +227,7 @@ def test_a_fourth_policy_on_a_second_simulator_through_run_eval(dataset, tmp_pat
 
 def test_eval_cli_selects_the_simulator_by_name(dataset, tmp_path, capsys):
     """`eval --sim corridor --policy random --no-refill` (the fixed scan): the random policy's draws
-    (policies.random_chunk per turn, from the per-episode seed) replayed in the corridor give each record's
+    (policies.random_actions per turn, from the per-episode seed) replayed in the corridor give each record's
     actions and metrics."""
     episodes, lengths, path, scenes = dataset
     out = str(tmp_path / "random")
@@ -240,8 +240,8 @@ def test_eval_cli_selects_the_simulator_by_name(dataset, tmp_path, capsys):
         seed = policies.episode_seed(3, episode.scene_id, episode.episode_id)
         actions, turn = [], 0
         while len(actions) < MAX_STEPS and 0 not in actions:
-            chunk = np.asarray(policies.random_chunk(jnp.uint32(seed), jnp.int32(turn)))
-            actions += [int(a) for a in chunk if a >= 0][: MAX_STEPS - len(actions)]
+            drawn = np.asarray(policies.random_actions(jnp.uint32(seed), jnp.int32(turn)))
+            actions += [int(a) for a in drawn if a >= 0][: MAX_STEPS - len(actions)]
             turn += 1
         record = records[episode.episode_id]
         assert record["actions"] == actions

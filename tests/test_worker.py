@@ -18,7 +18,7 @@ from streamvln_jax.errors import UserError
 from streamvln_jax.client import habitat_worker as worker
 from streamvln_jax.config import load_config
 from streamvln_jax.vlnce.episodes import load_episodes
-from streamvln_jax.eval.policies import play_chunk
+from streamvln_jax.eval.policies import play_actions
 from streamvln_jax.eval.runner import public_record, run_imperative
 from streamvln_jax.serve.cli import load_agent
 from streamvln_jax.serve.server import BackgroundServer, PolicyServer
@@ -53,7 +53,7 @@ def worker_args(dataset, out, *extra):
 
 
 class RowZeroPolicy:
-    """The in-process agent for run_imperative: one episode in row 0 of a batch-16 state, its chunk played."""
+    """The in-process agent for run_imperative: one episode in row 0 of a batch-16 state, its turn's actions played."""
 
     def __init__(self, agent):
         self.agent = agent
@@ -66,7 +66,7 @@ class RowZeroPolicy:
         rgb = np.zeros((self.agent.batch_size, *obs["rgb"].shape), np.uint8)
         rgb[0] = obs["rgb"]
         self.state, actions = self.agent.act(self.state, rgb, rows=np.arange(self.agent.batch_size) == 0)
-        return play_chunk(env, obs, actions[0])
+        return play_actions(env, obs, actions[0])
 
     def stats(self):
         return {}

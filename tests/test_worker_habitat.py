@@ -47,13 +47,13 @@ STREAMVLN_CONFIG = os.path.join(STUB, "configs", "streamvln_vln_r2r.yaml")
 pytestmark = pytest.mark.skipif(not os.path.isfile(VAL_SEEN),
                                 reason=f"the real R2R-CE val_seen split is not at {REAL} (see shared/real/README.md)")
 
-SCRIPT = [[1, 1, 2, 1], [3, 1, 1], [1, 0]]  # the chunks of each episode: 9 actions, 6 forwards, the last STOP
+SCRIPT = [[1, 1, 2, 1], [3, 1, 1], [1, 0]]  # each episode's turns: 9 actions, 6 forwards, the last STOP
 FORWARDS_BEFORE_STOP = 6
 MEASURES = ("distance_to_goal", "success", "spl", "oracle_success", "oracle_navigation_error")
 
 
 class ScriptedServer(ProtocolServer):
-    """Every episode gets SCRIPT's chunks in turn (then STOP); a step whose session's instruction contains
+    """Every episode gets SCRIPT's turns in order (then STOP); a step whose session's instruction contains
     `fail_text` gets an error reply."""
 
     model = "scripted"
@@ -113,7 +113,7 @@ def expected_end(episode, turn_degrees=15.0):
     x, y, z, w = episode.start_rotation
     yaw = 2.0 * math.atan2(y, w)  # start rotations are yaw-only
     position = np.array(episode.start_position, np.float64)
-    for action in [a for chunk in SCRIPT for a in chunk]:
+    for action in [a for turn in SCRIPT for a in turn]:
         if action == 1:
             position += 0.25 * np.array([-math.sin(yaw), 0.0, -math.cos(yaw)])
         elif action in (2, 3):
@@ -166,7 +166,7 @@ def test_the_rxr_habitat_preset_is_the_challenges_camera_and_motion():
     depth = agent.sim_sensors.depth_sensor
     assert (depth.min_depth, depth.max_depth, list(depth.position), depth.hfov) == (0.5, 5.0, [0, 0.88, 0], 79)
     obs = sim.reset(episode)
-    for action in [a for chunk in SCRIPT for a in chunk]:
+    for action in [a for turn in SCRIPT for a in turn]:
         obs = sim.step(action)
     end, yaw = expected_end(episode, turn_degrees=30.0)
     np.testing.assert_allclose(sim.env.sim.get_agent_state().position, end, atol=1e-4)
@@ -186,7 +186,7 @@ def test_metrics_equal_habitats_measures_with_streamvlns_config_and_no_placehold
     with PolicyClient(server.url, timeout=10) as client:
         for episode in episodes:
             record = worker.run_episode(client, sim, episode)
-            assert record["actions"] == [a for chunk in SCRIPT for a in chunk]  # STOP ended it
+            assert record["actions"] == [a for turn in SCRIPT for a in turn]  # STOP ended it
             assert record["steps"] == 9 and sim.env.episode_over
             end, _ = expected_end(episode)
             np.testing.assert_allclose(sim.env.sim.get_agent_state().position, end, atol=1e-4)

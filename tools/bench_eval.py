@@ -119,8 +119,8 @@ def time_fixed(bundle, params, store, episodes, batch: int, max_steps: int) -> d
         records += rollout.records_from_arrays(prepared, out)
         prefill += [out["prefill_tokens"].computed, out["prefill_tokens"].needed]
     seconds = time.perf_counter() - began
-    chunk = bundle.jitted.chunk
-    useful = sum(math.ceil(r["steps"] / chunk) for r in records)
+    per_turn = bundle.jitted.actions_per_turn
+    useful = sum(math.ceil(r["steps"] / per_turn) for r in records)
     computed = batch * program.turns * math.ceil(len(episodes) / batch)
     return summary_row(records, seconds, program.compiles, {"useful_turns": useful, "row_turns": computed,
                                                               "prefill_computed": int(prefill[0]),

@@ -17,7 +17,7 @@ Prints one JSON report (also written to DIR/diagnosis.json, DIR defaulting to RU
   forward step would collide; a ridge classifier on 4x4-pooled RGB (the token grid) and on the model's 16 visual
   tokens, fitted on train scenes and scored on val scenes (balanced accuracy; 0.5 = blind);
 * rollouts: the evaluated episodes of RUN/eval/<policy>: how episodes end, how many FORWARDs hit a wall, the
-  longest run of blocked FORWARDs; a contact sheet of the turn frames and chunks of a few failing episodes.
+  longest run of blocked FORWARDs; a contact sheet of the turn frames and actions of a few failing episodes.
 """
 
 from __future__ import annotations
@@ -318,7 +318,7 @@ def rollout_report(config, episodes, scenes_dir: str, eval_dir: str, sheet_dir: 
 
 
 def contact_sheet(path: str, frames, actions, metrics, per_row: int = 10) -> str:
-    """The frames the policy saw at each turn (every 4th), with the chunk it chose written under each."""
+    """The frames the policy saw at each turn (every 4th), with the actions it chose written under each."""
     from PIL import Image, ImageDraw
 
     symbols = "S^<>"

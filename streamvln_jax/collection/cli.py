@@ -8,7 +8,7 @@ Writes DIR/annotations.json + DIR/images/<scene>_<dataset>_<id:06d>/{rgb/NNN.jpg
 sim.height x sim.width (configs/tiny.yaml: 112x112; `sim.height=480 sim.width=640` gives the release's 640x480).
 `--noise P` (DART-style perturbations): with probability P before each later turn, one random action (FORWARD,
 LEFT or RIGHT) is executed four times and not recorded, so the next frame shows an off-path or wall-facing state
-and the recorded chunk is the expert's recovery from it.
+and the recorded turn is the expert's recovery from it.
 
 Resumable and never rewriting what a folder holds: see `streamvln_jax.collection.collect`.
 """
@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", default=None, help="scene folder (default: beside the episodes folder)")
     parser.add_argument("--policy", default="oracle", help="'oracle' (expert only) or a checkpoint folder (DAgger)")
     parser.add_argument("--beta", type=float, default=0.5,
-                        help="DAgger: probability that the expert drives a 4-action chunk (the policy drives "
+                        help="DAgger: probability that the expert drives a turn of 4 actions (the policy drives "
                              "with 1-beta); ignored for --policy oracle")
     parser.add_argument("--noise", type=float, default=0.0,
                         help="probability that an unrecorded random action x4 precedes a turn (the expert recovers)")
@@ -59,6 +59,6 @@ def run(args) -> int:
                     progress=not args.no_progress, noise=args.noise, episodes_file=args.episodes,
                     overwrite=args.overwrite)
     print(f"wrote {stats.written} trajectories to {args.out} (skipped {stats.skipped_long} over {MAX_ACTIONS} "
-          f"actions or without STOP; {stats.already_done} already there; chunks: expert {stats.expert_chunks}, "
-          f"policy {stats.policy_chunks}, noise {stats.noise_chunks})")
+          f"actions or without STOP; {stats.already_done} already there; turns driven by the expert "
+          f"{stats.expert_turns}, by the policy {stats.policy_turns}; {stats.perturbations} random perturbations)")
     return 0

@@ -1,6 +1,6 @@
 """One collected trajectory (docs/streamvln_facts.md, "Trajectory data"): every step labelled with the expert's
 action (the waypoint oracle, docs/streamvln_facts.md, "Oracle follower": reference_path[k] at radius 0.5, 0.25 at
-the last point); with DAgger a chunk is driven by the policy; with noise an unrecorded perturbation comes first."""
+the last point); with DAgger a turn's actions are the policy's; with noise an unrecorded perturbation comes first."""
 
 from __future__ import annotations
 
@@ -20,9 +20,9 @@ class CollectStats:
     skipped_long: int = 0  # over MAX_ACTIONS, or the expert never stopped within the step limit
     already_done: int = 0  # in the folder's collection log or annotations.json before this run (not redone)
     kept: int = 0  # of those, records of annotations.json that no collection log holds (kept as they are)
-    policy_chunks: int = 0
-    expert_chunks: int = 0
-    noise_chunks: int = 0  # unrecorded random perturbations (--noise)
+    policy_turns: int = 0  # turns (4 actions) driven by the policy (DAgger)
+    expert_turns: int = 0  # turns driven by the expert
+    perturbations: int = 0  # unrecorded random perturbations (--noise)
 
 
 @dataclasses.dataclass
@@ -64,13 +64,13 @@ def collect_episode(stepper: Stepper, scene, arrays, episode, policy=None, beta:
     """One trajectory, or None when the expert does not STOP within the step limit or needs more than
     MAX_ACTIONS actions.
 
-    Every step is labelled with the expert's action; a chunk is driven by `policy` (an `eval.policies.AgentPolicy`,
+    Every step is labelled with the expert's action; a turn is driven by `policy` (an `eval.policies.AgentPolicy`,
     its agent at batch 1) with probability 1-beta, except that the policy's STOP (or no action) is replaced by the
     expert's action, and the episode ends when the expert says STOP, so the final (unstored) STOP is the
     expert's (docs/streamvln_facts.md, "Trajectory data"). With probability `noise`, before each turn but the
     first, one random action of NOISE_ACTIONS is executed four times and not recorded: every stored label is
-    still the expert's action at its frame, and the chunk after a perturbation is the expert's recovery
-    (recording the perturbation would label its unseen in-chunk states)."""
+    still the expert's action at its frame, and the turn after a perturbation is the expert's recovery
+    (recording the perturbation would label the unseen states within it)."""
     from streamvln_jax.sim import core, oracle
 
     sim_params = stepper.sim_params
@@ -79,14 +79,14 @@ def collect_episode(stepper: Stepper, scene, arrays, episode, policy=None, beta:
     agent = policy.agent if policy is not None else None
     agent_state = agent.reset([episode.instruction]) if agent is not None else None
     rgb, depth, poses, labels = [], [], [], []
-    chunk = None
+    turn_actions = None
     for t in range(sim_params.max_steps):
         if t and t % 4 == 0 and noise > 0 and rng.random() < noise:
             action = NOISE_ACTIONS[rng.integers(len(NOISE_ACTIONS))]
             for _ in range(4):
                 state, obs, _ = stepper.step(scene, arrays, state, action)
             if stats is not None:
-                stats.noise_chunks += 1
+                stats.perturbations += 1
         rgb.append(np.asarray(obs["rgb"]))
         depth.append(core.depth_metres(sim_params, np.asarray(obs["depth"], np.float32)[..., 0]))
         poses.append(np.asarray(stepper.pose(state), np.float32))
@@ -94,11 +94,11 @@ def collect_episode(stepper: Stepper, scene, arrays, episode, policy=None, beta:
             expert_drives = agent is None or rng.random() < beta
             if agent is not None:  # the agent sees every turn's frame, so its streaming context stays whole
                 geometry = frame_geometry(sim_params, depth, poses) if policy.needs_depth else ()
-                agent_state, chunk = agent.act(agent_state, rgb[-1][None], *geometry)
-                chunk = chunk[0]
+                agent_state, turn_actions = agent.act(agent_state, rgb[-1][None], *geometry)
+                turn_actions = turn_actions[0]
             if stats is not None:
-                stats.expert_chunks += int(expert_drives)
-                stats.policy_chunks += int(not expert_drives)
+                stats.expert_turns += int(expert_drives)
+                stats.policy_turns += int(not expert_drives)
         label, ostate = stepper.expert(scene, arrays, state, ostate)
         label = int(label)
         if label == 0:
@@ -106,7 +106,7 @@ def collect_episode(stepper: Stepper, scene, arrays, episode, policy=None, beta:
                 return None
             return Trajectory(rgb, depth, np.stack(poses), [-1] + labels)
         labels.append(label)
-        action = label if expert_drives else int(chunk[t % 4])
+        action = label if expert_drives else int(turn_actions[t % 4])
         if action <= 0:
             action = label
         state, obs, _ = stepper.step(scene, arrays, state, action)

@@ -1,8 +1,8 @@
 """Policies for evaluation, each in two forms that must agree step for step:
 
 * a pure, batched form for the jitted rollouts (`eval.rollout`, `eval.refill`): a `protocols.Policy`, a hashable
-  dataclass (the static argument) whose `turn(policy_params, state, inputs)` gives up to `chunk` actions per
-  row and turn, -1 = no action (only after a STOP).
+  dataclass (the static argument) whose `turn(policy_params, state, inputs)` gives up to `actions_per_turn` actions
+  per row and turn, -1 = no action (only after a STOP).
 * an imperative form for the Python loop over `GridEnv` (`eval.runner.run_imperative`), one episode at a time.
 
 Policies: the streaming agent (one agent turn = up to agent.actions_per_turn actions), the oracle (habitat's greedy geodesic follower,
@@ -25,8 +25,8 @@ from streamvln_jax.config import AgentConfig
 from streamvln_jax.protocols import PrefillTokens, TurnInputs
 from streamvln_jax.sim import core, oracle
 
-# Actions per turn (a policy's `chunk`): config.agent.actions_per_turn, whose default is the paper's 4.
-DEFAULT_CHUNK = AgentConfig.actions_per_turn
+# A policy's `actions_per_turn`: config.agent.actions_per_turn, whose default is the paper's 4.
+DEFAULT_ACTIONS_PER_TURN = AgentConfig.actions_per_turn
 NO_ACTION = -1
 
 
@@ -35,10 +35,10 @@ def episode_seed(seed: int, scene_id: str, episode_id: str) -> int:
     return (zlib.crc32(f"{scene_id}/{episode_id}".encode()) ^ (seed & 0xFFFFFFFF)) & 0xFFFFFFFF
 
 
-def mask_after_stop(chunk: jax.Array) -> jax.Array:
-    """-1 for every entry after the first STOP (0) of each row: chunk int32 [..., chunk]."""
-    stopped_before = jnp.cumsum(chunk == core.STOP, axis=-1) - (chunk == core.STOP)
-    return jnp.where(stopped_before > 0, NO_ACTION, chunk)
+def mask_after_stop(actions: jax.Array) -> jax.Array:
+    """-1 for every entry after the first STOP (0) of each row: actions int32 [..., actions_per_turn]."""
+    stopped_before = jnp.cumsum(actions == core.STOP, axis=-1) - (actions == core.STOP)
+    return jnp.where(stopped_before > 0, NO_ACTION, actions)
 
 
 def where_rows(rows: jax.Array, new, old):
@@ -61,12 +61,13 @@ class NoCounts:
 
 @dataclasses.dataclass(frozen=True)
 class OraclePolicy(NoCounts):
-    """Greedy geodesic follower toward the goal (STOP within `goal_radius`). Its chunk is planned by stepping a
-    copy of the simulator state without rendering, so it equals querying the follower before every step."""
+    """Greedy geodesic follower toward the goal (STOP within `goal_radius`). Its turn's actions are planned by
+    stepping a copy of the simulator state without rendering, so it equals querying the follower before every
+    step."""
 
     sim_params: core.EnvParams  # GridWorld-CE's
     goal_radius: float = 0.25
-    chunk: int = DEFAULT_CHUNK
+    actions_per_turn: int = DEFAULT_ACTIONS_PER_TURN
     needs_rgb = False
     needs_depth = False
     waits = False  # every row acts every turn
@@ -93,7 +94,7 @@ class OraclePolicy(NoCounts):
                 sim, _, _ = core.step(quiet, scene, episode, sim, jnp.maximum(action, 0))
                 return (sim, ostate), action
 
-            (_, ostate), actions = jax.lax.scan(body, (sim, ostate), None, length=self.chunk)
+            (_, ostate), actions = jax.lax.scan(body, (sim, ostate), None, length=self.actions_per_turn)
             return ostate, actions
 
         return jax.vmap(plan)(inputs.scenes, inputs.episodes, inputs.sim, state)
@@ -102,8 +103,8 @@ class OraclePolicy(NoCounts):
 # ------------------------------------------------------------------------------------------------ random
 
 
-def random_chunk(seed: jax.Array, turn: jax.Array, length: int = DEFAULT_CHUNK) -> jax.Array:
-    """The random policy's chunk for one row: `length` uniform draws over {0,1,2,3}, -1 after a STOP."""
+def random_actions(seed: jax.Array, turn: jax.Array, length: int = DEFAULT_ACTIONS_PER_TURN) -> jax.Array:
+    """The random policy's actions of one turn for one row: `length` uniform draws over {0,1,2,3}, -1 after a STOP."""
     key = jax.random.fold_in(jax.random.key(seed.astype(jnp.uint32)), turn)
     return mask_after_stop(jax.random.randint(key, (length,), 0, 4, dtype=jnp.int32))
 
@@ -112,7 +113,7 @@ def random_chunk(seed: jax.Array, turn: jax.Array, length: int = DEFAULT_CHUNK) 
 class RandomPolicy(NoCounts):
     """Uniform random actions, STOP allowed, seeded per episode (`episode_seed`) and turn."""
 
-    chunk: int = DEFAULT_CHUNK
+    actions_per_turn: int = DEFAULT_ACTIONS_PER_TURN
     needs_rgb = False
     needs_depth = False
     waits = False
@@ -128,7 +129,8 @@ class RandomPolicy(NoCounts):
 
     def turn(self, params, state, inputs: TurnInputs):
         per_row = 0 if jnp.ndim(inputs.turn) else None  # the refill rollout's rows are at different turns
-        return state, jax.vmap(random_chunk, in_axes=(0, per_row, None))(state, inputs.turn, self.chunk)
+        draw = jax.vmap(random_actions, in_axes=(0, per_row, None))
+        return state, draw(state, inputs.turn, self.actions_per_turn)
 
 
 # ------------------------------------------------------------------------------------------------ agent
@@ -171,7 +173,7 @@ class AgentPolicy:
         return bool(self.agent.static.agent.start_lanes)
 
     @property
-    def chunk(self) -> int:
+    def actions_per_turn(self) -> int:
         return self.agent.static.agent.actions_per_turn
 
     def episode_starts(self, episodes: Sequence, seeds: np.ndarray) -> tuple:
@@ -241,15 +243,15 @@ def pruning_counts(st, agent_state, stepped: jax.Array) -> dict:
 class ImperativeOracle:
     """Queries `GridEnv.oracle_action` (the greedy follower, radius from the env) before every step."""
 
-    def __init__(self, chunk: int = DEFAULT_CHUNK):
-        self.chunk = chunk
+    def __init__(self, actions_per_turn: int = DEFAULT_ACTIONS_PER_TURN):
+        self.actions_per_turn = actions_per_turn
 
     def begin(self, env, episode, seed: int) -> None:
         pass
 
     def play_turn(self, env, obs, turn: int) -> tuple[dict, list]:
         done = []
-        for _ in range(self.chunk):
+        for _ in range(self.actions_per_turn):
             if env.episode_over:
                 break
             action = env.oracle_action("greedy")
@@ -261,10 +263,10 @@ class ImperativeOracle:
         return {}
 
 
-def play_chunk(env, obs, chunk) -> tuple[dict, list]:
-    """Executes a chunk's actions until -1 or the end of the episode."""
+def play_actions(env, obs, actions) -> tuple[dict, list]:
+    """Executes a turn's actions until -1 or the end of the episode."""
     done = []
-    for action in chunk:
+    for action in actions:
         if action < 0 or env.episode_over:
             break
         obs = env.step(int(action))
@@ -273,17 +275,17 @@ def play_chunk(env, obs, chunk) -> tuple[dict, list]:
 
 
 class ImperativeRandom:
-    def __init__(self, chunk: int = DEFAULT_CHUNK):
-        self._chunk = jax.jit(random_chunk, static_argnums=2)
-        self._length = chunk
+    def __init__(self, actions_per_turn: int = DEFAULT_ACTIONS_PER_TURN):
+        self._actions = jax.jit(random_actions, static_argnums=2)
+        self._length = actions_per_turn
         self._seed = 0
 
     def begin(self, env, episode, seed: int) -> None:
         self._seed = seed
 
     def play_turn(self, env, obs, turn: int):
-        chunk = np.asarray(self._chunk(jnp.uint32(self._seed), jnp.int32(turn), self._length))
-        return play_chunk(env, obs, chunk)
+        actions = np.asarray(self._actions(jnp.uint32(self._seed), jnp.int32(turn), self._length))
+        return play_actions(env, obs, actions)
 
     def stats(self) -> dict:
         return {}
@@ -313,13 +315,13 @@ class ImperativeAgent:
     def play_turn(self, env, obs, turn: int):
         if not self.needs_depth:
             self._state, actions = self.agent.act(self._state, obs["rgb"][None])
-            return play_chunk(env, obs, actions[0])
+            return play_actions(env, obs, actions[0])
         stepped = np.asarray(self._state.active)
         geometry = observation_geometry(env, obs)
         self._state, actions = self.agent.act(self._state, obs["rgb"][None], *(g[None] for g in geometry))
         for key, value in self._count(self.agent.static, self._state, stepped).items():
             self._counts[key] += int(value[0])
-        return play_chunk(env, obs, actions[0])
+        return play_actions(env, obs, actions[0])
 
     def stats(self) -> dict:
         """The episode's pruning counts so far (as `AgentPolicy.stats`), {} without pruning."""

@@ -154,11 +154,11 @@ def advance(sim: Simulator, sim_params, policy: Policy, turns: int, policy_param
         c, _ = loop
         live = (c.episode >= 0) & ~c.sim.done
         inputs = observe(c.sim, TurnInputs(None, c.sim, scenes, episodes, c.turn))
-        state, chunk = policy.turn(policy_params, c.policy, inputs)
+        state, turn_actions = policy.turn(policy_params, c.policy, inputs)
         small = (c.sim, c.steps, c.actions, c.positions, c.geodesic)
         (states, steps, actions, positions, geodesic), _ = jax.lax.scan(sub_step, small,
-                                                                        jnp.asarray(chunk, jnp.int32).T)
-        took = live & (jnp.asarray(chunk) >= 0).any(axis=1)  # rows that wait (no action yet) take no turn
+                                                                        jnp.asarray(turn_actions, jnp.int32).T)
+        took = live & (jnp.asarray(turn_actions) >= 0).any(axis=1)  # rows that wait (no action yet) take no turn
         useful = took.sum().astype(jnp.int32)
         c = c._replace(policy=state, sim=states, steps=steps, actions=actions, positions=positions, geodesic=geodesic,
                        turn=c.turn + took, row_turns=c.row_turns + b, useful_turns=c.useful_turns + useful,
@@ -183,8 +183,8 @@ def advance(sim: Simulator, sim_params, policy: Policy, turns: int, policy_param
     return carry, out
 
 
-def chunk_metrics(sim_params, out: dict, table: Table) -> dict:
-    """episode_metrics_jax of a chunk of recorded episodes (positions [K, T+1, 3] ...), once per chunk."""
+def batch_metrics(sim_params, out: dict, table: Table) -> dict:
+    """episode_metrics_jax of a batch of recorded episodes (positions [K, T+1, 3] ...), once per batch."""
     t = out["actions"].shape[1]
     index = jnp.maximum(out["episode"], 0)
     valid = jnp.arange(t + 1)[None, :] <= out["steps"][:, None]
@@ -196,7 +196,7 @@ def chunk_metrics(sim_params, out: dict, table: Table) -> dict:
 
 @functools.lru_cache(maxsize=None)
 def _programs(sim: Simulator, sim_params, policy: Policy, turns: int):
-    """The jitted load / advance / chunk_metrics of one (simulator, settings, policy, turns), shared by the
+    """The jitted load / advance / batch_metrics of one (simulator, settings, policy, turns), shared by the
     process."""
     def advance_program(policy_params, carry, scenes, episodes):  # own functions: their jit caches count this key
         return advance(sim, sim_params, policy, turns, policy_params, carry, scenes, episodes)
@@ -205,7 +205,7 @@ def _programs(sim: Simulator, sim_params, policy: Policy, turns: int):
         return load(sim, sim_params, policy, carry, scenes, episodes, table)
 
     def metrics_program(out, table):
-        return chunk_metrics(sim_params, out, table)
+        return batch_metrics(sim_params, out, table)
 
     return (jax.jit(load_program, donate_argnums=(0, 1, 2)), jax.jit(advance_program, donate_argnums=1),
             jax.jit(metrics_program))
@@ -218,7 +218,7 @@ class RefillRollout:
     """`RefillRollout(sim, sim_params, policy, policy_params, batch_size=B)`: plays a list of episodes on B rows
     with refill.
 
-    `chunks(store, episodes)` yields lists of `records_per_call` records (the keys of
+    `record_batches(store, episodes)` yields lists of `records_per_call` records (the keys of
     `rollout.records_from_arrays`; the last list shorter) as the episodes finish; `__call__` returns all of them
     in the order of the list. After a run, `utilisation` holds the counts of UTILISATION_COUNTS (row-turns
     computed, useful, waited; those of the tail after the last episode was handed out) and the prefill tokens
@@ -231,7 +231,7 @@ class RefillRollout:
         self.policy = policy
         self.policy_params = policy_params
         self.batch_size = batch_size
-        self.turns = num_turns(sim_params.max_steps if max_steps is None else max_steps, policy.chunk)
+        self.turns = num_turns(sim_params.max_steps if max_steps is None else max_steps, policy.actions_per_turn)
         self.records_per_call = records_per_call or 4 * batch_size
         self._load, self._program, self._metrics = _programs(sim, sim_params, policy, self.turns)
         self.utilisation: dict = {}
@@ -243,7 +243,7 @@ class RefillRollout:
 
     def initial_carry(self, table: Table, first):
         """(carry, scenes, episodes): every row empty (done, no episode), its arrays the table's first episode's."""
-        b, t = self.batch_size, self.turns * self.policy.chunk
+        b, t = self.batch_size, self.turns * self.policy.actions_per_turn
         episodes = jax.tree.map(lambda x: jnp.broadcast_to(x[0], (b,) + x.shape[1:]), table.episodes)
         scenes = jax.tree.map(lambda x: jnp.broadcast_to(x[table.scene_index[0]], (b,) + x.shape[1:]), table.scenes)
         states = jax.vmap(lambda s, e: self.sim.reset(self.sim_params, s, e))(scenes, episodes)
@@ -258,7 +258,7 @@ class RefillRollout:
         # distinct buffers: they are donated
         return jax.tree.map(lambda x: jnp.array(x, copy=True), (carry, scenes, episodes))
 
-    def chunks(self, store, episodes: Sequence, seed: int = 0, table_size: int | None = None) -> Iterator[list]:
+    def record_batches(self, store, episodes: Sequence, seed: int = 0, table_size: int | None = None) -> Iterator[list]:
         """table_size: pad the table as for that many episodes (a warm-up run that compiles a longer run's
         programs)."""
         episodes = list(episodes)
@@ -285,7 +285,7 @@ class RefillRollout:
                     yield self._records(episodes, part, table)
 
     def _records(self, episodes: Sequence, part: list, table: Table) -> list:
-        """Records of `part` (ended episodes), metrics computed on the device over a fixed-size chunk."""
+        """Records of `part` (ended episodes), metrics computed on the device over a fixed-size batch."""
         size = self.records_per_call
         stacked = jax.tree.map(lambda *xs: np.stack(xs + (xs[0],) * (size - len(xs))), *part)
         out = dict(stacked, metrics=jax.device_get(self._metrics(stacked, table)))
@@ -294,7 +294,7 @@ class RefillRollout:
     def __call__(self, store, episodes: Sequence, seed: int = 0, table_size: int | None = None) -> list:
         """All records, in the order of `episodes`."""
         order = {(e.scene_id, e.episode_id): i for i, e in enumerate(episodes)}
-        records = [r for chunk in self.chunks(store, episodes, seed, table_size) for r in chunk]
+        records = [r for batch in self.record_batches(store, episodes, seed, table_size) for r in batch]
         return sorted(records, key=lambda r: order[(r["scene_id"], r["episode_id"])])
 
 

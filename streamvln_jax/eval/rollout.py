@@ -2,7 +2,7 @@
 `eval.simulators`) for a whole batch of episodes as one compiled program.
 
 `lax.scan` over turns; each turn renders one frame per row (only if the policy looks; with depth, camera pose
-and intrinsics when the policy prunes by voxels, `needs_depth`), asks the policy for a chunk of up to 4 actions,
+and intrinsics when the policy prunes by voxels, `needs_depth`), asks the policy for a turn of up to 4 actions,
 and takes 4 simulator steps (docs/streamvln_facts.md, "Streaming inference": one model call, then its actions one by
 one). Rows are episodes (possibly of different scenes: every row carries its own padded scene), finished rows are
 masked, and the VLN-CE metrics are computed in the graph (`metrics_jax`, docs/streamvln_facts.md, "Metrics").
@@ -23,13 +23,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from streamvln_jax.eval.metrics_jax import episode_metrics_jax
-from streamvln_jax.eval.policies import DEFAULT_CHUNK, NO_ACTION, episode_seed, where_rows
+from streamvln_jax.eval.policies import DEFAULT_ACTIONS_PER_TURN, NO_ACTION, episode_seed, where_rows
 from streamvln_jax.protocols import Policy, SceneSource, Simulator, TurnInputs
 
 
-def num_turns(max_steps: int, chunk: int = DEFAULT_CHUNK) -> int:
-    """Turns of `chunk` actions that cover max_steps steps."""
-    return math.ceil(max_steps / chunk)
+def num_turns(max_steps: int, actions_per_turn: int = DEFAULT_ACTIONS_PER_TURN) -> int:
+    """Turns of `actions_per_turn` actions that cover max_steps steps."""
+    return math.ceil(max_steps / actions_per_turn)
 
 
 @dataclasses.dataclass
@@ -102,7 +102,8 @@ def rollout(sim: Simulator, sim_params, policy: Policy, turns: int, policy_param
             valid):
     """Runs `turns` turns for every row. Returns a dict of device arrays:
     actions i32 [B, T] (executed actions, then -1), positions f32 [B, T+1, 3], geodesic f32 [B, T+1],
-    steps i32 [B], stopped bool [B], and `metrics` (episode_metrics_jax per row), T = policy.chunk * turns."""
+    steps i32 [B], stopped bool [B], and `metrics` (episode_metrics_jax per row),
+    T = policy.actions_per_turn * turns."""
     v_reset = jax.vmap(lambda s, e: sim.reset(sim_params, s, e))
     v_step = jax.vmap(lambda s, e, st, a: sim.step(sim_params, s, e, st, a))
     v_geo = jax.vmap(sim.distance_to_goal)
@@ -120,13 +121,13 @@ def rollout(sim: Simulator, sim_params, policy: Policy, turns: int, policy_param
     def turn(carry, index):
         states, state = carry
         inputs = observe(states, TurnInputs(None, states, scenes, episodes, index))
-        state, chunk = policy.turn(policy_params, state, inputs)
-        states, outputs = jax.lax.scan(sub_step, states, jnp.asarray(chunk, jnp.int32).T)
+        state, turn_actions = policy.turn(policy_params, state, inputs)
+        states, outputs = jax.lax.scan(sub_step, states, jnp.asarray(turn_actions, jnp.int32).T)
         return (states, state), outputs
 
     (sim_state, state), (actions, positions, geodesic, acted) = jax.lax.scan(turn, (sim_state, policy_state),
                                                                            jnp.arange(turns))
-    # [turns, chunk, B, ...] -> [B, T, ...]
+    # [turns, actions_per_turn, B, ...] -> [B, T, ...]
     flat = lambda x: jnp.moveaxis(x.reshape((turns * x.shape[1],) + x.shape[2:]), 0, 1)  # noqa: E731
     acted, actions, positions, geodesic = _compact(*map(flat, (acted, actions, positions, geodesic)))
     start = jax.vmap(lambda e: jnp.asarray(e.start_position, jnp.float32))(episodes)
@@ -166,7 +167,7 @@ class Rollout:
         self.sim_params = sim_params
         self.policy = policy
         self.policy_params = policy_params
-        self.turns = num_turns(sim_params.max_steps if max_steps is None else max_steps, policy.chunk)
+        self.turns = num_turns(sim_params.max_steps if max_steps is None else max_steps, policy.actions_per_turn)
         self._program = _program(sim, sim_params, policy, self.turns)
 
     @property

@@ -52,14 +52,14 @@ def build_policy(spec: str, config, batch_size: int, oracle_radius: float = 0.25
     from streamvln_jax.eval import policies
     from streamvln_jax.sim.gridworld import GridWorld
 
-    chunk = config.agent.actions_per_turn
+    actions_per_turn = config.agent.actions_per_turn
     if spec == "oracle":  # GridWorld-CE's geodesic follower
         sim_params = sim_params_for(GridWorld(), config, False)
-        return PolicyBundle(spec, policies.OraclePolicy(sim_params, oracle_radius, chunk), None, config,
-                            functools.partial(policies.ImperativeOracle, chunk))
+        return PolicyBundle(spec, policies.OraclePolicy(sim_params, oracle_radius, actions_per_turn), None, config,
+                            functools.partial(policies.ImperativeOracle, actions_per_turn))
     if spec == "random":
-        return PolicyBundle(spec, policies.RandomPolicy(chunk), None, config,
-                            functools.partial(policies.ImperativeRandom, chunk))
+        return PolicyBundle(spec, policies.RandomPolicy(actions_per_turn), None, config,
+                            functools.partial(policies.ImperativeRandom, actions_per_turn))
     return _checkpoint_policy(spec, config, batch_size, mesh)
 
 
@@ -164,7 +164,7 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
             by_key = {episode_key(e.scene_id, e.episode_id): e for e in todo}
             bar = tqdm(total=len(todo), desc=f"eval {os.path.basename(bundle.name.rstrip('/'))}", unit="episode",
                        disable=not options.progress)
-            for records in _record_chunks(bundle, sim, sim_params, store, todo, options):
+            for records in _record_batches(bundle, sim, sim_params, store, todo, options):
                 for record in records:
                     episode = by_key[episode_key(record["scene_id"], record["episode_id"])]
                     if bundle.truncates(episode.instruction):
@@ -191,7 +191,7 @@ def run_eval(bundle: PolicyBundle, episodes: Sequence, scenes_dir: str, options:
     return summary
 
 
-def _record_chunks(bundle, sim, sim_params, store, todo: list, options: EvalOptions) -> Iterable[list]:
+def _record_batches(bundle, sim, sim_params, store, todo: list, options: EvalOptions) -> Iterable[list]:
     """Lists of records as the device hands them over: with refill, as episodes finish (at most
     records_per_call + batch per list); without, one fixed batch at a time."""
     from streamvln_jax.eval.refill import RefillRollout
@@ -200,11 +200,11 @@ def _record_chunks(bundle, sim, sim_params, store, todo: list, options: EvalOpti
     if options.refill:
         program = RefillRollout(sim, sim_params, bundle.jitted, bundle.params, batch_size=options.batch_size,
                                 records_per_call=options.records_per_call)
-        yield from program.chunks(store, todo, options.seed)
+        yield from program.record_batches(store, todo, options.seed)
         return
     program = Rollout(sim, sim_params, bundle.jitted, bundle.params)
-    for chunk in _batches(todo, options.batch_size):
-        yield program(make_batch(store, chunk, options.batch_size, options.seed))
+    for batch in _batches(todo, options.batch_size):
+        yield program(make_batch(store, batch, options.batch_size, options.seed))
 
 
 def pruning_summary(records: Sequence[dict]) -> dict:
