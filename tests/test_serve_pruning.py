@@ -40,8 +40,8 @@ def in_process(agent):
         depth, pose = geometry_for(turn)
         rgb = np.concatenate([frame_for(turn), np.zeros_like(frame_for(turn))])
         depths = np.stack([observations.prepare_depth(millimetres(depth), S), np.zeros((S, S), np.float32)])
-        state, turn_actions = reference.act(state, rgb, depths, np.stack([pose, np.eye(4)]), np.stack([k, k]), rows=rows)
-        actions.append([int(a) for a in turn_actions[0] if a >= 0])
+        state, chosen = reference.act(state, rgb, depths, np.stack([pose, np.eye(4)]), np.stack([k, k]), rows=rows)
+        actions.append([int(a) for a in chosen[0] if a >= 0])
     return actions, state
 
 

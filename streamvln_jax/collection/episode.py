@@ -1,6 +1,6 @@
 """One collected trajectory (docs/streamvln_facts.md, "Trajectory data"): every step labelled with the expert's
 action (the waypoint oracle, docs/streamvln_facts.md, "Oracle follower": reference_path[k] at radius 0.5, 0.25 at
-the last point); with DAgger a turn's actions are the policy's; with noise an unrecorded perturbation comes first."""
+the last point); with DAgger a turn is driven by the policy; with noise an unrecorded perturbation comes first."""
 
 from __future__ import annotations
 
