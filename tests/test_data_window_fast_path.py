@@ -4,7 +4,7 @@ and placeholders expanded token by token, each frame opened, converted and resiz
 
 import numpy as np
 import pytest
-from data_helpers import INSTRUCTIONS, tiny_config, tiny_tokenizer
+from data_helpers import INSTRUCTIONS, small_frame_config, tiny_tokenizer
 from PIL import Image
 
 from streamvln_jax.data import pipeline, trajectories, windows
@@ -67,7 +67,7 @@ def plain_window(episode, spec, geometry, tokenizer, phrases, unmask: bool) -> d
 
 @pytest.mark.parametrize("unmask", [True, False])
 def test_pipeline_windows_equal_the_plain_construction(episodes, unmask):
-    config = tiny_config("data.augment=false", f"data.unmask_special_in_user={str(unmask).lower()}")
+    config = small_frame_config("data.augment=false", f"data.unmask_special_in_user={str(unmask).lower()}")
     tokenizer = tiny_tokenizer()
     source = pipeline.navigation_source(config, tokenizer, "nav", [episodes[0].folder])
     geometry = source.build.geometry
