@@ -40,7 +40,8 @@ class ProtocolServer:
         return None
 
     def actions(self, state: dict, request: dict) -> list:
-        raise NotImplementedError
+        """The actions of one step reply: each test's server subclass scripts them."""
+        raise NotImplementedError(f"{type(self).__name__} does not script its actions")
 
     def _handle(self, connection):
         for data in connection:
