@@ -1,7 +1,8 @@
 """How a recipe learns to navigate: train it to N steps and measure it on held-out scenes at chosen steps.
 
     python tools/learning_curve.py --out runs/curves/default --steps 4000 --eval-at 420,1000,2000,3000,4000 \
-        [--data runs/quickstart] [--noise 0.3] [--scenes 24 --episodes 12] [key=value ...]
+        [--data runs/quickstart] [--noise 0.3] [--dagger MODEL_DIR --beta 0.5] [--scenes 24 --episodes 12] \
+        [key=value ...]
     python tools/learning_curve.py --plot runs/curves/default runs/curves/other --png docs/curves.png
 
 The recipe is the quickstart's (its data, its config, its overrides) with `train.steps=N`: one warm-up + cosine
@@ -45,6 +46,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=int, default=12, help="episodes per scene when --data is not given")
     parser.add_argument("--noise", type=float, default=0.0,
                         help="also train on a noise-injected oracle collection with this share of perturbed turns")
+    parser.add_argument("--dagger", default=None, metavar="MODEL_DIR",
+                        help="also train on DAgger trajectories of the train episodes collected with this model")
+    parser.add_argument("--beta", type=float, default=0.5, help="with --dagger: the expert's share of turns")
     parser.add_argument("--config", default=None, help="model/training config (default: the quickstart's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--train-windows", type=int, default=400, help="teacher forcing on the first N train windows")
@@ -83,6 +87,10 @@ def prepare_data(args, config, out: str) -> dict:
     if args.noise > 0:
         folders.append(os.path.join(out, f"noisy_{args.noise:g}"))
         quickstart._collect(train_eps, scenes, folders[-1], config, noise=args.noise, seed=args.seed)
+    if args.dagger:
+        folders.append(os.path.join(out, f"dagger_b{args.beta:g}"))
+        quickstart._collect(train_eps, scenes, folders[-1], config, policy=os.path.abspath(args.dagger),
+                            beta=args.beta, seed=args.seed + 1)
     val_trajectories = os.path.join(root, "val_trajectories")
     quickstart._collect(val_eps, scenes, val_trajectories, config)
     return {"tokenizer": tokenizer, "train_episodes": train_eps, "val_episodes": val_eps, "scenes": scenes,
