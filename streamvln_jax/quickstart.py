@@ -224,19 +224,19 @@ def _episodes(data_dir: str):
 
 def _collect(episodes, scenes_dir: str, out: str, config, policy: str = "oracle", beta: float = 1.0,
              seed: int = 0, noise: float = 0.0) -> None:
-    import os
+    import dataclasses
 
     from streamvln_jax.collection.collect import collect
-
-    if os.path.exists(os.path.join(out, "annotations.json")):
-        print(f"reusing {out}")
-        return
-    import dataclasses
 
     # The evaluation's shorter step limit must not cut the oracle's demonstrations
     # (docs/streamvln_facts.md, "Trajectory data": 498).
     config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, max_steps=500))
+    # Always through collect: it resumes from the folder's collection log, so a killed collection is finished
+    # here instead of being taken for a whole one (annotations.json is written as trajectories finish).
     stats = collect(episodes, scenes_dir, out, config, policy=policy, beta=beta, seed=seed, noise=noise)
+    if stats.already_done == len(episodes):
+        print(f"reusing {out}")
+        return
     print(f"wrote {stats.written} trajectories to {out} (skipped {stats.skipped_long}; turns driven by the expert "
           f"{stats.expert_turns}, by the policy {stats.policy_turns}; {stats.perturbations} random perturbations)")
 
