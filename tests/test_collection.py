@@ -261,3 +261,18 @@ def test_dagger_draws_do_not_depend_on_the_episodes_before(tmp_path):
                                                                          if p.startswith(video)}
     records = {r["video"]: r for r in json.load(open(os.path.join(after, "annotations.json")))}
     assert records[video] == json.load(open(os.path.join(alone, "annotations.json")))[0]
+
+
+def test_the_quickstart_finishes_a_partial_folder_instead_of_reusing_it(tmp_path, oracle_data, capsys):
+    """A folder holding one of two trajectories (what a killed quickstart leaves: annotations.json is written as
+    trajectories finish) is completed by the quickstart's next run, not taken for a whole collection."""
+    from streamvln_jax import quickstart
+
+    reference, episodes, _ = oracle_data
+    out = str(tmp_path / "partial")
+    collect(episodes[:1], scenes_dir(), out, tiny_config(), "oracle", beta=1.0, progress=False)
+    quickstart._collect(episodes, scenes_dir(), out, tiny_config())
+    assert "wrote 1 trajectories" in capsys.readouterr().out
+    assert tree(out) == tree(reference)
+    quickstart._collect(episodes, scenes_dir(), out, tiny_config())
+    assert "reusing" in capsys.readouterr().out
