@@ -76,3 +76,12 @@ def test_shards_cover_every_episode_once():
 def test_bad_policy_is_a_user_error(tmp_path, capsys):
     code = cli.main(["eval", "--episodes", episodes_path(), "--out", str(tmp_path), "--policy", str(tmp_path / "x")])
     assert code == 2 and "not 'oracle', 'random' or a checkpoint folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("nothing_counted", [None, float("nan")])
+def test_summary_line_with_no_memory_counted(capsys, nothing_counted):
+    """Pruning on, episodes too short to fill the memory: the memory share is '-' (nan, or null from JSON)."""
+    summary = {"episodes": 2, "distance_to_goal": 1.0, "success": 0.5, "oracle_success": 0.5, "spl": 0.4,
+               "ndtw": 0.6, "memory_pruned": nothing_counted, "visual_pruned": 0.25}
+    runner.print_summary(summary)
+    assert "pruned: memory -  visual 25.0%" in capsys.readouterr().out

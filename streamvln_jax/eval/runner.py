@@ -310,6 +310,10 @@ def print_summary(summary: dict) -> None:
         print(summary["note"])
     line = format_summary(summary)
     if "memory_pruned" in summary:
-        line += (f"  pruned: memory {100 * summary['memory_pruned']:.1f}%  "
-                 f"visual {100 * summary['visual_pruned']:.1f}%")
+        line += f"  pruned: memory {_percent(summary['memory_pruned'])}  visual {_percent(summary['visual_pruned'])}"
     print(line)
+
+
+def _percent(share) -> str:
+    """A pruned share, or "-" when nothing was counted (nan in memory, null once read back from JSON)."""
+    return "-" if share is None or share != share else f"{100 * share:.1f}%"
