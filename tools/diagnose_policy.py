@@ -227,7 +227,7 @@ def wall_probe(config, run: str, model_cfg, params, train_scenes, val_scenes, sc
 
     size = model_cfg.vision.image_size
     env = core.EnvParams.from_config(config.sim, height=size, width=size, render=True)
-    store = SceneStore(scenes_dir, [*train_scenes, *val_scenes])
+    store = SceneStore(scenes_dir, [*train_scenes, *val_scenes], env.agent_radius)
     rng = np.random.default_rng(0)
     tr_rgb, tr_stuck, tr_ahead = probe_set(env, store, train_scenes, per_scene, rng)
     te_rgb, te_stuck, te_ahead = probe_set(env, store, val_scenes, per_scene, rng)
@@ -278,7 +278,7 @@ def rollout_report(config, episodes, scenes_dir: str, eval_dir: str, sheet_dir: 
     size = config.model.vision.image_size
     env = core.EnvParams.from_config(config.sim, height=size, width=size, render=True)
     quiet = dataclasses.replace(env, render=False)
-    store = SceneStore(scenes_dir, sorted({r["scene_id"] for r in records}))
+    store = SceneStore(scenes_dir, sorted({r["scene_id"] for r in records}), env.agent_radius)
     step = jax.jit(core.step, static_argnums=0)
     counts = np.zeros(4, np.int64)
     blocked_forward = forward = 0
