@@ -143,11 +143,18 @@ class AgentConfig:
     reuse_instruction_prefix: bool = True
 
 
+FRAME_DECODERS = ("pil", "ffmpeg")  # data.frame_decoder
+
+
 @dataclass(frozen=True)
 class DataConfig:
     folders: tuple[str, ...] = ()
     num_frames: int = 32  # window length in steps (docs/streamvln_facts.md, "Training windows")
     augment: bool = False
+    # how a navigation JPEG becomes a model-size frame (data/pipeline.WindowBuilder.frame; docs/training.md,
+    # "Input throughput per source"): pil = PIL decode + bicubic resize, the agent's own preprocessing;
+    # ffmpeg = FFmpeg's decoder scaled from YUV in one pass (data/video.decode_image)
+    frame_decoder: str = choice("pil", FRAME_DECODERS)
     # docs/streamvln_facts.md, "Dialogue template and labels", "Quirks of the official code"
     unmask_special_in_user: bool = True
     length_buckets: tuple[int, ...] = (1024, 2048, 4096)

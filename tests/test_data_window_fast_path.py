@@ -7,7 +7,9 @@ import pytest
 from data_helpers import INSTRUCTIONS, small_frame_config, tiny_tokenizer
 from PIL import Image
 
-from streamvln_jax.data import pipeline, trajectories, windows
+from streamvln_jax.config import ConfigError
+from streamvln_jax.data import pipeline, trajectories, video, windows
+from streamvln_jax.data.image import augment_frame, preprocess_rgb
 from streamvln_jax.text import dialogue
 from streamvln_jax.text.strings import SYSTEM_MESSAGE
 from streamvln_jax.text.tokenizer import special_ids
@@ -82,3 +84,56 @@ def test_pipeline_windows_equal_the_plain_construction(episodes, unmask):
             for key, value in want.items():
                 np.testing.assert_array_equal(built[key], value, err_msg=f"{key} of window {tuple(element)}")
     assert source.build.message_ids  # the memo was used
+
+
+def camera_like(rng, height: int = 480, width: int = 640) -> np.ndarray:
+    """A smooth random colour field with fine noise (JPEG works on it as on a camera image)."""
+    coarse = rng.integers(0, 256, (height // 32 + 2, width // 32 + 2, 3)).astype(np.uint8)
+    smooth = np.asarray(Image.fromarray(coarse).resize((width, height), Image.BICUBIC), np.int16)
+    return np.clip(smooth + rng.integers(-12, 13, smooth.shape), 0, 255).astype(np.uint8)
+
+
+def test_ffmpeg_frames_differ_from_inference_about_as_much_as_the_jpeg_already_does(tmp_path):
+    """640x480 frames written as collection writes them; at 384 px, against preprocess_rgb of the raw frame (what
+    the agent sees at inference): (a) the PIL path, (b) the FFmpeg path, (c) FFmpeg against PIL. Recorded on 8
+    frames: (a) 2.60 / 21, (b) 3.36 / 29, (c) 2.12 / 19 levels mean / max (tools/bench_data.py prints the same for
+    16 frames and for GridWorld-CE renders)."""
+    rng = np.random.default_rng(0)
+    raw = [camera_like(rng) for _ in range(8)]
+    record = trajectories.write_episode(str(tmp_path), 0, "images/cam_R2R_000000", raw, [-1] + [1] * 7, ["x"])
+    paths = trajectories.list_frames(str(tmp_path / record["video"] / "rgb"), ".jpg")
+    diffs = {"a": [], "b": [], "c": []}
+    for frame, path in zip(raw, paths):
+        inference = preprocess_rgb(frame, 384).astype(int)
+        pil = preprocess_rgb(trajectories.load_frame(path), 384).astype(int)
+        ffmpeg = video.decode_image(path, 384).astype(int)
+        for key, (x, y) in zip(diffs, ((pil, inference), (ffmpeg, inference), (ffmpeg, pil))):
+            diffs[key].append(np.abs(x - y))
+    mean = {k: float(np.mean(d)) for k, d in diffs.items()}
+    peak = {k: int(np.max(d)) for k, d in diffs.items()}
+    assert 2.0 < mean["a"] < 3.2  # the JPEG error every training frame has
+    assert mean["b"] < mean["a"] + 1.0 and peak["b"] <= peak["a"] + 10
+    assert mean["c"] < mean["a"] and peak["c"] <= 24  # the decoders differ by less than the JPEG error
+
+
+def test_frame_decoder_ffmpeg_windows_carry_ffmpeg_frames_and_augment_the_full_size_frame(episodes):
+    """data.frame_decoder=ffmpeg: every frame is video.decode_image's; augmented, it is FFmpeg's full-size decode,
+    augmented, then PIL-resized (data.frame_decoder=pil windows are the plain PIL construction, tested above)."""
+    tokenizer = tiny_tokenizer()
+    for augment in (False, True):
+        config = small_frame_config("data.frame_decoder=ffmpeg", f"data.augment={str(augment).lower()}")
+        source = pipeline.navigation_source(config, tokenizer, "nav", [episodes[0].folder])
+        geometry = source.build.geometry
+        for k, element in enumerate(source.specs):
+            plan = windows.plan_window(episodes[0].actions, int(element[2]), geometry)
+            built = source(element, np.random.default_rng(k))
+            rng = np.random.default_rng(k)
+            rng.integers(0, len(dialogue.CONJUNCTIONS), size=len(plan.turn_frames))  # the window's phrases
+            paths = [episodes[0].frame_paths[t] for t in plan.frames]
+            if augment:
+                want = [preprocess_rgb(augment_frame(video.decode_image(p), rng), geometry.image_size) for p in paths]
+            else:
+                want = [video.decode_image(p, geometry.image_size) for p in paths]
+            np.testing.assert_array_equal(built["frames"], np.stack(want), err_msg=f"window {tuple(element)}")
+    with pytest.raises(ConfigError, match="data.frame_decoder: 'jpeg' is not one of pil, ffmpeg"):
+        small_frame_config("data.frame_decoder=jpeg")

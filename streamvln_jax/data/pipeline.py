@@ -38,7 +38,7 @@ from typing import Sequence
 import numpy as np
 
 from streamvln_jax.data import image as image_ops
-from streamvln_jax.data import mixture, selection, sources, trajectories, windows
+from streamvln_jax.data import mixture, selection, sources, trajectories, video, windows
 from streamvln_jax.errors import UserError
 from streamvln_jax.text import dialogue
 from streamvln_jax.text.tokenizer import special_ids
@@ -57,6 +57,7 @@ class WindowBuilder:
     geometry: windows.WindowGeometry
     max_tokens: int
     augment: bool = False
+    frame_decoder: str = "pil"  # config.FRAME_DECODERS
     unmask_special_in_user: bool = True
     # The ids of the messages every window shares (dialogue.encode_window_dialogue's memo), filled as windows are
     # built; each worker process fills its own copy.
@@ -85,10 +86,17 @@ class WindowBuilder:
         return expanded, plan
 
     def frame(self, path: str, rng: np.random.Generator | None) -> np.ndarray:
-        img = trajectories.load_frame(path)
+        """A JPEG as a uint8 model-size frame: pil = PIL decode + bicubic resize (the agent's preprocess_rgb),
+        ffmpeg = FFmpeg's decode scaled from YUV in one pass. Augmentation (an rng) works on the full-size frame,
+        as the official pipeline's (docs/streamvln_facts.md, "Augmentation"): the chosen decoder decodes it at
+        full size, and the augmented frame is resized with PIL."""
+        size = self.geometry.image_size
+        if self.frame_decoder == "ffmpeg" and rng is None:
+            return video.decode_image(path, size, what="frame")
+        img = trajectories.load_frame(path) if self.frame_decoder == "pil" else video.decode_image(path, what="frame")
         if rng is not None:
             img = image_ops.augment_frame(img, rng)
-        return image_ops.preprocess_rgb(img, self.geometry.image_size)
+        return image_ops.preprocess_rgb(img, size)
 
     def __call__(self, element: np.ndarray, rng: np.random.Generator) -> dict:
         spec = windows.WindowSpec(*(int(v) for v in element))
@@ -247,6 +255,7 @@ def navigation_source(config, tokenizer, name: str, folders: Sequence[str], anno
         geometry=geometry,
         max_tokens=max(token_buckets(config)),
         augment=config.data.augment,
+        frame_decoder=config.data.frame_decoder,
         unmask_special_in_user=config.data.unmask_special_in_user,
     )
     return NavigationSource(name, np.asarray(specs, np.int64).reshape(-1, 3), geometry.max_frames, skipped, builder)

@@ -221,6 +221,9 @@ def load_poses(episode: Episode) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------- writing
 
 
+JPEG_QUALITY = 95  # of the frames write_episode writes (what collection stores)
+
+
 def video_name(scene: str, dataset: str, episode_id: int) -> str:
     """The release's video naming: images/{scene}_{dataset}_{episode_id:06d}."""
     return f"images/{scene}_{dataset}_{int(episode_id):06d}"
@@ -235,7 +238,7 @@ def write_episode(
     instructions: Sequence[str],
     depth_m: Sequence[np.ndarray] | None = None,
     poses: np.ndarray | None = None,
-    jpeg_quality: int = 95,
+    jpeg_quality: int = JPEG_QUALITY,
 ) -> dict:
     """Write one episode's frames (rgb uint8 [H,W,3]; depth float metres [H,W]; poses [L,4,4]) and return
     its annotation record. `actions` must start with the dummy -1 and have one entry per frame."""

@@ -101,18 +101,21 @@ def decode_uniform_full(path: str, count: int, size: int) -> Clip:
     return _decode(path, count, lambda f: image_ops.preprocess_rgb(f.to_ndarray(format="rgb24"), size))
 
 
-def decode_image(path: str, size: int) -> np.ndarray:
+def decode_image(path: str, size: int | None = None, what: str = "image") -> np.ndarray:
     """uint8 [size, size, 3] of an image file (JPEG: FFmpeg's decoder output, YUV, scaled and converted in one
-    pass as video frames are): for camera-sized JPEGs (640x480) about 1.5x PIL's decode + bicubic resize, within
-    about 2 levels of it on average (tools/bench_data.py, tests/test_data_sources.py)."""
+    pass as video frames are), or its full-size RGB when `size` is None: for camera-sized JPEGs (640x480) about
+    1.5x PIL's decode + bicubic resize, within about 2 levels of it on average (tools/bench_data.py,
+    tests/test_data_sources.py). A bad file raises BadEpisode("unreadable <what>")."""
     import av
 
     try:
         with av.open(path) as container:
             frame = next(container.decode(video=0))
+            if size is None:
+                return frame.to_ndarray(format="rgb24")
             return frame.to_ndarray(format="rgb24", width=size, height=size, interpolation="BICUBIC")
     except (av.FFmpegError, OSError, IndexError, StopIteration, ValueError) as e:
-        raise BadEpisode("unreadable image", f"image {path} is unreadable ({e})") from None
+        raise BadEpisode(f"unreadable {what}", f"{what} {path} is unreadable ({e})") from None
 
 
 def write_mp4(path: str, frames, fps: int = 10) -> None:
