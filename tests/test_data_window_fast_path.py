@@ -96,7 +96,7 @@ def camera_like(rng, height: int = 480, width: int = 640) -> np.ndarray:
 def test_ffmpeg_frames_differ_from_inference_about_as_much_as_the_jpeg_already_does(tmp_path):
     """640x480 frames written as collection writes them; at 384 px, against preprocess_rgb of the raw frame (what
     the agent sees at inference): (a) the PIL path, (b) the FFmpeg path, (c) FFmpeg against PIL. Recorded on 8
-    frames: (a) 2.60 / 21, (b) 3.36 / 29, (c) 2.12 / 19 levels mean / max (tools/bench_data.py prints the same for
+    frames: (a) 2.61 / 20, (b) 3.35 / 28, (c) 2.12 / 18 levels mean / max (tools/bench_data.py prints the same for
     16 frames and for GridWorld-CE renders)."""
     rng = np.random.default_rng(0)
     raw = [camera_like(rng) for _ in range(8)]
