@@ -37,5 +37,6 @@ train:
 data:
   num_frames: 32
   augment: true
+  frame_decoder: pil  # ffmpeg gains nothing on augmented frames (docs/training.md, "Input throughput per source")
   length_buckets: [2048, 3072, 4096]
 mesh: {data: 1, fsdp: -1, tensor: 1}

@@ -16,6 +16,7 @@ TINY = "configs/tiny.yaml"
 CHOICE_KEYS = {  # every field declared with config.choice, by section
     "model": {"dtype", "param_dtype", "remat"},
     "agent": {"prompt_style", "pruning", "depth_reduce"},
+    "data": {"frame_decoder"},
     "train": {"tunable_parts", "master_dtype"},
     "mixture": {"order"},
 }

@@ -7,7 +7,6 @@ import pytest
 from data_helpers import INSTRUCTIONS, small_frame_config, tiny_tokenizer
 from PIL import Image
 
-from streamvln_jax.config import ConfigError
 from streamvln_jax.data import pipeline, trajectories, video, windows
 from streamvln_jax.data.image import augment_frame, preprocess_rgb
 from streamvln_jax.text import dialogue
@@ -135,5 +134,3 @@ def test_frame_decoder_ffmpeg_windows_carry_ffmpeg_frames_and_augment_the_full_s
             else:
                 want = [video.decode_image(p, geometry.image_size) for p in paths]
             np.testing.assert_array_equal(built["frames"], np.stack(want), err_msg=f"window {tuple(element)}")
-    with pytest.raises(ConfigError, match="data.frame_decoder: 'jpeg' is not one of pil, ffmpeg"):
-        small_frame_config("data.frame_decoder=jpeg")

@@ -2,6 +2,7 @@
 work, measured alternately in the same run.
 
     python tools/bench_data.py [--rounds 5] [--out bench_data.json]
+    python tools/bench_data.py --profile nav_ffmpeg      # where one source's CPU time goes (cProfile)
 
 Media are written first (a temporary folder): a navigation episode of 640x480 JPEGs (a 16-frame window: 8 memory
 + 8 turn frames), a 20 s 640x480 30 fps H.264 mp4 (32 frames sampled), a ScanNet-style scene of 320 640x480
@@ -220,17 +221,30 @@ def pixel_differences(root: str, name: str, raw: list, frame_pil, frame_ffmpeg, 
 def pixel_table(root: str, nav_sources: dict, rng) -> dict:
     frame_pil, frame_ffmpeg = (nav_sources[NAV[d]][1].build.frame for d in FRAME_DECODERS)
     size = nav_sources["nav"][1].build.geometry.image_size
-    result = {name: {"frames": len(raw), **pixel_differences(os.path.join(root, name), name, raw, frame_pil,
-                                                             frame_ffmpeg, size)}
-              for name, raw in (("gridworld", gridworld_views(16)),
-                                ("camera_like", [camera_like(rng, 480, 640) for _ in range(16)]))}
-    print(f"\n|levels at {size} px, mean / max| | frames | (a) PIL path vs inference | (b) FFmpeg path vs inference "
-          "| (c) FFmpeg vs PIL path |")
+    return {name: {"frames": len(raw), "size": size, **pixel_differences(os.path.join(root, name), name, raw,
+                                                                         frame_pil, frame_ffmpeg, size)}
+            for name, raw in (("gridworld", gridworld_views(16)),
+                              ("camera_like", [camera_like(rng, 480, 640) for _ in range(16)]))}
+
+
+def print_pixel_table(result: dict) -> None:
+    print(f"\n| levels at {result['gridworld']['size']} px, mean / max | frames | (a) PIL path vs inference "
+          "| (b) FFmpeg path vs inference | (c) FFmpeg vs PIL path |")
     print("|---|---|---|---|---|")
     for name, r in result.items():
         cells = " | ".join(f"{r[k]['mean']:.2f} / {r[k]['max']}" for k in ("pil_vs_raw", "ffmpeg_vs_raw", "ffmpeg_vs_pil"))
         print(f"| {name} 640x480, JPEG q{trajectories.JPEG_QUALITY} | {r['frames']} | {cells} |")
-    return result
+
+
+def profile(fn, samples: int = 20) -> int:
+    import cProfile
+    import pstats
+
+    fn()
+    profiler = cProfile.Profile(time.process_time)
+    profiler.runcall(lambda: [fn() for _ in range(samples)])
+    pstats.Stats(profiler).sort_stats("tottime").print_stats(12)
+    return 0
 
 
 def timed(fn, n: int) -> float:
@@ -245,6 +259,8 @@ def main() -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--samples", type=int, default=3, help="samples per source and round")
     parser.add_argument("--out", default="bench_data.json")
+    parser.add_argument("--profile", choices=[*NAV.values(), "video_qa", "scanqa", "mmc4"],
+                        help="instead: cProfile 20 samples of this source (ours) and print where the CPU time goes")
     args = parser.parse_args()
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     from transformers import SiglipImageProcessorPil
@@ -261,6 +277,8 @@ def main() -> int:
         rng = np.random.default_rng(0)
         media = write_media(root, rng)
         ours, augmented = builders(media, tokenizer)
+        if args.profile:
+            return profile(ours[args.profile][0])
         theirs = {name: official(name, src, processor, tokenizer) for name, (_, src) in ours.items()}
         rates = {name: {"ours": [], "official": []} for name in ours}
         bound, bound_rates = pixels_only(ours["nav"][1]), []
@@ -280,7 +298,7 @@ def main() -> int:
             for name, (fn, _) in augmented.items():
                 augmented_rates[name].append(timed(fn, args.samples))
         pixels = pixel_table(os.path.join(root, "pixels"), ours, rng)
-    print("\n| source | frames | tokens | official samples/s/core | ours samples/s/core | ratio |")
+    print("| source | frames | tokens | official samples/s/core | ours samples/s/core | ratio |")
     print("|---|---|---|---|---|---|")
     result = {"pixels": pixels}
     for name, r in rates.items():
@@ -300,6 +318,7 @@ def main() -> int:
     print(f"nav window with data.augment=true: pil {result['nav_augmented']['pil']:.2f}, ffmpeg "
           f"{result['nav_augmented']['ffmpeg']:.2f} samples/s/core (ffmpeg / pil "
           f"{result['nav_augmented']['ffmpeg_over_pil']:.2f}x)")
+    print_pixel_table(pixels)
     with open(args.out, "w") as f:
         json.dump(result, f, indent=1)
     return 0
