@@ -18,6 +18,10 @@ episode uses):
 * frame-swap sensitivity on the val_unseen windows: the share of first-of-turn choices that change when two
   windows trade their frames (about 0: the model ignores its pictures).
 
+A curve can continue a model: `train.init_checkpoint=MODEL_DIR` starts from its weights (with a fresh AdamW state
+and schedule; lower rates and `train.warmup_ratio=0` are what `quickstart --continue-lr` does for a later round),
+and `--dagger MODEL_DIR --beta B` adds the DAgger trajectories that model collects on the train episodes.
+
 Each point is one line of OUT/curve.jsonl, with the training wall time so far; OUT/curve.md is the table and
 OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. Everything resumes:
 a killed run continues from its last checkpoint and skips the points it has. Run it in the background:
