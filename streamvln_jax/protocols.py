@@ -115,6 +115,10 @@ class Simulator(Protocol):
     def intrinsics(self, sim_params) -> jax.Array:
         """f32 [4, 4] pinhole intrinsics of the rendered frame."""
 
+    def top_down(self, scene, episode, states: Sequence[SimState]) -> dict | None:
+        """The top-down map of an episode video (`eval.video.top_down_map`'s keyword arguments) for the states of
+        its replay, `episode` a `vlnce.episodes.Episode`; None: the video shows the frames alone."""
+
 
 class Policy(Protocol):
     """A batched policy for the jitted rollouts: B rows, one turn of up to `actions_per_turn` actions each (-1: no

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from PIL import Image
 
 from streamvln_jax import cli
 from streamvln_jax.eval import policies, runner, simulators
@@ -110,6 +111,9 @@ class Corridor:
 
     def intrinsics(self, sim_params):
         return jnp.eye(4, dtype=jnp.float32)
+
+    def top_down(self, scene, episode, states):
+        return None  # no map: an episode video is its frames
 
 
 # ------------------------------------------------------------------------------------------- the fourth policy
@@ -232,9 +236,13 @@ def test_eval_cli_selects_the_simulator_by_name(dataset, tmp_path, capsys):
     episodes, lengths, path, scenes = dataset
     out = str(tmp_path / "random")
     code = cli.main(["eval", "--sim", "corridor", "--policy", "random", "--episodes", path, "--scenes", scenes,
-                     "--out", out, "--batch", "2", "--seed", "3", "--no-refill", "--no-progress", *overrides()])
+                     "--out", out, "--batch", "2", "--seed", "3", "--no-refill", "--no-progress", "--video", "1",
+                     *overrides()])
     assert code == 0
     records = read_records(out)
+    (video,) = os.listdir(os.path.join(out, "videos"))
+    with Image.open(os.path.join(out, "videos", video)) as gif:
+        assert gif.size == (4, 4)  # the corridor's 4x4 frames alone, no map panel: it has none
     assert sorted(records) == [e.episode_id for e in episodes]
     for episode in episodes:
         seed = policies.episode_seed(3, episode.scene_id, episode.episode_id)

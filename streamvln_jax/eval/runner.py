@@ -221,7 +221,8 @@ def pruning_summary(records: Sequence[dict]) -> dict:
 
 def write_video(out_dir: str, sim, sim_params, store, episode, record: dict) -> str:
     """Replays the episode's actions and writes videos/<scene>_<episode>.gif: the simulator's frames (rendered at
-    the run's size) beside the top-down map (reference path, agent path, goal), actions on the frames."""
+    the run's size) beside the simulator's top-down map if it has one (reference path, agent path, goal), actions
+    on the frames."""
     from streamvln_jax.eval.rollout import to_device
     from streamvln_jax.eval.video import write_episode_video
 
@@ -234,13 +235,9 @@ def write_video(out_dir: str, sim, sim_params, store, episode, record: dict) -> 
     for action in record["actions"]:
         states.append(step(sim_params, dev_scene, arrays, states[-1], action))
     frames = [np.asarray(render(sim_params, dev_scene, s)[0]) for s in states]
-    top_down = {"grid": np.asarray(scene.navigable), "origin_xz": np.asarray(scene.origin), "res": float(scene.res),
-                "reference_path": np.asarray(episode.reference_path), "goal": np.asarray(episode.goal_position),
-                "agent_path": np.stack([np.asarray(s.position) for s in states]),
-                "headings": np.asarray([float(s.yaw) for s in states])}
     name = f"{episode.scene_name}_{episode.episode_id}.gif"
     return write_episode_video(os.path.join(out_dir, "videos", name), np.stack(frames),
-                               list(record["actions"]) + [None], top_down)
+                               list(record["actions"]) + [None], sim.top_down(scene, episode, states))
 
 
 @functools.lru_cache(maxsize=None)

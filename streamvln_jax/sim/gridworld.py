@@ -84,3 +84,9 @@ class GridWorld:
 
     def intrinsics(self, sim_params: core.EnvParams):
         return intrinsics_matrix(sim_params)
+
+    def top_down(self, scene, episode, states):
+        return {"grid": np.asarray(scene.navigable), "origin_xz": np.asarray(scene.origin), "res": float(scene.res),
+                "reference_path": np.asarray(episode.reference_path), "goal": np.asarray(episode.goal_position),
+                "agent_path": np.stack([np.asarray(s.position) for s in states]),
+                "headings": np.asarray([float(s.yaw) for s in states])}
