@@ -225,14 +225,20 @@ def _episodes(data_dir: str):
 def _collect(episodes, scenes_dir: str, out: str, config, policy: str = "oracle", beta: float = 1.0,
              seed: int = 0, noise: float = 0.0) -> None:
     import dataclasses
+    import os
 
     from streamvln_jax.collection.collect import collect
+    from streamvln_jax.vlnce.provenance import PROVENANCE
 
     # The evaluation's shorter step limit must not cut the oracle's demonstrations
     # (docs/streamvln_facts.md, "Trajectory data": 498).
     config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, max_steps=500))
-    # Always through collect: it resumes from the folder's collection log, so a killed collection is finished
-    # here instead of being taken for a whole one (annotations.json is written as trajectories finish).
+    # Through collect whenever the folder names its producer: collect resumes from the folder's log, so a killed
+    # collection is finished here instead of being taken for a whole one (annotations.json is written as
+    # trajectories finish). An index without provenance.json cannot be checked against this run and is used as is.
+    if os.path.exists(os.path.join(out, "annotations.json")) and not os.path.exists(os.path.join(out, PROVENANCE)):
+        print(f"reusing {out}")
+        return
     stats = collect(episodes, scenes_dir, out, config, policy=policy, beta=beta, seed=seed, noise=noise)
     if stats.already_done == len(episodes):
         print(f"reusing {out}")
