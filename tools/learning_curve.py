@@ -94,7 +94,7 @@ def prepare_data(args, config, out: str) -> dict:
     if args.dagger:
         folders.append(os.path.join(out, f"dagger_b{args.beta:g}"))
         quickstart._collect(train_eps, scenes, folders[-1], config, policy=os.path.abspath(args.dagger),
-                            beta=args.beta, seed=args.seed + 1)
+                            beta=args.beta, seed=args.seed + 1)  # the seed of the quickstart's round 1
     val_trajectories = os.path.join(root, "val_trajectories")
     quickstart._collect(val_eps, scenes, val_trajectories, config)
     return {"tokenizer": tokenizer, "train_episodes": train_eps, "val_episodes": val_eps, "scenes": scenes,
