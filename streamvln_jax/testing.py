@@ -55,3 +55,13 @@ def write_tiny_checkpoint(path: str, model_config: ModelConfig, never_stop: bool
         params = never_stop_head(params, tokenizer)
     save_pretrained(path, model_config, params)
     return str(path)
+
+
+def camera_like(rng, height: int = 480, width: int = 640) -> np.ndarray:
+    """uint8 [H, W, 3]: a smooth random colour field plus fine noise, so JPEG and H.264 work on it as on a camera
+    image."""
+    from PIL import Image
+
+    coarse = rng.integers(0, 256, (height // 32 + 2, width // 32 + 2, 3)).astype(np.uint8)
+    smooth = np.asarray(Image.fromarray(coarse).resize((width, height), Image.BICUBIC), np.int16)
+    return np.clip(smooth + rng.integers(-12, 13, smooth.shape), 0, 255).astype(np.uint8)

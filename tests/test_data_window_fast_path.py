@@ -11,6 +11,7 @@ from streamvln_jax.data import pipeline, trajectories, video, windows
 from streamvln_jax.data.image import augment_frame, preprocess_rgb
 from streamvln_jax.text import dialogue
 from streamvln_jax.text.strings import SYSTEM_MESSAGE
+from streamvln_jax.testing import camera_like
 from streamvln_jax.text.tokenizer import special_ids
 
 LENGTH = 20  # 8-step windows at 0, 8 and 16; the last two have memory frames
@@ -83,13 +84,6 @@ def test_pipeline_windows_equal_the_plain_construction(episodes, unmask):
             for key, value in want.items():
                 np.testing.assert_array_equal(built[key], value, err_msg=f"{key} of window {tuple(element)}")
     assert source.build.message_ids  # the memo was used
-
-
-def camera_like(rng, height: int = 480, width: int = 640) -> np.ndarray:
-    """A smooth random colour field with fine noise (JPEG works on it as on a camera image)."""
-    coarse = rng.integers(0, 256, (height // 32 + 2, width // 32 + 2, 3)).astype(np.uint8)
-    smooth = np.asarray(Image.fromarray(coarse).resize((width, height), Image.BICUBIC), np.int16)
-    return np.clip(smooth + rng.integers(-12, 13, smooth.shape), 0, 255).astype(np.uint8)
 
 
 def test_ffmpeg_frames_differ_from_inference_about_as_much_as_the_jpeg_already_does(tmp_path):

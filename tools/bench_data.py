@@ -48,6 +48,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from streamvln_jax.config import FRAME_DECODERS, AnnotationConfig, SourceConfig, load_config  # noqa: E402
 from streamvln_jax.data import image as image_ops  # noqa: E402
 from streamvln_jax.data import pipeline, sources, trajectories, video, windows  # noqa: E402
+from streamvln_jax.testing import camera_like  # noqa: E402
 from streamvln_jax.text import dialogue  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -55,13 +56,6 @@ NAV = {"pil": "nav", "ffmpeg": "nav_ffmpeg"}  # data.frame_decoder -> the table'
 # ../shared/real next to the repository (a worktree one level deeper sees it at ../../shared)
 QWEN2 = next((p for p in (os.path.join(ROOT, *up, "shared", "real", "qwen2_tokenizer") for up in ([".."], ["..", ".."]))
               if os.path.isdir(p)), None)
-
-
-def camera_like(rng, height: int, width: int) -> np.ndarray:
-    """A smooth random colour field plus fine noise, uint8 [H, W, 3]."""
-    coarse = rng.integers(0, 256, (height // 32 + 2, width // 32 + 2, 3)).astype(np.uint8)
-    smooth = np.asarray(Image.fromarray(coarse).resize((width, height), Image.BICUBIC), np.int16)
-    return np.clip(smooth + rng.integers(-12, 13, smooth.shape), 0, 255).astype(np.uint8)
 
 
 def write_media(root: str, rng) -> dict:
