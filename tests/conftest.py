@@ -1,4 +1,5 @@
-"""Test setup: 8 fake CPU devices (sharding tests), CPU platform, deterministic float32 matmuls."""
+"""Test setup: 8 fake CPU devices (sharding tests), CPU platform, unoptimised LLVM code, deterministic float32
+matmuls."""
 
 import os
 import sys
@@ -6,7 +7,15 @@ import sys
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in flags:
-    os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=8").strip()
+    flags += " --xla_force_host_platform_device_count=8"
+# LLVM without optimisation: the suite compiles its programs far more than it runs them. XLA's HLO passes are the
+# same and so are the numbers (the quickstart's pinned losses are bit-identical). CPU seconds on the 2-core machine:
+# tests/test_agent_lanes.py 90 s instead of 130 s (twice each), two SLURM-launched trainings 89 s instead of 111 s;
+# compute-bound files pay a little (test_learning.py with test_train_step.py: 127 s instead of 120 s).
+# The processes the tests start inherit it (multihost_helpers.xla_flags).
+if "xla_backend_optimization_level" not in flags:
+    flags += " --xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = flags.strip()
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 sys.path.insert(0, os.path.dirname(__file__))  # tests/torch_reference.py and other helpers
 

@@ -64,6 +64,12 @@ def _build_gridworld_data(root: Path) -> tuple[str, str]:
     return str(traj), str(tok)
 
 
+def xla_flags(devices: int) -> str:
+    """The suite's XLA flags (tests/conftest.py) with `devices` fake CPU devices instead of its 8."""
+    kept = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+    return " ".join([*kept, f"--xla_force_host_platform_device_count={devices}"])
+
+
 def run_env(tmp_path_factory, **extra: str) -> dict:
     """The caller's environment without the test process's device flags, with the session's compilation cache."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}

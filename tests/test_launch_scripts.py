@@ -22,6 +22,7 @@ from multihost_helpers import (
     losses,
     process_records,
     run_env,
+    xla_flags,
 )
 from train_helpers import ROOT
 
@@ -36,13 +37,13 @@ def _slurm_env(tmp_path_factory, **extra):
     return run_env(tmp_path_factory, PATH=f"{FAKES}:{VENV_BIN}:{os.environ['PATH']}",
                    SLURM_JOB_ID=str(4096 * 7 + port - 61440), SLURM_JOB_NUM_NODES="2", SLURM_GPUS_ON_NODE="2",
                    VENV=os.path.dirname(VENV_BIN), JAX_PLATFORMS="cpu",
-                   XLA_FLAGS="--xla_force_host_platform_device_count=2", **extra)
+                   XLA_FLAGS=xla_flags(2), **extra)
 
 
 def _tpu_env(tmp_path_factory, workers_root, **extra):
     python = getattr(sys, "_base_executable", sys.executable)  # the interpreter the workers' venvs are made from
     return run_env(tmp_path_factory, PATH=f"{FAKES}:{os.environ['PATH']}", FAKE_TPU_ROOT=str(workers_root),
-                   FAKE_TPU_WORKERS="2", FAKE_TPU_DEVICES="2", TPU="test-pod", ZONE="local-a", PYTHON=python,
+                   FAKE_TPU_WORKERS="2", FAKE_TPU_DEVICES="2", XLA_FLAGS=xla_flags(2), TPU="test-pod", ZONE="local-a", PYTHON=python,
                    # No download: the workers' pip finds the packages of this environment on PYTHONPATH.
                    PYTHONPATH=site.getsitepackages()[0], JAX_PIP_SPEC="jax",
                    PIP_ARGS="--no-index --no-build-isolation", **extra)

@@ -24,6 +24,7 @@ from multihost_helpers import (
     losses,
     process_records,
     run_env,
+    xla_flags,
 )
 from train_helpers import ROOT, TINY
 
@@ -65,11 +66,11 @@ def _two_processes(env: dict, mix: list[str], tok: str, out) -> list[str]:
 def runs(tmp_path_factory, mixture):
     mix, tok = mixture
     root = tmp_path_factory.mktemp("train_multiprocess")
-    env2 = run_env(tmp_path_factory, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env2 = run_env(tmp_path_factory, JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(2))
     two_logs = _two_processes(env2, mix, tok, root / "two")
 
     # One process with the same 4 devices and mesh: the same global batches, rows in another order.
-    env1 = run_env(tmp_path_factory, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env1 = run_env(tmp_path_factory, JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(4))
     one = subprocess.run(TRAIN + [*mix, "--tokenizer", tok, "--out", str(root / "one")], cwd=ROOT,
                          env=env1, capture_output=True, text=True, timeout=TIMEOUT)
     assert one.returncode == 0, one.stderr[-3000:]

@@ -19,6 +19,7 @@ from streamvln_jax.testing import ONE_LAYER
 from streamvln_jax.text.tokenizer import load_tokenizer
 from streamvln_jax.train.monitor import read_metrics
 from streamvln_jax.train.trainer import RunOptions, run_training
+from multihost_helpers import xla_flags
 from train_helpers import ROOT, SMALL_WINDOWS, TINY, small_window_config, write_action_coded_dataset, write_tokenizer
 
 STEPS = 24
@@ -71,7 +72,7 @@ def test_killed_run_resumes_from_last_complete_checkpoint_via_cli(uninterrupted)
     partial = ckpts / "12.orbax-checkpoint-tmp-1765650000000000"
     os.rename(ckpts / "12", partial)
     shutil.rmtree(partial / "state")
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=xla_flags(1), JAX_PLATFORMS="cpu")
     cmd = [sys.executable, "-m", "streamvln_jax.cli", "train", "--config", TINY, "--data", data, "--tokenizer",
            tok_dir, "--out", str(run_b), "--no-progress", "--record-batches", *SMALL_WINDOWS, *OVERRIDES]
     proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
