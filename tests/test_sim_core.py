@@ -317,6 +317,33 @@ def test_geodesic_between_euclidean_and_8_neighbour_dijkstra():
         assert ratio.mean() < 0.99  # 16 neighbours cut the 8-neighbour bias
 
 
+
+def test_a_goal_on_another_island_is_infinitely_far_and_counted_unreachable():
+    """A goal off the agent's island (its distance field is the sentinel everywhere the agent can be) is at an
+    infinite geodesic, as habitat's: the episode scores 0, its NE stays out of the mean and the summary counts it."""
+    from streamvln_jax.eval.metrics_jax import episode_metrics_jax
+    from streamvln_jax.vlnce.metrics import json_metrics, summarize
+
+    scene = generate_scene(0, size_range=(5.0, 6.0), pad_to=128)
+    start = cell_to_world(scene, np.argwhere(np.asarray(scene.navigable))[0])
+    position = jnp.array([start[0], float(scene.floor_y), start[1]], jnp.float32)
+    field = distance_field(np.asarray(scene.navigable), scene.origin, scene.res, start)
+    reachable = core.EpisodeArrays(*([None] * len(core.EpisodeArrays._fields)))._replace(distance_field=field)
+    island = reachable._replace(distance_field=np.full_like(field, UNREACHABLE))
+    assert float(core.distance_to_goal(scene, reachable, position)) < 0.1
+    assert math.isinf(float(core.distance_to_goal(scene, island, position)))
+
+    positions = jnp.stack([position, position])
+    rows = []
+    for episode in (reachable, island):
+        geo = jnp.stack([core.distance_to_goal(scene, episode, p) for p in positions])
+        m = episode_metrics_jax(positions, geo, jnp.ones(2, bool), True, jnp.zeros((1, 3)), jnp.zeros(1, bool))
+        rows.append(json_metrics({k: float(v) for k, v in m.items()}))
+    assert rows[1]["distance_to_goal"] is None and (rows[1]["success"], rows[1]["spl"]) == (0.0, 0.0)
+    summary = summarize(rows)
+    assert summary["unreachable_episodes"] == 1 and summary["distance_to_goal"] == rows[0]["distance_to_goal"]
+
+
 # ---------------------------------------------------------------------------------------------------- scenes
 
 

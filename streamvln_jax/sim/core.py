@@ -243,7 +243,10 @@ def observe(params: EnvParams, scene, episode: EpisodeArrays, state: State) -> d
 
 
 def distance_to_goal(scene, episode: EpisodeArrays, position):
-    return geodesic_lookup(episode.distance_field, scene, jnp.stack([position[0], position[2]]))
+    """Geodesic (m) to the goal; inf where the goal is on another island, as habitat's (the metrics then count the
+    episode as unreachable instead of averaging the field's sentinel into NE)."""
+    d = geodesic_lookup(episode.distance_field, scene, jnp.stack([position[0], position[2]]))
+    return jnp.where(d < UNREACHABLE / 2, d, jnp.inf)
 
 
 def _info(scene, episode, state: State) -> dict:
