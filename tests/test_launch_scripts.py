@@ -43,7 +43,8 @@ def _slurm_env(tmp_path_factory, **extra):
 def _tpu_env(tmp_path_factory, workers_root, **extra):
     python = getattr(sys, "_base_executable", sys.executable)  # the interpreter the workers' venvs are made from
     return run_env(tmp_path_factory, PATH=f"{FAKES}:{os.environ['PATH']}", FAKE_TPU_ROOT=str(workers_root),
-                   FAKE_TPU_WORKERS="2", FAKE_TPU_DEVICES="2", XLA_FLAGS=xla_flags(2), TPU="test-pod", ZONE="local-a", PYTHON=python,
+                   FAKE_TPU_WORKERS="2", FAKE_TPU_DEVICES="2", XLA_FLAGS=xla_flags(2), TPU="test-pod", ZONE="local-a",
+                   PYTHON=python,
                    # No download: the workers' pip finds the packages of this environment on PYTHONPATH.
                    PYTHONPATH=site.getsitepackages()[0], JAX_PIP_SPEC="jax",
                    PIP_ARGS="--no-index --no-build-isolation", **extra)

@@ -317,7 +317,6 @@ def test_geodesic_between_euclidean_and_8_neighbour_dijkstra():
         assert ratio.mean() < 0.99  # 16 neighbours cut the 8-neighbour bias
 
 
-
 def test_a_goal_on_another_island_is_infinitely_far_and_counted_unreachable():
     """A goal off the agent's island (its distance field is the sentinel everywhere the agent can be) is at an
     infinite geodesic, as habitat's: the episode scores 0, its NE stays out of the mean and the summary counts it."""
@@ -328,6 +327,7 @@ def test_a_goal_on_another_island_is_infinitely_far_and_counted_unreachable():
     start = cell_to_world(scene, np.argwhere(np.asarray(scene.navigable))[0])
     position = jnp.array([start[0], float(scene.floor_y), start[1]], jnp.float32)
     field = distance_field(np.asarray(scene.navigable), scene.origin, scene.res, start)
+    # distance_to_goal reads only the episode's goal field: here a goal at the start, then one on another island
     reachable = core.EpisodeArrays(*([None] * len(core.EpisodeArrays._fields)))._replace(distance_field=field)
     island = reachable._replace(distance_field=np.full_like(field, UNREACHABLE))
     assert float(core.distance_to_goal(scene, reachable, position)) < 0.1
