@@ -12,8 +12,8 @@ if "xla_force_host_platform_device_count" not in flags:
 # same and so are the numbers (the quickstart's pinned losses are bit-identical). CPU seconds on the 2-core machine:
 # tests/test_agent_lanes.py 90 s instead of 130 s (twice each), two SLURM-launched trainings 89 s instead of 111 s;
 # compute-bound files pay a little (test_learning.py with test_train_step.py: 127 s instead of 120 s). The suite
-# (.ci/run on a fresh clone, quiet machine) took 467 s at 248821a, against 813-1021 s in three runs at 952eea9 and
-# 71a7037 without it.
+# (.ci/run on a fresh clone, quiet machine) took 467 and 871 s at 248821a and 6935b85, against 813, 847 and 1021 s
+# at 952eea9 and 71a7037 without it.
 # The processes the tests start inherit it (multihost_helpers.xla_flags).
 if "xla_backend_optimization_level" not in flags:
     flags += " --xla_backend_optimization_level=0"
