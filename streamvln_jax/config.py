@@ -161,6 +161,17 @@ class DataConfig:
     num_workers: int = 0
     seed: int = 42
     max_frames_per_sample: int = 16  # memory (8) + turns (8)
+    # A curriculum of goal distances (data/mixture.CurriculumOrder): over the first curriculum_steps optimizer
+    # steps the windows are drawn from the shortest trajectories only, the shortest curriculum_start share of
+    # the windows at step 0 growing linearly to all of them; 0 turns it off (the official order).
+    curriculum_steps: int = 0
+    curriculum_start: float = 0.25
+
+    def __post_init__(self):
+        if self.curriculum_steps < 0:
+            raise ConfigError(f"data.curriculum_steps ({self.curriculum_steps}): must be >= 0")
+        if not 0.0 < self.curriculum_start <= 1.0:
+            raise ConfigError(f"data.curriculum_start ({self.curriculum_start}): must be in (0, 1]")
 
 
 MIXTURE_KINDS = ("trajectories", "llava_video", "scanqa", "mmc4")  # data/sources.py

@@ -1,6 +1,7 @@
 """The grain pipeline: determinism, global shuffle, sharding, resume from iterator state, skipped samples."""
 
 import json
+import math
 import os
 
 import numpy as np
@@ -153,3 +154,56 @@ def test_a_pipeline_that_skips_everything_stops_with_an_error(dataset):
 def test_too_few_windows_for_a_batch_is_refused(dataset):
     with pytest.raises(UserError, match="cannot fill one batch of 64"):
         _pipe(dataset, batch_size=64)
+
+
+def _episode(batch) -> int:
+    return int(batch["sample_ids"][0][0])
+
+
+def test_curriculum_draws_the_shortest_trajectories_first_then_epochs(dataset):
+    ramp, start = 12, 0.25
+    pipe = _pipe(dataset, 1, 1, (0, 1), f"data.curriculum_steps={ramp}", f"data.curriculum_start={start}")
+    batches = _take(iter(pipe.dataset), ramp + pipe.num_windows)
+    by_length = sorted(LENGTHS[e] for e, _, _ in _all_specs())  # each window's trajectory length, shortest first
+    for i, b in enumerate(batches[:ramp]):
+        eligible = math.ceil((start + (1 - start) * i / ramp) * len(by_length))
+        assert LENGTHS[_episode(b)] <= by_length[eligible - 1], i
+    assert LENGTHS[_episode(batches[0])] <= by_length[math.ceil(start * len(by_length)) - 1]
+    assert {tuple(b["sample_ids"][0]) for b in batches[ramp:]} == _all_specs()  # then whole epochs
+    run = iter(pipe.dataset)
+    _take(run, 5)
+    state = json.loads(json.dumps(run.get_state()))
+    fresh = iter(pipe.dataset)
+    fresh.set_state(state)
+    _assert_same_batches(_take(fresh, 4), batches[5:9])  # resumes mid-ramp
+
+
+def test_curriculum_order_grows_uniformly_over_the_easiest_elements():
+    from streamvln_jax.data.mixture import CurriculumOrder
+
+    n, ramp = 50, 4000
+    difficulty = np.random.default_rng(0).permutation(n)  # element k has rank difficulty[k]
+    order = CurriculumOrder(np.arange(n)[:, None], difficulty, ramp, 0.2, seed=3)
+    ranks = np.array([difficulty[int(order[i][0])] for i in range(ramp)])
+    eligible = np.array([order.eligible(i) for i in range(ramp)])
+    assert eligible[0] == 10 and eligible[-1] == 50 and np.all(np.diff(eligible) >= 0)
+    assert np.all(ranks < eligible)
+    # uniform over the eligible prefix: the mean of rank / eligible is 1/2 - 1/(2 * eligible) on average
+    np.testing.assert_allclose(np.mean((ranks + 0.5) / eligible), 0.5, atol=0.02)
+    # resumable: a fresh order gives the same elements at any index
+    again = CurriculumOrder(np.arange(n)[:, None], difficulty, ramp, 0.2, seed=3)
+    probe = (0, 1999, ramp, ramp + 77)
+    assert [int(again[i][0]) for i in probe] == [int(order[i][0]) for i in probe]
+
+
+def test_curriculum_settings_are_checked(dataset):
+    from streamvln_jax.config import ConfigError
+
+    with pytest.raises(ConfigError, match="data.curriculum_start"):
+        small_frame_config("data.curriculum_start=0")
+    with pytest.raises(ConfigError, match="data.curriculum_steps"):
+        small_frame_config("data.curriculum_steps=-1")
+    nav_only = json.dumps([{"name": "nav", "kind": "trajectories", "annotations": [{"path": dataset}]}])
+    cfg = small_frame_config("data.curriculum_steps=4", f"mixture.sources={nav_only}")
+    with pytest.raises(UserError, match="data.curriculum_steps.*mixture.sources"):
+        pipeline.make_train_pipeline(cfg, tiny_tokenizer(), [], 1, 0, 0, 1)

@@ -7,10 +7,13 @@ element index and the seed, so they are the same on every host and resume exactl
     task_grouped   the official order (docs/streamvln_facts.md, "Co-training data"): per epoch, each source's items
                    permuted and cut into megabatches of one global batch (the last partial one dropped), the
                    megabatches shuffled together; every optimizer step then draws from one source
+    curriculum     navigation windows alone, the shortest trajectories first for `data.curriculum_steps` steps,
+                   then epochs in random order (docs/training.md, "A curriculum of goal distances")
 """
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 from typing import Sequence
@@ -67,6 +70,41 @@ class TaskGroupedOrder:
     def __getitem__(self, index: int) -> np.ndarray:
         e, i = divmod(int(index), self.epoch_length)
         return self.epoch(e)[i]
+
+
+class CurriculumOrder:
+    """Random-access, endless sequence of one source's elements, easiest first: element i of the first `ramp` is
+    drawn (with its own rng) uniformly from the easiest ceil(share * n) of the n elements, the share growing
+    linearly from `start` at i = 0 to 1 at i = ramp; after the ramp come whole epochs, each a fresh permutation."""
+
+    def __init__(self, elements: np.ndarray, difficulty: np.ndarray, ramp: int, start: float, seed: int):
+        if len(elements) != len(difficulty):
+            raise ValueError(f"{len(elements)} elements but {len(difficulty)} difficulties")
+        self._elements = np.asarray(elements)
+        self._easiest_first = self._elements[np.argsort(difficulty, kind="stable")]
+        self._ramp, self._start, self._seed = ramp, start, seed
+        self._cached: tuple[int, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        n = len(self._elements)
+        return self._ramp + (sys.maxsize - self._ramp) // n * n  # endless in practice, whole epochs
+
+    def eligible(self, index: int) -> int:
+        """How many of the easiest elements element `index` is drawn from."""
+        if index >= self._ramp:
+            return len(self._elements)
+        share = self._start + (1.0 - self._start) * index / self._ramp
+        return max(1, math.ceil(share * len(self._elements)))
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        index = int(index)
+        if index < self._ramp:
+            pick = np.random.default_rng([self._seed, index]).integers(self.eligible(index))
+            return self._easiest_first[pick]
+        e, i = divmod(index - self._ramp, len(self._elements))
+        if self._cached is None or self._cached[0] != e:
+            self._cached = (e, np.random.default_rng([self._seed, e]).permutation(len(self._elements)))
+        return self._elements[self._cached[1][i]]
 
 
 REPLACED = "replaced"  # key of the skip markers of the items a substitute stands in for

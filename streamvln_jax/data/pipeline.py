@@ -136,6 +136,10 @@ class NavigationSource:
     def __call__(self, spec: np.ndarray, rng: np.random.Generator) -> dict:
         return self.build(spec, rng)
 
+    def trajectory_lengths(self) -> np.ndarray:
+        """The steps of each window's episode: for the oracle's trajectories, a measure of the goal's distance."""
+        return np.array([len(self.build.episodes[e].actions) for e in self.specs[:, 0]], np.int64)
+
 
 class SkipCounter:
     """grain filter dropping the samples a worker could not build; counts them by reason and by source and names
@@ -342,7 +346,15 @@ def make_train_pipeline(
     geometry = geometry_from_config(config)
     mixed = open_sources(config, tokenizer, folders, seed, verify_frames)
     names = tuple(s.name for s in mixed)
-    if config.mixture.order == "task_grouped":
+    if config.data.curriculum_steps:
+        if config.mixture.sources:
+            raise UserError("data.curriculum_steps: the curriculum orders the navigation windows of data.folders "
+                            "alone; it does not combine with mixture.sources")
+        order = mixture.CurriculumOrder(mixture.elements(0, mixed[0].specs), mixed[0].trajectory_lengths(),
+                                        config.data.curriculum_steps * batch_size * shard_count,
+                                        config.data.curriculum_start, seed)
+        ds, total = grain.MapDataset.source(order), len(mixed[0].specs)
+    elif config.mixture.order == "task_grouped":
         order = mixture.TaskGroupedOrder(mixed, batch_size * shard_count, seed)
         ds, total = grain.MapDataset.source(order), order.epoch_length
     else:
