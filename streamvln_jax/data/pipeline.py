@@ -344,12 +344,12 @@ def make_train_pipeline(
     seed = config.data.seed if seed is None else seed
     shard_index, shard_count = _resolve_shard(shard_index, shard_count)
     geometry = geometry_from_config(config)
+    if config.data.curriculum_steps and config.mixture.sources:
+        raise UserError("data.curriculum_steps: the curriculum orders the navigation windows of data.folders alone; "
+                        "it does not combine with mixture.sources")
     mixed = open_sources(config, tokenizer, folders, seed, verify_frames)
     names = tuple(s.name for s in mixed)
     if config.data.curriculum_steps:
-        if config.mixture.sources:
-            raise UserError("data.curriculum_steps: the curriculum orders the navigation windows of data.folders "
-                            "alone; it does not combine with mixture.sources")
         order = mixture.CurriculumOrder(mixture.elements(0, mixed[0].specs), mixed[0].trajectory_lengths(),
                                         config.data.curriculum_steps * batch_size * shard_count,
                                         config.data.curriculum_start, seed)
