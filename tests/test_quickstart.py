@@ -101,14 +101,35 @@ def test_rounds_beta_and_noise_options():
             quickstart._size(argparse.Namespace(size="default", rounds=bad, beta=None))
 
 
-def _diagnose_module():
+def _tool_module(name: str):
     import importlib.util
 
-    path = os.path.join(os.path.dirname(__file__), "..", "tools", "diagnose_policy.py")
-    spec = importlib.util.spec_from_file_location("diagnose_policy", path)
+    path = os.path.join(os.path.dirname(__file__), "..", "tools", f"{name}.py")
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def test_medium_size_trains_the_learning_curve_recipe(tmp_path):
+    """`quickstart --size medium` trains what `tools/learning_curve.py --size medium` measured: the same data
+    sizes and the same config, but for where the curve keeps its checkpoints."""
+    import dataclasses
+
+    curve = _tool_module("learning_curve")
+    medium = quickstart.SIZES["medium"]
+    args = curve.parse_args(["--out", str(tmp_path), "--size", "medium", "--steps", str(medium["rounds"][0])])
+    assert curve.recipe_size(args) == dict(medium)
+    measured = curve.recipe_config(args)
+    base = quickstart._config(argparse.Namespace(config=None, seed=0, overrides=[]), quickstart._size(
+        argparse.Namespace(size="medium")))
+    trained = quickstart._round_config(base, medium["rounds"][0], None)
+    bookkeeping = dict(checkpoint_every=1, keep_checkpoints=1)
+    assert dataclasses.replace(measured, train=dataclasses.replace(measured.train, **bookkeeping)) == \
+        dataclasses.replace(trained, train=dataclasses.replace(trained.train, **bookkeeping))
+    assert trained.data.curriculum_steps == 1000 and trained.train.steps == 4000
+    with pytest.raises(SystemExit):
+        curve.parse_args(["--out", str(tmp_path), "--size", "huge"])
 
 
 def test_diagnose_reads_actions_back_from_simulator_poses():
@@ -116,7 +137,7 @@ def test_diagnose_reads_actions_back_from_simulator_poses():
     simulator gives for a known action sequence, a blocked FORWARD (no motion) included."""
     from streamvln_jax.sim import geometry
 
-    diagnose = _diagnose_module()
+    diagnose = _tool_module("diagnose_policy")
     actions = [1, 1, 2, 2, 3, 1, 1]  # FORWARD, LEFT, RIGHT; the last FORWARD is blocked by a wall
     position, yaw, poses = np.zeros(3, np.float32), 0.3, []
     for t, action in enumerate([None, *actions]):

@@ -1,14 +1,14 @@
 """How a recipe learns to navigate: train it to N steps and measure it on held-out scenes at chosen steps.
 
     python tools/learning_curve.py --out runs/curves/default --steps 4000 --eval-at 420,1000,2000,3000,4000 \
-        [--data runs/quickstart] [--noise 0.3] [--dagger MODEL_DIR --beta 0.5] [--scenes 24 --episodes 12] \
-        [key=value ...]
+        [--size medium] [--data runs/quickstart] [--noise 0.3] [--dagger MODEL_DIR --beta 0.5] \
+        [--scenes 24 --episodes 12] [key=value ...]
     python tools/learning_curve.py --plot runs/curves/default runs/curves/other --png docs/curves.png
 
-The recipe is the quickstart's (its data, its config, its overrides) with `train.steps=N`: one warm-up + cosine
-schedule over all N steps, so the points are checkpoints of one run, not separate runs. The data come from
-`--data` (a quickstart --out folder: scenes, tokenizer, oracle trajectories) or are made in OUT/data as the
-quickstart makes them. At every step of --eval-at (a multiple of train.checkpoint_every, 20 here) the tool
+The recipe is a quickstart size's (--size: its data sizes, its config, its overrides) with `train.steps=N`: one
+warm-up + cosine schedule over all N steps, so the points are checkpoints of one run, not separate runs. The data
+come from `--data` (a quickstart --out folder: scenes, tokenizer, oracle trajectories) or are made in OUT/data as
+the quickstart makes them. At every step of --eval-at (a multiple of train.checkpoint_every, 20 here) the tool
 writes the checkpoint's model to OUT/models/step_<s> and measures, on the val_unseen episodes (scenes no training
 episode uses):
 
@@ -46,8 +46,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=4000, help="the schedule's length")
     parser.add_argument("--eval-at", default="420,1000,2000,3000,4000", help="comma-separated steps to measure")
     parser.add_argument("--data", default=None, help="a quickstart --out folder to take data from")
-    parser.add_argument("--scenes", type=int, default=24, help="scenes to make when --data is not given")
-    parser.add_argument("--episodes", type=int, default=12, help="episodes per scene when --data is not given")
+    parser.add_argument("--size", default="default", help="the quickstart size whose recipe this is: its data "
+                        "sizes and its config overrides (default: default)")
+    parser.add_argument("--scenes", type=int, default=None, help="scenes to make when --data is not given "
+                        "(default: the size's)")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes per scene when --data is not given "
+                        "(default: the size's)")
     parser.add_argument("--noise", type=float, default=0.0,
                         help="also train on a noise-injected oracle collection with this share of perturbed turns")
     parser.add_argument("--dagger", default=None, metavar="MODEL_DIR",
@@ -62,16 +66,31 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not args.plot and not args.out:
         parser.error("--out is required (or --plot)")
+    from streamvln_jax.quickstart import SIZES
+
+    if args.size not in SIZES:
+        parser.error(f"--size {args.size!r}: expected one of {', '.join(sorted(SIZES))}")
     return args
+
+
+def recipe_size(args) -> dict:
+    """The quickstart size of the recipe, with one round of --steps and the data sizes of --scenes/--episodes."""
+    from streamvln_jax import quickstart
+
+    size = dict(quickstart.SIZES[args.size], rounds=(args.steps,))
+    for key in ("scenes", "episodes"):
+        if getattr(args, key) is not None:
+            size[key] = getattr(args, key)
+    return size
 
 
 def recipe_config(args):
     from streamvln_jax import quickstart
 
-    size = dict(quickstart.SIZES["default"], rounds=(args.steps,))
     overrides = [*args.overrides, f"train.steps={args.steps}", f"train.checkpoint_every={CHECKPOINT_EVERY}",
                  "train.keep_checkpoints=2"]
-    return quickstart._config(argparse.Namespace(config=args.config, seed=args.seed, overrides=overrides), size)
+    return quickstart._config(argparse.Namespace(config=args.config, seed=args.seed, overrides=overrides),
+                              recipe_size(args))
 
 
 def prepare_data(args, config, out: str) -> dict:
@@ -80,9 +99,8 @@ def prepare_data(args, config, out: str) -> dict:
 
     root = os.path.abspath(args.data) if args.data else os.path.join(out, "data_root")
     data_dir = os.path.join(root, "data")
-    size = dict(quickstart.SIZES["default"], scenes=args.scenes, episodes=args.episodes)
     if not args.data:
-        quickstart._make_data(data_dir, size, args.seed)
+        quickstart._make_data(data_dir, recipe_size(args), args.seed)
     tokenizer = quickstart._tokenizer(os.path.join(root, "tokenizer"), config)
     train_eps, val_eps = quickstart._episodes(data_dir)
     scenes = os.path.join(data_dir, "scenes")
