@@ -5,7 +5,7 @@
         [--scenes 24 --episodes 12] [key=value ...]
     python tools/learning_curve.py --plot runs/curves/default runs/curves/other --png docs/curves.png
 
-The recipe is a quickstart size's (--size: its data sizes, its config, its overrides) with `train.steps=N`: one
+The recipe is a quickstart size's (--size: its data sizes and its config) with `train.steps=N`: one
 warm-up + cosine schedule over all N steps, so the points are checkpoints of one run, not separate runs. The data
 come from `--data` (a quickstart --out folder: scenes, tokenizer, oracle trajectories) or are made in OUT/data as
 the quickstart makes them. At every step of --eval-at (a multiple of train.checkpoint_every, 20 here) the tool
@@ -47,7 +47,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--eval-at", default="420,1000,2000,3000,4000", help="comma-separated steps to measure")
     parser.add_argument("--data", default=None, help="a quickstart --out folder to take data from")
     parser.add_argument("--size", default="default", help="the quickstart size whose recipe this is: its data "
-                        "sizes and its config overrides (default: default)")
+                        "sizes and its config (default: default)")
     parser.add_argument("--scenes", type=int, default=None, help="scenes to make when --data is not given "
                         "(default: the size's)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes per scene when --data is not given "
