@@ -214,7 +214,8 @@ def plot(curves: dict[str, list[dict]], png: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    legend_height = 0.2 * len(curves)  # inches: one legend row (SR, accuracy) per curve, below the axes
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4 + legend_height))
     for name, rows in curves.items():
         for ax, x in zip(axes, ("step", "train_seconds")):
             xs = [r[x] / (60 if x == "train_seconds" else 1) for r in rows]
@@ -225,8 +226,8 @@ def plot(curves: dict[str, list[dict]], png: str) -> None:
         ax.set_xlabel(label)
         ax.set_ylabel("% on val_unseen")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, (legend_height + 0.1) / (4 + legend_height), 1, 1))
     fig.savefig(png, dpi=110)
     plt.close(fig)
 
