@@ -22,16 +22,18 @@ SIZES = {
     # expert share. Round 0 trains on the oracle's trajectories; every later round first collects DAgger
     # trajectories on the train episodes with the previous round's model, then continues training it on all the
     # trajectories so far. noise: the share of turns preceded by an unrecorded random perturbation in a second
-    # oracle collection (0: none). The default has neither: docs/quickstart_diagnosis.md measured three DAgger
+    # oracle collection (0: none). overrides: config overrides of the size's recipe (the command line's come
+    # after them). The default has neither DAgger nor noise: docs/quickstart_diagnosis.md measured three DAgger
     # variants, 600 steps with noise 0.3 and 800 oracle steps, and none beat 420 oracle steps within the budget.
     "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                    continue_lr=1.0),
+                    continue_lr=1.0, overrides=()),
     # The best recipe the learning curves measured (docs/quickstart_diagnosis.md, "Learning curves"): three times
-    # the scenes and a 4,000-step schedule. The curriculum of goal distances did no better on that schedule.
+    # the scenes, a 4,000-step schedule, the shortest goals first for its first quarter (SR 27.8 % on its 216
+    # held-out episodes; random order's 28.2 % is the same within the noise).
     "medium": dict(scenes=72, episodes=12, rounds=(4000,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                   continue_lr=1.0),
+                   continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
     "small": dict(scenes=2, episodes=6, rounds=(2,), batch=8, max_steps=24, beta=0.5, noise=0.3,
-                  continue_lr=1.0),  # the test
+                  continue_lr=1.0, overrides=()),  # the test
 }
 
 
@@ -160,7 +162,8 @@ def _config(args, size):
     # STOP weighted 5x in the loss: with the official objective the model almost never predicts STOP where the
     # oracle stops (docs/quickstart_diagnosis.md: SR 6.9 -> 19.4 on the same data and steps).
     overrides = [f"train.batch_size={size['batch']}", f"sim.max_steps={size['max_steps']}",
-                 f"train.seed={args.seed}", "train.checkpoint_every=200", "train.stop_loss_weight=5", *args.overrides]
+                 f"train.seed={args.seed}", "train.checkpoint_every=200", "train.stop_loss_weight=5",
+                 *size["overrides"], *args.overrides]
     return load_config(path, overrides)
 
 
