@@ -41,13 +41,15 @@ CHECKPOINT_EVERY = 20
 
 
 def parse_args(argv=None) -> argparse.Namespace:
+    from streamvln_jax.quickstart import SIZES
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", help="the curve's folder")
     parser.add_argument("--steps", type=int, default=4000, help="the schedule's length")
     parser.add_argument("--eval-at", default="420,1000,2000,3000,4000", help="comma-separated steps to measure")
     parser.add_argument("--data", default=None, help="a quickstart --out folder to take data from")
-    parser.add_argument("--size", default="default", help="the quickstart size whose recipe this is: its data "
-                        "sizes and its config (default: default)")
+    parser.add_argument("--size", choices=sorted(SIZES), default="default",
+                        help="the quickstart size whose recipe this is: its data sizes and config (default: default)")
     parser.add_argument("--scenes", type=int, default=None, help="scenes to make when --data is not given "
                         "(default: the size's)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes per scene when --data is not given "
@@ -66,10 +68,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not args.plot and not args.out:
         parser.error("--out is required (or --plot)")
-    from streamvln_jax.quickstart import SIZES
-
-    if args.size not in SIZES:
-        parser.error(f"--size {args.size!r}: expected one of {', '.join(sorted(SIZES))}")
     return args
 
 
