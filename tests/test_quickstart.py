@@ -49,6 +49,16 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     assert quickstart.run(args) == 0
     again = json.loads((out / "quickstart.json").read_text())
     assert again["rows"] == report["rows"]
+    # tools/learning_curve.py --measure evaluates a model exactly as the quickstart does
+    curve = _tool_module("learning_curve")
+    measure = ["--out", str(tmp_path / "measured"), "--size", "small", "--data", str(out), "--measure"]
+    assert curve.main([*measure, str(out / "train")]) == 0
+    trained = report["rows"][2]
+    assert (tmp_path / "measured" / "measured.md").read_text().splitlines()[2].startswith(
+        f"| {out / 'train'} | {trained['episodes']} | {trained['distance_to_goal']:.2f} | {100 * trained['success']:.1f}"
+        f" | {100 * trained['oracle_success']:.1f} | {100 * trained['spl']:.1f} |")
+    with pytest.raises(SystemExit, match="not a model folder"):
+        curve.main([*measure, str(out)])
 
 
 def test_rounds_chain_models_and_trajectory_folders(tmp_path, monkeypatch):

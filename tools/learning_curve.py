@@ -3,6 +3,8 @@
     python tools/learning_curve.py --out runs/curves/default --steps 4000 --eval-at 420,1000,2000,3000,4000 \
         [--size medium] [--data runs/quickstart] [--noise 0.3] [--dagger MODEL_DIR --beta 0.5] \
         [--scenes 24 --episodes 12] [key=value ...]
+    python tools/learning_curve.py --out runs/curves/cross --data runs/curves/other/data_root \
+        --measure runs/curves/default/models/step_4000
     python tools/learning_curve.py --plot runs/curves/default runs/curves/other --png docs/curves.png
 
 The recipe is a quickstart size's (--size: its data sizes and its config) with `train.steps=N`: one
@@ -21,6 +23,9 @@ episode uses):
 A curve can continue a model: `train.init_checkpoint=MODEL_DIR` starts from its weights (with a fresh AdamW state
 and schedule; lower rates and `train.warmup_ratio=0` are what `quickstart --continue-lr` does for a later round),
 and `--dagger MODEL_DIR --beta B` adds the DAgger trajectories that model collects on the train episodes.
+
+`--measure MODEL_DIR` trains nothing: it measures that model on the recipe's held-out episodes and appends a row
+to OUT/measured.md, so that models of recipes with different held-out sets can be compared on one of them.
 
 Each point is one line of OUT/curve.jsonl, with the training wall time so far; OUT/curve.md is the table and
 OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. Everything resumes:
@@ -62,6 +67,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--config", default=None, help="model/training config (default: the quickstart's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--train-windows", type=int, default=400, help="teacher forcing on the first N train windows")
+    parser.add_argument("--measure", default=None, metavar="MODEL_DIR",
+                        help="train nothing: measure this model folder on the recipe's held-out episodes "
+                             "(OUT/measured.md), e.g. another recipe's model on this recipe's held-out set")
     parser.add_argument("--plot", nargs="+", metavar="CURVE_DIR", help="only plot these curves together")
     parser.add_argument("--png", default=None, help="with --plot: the picture's path")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides of the recipe")
@@ -150,12 +158,12 @@ def export_step(config, data: dict, out: str, step: int) -> str:
     return folder
 
 
-def measure(config, data: dict, model_dir: str, out: str, step: int, train_windows: int, samples: dict) -> dict:
+def measure(config, data: dict, model_dir: str, eval_dir: str, train_windows: int, samples: dict) -> dict:
+    """The model's jitted evaluation (written to eval_dir) and its teacher-forced probes."""
     from streamvln_jax.eval.runner import EvalOptions, build_policy, run_eval
     from streamvln_jax.model import load_pretrained
     from streamvln_jax.train import probes
 
-    eval_dir = os.path.join(out, "eval", f"step_{step}")
     os.makedirs(eval_dir, exist_ok=True)
     summary = run_eval(build_policy(model_dir, config, batch_size=8), data["val_episodes"], data["scenes"],
                        EvalOptions(out_dir=eval_dir, batch_size=8, progress=False))
@@ -165,7 +173,7 @@ def measure(config, data: dict, model_dir: str, out: str, step: int, train_windo
     val = probes.teacher_forced(forward, params, samples["val"], data["tokenizer"], cfg)
     train = probes.teacher_forced(forward, params, samples["train"][:train_windows], data["tokenizer"], cfg)
     swap = probes.frame_swap_sensitivity(forward, params, samples["val"], data["tokenizer"], cfg)
-    return {"step": step, **{k: summary.get(k) for k in ("distance_to_goal", "success", "oracle_success", "spl",
+    return {**{k: summary.get(k) for k in ("distance_to_goal", "success", "oracle_success", "spl",
                                                           "ndtw", "episodes")},
             "val_first_of_turn_accuracy": val["first_of_turn_accuracy"],
             "val_first_of_turn_recall": val["first_of_turn_recall"],
@@ -194,15 +202,20 @@ def read_rows(out: str) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+METRICS_HEADER = ("NE (m) | SR (%) | OS (%) | SPL (%) | first-of-turn acc. val / train | "
+                  "recall val STOP / FWD / LEFT / RIGHT | frame-swap sensitivity |")
+
+
+def metric_cells(r: dict) -> str:
+    recall = " / ".join("-" if v is None else f"{v:.2f}" for v in r["val_first_of_turn_recall"].values())
+    return (f"{r['distance_to_goal']:.2f} | {100 * r['success']:.1f} | {100 * r['oracle_success']:.1f} | "
+            f"{100 * r['spl']:.1f} | {r['val_first_of_turn_accuracy']:.3f} / {r['train_first_of_turn_accuracy']:.3f}"
+            f" | {recall} | {r['frame_swap_sensitivity']:.3f} |")
+
+
 def format_table(rows: list[dict]) -> str:
-    lines = ["| step | train min | NE (m) | SR (%) | OS (%) | SPL (%) | first-of-turn acc. val / train | "
-             "recall val STOP / FWD / LEFT / RIGHT | frame-swap sensitivity |", "|" + "---|" * 9]
-    for r in rows:
-        recall = " / ".join("-" if v is None else f"{v:.2f}" for v in r["val_first_of_turn_recall"].values())
-        lines.append(f"| {r['step']} | {r['train_seconds'] / 60:.1f} | {r['distance_to_goal']:.2f} | "
-                     f"{100 * r['success']:.1f} | {100 * r['oracle_success']:.1f} | {100 * r['spl']:.1f} | "
-                     f"{r['val_first_of_turn_accuracy']:.3f} / {r['train_first_of_turn_accuracy']:.3f} | {recall} | "
-                     f"{r['frame_swap_sensitivity']:.3f} |")
+    lines = ["| step | train min | " + METRICS_HEADER, "|" + "---|" * 9]
+    lines += [f"| {r['step']} | {r['train_seconds'] / 60:.1f} | " + metric_cells(r) for r in rows]
     return "\n".join(lines)
 
 
@@ -248,8 +261,9 @@ def run_curve(args) -> int:
             continue
         train_seconds += train_to(config, data, out, step)
         samples = samples or window_sets(config, data)
-        row = measure(config, data, export_step(config, data, out, step), out, step, args.train_windows, samples)
-        row["train_seconds"] = round(train_seconds, 1)
+        row = {"step": step, **measure(config, data, export_step(config, data, out, step),
+                                       os.path.join(out, "eval", f"step_{step}"), args.train_windows, samples),
+               "train_seconds": round(train_seconds, 1)}
         rows.append(row)
         with open(os.path.join(out, "curve.jsonl"), "a") as f:
             f.write(json.dumps(row) + "\n")
@@ -261,12 +275,33 @@ def run_curve(args) -> int:
     return 0
 
 
+def measure_model(args) -> int:
+    """--measure: one model folder on this recipe's held-out episodes, appended to OUT/measured.md."""
+    out = os.path.abspath(args.out)
+    os.makedirs(out, exist_ok=True)
+    model_dir = os.path.abspath(args.measure)
+    if not os.path.exists(os.path.join(model_dir, "model.yaml")):
+        raise SystemExit(f"--measure {args.measure}: not a model folder (no model.yaml)")
+    config = recipe_config(args)
+    data = prepare_data(args, config, out)
+    eval_dir = os.path.join(out, "eval", os.path.basename(model_dir.rstrip(os.sep)))
+    row = measure(config, data, model_dir, eval_dir, args.train_windows, window_sets(config, data))
+    table = os.path.join(out, "measured.md")
+    with open(table, "a") as f:
+        if f.tell() == 0:
+            f.write("| model | episodes | " + METRICS_HEADER + "\n|" + "---|" * 9 + "\n")
+        f.write(f"| {model_dir} | {row['episodes']} | " + metric_cells(row) + "\n")
+    with open(table) as f:
+        print(f.read(), end="")
+    return 0
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.plot:
         plot({os.path.basename(os.path.abspath(d)): read_rows(d) for d in args.plot}, args.png or "curves.png")
         return 0
-    return run_curve(args)
+    return measure_model(args) if args.measure else run_curve(args)
 
 
 if __name__ == "__main__":
