@@ -173,8 +173,7 @@ def measure(config, data: dict, model_dir: str, eval_dir: str, train_windows: in
     val = probes.teacher_forced(forward, params, samples["val"], data["tokenizer"], cfg)
     train = probes.teacher_forced(forward, params, samples["train"][:train_windows], data["tokenizer"], cfg)
     swap = probes.frame_swap_sensitivity(forward, params, samples["val"], data["tokenizer"], cfg)
-    return {**{k: summary.get(k) for k in ("distance_to_goal", "success", "oracle_success", "spl",
-                                                          "ndtw", "episodes")},
+    return {**{k: summary.get(k) for k in ("distance_to_goal", "success", "oracle_success", "spl", "ndtw", "episodes")},
             "val_first_of_turn_accuracy": val["first_of_turn_accuracy"],
             "val_first_of_turn_recall": val["first_of_turn_recall"],
             "train_first_of_turn_accuracy": train["first_of_turn_accuracy"],
@@ -284,7 +283,8 @@ def measure_model(args) -> int:
         raise SystemExit(f"--measure {args.measure}: not a model folder (no model.yaml)")
     config = recipe_config(args)
     data = prepare_data(args, config, out)
-    eval_dir = os.path.join(out, "eval", os.path.basename(model_dir.rstrip(os.sep)))
+    # named by the whole path: an evaluation resumes in its folder, so two models must never share one
+    eval_dir = os.path.join(out, "eval", model_dir.strip(os.sep).replace(os.sep, "__"))
     row = measure(config, data, model_dir, eval_dir, args.train_windows, window_sets(config, data))
     table = os.path.join(out, "measured.md")
     with open(table, "a") as f:
