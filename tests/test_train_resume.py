@@ -52,6 +52,11 @@ def test_loss_falls_and_outputs_load(uninterrupted):
     records = read_metrics(out / "metrics.jsonl")
     assert [r["step"] for r in records] == list(range(1, STEPS + 1))
     assert all(r["tokens_per_s"] > 0 and r["grad_norm"] > 0 for r in records)
+    # Steps overlap (the next is dispatched before this one is awaited), yet their times tile the run: no step's
+    # time exceeds the time between its end and the previous step's end.
+    gaps = np.diff([r["time"] for r in records])
+    times = np.array([r["step_time"] for r in records[1:]])
+    assert np.all(times > 0) and np.all(times <= gaps + 1e-3), np.c_[times, gaps]
     assert (out / "loss.png").stat().st_size > 0 and any((out / "tb").iterdir())
     model_cfg, params = load_pretrained(out)  # what eval loads
     assert model_cfg == small_window_config(*OVERRIDES).model

@@ -121,8 +121,8 @@ class MetricsLogger:
         record = {"step": step, **metrics}
         self.jsonl.write(json.dumps(record) + "\n")
         self.jsonl.flush()
-        for key, value in metrics.items():
-            if isinstance(value, (int, float)) and np.isfinite(value):
+        for key, value in metrics.items():  # "time" is an event's own wall time in TensorBoard
+            if isinstance(value, (int, float)) and np.isfinite(value) and key != "time":
                 self.writer.add_scalar(f"train/{key}", value, step)
         self.bar.update(step - self.bar.n)
         if show:

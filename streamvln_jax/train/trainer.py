@@ -189,7 +189,8 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
         log.warning("resuming from step %d with deliberate changes: %s", start, changes)
         logger.event(start, "resume_changes", {k: list(v) for k, v in changes.items()})
     losses: dict[int, float] = {}
-    pending = None  # (step, device metrics, host batch, start time): fetched after the next dispatch
+    pending = None  # (step, device metrics, host batch, dispatch time): fetched after the next dispatch
+    finished = 0.0  # when the previous step's metrics were ready
     try:
         for step in range(start, stop):
             host_batch = next(iterator)
@@ -197,12 +198,12 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
             began = time.perf_counter()
             state, device_metrics = step_fn(state, batch)
             if pending is not None:
-                losses.update(_finish_step(config, logger, pending, mesh, peak, vision_trains, options))
+                finished = _finish_step(config, logger, pending, finished, losses, mesh, peak, vision_trains, options)
             pending = (step + 1, device_metrics, host_batch, began)
             if checkpoints.should_save(step + 1, options.total_steps):
                 checkpoints.save(step + 1, state, iterator, config)
         if pending is not None:
-            losses.update(_finish_step(config, logger, pending, mesh, peak, vision_trains, options))
+            _finish_step(config, logger, pending, finished, losses, mesh, peak, vision_trains, options)
         checkpoints.wait()
         if options.save_final and stop == options.total_steps:
             write_final_model(out_dir, config, state.params, tokenizer)
@@ -212,11 +213,19 @@ def run_training(config: Config, make_iterator: Callable[[], Iterator[dict]], ou
     return RunResult(stop, resumed, losses, out_dir)
 
 
-def _finish_step(config, logger, pending, mesh, peak, vision_trains, options) -> dict[int, float]:
+def _finish_step(config, logger, pending, previous_finished: float, losses: dict[int, float], mesh, peak,
+                 vision_trains, options) -> float:
+    """Logs the pending step's metrics into metrics.jsonl and `losses`; returns when they were ready.
+
+    A step is timed from its dispatch or the previous step's end, whichever is later: the next step is dispatched
+    before this one's metrics are awaited, so timing from the dispatch alone would count the steps' overlap twice.
+    """
     step, device_metrics, host_batch, began = pending
     jax.block_until_ready(device_metrics)
-    metrics = _step_metrics(config, device_metrics, host_batch, time.perf_counter() - began, mesh.devices.size,
-                            peak, vision_trains)
+    finished, now = time.perf_counter(), time.time()
+    metrics = _step_metrics(config, device_metrics, host_batch, finished - max(began, previous_finished),
+                            mesh.devices.size, peak, vision_trains)
+    metrics["time"] = now  # seconds since the epoch at the step's end
     if options.skipped_by_source is not None:
         metrics |= {f"skipped/{name}": float(n) for name, n in options.skipped_by_source().items()}
     show = step % max(1, config.train.log_every) == 0
@@ -230,7 +239,8 @@ def _finish_step(config, logger, pending, mesh, peak, vision_trains, options) ->
         log.info("step %d: loss %.4f, lr %.3g, grad_norm %.3g, %.0f tokens/s, %.2f s/step", step, metrics["loss"],
                  metrics.get("lr", float("nan")), metrics.get("grad_norm", float("nan")), metrics["tokens_per_s"],
                  metrics["step_time"])
-    return {step: metrics["loss"]}
+    losses[step] = metrics["loss"]
+    return finished
 
 
 def _record_process_batch(out_dir: Path, step: int, metrics: dict, host_batch: dict) -> None:
