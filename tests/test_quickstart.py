@@ -59,6 +59,13 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
         f" | {100 * trained['oracle_success']:.1f} | {100 * trained['spl']:.1f} |")
     with pytest.raises(SystemExit, match="not a model folder"):
         curve.main([*measure, str(out)])
+    # a co-trained curve makes the GridWorld-QA once and trains on the quickstart's co-training mixture
+    args = curve.parse_args(["--out", str(tmp_path / "cotrained"), "--size", "small", "--data", str(out), "--cotrain"])
+    recipe = curve.recipe_config(args)
+    data = curve.prepare_data(args, recipe, args.out)
+    config, pipeline = curve.training_pipeline(recipe, data)
+    assert config == quickstart.cotrain_config(recipe, [str(out / "trajectories")], str(out / "gridworld_qa"))
+    assert list(pipeline.source_names) == ["nav", "gridworld_qa"] and min(pipeline.source_sizes) > 0
 
 
 def test_rounds_chain_models_and_trajectory_folders(tmp_path, monkeypatch):

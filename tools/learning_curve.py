@@ -1,7 +1,7 @@
 """How a recipe learns to navigate: train it to N steps and measure it on held-out scenes at chosen steps.
 
     python tools/learning_curve.py --out runs/curves/default --steps 4000 --eval-at 420,1000,2000,3000,4000 \
-        [--size medium] [--data runs/quickstart] [--noise 0.3] [--dagger MODEL_DIR --beta 0.5] \
+        [--size medium] [--data runs/quickstart] [--noise 0.3] [--dagger MODEL_DIR --beta 0.5] [--cotrain] \
         [--scenes 24 --episodes 12] [key=value ...]
     python tools/learning_curve.py --out runs/curves/cross --data runs/curves/other/data_root \
         --measure runs/curves/default/models/step_4000
@@ -23,6 +23,8 @@ episode uses):
 A curve can continue a model: `train.init_checkpoint=MODEL_DIR` starts from its weights (with a fresh AdamW state
 and schedule; lower rates and `train.warmup_ratio=0` are what `quickstart --continue-lr` does for a later round),
 and `--dagger MODEL_DIR --beta B` adds the DAgger trajectories that model collects on the train episodes.
+`--cotrain` trains on the navigation windows and GridWorld-QA about the training trajectories (made once in the
+data folder), in the proportional mixture of `quickstart --cotrain`.
 
 `--measure MODEL_DIR` trains nothing: it measures that model on the recipe's held-out episodes and appends a row
 to OUT/measured.md, so that models of recipes with different held-out sets can be compared on one of them.
@@ -64,6 +66,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--dagger", default=None, metavar="MODEL_DIR",
                         help="also train on DAgger trajectories of the train episodes collected with this model")
     parser.add_argument("--beta", type=float, default=0.5, help="with --dagger: the expert's share of turns")
+    parser.add_argument("--cotrain", action="store_true",
+                        help="co-train on the navigation windows + GridWorld-QA about the training trajectories")
     parser.add_argument("--config", default=None, help="model/training config (default: the quickstart's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--train-windows", type=int, default=400, help="teacher forcing on the first N train windows")
@@ -119,21 +123,36 @@ def prepare_data(args, config, out: str) -> dict:
         folders.append(os.path.join(out, f"dagger_b{args.beta:g}"))
         quickstart._collect(train_eps, scenes, folders[-1], config, policy=os.path.abspath(args.dagger),
                             beta=args.beta, seed=args.seed + 1)  # the seed of the quickstart's round 1
+    qa = os.path.join(root, "gridworld_qa") if args.cotrain else None
+    if qa:
+        quickstart._make_qa(folders[0], scenes, qa, config)
     val_trajectories = os.path.join(root, "val_trajectories")
     quickstart._collect(val_eps, scenes, val_trajectories, config)
     return {"tokenizer": tokenizer, "train_episodes": train_eps, "val_episodes": val_eps, "scenes": scenes,
-            "folders": folders, "val_trajectories": val_trajectories}
+            "folders": folders, "qa": qa, "val_trajectories": val_trajectories}
+
+
+def training_pipeline(config, data: dict):
+    """(the trainer's config, its input pipeline): the recipe on the data's trajectory folders, and with --cotrain
+    the proportional mixture of their windows and the GridWorld-QA."""
+    from streamvln_jax.data.pipeline import make_train_pipeline
+    from streamvln_jax.quickstart import cotrain_config
+    from streamvln_jax.train.trainer import local_batch_size
+
+    if data["qa"]:
+        config = cotrain_config(config, data["folders"], data["qa"])
+    else:
+        config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(data["folders"])))
+    return config, make_train_pipeline(config, data["tokenizer"], list(config.data.folders),
+                                       batch_size=local_batch_size(config), seed=config.data.seed)
 
 
 def train_to(config, data: dict, out: str, step: int) -> float:
     """Train (resuming) up to `step`; the seconds this call spent."""
-    from streamvln_jax.data.pipeline import make_train_pipeline
-    from streamvln_jax.train.trainer import RunOptions, local_batch_size, run_training
+    from streamvln_jax.train.trainer import RunOptions, run_training
 
     began = time.perf_counter()
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(data["folders"])))
-    pipeline = make_train_pipeline(config, data["tokenizer"], data["folders"], batch_size=local_batch_size(config),
-                                   seed=config.data.seed)
+    config, pipeline = training_pipeline(config, data)
     run_training(config, lambda: iter(pipeline.dataset), os.path.join(out, "train"),
                  RunOptions(total_steps=config.train.steps, stop_after=step, progress=False), data["tokenizer"])
     return time.perf_counter() - began
