@@ -106,9 +106,8 @@ def run(args) -> int:
             stage(f"3/5 DAgger trajectories, round {r}", functools.partial(
                 _collect, train_eps, scenes_dir, folders[-1], config, policy=previous, beta=size["beta"], seed=r))
         round_config = _round_config(config, steps, previous, size["continue_lr"] if r else 1.0)
-        if qa_dir:
-            round_config = cotrain_config(round_config, folders, qa_dir)
-        stage(f"3/5 training, round {r}", functools.partial(_train, round_config, list(folders), model_dir, tokenizer))
+        stage(f"3/5 training, round {r}", functools.partial(_train, round_config, list(folders), model_dir, tokenizer,
+                                                            qa_dir))
         previous = model_dir
     rows = stage("4/5 evaluation on val_unseen", lambda: _evaluate(
         config, val_eps, scenes_dir, paths, {"random": "random", "untrained model": paths["untrained"],
@@ -298,20 +297,31 @@ def _untrained(out: str, config, tokenizer) -> None:
     tokenizer.save_pretrained(out)
 
 
-def _train(config, folders: list, out: str, tokenizer) -> None:
+def train_pipeline(config, folders: list, tokenizer, qa_dir: str | None = None):
+    """(the trainer's config, its input pipeline): the navigation windows of `folders`, in the proportional mixture
+    with the GridWorld-QA of qa_dir when it is given."""
     import dataclasses
-    import os
 
     from streamvln_jax.data.pipeline import make_train_pipeline
-    from streamvln_jax.train.trainer import RunOptions, local_batch_size, run_training
+    from streamvln_jax.train.trainer import local_batch_size
+
+    if qa_dir:
+        config = cotrain_config(config, folders, qa_dir)
+    else:
+        config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(folders)))
+    return config, make_train_pipeline(config, tokenizer, list(config.data.folders),
+                                       batch_size=local_batch_size(config), seed=config.data.seed)
+
+
+def _train(config, folders: list, out: str, tokenizer, qa_dir: str | None) -> None:
+    import os
+
+    from streamvln_jax.train.trainer import RunOptions, run_training
 
     if os.path.exists(os.path.join(out, "model.yaml")):
         print(f"reusing {out}")
         return
-    if not config.mixture.sources:  # a co-training config names its folders in the mixture
-        config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(folders)))
-    pipeline = make_train_pipeline(config, tokenizer, list(config.data.folders), batch_size=local_batch_size(config),
-                                   seed=config.data.seed)
+    config, pipeline = train_pipeline(config, folders, tokenizer, qa_dir)
     sizes = ", ".join(f"{n} {k}" for n, k in zip(pipeline.source_sizes, pipeline.source_names))
     print(f"{pipeline.num_windows} training samples ({sizes}), {config.train.steps} steps of {config.train.batch_size}")
     result = run_training(config, lambda: iter(pipeline.dataset), out, RunOptions(total_steps=config.train.steps),

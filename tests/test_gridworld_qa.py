@@ -118,14 +118,12 @@ def test_quickstart_cotrain_adds_the_qa_stage_and_the_mixture(tmp_path, monkeypa
         monkeypatch.setattr(quickstart, stage, lambda *a, **k: None)
     monkeypatch.setattr(quickstart, "_episodes", lambda d: (["train episode"], ["val episode"]))
     monkeypatch.setattr(quickstart, "_make_qa", lambda traj, scenes, out, config: calls.append(("qa", traj, out)))
-    monkeypatch.setattr(quickstart, "_train", lambda config, folders, out, tok: calls.append(
-        ("train", [(s.name, s.kind, [a.path for a in s.annotations]) for s in config.mixture.sources])))
+    monkeypatch.setattr(quickstart, "_train", lambda config, folders, out, tok, qa: calls.append(("train", folders, qa)))
     row = dict(distance_to_goal=1.0, success=0.5, oracle_success=0.5, spl=0.5, ndtw=0.5, episodes=1)
     monkeypatch.setattr(quickstart, "_evaluate", lambda *a: [{"policy": "trained model", **row}])
     args = argparse.Namespace(out=str(tmp_path), size="small", config=None, seed=0, overrides=[], cotrain=True,
                               noise=0.0)
     assert quickstart.run(args) == 0
     qa_dir, traj = str(tmp_path / "gridworld_qa"), str(tmp_path / "trajectories")
-    assert calls == [("qa", traj, qa_dir), ("train", [("nav", "trajectories", [traj]), (
-        "gridworld_qa", "llava_video", [os.path.join(qa_dir, gridworld_qa.ANNOTATIONS)])])]
+    assert calls == [("qa", traj, qa_dir), ("train", [traj], qa_dir)]
     assert json.loads((tmp_path / "quickstart.json").read_text())["cotrain"] is True

@@ -63,7 +63,8 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     args = curve.parse_args(["--out", str(tmp_path / "cotrained"), "--size", "small", "--data", str(out), "--cotrain"])
     recipe = curve.recipe_config(args)
     data = curve.prepare_data(args, recipe, args.out)
-    config, pipeline = curve.training_pipeline(recipe, data)
+    assert data["qa"] == str(out / "gridworld_qa")
+    config, pipeline = quickstart.train_pipeline(recipe, data["folders"], data["tokenizer"], data["qa"])
     assert config == quickstart.cotrain_config(recipe, [str(out / "trajectories")], str(out / "gridworld_qa"))
     assert list(pipeline.source_names) == ["nav", "gridworld_qa"] and min(pipeline.source_sizes) > 0
 
@@ -78,7 +79,7 @@ def test_rounds_chain_models_and_trajectory_folders(tmp_path, monkeypatch):
     monkeypatch.setattr(quickstart, "_untrained", lambda *a: None)
     monkeypatch.setattr(quickstart, "_collect", lambda eps, scenes, out, config, **kw: calls.append(
         ("collect", os.path.basename(out), kw.get("policy", "oracle"), kw.get("noise", 0.0))))
-    monkeypatch.setattr(quickstart, "_train", lambda config, folders, out, tok: calls.append(
+    monkeypatch.setattr(quickstart, "_train", lambda config, folders, out, tok, qa: calls.append(
         ("train", config.train.steps, config.train.init_checkpoint, [os.path.basename(f) for f in folders], out)))
     rates, real_round_config = [], quickstart._round_config
 

@@ -132,27 +132,13 @@ def prepare_data(args, config, out: str) -> dict:
             "folders": folders, "qa": qa, "val_trajectories": val_trajectories}
 
 
-def training_pipeline(config, data: dict):
-    """(the trainer's config, its input pipeline): the recipe on the data's trajectory folders, and with --cotrain
-    the proportional mixture of their windows and the GridWorld-QA."""
-    from streamvln_jax.data.pipeline import make_train_pipeline
-    from streamvln_jax.quickstart import cotrain_config
-    from streamvln_jax.train.trainer import local_batch_size
-
-    if data["qa"]:
-        config = cotrain_config(config, data["folders"], data["qa"])
-    else:
-        config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(data["folders"])))
-    return config, make_train_pipeline(config, data["tokenizer"], list(config.data.folders),
-                                       batch_size=local_batch_size(config), seed=config.data.seed)
-
-
 def train_to(config, data: dict, out: str, step: int) -> float:
     """Train (resuming) up to `step`; the seconds this call spent."""
+    from streamvln_jax.quickstart import train_pipeline
     from streamvln_jax.train.trainer import RunOptions, run_training
 
     began = time.perf_counter()
-    config, pipeline = training_pipeline(config, data)
+    config, pipeline = train_pipeline(config, data["folders"], data["tokenizer"], data["qa"])
     run_training(config, lambda: iter(pipeline.dataset), os.path.join(out, "train"),
                  RunOptions(total_steps=config.train.steps, stop_after=step, progress=False), data["tokenizer"])
     return time.perf_counter() - began
