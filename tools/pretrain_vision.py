@@ -40,6 +40,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--batch", type=int, default=64, help="frames a step")
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument("--frame-stride", type=int, default=1, help="use every k-th frame of each trajectory")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
     return parser.parse_args(argv)
 
@@ -90,11 +91,13 @@ def rgb_ridge_r_squared(train: tuple, val: tuple, patch: int, alpha: float = 1.0
     return r_squared(features(val[0]) @ weights, val[1].reshape(-1))
 
 
-def pretrain(config, train: tuple, val: tuple, steps: int, batch: int, learning_rate: float, seed: int):
+def pretrain(config, train: tuple, val: tuple, steps: int, batch: int, learning_rate: float, seed: int,
+             progress: bool = True):
     """(params with the pretrained tower, report): AdamW with a warm-up + cosine on the tower and a linear head."""
     import jax
     import jax.numpy as jnp
     import optax
+    from tqdm import tqdm
 
     from streamvln_jax.model.llava import normalize_pixels
     from streamvln_jax.model.params import host_init_params
@@ -130,7 +133,7 @@ def pretrain(config, train: tuple, val: tuple, steps: int, batch: int, learning_
     opt_state = optimizer.init(trainable)
     began = time.perf_counter()
     losses = []
-    for _ in range(steps):
+    for _ in tqdm(range(steps), desc="pretrain vision", unit="step", disable=not progress):
         pick = rng.integers(len(train[0]), size=batch)
         trainable, opt_state, loss = step(trainable, opt_state, train[0][pick], train[1][pick])
         losses.append(float(loss))
@@ -156,7 +159,8 @@ def main(argv=None) -> int:
     val = load_frames(os.path.join(args.data, "val_trajectories"), vision.image_size, vision.patch_size, 1)
     mean, std = float(train[1].mean()), float(train[1].std())
     train, val = (train[0], (train[1] - mean) / std), (val[0], (val[1] - mean) / std)
-    params, report = pretrain(config, train, val, args.steps, args.batch, args.learning_rate, config.train.seed)
+    params, report = pretrain(config, train, val, args.steps, args.batch, args.learning_rate, config.train.seed,
+                              progress=args.progress)
     report.update(rgb_ridge_val_r2=rgb_ridge_r_squared(train, val, vision.patch_size), train_frames=len(train[0]),
                   val_frames=len(val[0]), target_mean=mean, target_std=std, steps=args.steps, batch=args.batch,
                   learning_rate=args.learning_rate, seed=config.train.seed, data=os.path.abspath(args.data))
