@@ -117,11 +117,12 @@ def run(args) -> int:
     video = _first_video(os.path.join(paths["eval"], "trained_model"))
     loss_png = os.path.join(paths["train"], "loss.png")
     elapsed = time.perf_counter() - began
-    peak_rss = _peak_rss_mib()
+    peak_rss, children_peak_rss = _peak_rss_mib()
     report = {"rows": rows, "stage_seconds": stage_times, "cotrain": bool(qa_dir), "rounds": list(size["rounds"]),
               "beta": size["beta"],
               "noise": size["noise"], "continue_lr": size["continue_lr"],
               "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
+              "children_peak_rss_mib": children_peak_rss,
               "video": video, "loss_plot": loss_png, "size": args.size, "train_episodes": len(train_eps),
               "val_episodes": len(val_eps)}
     with atomic_write(os.path.join(out, "quickstart.json")) as f:
@@ -130,7 +131,8 @@ def run(args) -> int:
         f.write(table + "\n")
     print(f"\nvideo of an evaluated episode: {video}\ntraining loss plot: {loss_png}\n"
           f"table: {os.path.join(out, 'results.md')}\n"
-          f"took {elapsed / 60:.1f} min, peak memory {peak_rss:.0f} MiB (this process and its children)")
+          f"took {elapsed / 60:.1f} min, peak memory {peak_rss:.0f} MiB (its largest child process "
+          f"{children_peak_rss:.0f} MiB)")
     return 0
 
 
@@ -365,9 +367,10 @@ def _first_video(eval_dir: str) -> str | None:
     return found[0] if found else None
 
 
-def _peak_rss_mib() -> float:
+def _peak_rss_mib() -> tuple[float, float]:
+    """(this process's peak resident memory, the largest finished child process's), in MiB."""
     import resource
 
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return (own + children) / 1024.0
+    return own / 1024.0, children / 1024.0

@@ -42,6 +42,7 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     assert [r["policy"] for r in report["rows"]] == ["random", "untrained model", "trained model", "oracle"]
     assert all(r["episodes"] == report["val_episodes"] > 0 for r in report["rows"])
     assert report["video"] and os.path.exists(report["video"])
+    assert report["peak_rss_mib"] > 100 and report["children_peak_rss_mib"] >= 0  # JAX alone takes more
     table = capsys.readouterr().out
     for label in ("random", "untrained model", "trained model", "oracle", "NE (m)", "nDTW"):
         assert label in table
