@@ -61,10 +61,15 @@ def test_one_step_of_ours_equals_one_step_of_transformers_and_torch_adamw(case):
                 jax.tree_util.tree_leaves_with_path(ours[part]), jax.tree.leaves(theirs[part]),
                 jax.tree.leaves(initial[part])):
             up_ours, up_theirs = d_ours - before, d_theirs - before
-            # Elementwise within 2% of the part's rate: weights whose gradient is float noise (K biases: softmax
-            # ignores a per-query constant) get noise-sized updates on both sides; a wrong rate, mask or
-            # gradient moves weights by the whole rate.
-            assert np.abs(up_ours - up_theirs).max() <= 0.02 * rate, (part, jax.tree_util.keystr(path))
+            # Adam's first step moves a weight by rate * g / (|g| + eps): about the whole rate where the gradient
+            # is clear, which must agree within 2 % of the rate. A gradient of float-noise size (K biases: softmax
+            # ignores a per-query constant; an embedding entry whose contributions cancel) near eps moves its
+            # weight by a noise-dependent part of the rate on each side (measured: 0.05 against 0.11 of it for
+            # one embedding entry on an AMD EPYC host), so there the bound is a fifth of the rate. A wrong rate,
+            # mask or gradient moves a weight by the whole rate on one side only.
+            diff, key = np.abs(up_ours - up_theirs), (part, jax.tree_util.keystr(path))
+            clear = np.maximum(np.abs(up_ours), np.abs(up_theirs)) > 0.2 * rate
+            assert diff.max() <= 0.2 * rate and diff[clear].max(initial=0.0) <= 0.02 * rate, key
         largest = max(np.abs(o - b).max() for o, b in zip(jax.tree.leaves(theirs[part]),
                                                             jax.tree.leaves(initial[part])))
         assert largest == pytest.approx(rate, rel=0.01)  # the part's own rate moved it
