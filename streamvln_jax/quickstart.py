@@ -309,7 +309,7 @@ def train_pipeline(config, folders: list, tokenizer, qa_dir: str | None = None):
 
     if qa_dir:
         config = cotrain_config(config, folders, qa_dir)
-    else:
+    elif not config.mixture.sources:  # a config with its own mixture names its folders there
         config = dataclasses.replace(config, data=dataclasses.replace(config.data, folders=tuple(folders)))
     return config, make_train_pipeline(config, tokenizer, list(config.data.folders),
                                        batch_size=local_batch_size(config), seed=config.data.seed)
