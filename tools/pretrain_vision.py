@@ -47,20 +47,17 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def load_frames(folder: str, size: int, patch: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
     """(uint8 frames [N,size,size,3], mean log depth per patch [N, (size/patch)^2]) of a trajectory folder."""
-    from PIL import Image
-
     from streamvln_jax.data.image import preprocess_rgb
-    from streamvln_jax.data.trajectories import load_frame, load_trajectories
+    from streamvln_jax.data.trajectories import load_depth, load_frame, load_trajectories
     from streamvln_jax.errors import UserError
 
     frames, targets = [], []
     for episode in load_trajectories([folder]).episodes:
-        if episode.depth_paths is None:
-            raise UserError(f"{episode.name}: has no depth/ folder, which depth pretraining needs")
-        for rgb_path, depth_path in list(zip(episode.frame_paths, episode.depth_paths))[::stride]:
-            frames.append(preprocess_rgb(load_frame(rgb_path), size))
-            depth = np.asarray(Image.open(depth_path).resize((size, size), Image.NEAREST), np.float32) / 1000.0
-            targets.append(patch_targets(depth, patch))
+        depths = load_depth(episode)[::stride]
+        if depths.shape[1:] != (size, size):
+            raise UserError(f"{episode.name}: depth frames are {depths.shape[1:]}, the model's frames {size}x{size}")
+        frames += [preprocess_rgb(load_frame(p), size) for p in episode.frame_paths[::stride]]
+        targets += [patch_targets(depth, patch) for depth in depths]
     if not frames:
         raise UserError(f"{folder}: no trajectories")
     return np.stack(frames), np.stack(targets)
