@@ -19,7 +19,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
 import pretrain_vision  # noqa: E402
 
 PALETTE = np.array([[200, 60, 60], [60, 200, 60], [60, 60, 200]], np.uint8)
-PALETTE_DEPTH = np.array([0.5, 4.0, 1.5])  # not monotonic in any channel
+PALETTE_DEPTH = np.array([0.5, 4.0, 1.5])  # a colour names its depth: each patch shows one colour
 
 
 def _write_folder(folder, episodes: int, seed: int) -> None:

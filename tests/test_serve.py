@@ -388,6 +388,12 @@ def rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
+def sample_peak(read, peak: list, done: threading.Event) -> None:
+    """peak[0] = the largest value read() returned, read every millisecond until `done` is set."""
+    while not done.wait(0.001):
+        peak[0] = max(peak[0], read())
+
+
 def step_latencies(url, turns, timeout):
     """Seconds per step of a session that waits for each reply (model-size frames, cheap to send)."""
     with PolicyClient(url, timeout=timeout) as client:
@@ -458,9 +464,14 @@ def test_a_flooding_session_gets_busy_and_delays_no_other_session(agent):
         try:
             assert flooder.stdout.readline() == "flooding\n"
             start_rss = rss_bytes()
+            peak_queued, sampling = [0], threading.Event()
+            sampler = threading.Thread(target=sample_peak, args=(lambda: policy_server.queued_bytes, peak_queued, sampling))
+            sampler.start()
             # Without fairness the step waits behind the whole flood (the IN_FLIGHT steps: minutes); fail soon.
             loaded = np.percentile(step_latencies(background.url, 20, max(5.0, 20 * unloaded)), 99)
             growth = (rss_bytes() - start_rss) / 2**20
+            sampling.set()
+            sampler.join()
             got = json.loads(flooder.communicate("stop\n", timeout=60)[0])
         finally:
             flooder.kill()
@@ -472,7 +483,11 @@ def test_a_flooding_session_gets_busy_and_delays_no_other_session(agent):
     assert "--max-queued-steps 4" in got["errors"][0][2]
     assert got["steps"] == list(range(len(got["steps"])))  # nothing accepted was lost
     assert loaded <= 3 * unloaded, (loaded, unloaded)
-    assert growth < 32  # 1000 frames queued hold 37 MiB of frames alone (37 KB each at 112 x 112)
+    # queued: at most the flooder's 4 steps and the other session's one, each a prepared 112 x 112 RGB frame
+    assert 0 < peak_queued[0] <= 5 * S * S * 3, peak_queued
+    # The process's RSS (the server runs in it): a coarse check for a gross leak. It moved by +5.7 MiB on the quiet
+    # 2-core machine and by +34.6 MiB once on a loaded one; 1000 queued frames would hold 37 MiB alone.
+    assert growth < 64
 
 
 def test_a_busy_step_is_sent_again_by_the_client_and_the_memory_bound_holds(agent):
