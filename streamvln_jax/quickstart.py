@@ -22,18 +22,19 @@ SIZES = {
     # expert share. Round 0 trains on the oracle's trajectories; every later round first collects DAgger
     # trajectories on the train episodes with the previous round's model, then continues training it on all the
     # trajectories so far. noise: the share of turns preceded by an unrecorded random perturbation in a second
-    # oracle collection (0: none). overrides: config overrides of the size's recipe (the command line's come
+    # oracle collection (0: none). start_turn: instructions open with the turn from a start heading turned away from
+    # the path onto it (make-episodes --describe-start-turn). overrides: config overrides of the size's recipe (the command line's come
     # after them). The default has neither DAgger nor noise: docs/quickstart_diagnosis.md measured three DAgger
     # variants, 600 steps with noise 0.3 and 800 oracle steps, and none beat 420 oracle steps within the budget.
     "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                    continue_lr=1.0, overrides=()),
+                    start_turn=False, continue_lr=1.0, overrides=()),
     # The best recipe the learning curves measured (docs/quickstart_diagnosis.md, "Learning curves"): three times
     # the scenes, a 4,000-step schedule, the shortest goals first for its first quarter (SR 27.8 % on its 216
     # held-out episodes; random order's 28.2 % is the same within the noise).
     "medium": dict(scenes=72, episodes=12, rounds=(4000,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                   continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
+                   start_turn=False, continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
     "small": dict(scenes=2, episodes=6, rounds=(2,), batch=8, max_steps=24, beta=0.5, noise=0.3,
-                  continue_lr=1.0, overrides=()),  # the test
+                  start_turn=False, continue_lr=1.0, overrides=()),  # the test
 }
 
 
@@ -204,7 +205,7 @@ def _make_data(out: str, size: dict, seed: int) -> None:
         return
     # Short goals (3-8 m, about 15-35 oracle steps): a task a tiny model can learn in minutes on a CPU.
     summary = make_dataset(out, size["scenes"], size["episodes"], seed=seed, val_fraction=0.25,
-                           geodesic_range=(3.0, 8.0))
+                           geodesic_range=(3.0, 8.0), describe_start_turn=size["start_turn"])
     print(f"{summary['train']} train and {summary['val_unseen']} val_unseen episodes on {summary['scenes']} scenes "
           f"(oracle success {summary['oracle_success']:.2f})")
 

@@ -121,3 +121,25 @@ def test_gridenv_protocol_and_metrics(dataset):
     with pytest.raises(RuntimeError):
         env.step(1)
     env.close()
+
+
+def test_a_described_start_turn_is_the_oracles_first_turn(tmp_path):
+    """With describe_start_turn, an instruction opens with "turn/go left/right" exactly when the start heading is
+    more than 30 degrees from the path's first segment, and that is the way the oracle turns first."""
+    make_dataset(str(tmp_path), num_scenes=3, episodes_per_scene=12, seed=3, val_fraction=0.0, progress=False,
+                 geodesic_range=(3.0, 8.0), describe_start_turn=True)
+    episodes = load_episodes(str(tmp_path / "episodes/train/train.json.gz"))
+    described = 0
+    for e in episodes:
+        start_yaw = 2 * np.arctan2(e.start_rotation[1], e.start_rotation[3])
+        d = np.subtract(e.reference_path[1], e.reference_path[0])
+        offset = np.degrees(np.angle(np.exp(1j * (start_yaw - np.arctan2(-d[0], -d[2])))))  # wrapped to (-180, 180]
+        words = e.instruction.lower().split()
+        if abs(offset) <= 30:
+            assert words[1].rstrip(",") not in ("left", "right"), e.instruction
+            continue
+        described += 1
+        side = "right" if offset > 0 else "left"  # yaw grows turning left: the path lies to the right
+        assert words[0] in ("turn", "go") and words[1] == side + ",", (offset, e.instruction)
+        assert e.gt_actions[0] == (3 if side == "right" else 2), (offset, e.gt_actions[:4])
+    assert 0.2 < described / len(episodes) < 0.8  # half the starts are turned at random

@@ -29,8 +29,9 @@ data folder), in the proportional mixture of `quickstart --cotrain`.
 `--measure MODEL_DIR` trains nothing: it measures that model on the recipe's held-out episodes and appends a row
 to OUT/measured.md, so that models of recipes with different held-out sets can be compared on one of them.
 
-Each point is one line of OUT/curve.jsonl, with the training wall time so far; OUT/curve.md is the table and
-OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. Everything resumes:
+Each point is one line of OUT/curve.jsonl, with the training wall time so far; OUT/curve.md is the table, with
+a second one of SR by start heading (facing the reference path's first segment, within 30 degrees, or turned
+away from it: the oracle turns first) and by goal distance (below the held-out median geodesic or not); OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. Everything resumes:
 a killed run continues from its last checkpoint and skips the points it has. Run it in the background:
 `nohup python tools/learning_curve.py ... > OUT.log 2>&1 &`.
 """
@@ -40,9 +41,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
+
+import numpy as np
 
 CHECKPOINT_EVERY = 20
 
@@ -61,6 +65,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "(default: the size's)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes per scene when --data is not given "
                         "(default: the size's)")
+    parser.add_argument("--start-turn", action="store_true",
+                        help="when --data is not given: instructions open with the turn from a start heading turned "
+                             "away from the path onto it (make-episodes --describe-start-turn)")
     parser.add_argument("--noise", type=float, default=0.0,
                         help="also train on a noise-injected oracle collection with this share of perturbed turns")
     parser.add_argument("--dagger", default=None, metavar="MODEL_DIR",
@@ -91,6 +98,7 @@ def recipe_size(args) -> dict:
     for key in ("scenes", "episodes"):
         if getattr(args, key) is not None:
             size[key] = getattr(args, key)
+    size["start_turn"] = size["start_turn"] or args.start_turn
     return size
 
 
@@ -223,6 +231,50 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+FACING_DEGREES = 30.0  # a start heading this close to the path's first segment needs no turn before walking
+
+
+def start_offset_degrees(episode) -> float:
+    """The angle (0-180) between the start heading and the first segment of the reference path."""
+    from streamvln_jax.sim.geometry import quaternion_to_yaw
+
+    (x0, _, z0), (x1, _, z1) = episode.reference_path[:2]
+    path_yaw = math.atan2(-(x1 - x0), -(z1 - z0))  # the yaw whose forward direction (-sin, -cos) is the segment's
+    offset = (quaternion_to_yaw(episode.start_rotation) - path_yaw + math.pi) % (2 * math.pi) - math.pi
+    return abs(math.degrees(offset))
+
+
+def success_breakdown(records: list[dict], episodes) -> dict:
+    """[successes, episodes] of an evaluation by start heading (facing the path's first segment or turned away
+    from it) and by goal distance (geodesic below the held-out episodes' median, or not)."""
+    by_id = {e.episode_id: e for e in episodes}
+    median = float(np.median([e.geodesic_distance for e in episodes]))
+    groups = {"facing the path": [0, 0], "turned away": [0, 0], f"goal < {median:.1f} m": [0, 0],
+              f"goal >= {median:.1f} m": [0, 0]}
+    for record in records:
+        episode = by_id[record["episode_id"]]
+        heading = "facing the path" if start_offset_degrees(episode) < FACING_DEGREES else "turned away"
+        distance = f"goal < {median:.1f} m" if episode.geodesic_distance < median else f"goal >= {median:.1f} m"
+        for name in (heading, distance):
+            groups[name][0] += int(record["metrics"]["success"])
+            groups[name][1] += 1
+    return groups
+
+
+def format_breakdown(out: str, steps: list[int], episodes) -> str:
+    """SR (successes / episodes) of each measured step's evaluation by start heading and goal distance."""
+    from streamvln_jax.vlnce.results import read_results
+
+    tables = {step: success_breakdown(read_results(os.path.join(out, "eval", f"step_{step}")), episodes)
+              for step in steps}
+    names = list(next(iter(tables.values())))
+    lines = ["| step | " + " | ".join(f"SR {n}" for n in names) + " |", "|" + "---|" * (len(names) + 1)]
+    for step, groups in tables.items():
+        cells = [f"{100 * k / max(n, 1):.1f} ({k} / {n})" for k, n in groups.values()]
+        lines.append(f"| {step} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def plot(curves: dict[str, list[dict]], png: str) -> None:
     import matplotlib
 
@@ -273,9 +325,11 @@ def run_curve(args) -> int:
             f.write(json.dumps(row) + "\n")
         print(format_table(rows[-1:]).splitlines()[-1], flush=True)
     with open(os.path.join(out, "curve.md"), "w") as f:
-        f.write(format_table(rows) + "\n")
+        f.write(format_table(rows) + "\n\n" + format_breakdown(out, [r["step"] for r in rows], data["val_episodes"])
+                + "\n")
     plot({os.path.basename(out): rows}, os.path.join(out, "curve.png"))
-    print(format_table(rows))
+    with open(os.path.join(out, "curve.md")) as f:
+        print(f.read(), end="")
     return 0
 
 

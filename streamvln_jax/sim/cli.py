@@ -14,6 +14,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fraction of scenes held out as val_unseen (default 0.2, at least one scene)")
     parser.add_argument("--geodesic", type=float, nargs=2, default=(5.0, 20.0), metavar=("MIN", "MAX"),
                         help="goal distance range in metres along the shortest path (default 5 20, as R2R)")
+    parser.add_argument("--describe-start-turn", action="store_true",
+                        help="open an instruction whose start heading is turned away from the path with the turn "
+                             "onto it (\"Turn right, walk out of the bedroom, ...\")")
 
 
 def run(args) -> int:
@@ -28,7 +31,7 @@ def run(args) -> int:
     from streamvln_jax.sim.episodes_gen import make_dataset
 
     summary = make_dataset(args.out, args.num_scenes, args.episodes_per_scene, args.seed, args.val_fraction,
-                           geodesic_range=tuple(args.geodesic))
+                           geodesic_range=tuple(args.geodesic), describe_start_turn=args.describe_start_turn)
     print(
         f"wrote {summary['scenes']} scenes, {summary['train']} train and {summary['val_unseen']} val_unseen episodes "
         f"to {args.out} (oracle success {summary['oracle_success']:.3f}, SPL {summary['oracle_spl']:.3f}, "

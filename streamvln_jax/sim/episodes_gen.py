@@ -20,6 +20,7 @@ MIN_GEODESIC, MAX_GEODESIC = 5.0, 20.0
 MAX_STRAIGHTNESS = 0.9  # Euclidean / geodesic below this, so paths bend
 VIEWPOINT_SPACING = (2.0, 2.5)
 OBJECT_NEAR = 1.2  # a landmark is "passed" when the path comes this close (m)
+START_TURN_DEGREES = 30.0  # with describe_start_turn, a start heading farther than this from the path is described
 
 # ------------------------------------------------------------------------------------------------------------
 # Instruction lexicon (kept small: the tiny model must learn from it)
@@ -168,12 +169,24 @@ def path_events(scene, dense_xz: np.ndarray, viewpoints_xz: np.ndarray) -> list:
     return [(kind, value) for _, kind, value in events]
 
 
-def make_instruction(rng, scene, dense_xz: np.ndarray, viewpoints_xz: np.ndarray) -> str:
+def start_turn(yaw: float, viewpoints_xz: np.ndarray) -> str | None:
+    """"left" or "right": the shorter way from the start heading `yaw` to the path's first segment, when they are
+    more than START_TURN_DEGREES apart (yaw grows turning left, seen from above); None when the start faces it."""
+    d = viewpoints_xz[1] - viewpoints_xz[0]
+    offset = (yaw - math.atan2(-d[0], -d[1]) + math.pi) % (2 * math.pi) - math.pi  # the path's yaw: forward = d
+    if abs(math.degrees(offset)) <= START_TURN_DEGREES:
+        return None
+    return "right" if offset > 0 else "left"
+
+
+def make_instruction(rng, scene, dense_xz: np.ndarray, viewpoints_xz: np.ndarray, first_turn: str | None = None) -> str:
     """"Walk out of the bedroom, turn left, go past the red sofa and stop next to the wooden table." The clauses
-    follow the order in which rooms, turns and landmarks are met."""
+    follow the order in which rooms, turns and landmarks are met; `first_turn` ("left"/"right") opens with the turn
+    from the start heading onto the path, as a person describing the start would ("Turn right, walk out of ...")."""
     pick = lambda options: options[int(rng.integers(len(options)))]  # noqa: E731
     start_room, goal_room = _room_at(scene, dense_xz[0]), _room_at(scene, dense_xz[-1])
-    clauses = [pick(OPENINGS_OUT if start_room != goal_room else OPENINGS_IN).format(room=_room_name(scene, start_room))]
+    clauses = [pick(TURNS[first_turn])] if first_turn else []
+    clauses.append(pick(OPENINGS_OUT if start_room != goal_room else OPENINGS_IN).format(room=_room_name(scene, start_room)))
     for kind, value in path_events(scene, dense_xz, viewpoints_xz)[:6]:
         if kind == "turn":
             clauses.append(pick(TURNS[value]))
@@ -240,8 +253,10 @@ def scene_id(name: str) -> str:
 
 
 def generate_scene_episodes(rng, scene, name: str, count: int, first_id: int, words: list,
-                            geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC)) -> list:
-    """`count` Episodes (without gt) in `scene`, ids from `first_id`."""
+                            geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC),
+                            describe_start_turn: bool = False) -> list:
+    """`count` Episodes (without gt) in `scene`, ids from `first_id`; with describe_start_turn, an instruction
+    whose start heading is turned away from the path opens with the turn onto it."""
 
     graph = grid_graph(np.asarray(scene.navigable), float(scene.res))
     component = main_component(scene)
@@ -254,7 +269,7 @@ def generate_scene_episodes(rng, scene, name: str, count: int, first_id: int, wo
         start_xz, goal_xz, geodesic, dense, viewpoints = sample
         d = viewpoints[1] - viewpoints[0]
         yaw = math.atan2(-d[0], -d[1]) + float(rng.uniform(-math.pi, math.pi)) * float(rng.random() < 0.5)
-        text = make_instruction(rng, scene, dense, viewpoints)
+        text = make_instruction(rng, scene, dense, viewpoints, start_turn(yaw, viewpoints) if describe_start_turn else None)
         eid = first_id + len(episodes)
         episodes.append(
             Episode(
@@ -312,10 +327,11 @@ def _batched_oracle(params, goal_radius: float):
 
 def make_dataset(out_dir: str, num_scenes: int = 10, episodes_per_scene: int = 10, seed: int = 0,
                  val_fraction: float = 0.2, params=None, progress: bool = True,
-                 geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC)) -> dict:
+                 geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC), describe_start_turn: bool = False) -> dict:
     """Writes scenes to {out}/scenes/gridworld/<name>/<name>.npz and episodes to {out}/episodes/{train,val_unseen}
     in the R2R-CE schema ({split}/{split}.json.gz + _gt) and the RxR-CE schema ({split}_guide.json.gz + _gt).
-    train and val_unseen never share a scene. Returns a summary dict."""
+    train and val_unseen never share a scene. describe_start_turn: see generate_scene_episodes. Returns a summary
+    dict."""
     from tqdm import tqdm
 
     from streamvln_jax.sim import core
@@ -332,7 +348,8 @@ def make_dataset(out_dir: str, num_scenes: int = 10, episodes_per_scene: int = 1
         scene_lib.save_scene(os.path.join(out_dir, "scenes", scene_id(name)), scene)
         split = "val_unseen" if k >= num_scenes - num_val else "train"
         first = k * episodes_per_scene
-        episodes = generate_scene_episodes(rng, scene, name, episodes_per_scene, first, words, geodesic_range)
+        episodes = generate_scene_episodes(rng, scene, name, episodes_per_scene, first, words, geodesic_range,
+                                           describe_start_turn)
         scores += attach_oracle_gt(params, scene, episodes)
         splits[split].extend(episodes)
     episode_dir = os.path.join(out_dir, "episodes")
