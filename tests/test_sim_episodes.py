@@ -125,12 +125,18 @@ def test_gridenv_protocol_and_metrics(dataset):
 
 def test_a_described_start_turn_is_the_oracles_first_turn(tmp_path):
     """With describe_start_turn, an instruction opens with "turn/go left/right" exactly when the start heading is
-    more than 30 degrees from the path's first segment, and that is the way the oracle turns first."""
-    make_dataset(str(tmp_path), num_scenes=3, episodes_per_scene=12, seed=3, val_fraction=0.0, progress=False,
-                 geodesic_range=(3.0, 8.0), describe_start_turn=True)
-    episodes = load_episodes(str(tmp_path / "episodes/train/train.json.gz"))
+    more than 30 degrees from the path's first segment, and that is the way the oracle turns first; nothing else
+    changes (the episodes and the rest of their instructions are those made without it)."""
+    def made(folder, describe):
+        make_dataset(str(folder), num_scenes=3, episodes_per_scene=12, seed=3, val_fraction=0.0, progress=False,
+                     geodesic_range=(3.0, 8.0), describe_start_turn=describe)
+        return load_episodes(str(folder / "episodes/train/train.json.gz"))
+
+    episodes, plain = made(tmp_path / "described", True), made(tmp_path / "plain", False)
     described = 0
-    for e in episodes:
+    for e, p in zip(episodes, plain, strict=True):
+        assert (e.start_rotation, e.reference_path, e.gt_actions) == (p.start_rotation, p.reference_path, p.gt_actions)
+        assert e.instruction.lower().endswith(p.instruction.lower()), (e.instruction, p.instruction)
         start_yaw = 2 * np.arctan2(e.start_rotation[1], e.start_rotation[3])
         d = np.subtract(e.reference_path[1], e.reference_path[0])
         offset = np.degrees(np.angle(np.exp(1j * (start_yaw - np.arctan2(-d[0], -d[2])))))  # wrapped to (-180, 180]

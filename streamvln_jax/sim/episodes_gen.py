@@ -179,13 +179,13 @@ def start_turn(yaw: float, viewpoints_xz: np.ndarray) -> str | None:
     return "right" if offset > 0 else "left"
 
 
-def make_instruction(rng, scene, dense_xz: np.ndarray, viewpoints_xz: np.ndarray, first_turn: str | None = None) -> str:
+def make_instruction(rng, scene, dense_xz: np.ndarray, viewpoints_xz: np.ndarray, opening: str | None = None) -> str:
     """"Walk out of the bedroom, turn left, go past the red sofa and stop next to the wooden table." The clauses
-    follow the order in which rooms, turns and landmarks are met; `first_turn` ("left"/"right") opens with the turn
-    from the start heading onto the path, as a person describing the start would ("Turn right, walk out of ...")."""
+    follow the order in which rooms, turns and landmarks are met, after `opening` if given (the turn onto the path,
+    as a person describing the start would say it: "Turn right, walk out of ...")."""
     pick = lambda options: options[int(rng.integers(len(options)))]  # noqa: E731
     start_room, goal_room = _room_at(scene, dense_xz[0]), _room_at(scene, dense_xz[-1])
-    clauses = [pick(TURNS[first_turn])] if first_turn else []
+    clauses = [opening] if opening else []
     clauses.append(pick(OPENINGS_OUT if start_room != goal_room else OPENINGS_IN).format(room=_room_name(scene, start_room)))
     for kind, value in path_events(scene, dense_xz, viewpoints_xz)[:6]:
         if kind == "turn":
@@ -269,8 +269,11 @@ def generate_scene_episodes(rng, scene, name: str, count: int, first_id: int, wo
         start_xz, goal_xz, geodesic, dense, viewpoints = sample
         d = viewpoints[1] - viewpoints[0]
         yaw = math.atan2(-d[0], -d[1]) + float(rng.uniform(-math.pi, math.pi)) * float(rng.random() < 0.5)
-        text = make_instruction(rng, scene, dense, viewpoints, start_turn(yaw, viewpoints) if describe_start_turn else None)
         eid = first_id + len(episodes)
+        side = start_turn(yaw, viewpoints) if describe_start_turn else None
+        # the phrase is drawn from its own stream: the option changes no episode's path or other clauses
+        opening = TURNS[side][int(np.random.default_rng(eid).integers(2))] if side else None
+        text = make_instruction(rng, scene, dense, viewpoints, opening)
         episodes.append(
             Episode(
                 episode_id=str(eid), trajectory_id=str(eid), scene_id=scene_id(name),
