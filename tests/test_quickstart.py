@@ -130,6 +130,22 @@ def _tool_module(name: str):
     return module
 
 
+def test_the_curves_success_breakdown_counts_by_start_heading_and_goal_distance():
+    """Four episodes whose path starts along -z: headings 0, 20, 45 and -170 degrees from it (the last two turned
+    away, beyond 30), goals 3, 6, 4 and 5 m (median 4.5); the first two succeed."""
+    from streamvln_jax.vlnce.episodes import Episode
+
+    curve = _tool_module("learning_curve")
+    episodes = [Episode(episode_id=str(k), trajectory_id=str(k), scene_id="s", start_position=[0, 0, 0],
+                        start_rotation=[0, np.sin(np.radians(deg) / 2), 0, np.cos(np.radians(deg) / 2)],
+                        goal_position=[0, 0, -geo], goal_radius=3.0, reference_path=[[0, 0, 0], [0, 0, -2.0]],
+                        instruction="go.", geodesic_distance=geo)
+                for k, (deg, geo) in enumerate([(0, 3.0), (20, 6.0), (45, 4.0), (-170, 5.0)])]
+    records = [{"episode_id": str(k), "metrics": {"success": float(k < 2)}} for k in range(4)]
+    assert curve.success_breakdown(records, episodes) == {
+        "facing the path": [2, 2], "turned away": [0, 2], "goal < 4.5 m": [1, 2], "goal >= 4.5 m": [1, 2]}
+
+
 def test_medium_size_trains_the_learning_curve_recipe(tmp_path):
     """`quickstart --size medium` trains what `tools/learning_curve.py --size medium` measured: the same data
     sizes and the same config, but for where the curve keeps its checkpoints."""

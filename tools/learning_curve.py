@@ -29,9 +29,10 @@ data folder), in the proportional mixture of `quickstart --cotrain`.
 `--measure MODEL_DIR` trains nothing: it measures that model on the recipe's held-out episodes and appends a row
 to OUT/measured.md, so that models of recipes with different held-out sets can be compared on one of them.
 
-Each point is one line of OUT/curve.jsonl, with the training wall time so far; OUT/curve.md is the table, with
-a second one of SR by start heading (facing the reference path's first segment, within 30 degrees, or turned
-away from it: the oracle turns first) and by goal distance (below the held-out median geodesic or not); OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. Everything resumes:
+Each point is one line of OUT/curve.jsonl, with the training wall time so far. OUT/curve.md is the table, and a
+second one of SR by start heading (facing the reference path's first segment, within 30 degrees, or turned away
+from it, so that the oracle turns first) and by goal distance (below the held-out median geodesic or not).
+OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. Everything resumes:
 a killed run continues from its last checkpoint and skips the points it has. Run it in the background:
 `nohup python tools/learning_curve.py ... > OUT.log 2>&1 &`.
 """
@@ -231,17 +232,15 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-FACING_DEGREES = 30.0  # a start heading this close to the path's first segment needs no turn before walking
-
-
-def start_offset_degrees(episode) -> float:
-    """The angle (0-180) between the start heading and the first segment of the reference path."""
+def turned_away(episode) -> bool:
+    """Whether the start heading is more than START_TURN_DEGREES from the reference path's first segment (the
+    oracle turns before it walks)."""
+    from streamvln_jax.sim.episodes_gen import START_TURN_DEGREES, start_offset
     from streamvln_jax.sim.geometry import quaternion_to_yaw
 
-    (x0, _, z0), (x1, _, z1) = episode.reference_path[:2]
-    path_yaw = math.atan2(-(x1 - x0), -(z1 - z0))  # the yaw whose forward direction (-sin, -cos) is the segment's
-    offset = (quaternion_to_yaw(episode.start_rotation) - path_yaw + math.pi) % (2 * math.pi) - math.pi
-    return abs(math.degrees(offset))
+    first_segment_xz = np.asarray(episode.reference_path[:2])[:, [0, 2]]
+    offset = start_offset(quaternion_to_yaw(episode.start_rotation), first_segment_xz)
+    return abs(math.degrees(offset)) > START_TURN_DEGREES
 
 
 def success_breakdown(records: list[dict], episodes) -> dict:
@@ -253,7 +252,7 @@ def success_breakdown(records: list[dict], episodes) -> dict:
               f"goal >= {median:.1f} m": [0, 0]}
     for record in records:
         episode = by_id[record["episode_id"]]
-        heading = "facing the path" if start_offset_degrees(episode) < FACING_DEGREES else "turned away"
+        heading = "turned away" if turned_away(episode) else "facing the path"
         distance = f"goal < {median:.1f} m" if episode.geodesic_distance < median else f"goal >= {median:.1f} m"
         for name in (heading, distance):
             groups[name][0] += int(record["metrics"]["success"])

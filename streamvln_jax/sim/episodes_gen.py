@@ -169,11 +169,17 @@ def path_events(scene, dense_xz: np.ndarray, viewpoints_xz: np.ndarray) -> list:
     return [(kind, value) for _, kind, value in events]
 
 
-def start_turn(yaw: float, viewpoints_xz: np.ndarray) -> str | None:
-    """"left" or "right": the shorter way from the start heading `yaw` to the path's first segment, when they are
-    more than START_TURN_DEGREES apart (yaw grows turning left, seen from above); None when the start faces it."""
+def start_offset(yaw: float, viewpoints_xz: np.ndarray) -> float:
+    """The start heading `yaw` relative to the path's first segment, in radians in [-pi, pi): positive when the
+    heading is to the left of it (yaw grows turning left, seen from above)."""
     d = viewpoints_xz[1] - viewpoints_xz[0]
-    offset = (yaw - math.atan2(-d[0], -d[1]) + math.pi) % (2 * math.pi) - math.pi  # the path's yaw: forward = d
+    return (yaw - math.atan2(-d[0], -d[1]) + math.pi) % (2 * math.pi) - math.pi  # the segment's yaw: forward = d
+
+
+def start_turn(yaw: float, viewpoints_xz: np.ndarray) -> str | None:
+    """"left" or "right": the shorter way from the start heading onto the path's first segment, when they are more
+    than START_TURN_DEGREES apart; None when the start faces the path."""
+    offset = start_offset(yaw, viewpoints_xz)
     if abs(math.degrees(offset)) <= START_TURN_DEGREES:
         return None
     return "right" if offset > 0 else "left"
