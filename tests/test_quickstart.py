@@ -146,6 +146,20 @@ def test_the_curves_success_breakdown_counts_by_start_heading_and_goal_distance(
         "facing the path": [2, 2], "turned away": [0, 2], "goal < 4.5 m": [1, 2], "goal >= 4.5 m": [1, 2]}
 
 
+def test_curves_pair_on_episodes_with_mcnemars_exact_test():
+    from scipy.stats import binomtest
+
+    curve = _tool_module("learning_curve")
+    a = [{"episode_id": str(k), "metrics": {"success": float(k in (0, 1, 2))}} for k in range(5)]
+    b = [{"episode_id": str(k), "metrics": {"success": float(k in (2, 3))}} for k in reversed(range(5))]
+    assert curve.paired_successes(a, b) == {"both": 1, "only a": 2, "only b": 1, "neither": 1}
+    with pytest.raises(SystemExit, match="different episodes"):
+        curve.paired_successes(a, b[1:])
+    for only_a, only_b in ((2, 1), (0, 9), (11, 39), (20, 20), (0, 0)):
+        expected = binomtest(only_a, only_a + only_b, 0.5).pvalue if only_a + only_b else 1.0
+        assert curve.mcnemar_exact_p(only_a, only_b) == pytest.approx(expected, rel=1e-9)
+
+
 def test_medium_size_trains_the_learning_curve_recipe(tmp_path):
     """`quickstart --size medium` trains what `tools/learning_curve.py --size medium` measured: the same data
     sizes and the same config, but for where the curve keeps its checkpoints."""

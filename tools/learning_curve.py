@@ -6,6 +6,7 @@
     python tools/learning_curve.py --out runs/curves/cross --data runs/curves/other/data_root \
         --measure runs/curves/default/models/step_4000
     python tools/learning_curve.py --plot runs/curves/default runs/curves/other --png docs/curves.png
+    python tools/learning_curve.py --compare runs/curves/one runs/curves/other
 
 The recipe is a quickstart size's (--size: its data sizes and its config) with `train.steps=N`: one
 warm-up + cosine schedule over all N steps, so the points are checkpoints of one run, not separate runs. The data
@@ -32,7 +33,9 @@ to OUT/measured.md, so that models of recipes with different held-out sets can b
 Each point is one line of OUT/curve.jsonl, with the training wall time so far. OUT/curve.md is the table, and a
 second one of SR by start heading (facing the reference path's first segment, within 30 degrees, or turned away
 from it, so that the oracle turns first) and by goal distance (below the held-out median geodesic or not).
-OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. Everything resumes:
+OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. `--compare A B`
+pairs two curves on the same held-out episodes at the steps both measured: the episodes both, one or neither
+reach, and McNemar's exact p. Everything resumes:
 a killed run continues from its last checkpoint and skips the points it has. Run it in the background:
 `nohup python tools/learning_curve.py ... > OUT.log 2>&1 &`.
 """
@@ -84,10 +87,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "(OUT/measured.md), e.g. another recipe's model on this recipe's held-out set")
     parser.add_argument("--plot", nargs="+", metavar="CURVE_DIR", help="only plot these curves together")
     parser.add_argument("--png", default=None, help="with --plot: the picture's path")
+    parser.add_argument("--compare", nargs=2, metavar=("CURVE_A", "CURVE_B"),
+                        help="only pair two curves' evaluations on the same held-out episodes, step by step")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides of the recipe")
     args = parser.parse_args(argv)
-    if not args.plot and not args.out:
-        parser.error("--out is required (or --plot)")
+    if not (args.plot or args.compare or args.out):
+        parser.error("--out is required (or --plot, or --compare)")
     return args
 
 
@@ -274,6 +279,45 @@ def format_breakdown(out: str, steps: list[int], episodes) -> str:
     return "\n".join(lines)
 
 
+def paired_successes(records_a: list[dict], records_b: list[dict]) -> dict:
+    """Episodes of two evaluations of the same held-out set, by who succeeds: both, only a, only b, neither."""
+    success_a = {r["episode_id"]: bool(r["metrics"]["success"]) for r in records_a}
+    success_b = {r["episode_id"]: bool(r["metrics"]["success"]) for r in records_b}
+    if success_a.keys() != success_b.keys():
+        raise SystemExit(f"the evaluations hold different episodes ({len(success_a)} and {len(success_b)}, "
+                         f"{len(success_a.keys() ^ success_b.keys())} in one only): pairing needs the same held-out set")
+    counts = {"both": 0, "only a": 0, "only b": 0, "neither": 0}
+    for episode, a in success_a.items():
+        b = success_b[episode]
+        counts["both" if a and b else "only a" if a else "only b" if b else "neither"] += 1
+    return counts
+
+
+def mcnemar_exact_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar test: the binomial probability, at one half, of a split of the discordant
+    episodes at least this uneven."""
+    n, k = only_a + only_b, min(only_a, only_b)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
+
+
+def compare_curves(dir_a: str, dir_b: str) -> str:
+    """A table pairing, step by step, the evaluations of two curves on the same held-out episodes."""
+    from streamvln_jax.vlnce.results import read_results
+
+    steps = sorted({r["step"] for r in read_rows(dir_a)} & {r["step"] for r in read_rows(dir_b)})
+    if not steps:
+        raise SystemExit(f"--compare: {dir_a} and {dir_b} have no measured step in common")
+    lines = ["| step | SR a (%) | SR b (%) | both | only a | only b | neither | McNemar exact p |", "|" + "---|" * 8]
+    for step in steps:
+        a, b = (read_results(os.path.join(d, "eval", f"step_{step}")) for d in (dir_a, dir_b))
+        c = paired_successes(a, b)
+        n = sum(c.values())
+        lines.append(f"| {step} | {100 * (c['both'] + c['only a']) / n:.1f} | {100 * (c['both'] + c['only b']) / n:.1f}"
+                     f" | {c['both']} | {c['only a']} | {c['only b']} | {c['neither']} | "
+                     f"{mcnemar_exact_p(c['only a'], c['only b']):.3g} |")
+    return f"a = {dir_a}, b = {dir_b}\n\n" + "\n".join(lines)
+
+
 def plot(curves: dict[str, list[dict]], png: str) -> None:
     import matplotlib
 
@@ -358,6 +402,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.plot:
         plot({os.path.basename(os.path.abspath(d)): read_rows(d) for d in args.plot}, args.png or "curves.png")
+        return 0
+    if args.compare:
+        print(compare_curves(*args.compare))
         return 0
     return measure_model(args) if args.measure else run_curve(args)
 
