@@ -144,6 +144,11 @@ def test_the_curves_success_breakdown_counts_by_start_heading_and_goal_distance(
     records = [{"episode_id": str(k), "metrics": {"success": float(k < 2)}} for k in range(4)]
     assert curve.success_breakdown(records, episodes) == {
         "facing the path": [2, 2], "turned away": [0, 2], "goal < 4.5 m": [1, 2], "goal >= 4.5 m": [1, 2]}
+    # the turned-away starts: the oracle turns left 3 times then right 12 times; the model left 5 times, then left 4
+    episodes[2].gt_actions, records[2]["actions"] = [2, 2, 2, 1, 0], [2, 2, 2, 2, 2, 1, 0]
+    episodes[3].gt_actions, records[3]["actions"] = [3] * 12 + [1, 0], [2, 2, 2, 2, 3]
+    episodes[1].gt_actions, records[1]["actions"] = [2, 1, 0], [2, 1, 0]  # facing the path: not counted
+    assert curve.start_turns(records, episodes) == {"turned_away": 2, "same_way": 1, "opening_turns": (5.0, 3.0)}
 
 
 def test_curves_pair_on_episodes_with_mcnemars_exact_test():

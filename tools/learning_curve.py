@@ -32,7 +32,8 @@ to OUT/measured.md, so that models of recipes with different held-out sets can b
 
 Each point is one line of OUT/curve.jsonl, with the training wall time so far. OUT/curve.md is the table, and a
 second one of SR by start heading (facing the reference path's first segment, within 30 degrees, or turned away
-from it, so that the oracle turns first) and by goal distance (below the held-out median geodesic or not).
+from it, so that the oracle turns first) and by goal distance (below the held-out median geodesic or not), with
+how often a turned-away start opens with the oracle's turn and how far the model turns then.
 OUT/curve.png plots SR and first-of-turn accuracy against steps and against training time. `--compare A B`
 pairs two curves on the same held-out episodes at the steps both measured: the episodes both, one or neither
 reach, and McNemar's exact p. Everything resumes:
@@ -265,16 +266,42 @@ def success_breakdown(records: list[dict], episodes) -> dict:
     return groups
 
 
+def leading_turns(actions: list[int]) -> tuple[int, int]:
+    """(the first action, how many times it opens the sequence) when it is a turn (2 LEFT, 3 RIGHT); (0, 0) else."""
+    if not actions or actions[0] not in (2, 3):
+        return 0, 0
+    return actions[0], next((i for i, a in enumerate(actions) if a != actions[0]), len(actions))
+
+
+def start_turns(records: list[dict], episodes) -> dict:
+    """Of the evaluated turned-away starts: how many the model opens by turning the oracle's way (the episodes'
+    gt_actions), and on those the mean count of that opening turn, the model's and the oracle's."""
+    by_id = {e.episode_id: e for e in episodes}
+    same_way, model_turns, oracle_turns = 0, 0, 0
+    turned = [(r, by_id[r["episode_id"]]) for r in records if turned_away(by_id[r["episode_id"]])]
+    for record, episode in turned:
+        (model_side, model_count), (oracle_side, oracle_count) = (leading_turns(record["actions"]),
+                                                                  leading_turns(episode.gt_actions))
+        if oracle_side and model_side == oracle_side:
+            same_way, model_turns, oracle_turns = same_way + 1, model_turns + model_count, oracle_turns + oracle_count
+    return {"turned_away": len(turned), "same_way": same_way,
+            "opening_turns": (model_turns / max(same_way, 1), oracle_turns / max(same_way, 1))}
+
+
 def format_breakdown(out: str, steps: list[int], episodes) -> str:
-    """SR (successes / episodes) of each measured step's evaluation by start heading and goal distance."""
+    """SR (successes / episodes) of each measured step's evaluation by start heading and goal distance, and how the
+    model opens its turned-away starts."""
     from streamvln_jax.vlnce.results import read_results
 
-    tables = {step: success_breakdown(read_results(os.path.join(out, "eval", f"step_{step}")), episodes)
-              for step in steps}
-    names = list(next(iter(tables.values())))
-    lines = ["| step | " + " | ".join(f"SR {n}" for n in names) + " |", "|" + "---|" * (len(names) + 1)]
-    for step, groups in tables.items():
+    lines = []
+    for step in steps:
+        records = read_results(os.path.join(out, "eval", f"step_{step}"))
+        groups, turns = success_breakdown(records, episodes), start_turns(records, episodes)
+        if not lines:
+            lines = ["| step | " + " | ".join(f"SR {n}" for n in groups) + " | turned away: opens with the oracle's "
+                     "turn | its opening turns, model / oracle |", "|" + "---|" * (len(groups) + 3)]
         cells = [f"{100 * k / max(n, 1):.1f} ({k} / {n})" for k, n in groups.values()]
+        cells += [f"{turns['same_way']} / {turns['turned_away']}", "%.1f / %.1f" % turns["opening_turns"]]
         lines.append(f"| {step} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
