@@ -94,6 +94,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not (args.plot or args.compare or args.out):
         parser.error("--out is required (or --plot, or --compare)")
+    if args.start_turn and args.data:
+        parser.error("--start-turn shapes the data this tool makes; with --data the folder's episodes decide")
     return args
 
 
@@ -254,12 +256,12 @@ def success_breakdown(records: list[dict], episodes) -> dict:
     from it) and by goal distance (geodesic below the held-out episodes' median, or not)."""
     by_id = {e.episode_id: e for e in episodes}
     median = float(np.median([e.geodesic_distance for e in episodes]))
-    groups = {"facing the path": [0, 0], "turned away": [0, 0], f"goal < {median:.1f} m": [0, 0],
-              f"goal >= {median:.1f} m": [0, 0]}
+    near, far = f"goal < {median:.1f} m", f"goal >= {median:.1f} m"
+    groups = {"facing the path": [0, 0], "turned away": [0, 0], near: [0, 0], far: [0, 0]}
     for record in records:
         episode = by_id[record["episode_id"]]
         heading = "turned away" if turned_away(episode) else "facing the path"
-        distance = f"goal < {median:.1f} m" if episode.geodesic_distance < median else f"goal >= {median:.1f} m"
+        distance = near if episode.geodesic_distance < median else far
         for name in (heading, distance):
             groups[name][0] += int(record["metrics"]["success"])
             groups[name][1] += 1
@@ -394,12 +396,11 @@ def run_curve(args) -> int:
         with open(os.path.join(out, "curve.jsonl"), "a") as f:
             f.write(json.dumps(row) + "\n")
         print(format_table(rows[-1:]).splitlines()[-1], flush=True)
+    tables = format_table(rows) + "\n\n" + format_breakdown(out, [r["step"] for r in rows], data["val_episodes"])
     with open(os.path.join(out, "curve.md"), "w") as f:
-        f.write(format_table(rows) + "\n\n" + format_breakdown(out, [r["step"] for r in rows], data["val_episodes"])
-                + "\n")
+        f.write(tables + "\n")
     plot({os.path.basename(out): rows}, os.path.join(out, "curve.png"))
-    with open(os.path.join(out, "curve.md")) as f:
-        print(f.read(), end="")
+    print(tables)
     return 0
 
 
