@@ -149,3 +149,14 @@ def test_a_described_start_turn_is_the_oracles_first_turn(tmp_path):
         assert words[0] in ("turn", "go") and words[1] == side + ",", (offset, e.instruction)
         assert e.gt_actions[0] == (3 if side == "right" else 2), (offset, e.gt_actions[:4])
     assert 0.2 < described / len(episodes) < 0.8  # half the starts are turned at random
+
+
+def test_make_episodes_cli_describes_start_turns(tmp_path, capsys):
+    from streamvln_jax import cli
+
+    assert cli.main(["make-episodes", "--out", str(tmp_path), "--num-scenes", "2", "--episodes-per-scene", "6",
+                     "--geodesic", "3", "8", "--describe-start-turn"]) == 0
+    episodes = load_episodes(str(tmp_path / "episodes/train/train.json.gz"))
+    openings = [e.instruction.lower().split(",")[0] for e in episodes]
+    assert any(o in ("turn left", "go left", "turn right", "go right") for o in openings), openings
+    assert "wrote 2 scenes" in capsys.readouterr().out
