@@ -23,9 +23,10 @@ SIZES = {
     # trajectories on the train episodes with the previous round's model, then continues training it on all the
     # trajectories so far. noise: the share of turns preceded by an unrecorded random perturbation in a second
     # oracle collection (0: none). start_turn: instructions open with the turn from a start heading turned away from
-    # the path onto it (make-episodes --describe-start-turn). overrides: config overrides of the size's recipe (the command line's come
-    # after them). The default has neither DAgger nor noise: docs/quickstart_diagnosis.md measured three DAgger
-    # variants, 600 steps with noise 0.3 and 800 oracle steps, and none beat 420 oracle steps within the budget.
+    # the path onto it (make-episodes --describe-start-turn). overrides: config overrides of the size's recipe (the
+    # command line's come after them). The default has neither DAgger nor noise: docs/quickstart_diagnosis.md
+    # measured three DAgger variants, 600 steps with noise 0.3 and 800 oracle steps, and none beat 420 oracle steps
+    # within the budget.
     "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0,
                     start_turn=False, continue_lr=1.0, overrides=()),
     # The best recipe the learning curves measured from a random vision tower on plain instructions

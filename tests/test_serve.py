@@ -465,7 +465,8 @@ def test_a_flooding_session_gets_busy_and_delays_no_other_session(agent):
             assert flooder.stdout.readline() == "flooding\n"
             start_rss = rss_bytes()
             peak_queued, sampling = [0], threading.Event()
-            sampler = threading.Thread(target=sample_peak, args=(lambda: policy_server.queued_bytes, peak_queued, sampling))
+            sampler = threading.Thread(target=sample_peak,
+                                       args=(lambda: policy_server.queued_bytes, peak_queued, sampling))
             sampler.start()
             # Without fairness the step waits behind the whole flood (the IN_FLIGHT steps: minutes); fail soon.
             loaded = np.percentile(step_latencies(background.url, 20, max(5.0, 20 * unloaded)), 99)

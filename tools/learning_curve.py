@@ -313,8 +313,9 @@ def paired_successes(records_a: list[dict], records_b: list[dict]) -> dict:
     success_a = {r["episode_id"]: bool(r["metrics"]["success"]) for r in records_a}
     success_b = {r["episode_id"]: bool(r["metrics"]["success"]) for r in records_b}
     if success_a.keys() != success_b.keys():
+        only_one = len(success_a.keys() ^ success_b.keys())
         raise SystemExit(f"the evaluations hold different episodes ({len(success_a)} and {len(success_b)}, "
-                         f"{len(success_a.keys() ^ success_b.keys())} in one only): pairing needs the same held-out set")
+                         f"{only_one} in one only): pairing needs the same held-out set")
     counts = {"both": 0, "only a": 0, "only b": 0, "neither": 0}
     for episode, a in success_a.items():
         b = success_b[episode]

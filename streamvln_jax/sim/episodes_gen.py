@@ -192,7 +192,8 @@ def make_instruction(rng, scene, dense_xz: np.ndarray, viewpoints_xz: np.ndarray
     pick = lambda options: options[int(rng.integers(len(options)))]  # noqa: E731
     start_room, goal_room = _room_at(scene, dense_xz[0]), _room_at(scene, dense_xz[-1])
     clauses = [opening] if opening else []
-    clauses.append(pick(OPENINGS_OUT if start_room != goal_room else OPENINGS_IN).format(room=_room_name(scene, start_room)))
+    opening_room = pick(OPENINGS_OUT if start_room != goal_room else OPENINGS_IN)
+    clauses.append(opening_room.format(room=_room_name(scene, start_room)))
     for kind, value in path_events(scene, dense_xz, viewpoints_xz)[:6]:
         if kind == "turn":
             clauses.append(pick(TURNS[value]))
