@@ -4,8 +4,7 @@
 
 1. GridWorld-CE scenes and R2R-CE episodes (train and val_unseen on disjoint scenes);
 2. oracle trajectories in the StreamVLN trajectory format, and a second set in which random perturbations before
-   some turns put the agent off the path or facing a wall and the oracle recovers (collect --noise); where the
-   size asks for it, the vision tower pretrained on the oracle trajectories' depth;
+   some turns put the agent off the path or facing a wall and the oracle recovers (collect --noise);
 3. the tiny config trained on them on this CPU (checkpoints, progress bar, loss plot);
 4. jitted evaluation on val_unseen: random, the untrained model, the trained model and the oracle;
 5. a video of one evaluated episode. Every stage resumes from what a previous run left in DIR.
@@ -24,21 +23,20 @@ SIZES = {
     # trajectories on the train episodes with the previous round's model, then continues training it on all the
     # trajectories so far. noise: the share of turns preceded by an unrecorded random perturbation in a second
     # oracle collection (0: none). start_turn: instructions open with the turn from a start heading turned away from
-    # the path onto it (make-episodes --describe-start-turn). vision_pretrain: steps of batch 64 that pretrain the
-    # vision tower on the training trajectories' depth before round 0 (streamvln_jax.train.vision_pretrain; 0:
-    # none). overrides: config overrides of the size's recipe (the command line's come after them). The default
-    # has neither DAgger nor noise: docs/quickstart_diagnosis.md measured three DAgger variants, 600 steps with
-    # noise 0.3 and 800 oracle steps, and none beat 420 oracle steps within the budget.
+    # the path onto it (make-episodes --describe-start-turn). overrides: config overrides of the size's recipe (the
+    # command line's come after them). The default has neither DAgger nor noise: docs/quickstart_diagnosis.md
+    # measured three DAgger variants, 600 steps with noise 0.3 and 800 oracle steps, and none beat 420 oracle steps
+    # within the budget.
     "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                    start_turn=False, vision_pretrain=0, continue_lr=1.0, overrides=()),
+                    start_turn=False, continue_lr=1.0, overrides=()),
     # The best recipe the learning curves measured from a random vision tower on plain instructions
     # (docs/quickstart_diagnosis.md, "Learning curves"): three times the scenes, a 4,000-step schedule, the
     # shortest goals first for its first quarter (SR 27.8 % on its 216 held-out episodes; random order's 28.2 % is
     # the same within the noise).
     "medium": dict(scenes=72, episodes=12, rounds=(4000,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                   start_turn=False, vision_pretrain=0, continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
+                   start_turn=False, continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
     "small": dict(scenes=2, episodes=6, rounds=(2,), batch=8, max_steps=24, beta=0.5, noise=0.3,
-                  start_turn=False, vision_pretrain=0, continue_lr=1.0, overrides=()),  # the test
+                  start_turn=False, continue_lr=1.0, overrides=()),  # the test
 }
 
 
@@ -103,13 +101,7 @@ def run(args) -> int:
         folders.append(os.path.join(out, "noisy"))
         stage("2/5 noise-injected oracle trajectories", functools.partial(
             _collect, train_eps, scenes_dir, folders[-1], config, noise=size["noise"], seed=args.seed))
-    if size["vision_pretrain"]:
-        # round 0 starts from the pretrained tower, which the "untrained model" row then is
-        paths["untrained"] = previous = os.path.join(out, "vision_depth")
-        stage("2/5 vision tower pretrained on depth", functools.partial(
-            _pretrain_vision, paths["trajectories"], previous, config, tokenizer, size["vision_pretrain"]))
-    else:
-        stage("untrained checkpoint", lambda: _untrained(paths["untrained"], config, tokenizer))
+    stage("untrained checkpoint", lambda: _untrained(paths["untrained"], config, tokenizer))
     for r, steps in enumerate(size["rounds"]):
         model_dir = paths["train"] if r == len(size["rounds"]) - 1 else os.path.join(out, f"train_round{r}")
         if r > 0:
@@ -131,7 +123,7 @@ def run(args) -> int:
     peak_rss, children_peak_rss = _peak_rss_mib()
     report = {"rows": rows, "stage_seconds": stage_times, "cotrain": bool(qa_dir), "rounds": list(size["rounds"]),
               "beta": size["beta"],
-              "noise": size["noise"], "continue_lr": size["continue_lr"], "vision_pretrain": size["vision_pretrain"],
+              "noise": size["noise"], "continue_lr": size["continue_lr"],
               "seconds": round(elapsed, 1), "peak_rss_mib": peak_rss,
               "children_peak_rss_mib": children_peak_rss,
               "video": video, "loss_plot": loss_png, "size": args.size, "train_episodes": len(train_eps),
@@ -308,18 +300,6 @@ def _untrained(out: str, config, tokenizer) -> None:
     # The trainer's own initialisation (train.seed), so "untrained" is the run's step 0.
     save_pretrained(out, config.model, host_init_params(config.model, config.train.seed, config.model.param_dtype))
     tokenizer.save_pretrained(out)
-
-
-def _pretrain_vision(trajectories: str, out: str, config, tokenizer, steps: int) -> None:
-    import os
-
-    from streamvln_jax.train.vision_pretrain import pretrain_vision
-
-    if os.path.exists(os.path.join(out, "model.yaml")):
-        print(f"reusing {out}")
-        return
-    report = pretrain_vision(config, trajectories, out, tokenizer, steps)
-    print(f"{steps} steps on {report['train_frames']} frames: depth R^2 {report['train_r2']:.3f} on training frames")
 
 
 def train_pipeline(config, folders: list, tokenizer, qa_dir: str | None = None):

@@ -1,10 +1,8 @@
-"""tools/pretrain_vision.py and streamvln_jax.train.vision_pretrain: the tower learns each patch's depth from its
-pixels on held-out frames, and the model folder it writes is the trainer's random initialisation except for the
-tower, loadable as train.init_checkpoint."""
+"""tools/pretrain_vision.py: the tower learns each patch's depth from its pixels on held-out frames, and the model
+folder it writes is the trainer's random initialisation except for the tower, loadable as train.init_checkpoint."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -15,7 +13,6 @@ import pytest
 from streamvln_jax.data import trajectories
 from streamvln_jax.model import load_pretrained
 from streamvln_jax.model.params import host_init_params
-from streamvln_jax.train.vision_pretrain import patch_targets
 from train_helpers import write_tokenizer
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
@@ -42,7 +39,7 @@ def test_patch_targets_are_the_mean_log_depth_of_each_patch():
     depth = np.random.default_rng(0).uniform(0.05, 12.0, size=(28, 28))
     expected = [np.mean(np.log(np.clip(depth[i * 14:(i + 1) * 14, j * 14:(j + 1) * 14], 0.1, 10.0)))
                 for i in range(2) for j in range(2)]
-    np.testing.assert_allclose(patch_targets(depth, 14), expected, rtol=1e-6)
+    np.testing.assert_allclose(pretrain_vision.patch_targets(depth, 14), expected, rtol=1e-6)
 
 
 @pytest.fixture(scope="module")
@@ -85,20 +82,3 @@ def _leaves(tree):
     import jax
 
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
-
-
-def test_quickstart_stage_writes_a_whole_folder_without_held_out_frames(pretrained, tmp_path):
-    """The quickstart's call: no val_unseen trajectories, so no held-out R^2; the folder appears only when whole."""
-    from streamvln_jax import quickstart
-    from streamvln_jax.text.tokenizer import load_tokenizer
-    from streamvln_jax.train.vision_pretrain import pretrain_vision
-
-    config = quickstart._config(argparse.Namespace(config=None, seed=3, overrides=[]), quickstart.SIZES["small"])
-    out = tmp_path / "vision"
-    report = pretrain_vision(config, str(pretrained.parent / "trajectories"), str(out),
-                             load_tokenizer(str(pretrained.parent / "tokenizer")), steps=20, batch=8, progress=False)
-    assert "val_r2" not in report and report["train_frames"] == 72 and 0 < report["train_r2"] <= 1
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["vision"]  # no .partial folder left
-    assert json.loads((out / "pretrain.json").read_text()) == report
-    model_cfg, _ = load_pretrained(str(out), "float32")
-    assert model_cfg == config.model and (out / "tokenizer.json").exists()

@@ -110,30 +110,6 @@ def test_rounds_chain_models_and_trajectory_folders(tmp_path, monkeypatch):
     assert report["continue_lr"] == 0.25
 
 
-def test_the_pretrained_tower_starts_round_0_and_is_the_untrained_row(tmp_path, monkeypatch):
-    """A size with vision_pretrain: its stage pretrains on the oracle trajectories into vision_depth/, round 0
-    trains from there, and the "untrained model" row evaluates it (the weights training starts from)."""
-    calls, evaluated = [], {}
-    monkeypatch.setitem(quickstart.SIZES, "small", dict(quickstart.SIZES["small"], noise=0.0, vision_pretrain=5))
-    for name in ("_make_data", "_tokenizer", "_collect"):
-        monkeypatch.setattr(quickstart, name, lambda *a, **kw: None)
-    monkeypatch.setattr(quickstart, "_episodes", lambda d: (["train episode"], ["val episode"]))
-    monkeypatch.setattr(quickstart, "_untrained", lambda *a: calls.append("untrained"))
-    monkeypatch.setattr(quickstart, "_pretrain_vision", lambda trajectories, out, config, tok, steps: calls.append(
-        ("pretrain", os.path.basename(trajectories), out, steps)))
-    monkeypatch.setattr(quickstart, "_train", lambda config, folders, out, tok, qa: calls.append(
-        ("train", config.train.init_checkpoint, out)))
-    row = dict(distance_to_goal=1.0, success=0.5, oracle_success=0.5, spl=0.5, ndtw=0.5, episodes=1)
-    monkeypatch.setattr(quickstart, "_evaluate", lambda config, val, scenes, paths, policies: evaluated.update(
-        policies) or [{"policy": "trained model", **row}])
-    args = argparse.Namespace(out=str(tmp_path), size="small", config=None, seed=0, overrides=[])
-    assert quickstart.run(args) == 0
-    vision = str(tmp_path / "vision_depth")
-    assert calls == [("pretrain", "trajectories", vision, 5), ("train", vision, str(tmp_path / "train"))]
-    assert evaluated["untrained model"] == vision
-    assert json.loads((tmp_path / "quickstart.json").read_text())["vision_pretrain"] == 5
-
-
 def test_rounds_beta_and_noise_options():
     args = argparse.Namespace(size="default", rounds="300,150", beta=0.25, noise=0.1)
     size = quickstart._size(args)
@@ -208,28 +184,6 @@ def test_medium_size_trains_the_learning_curve_recipe(tmp_path):
     assert trained.data.curriculum_steps == 1000 and trained.train.steps == 4000
     with pytest.raises(SystemExit):
         curve.parse_args(["--out", str(tmp_path), "--size", "huge"])
-
-
-def test_a_curve_of_a_size_with_a_pretrained_tower_trains_from_it(tmp_path, monkeypatch):
-    """tools/learning_curve.py pretrains the size's tower as the quickstart does, once per data root and seed, and
-    trains from it; a given train.init_checkpoint is the start instead, and nothing is pretrained."""
-    curve = _tool_module("learning_curve")
-    monkeypatch.setitem(quickstart.SIZES, "small", dict(quickstart.SIZES["small"], vision_pretrain=5))
-    for name in ("_make_data", "_tokenizer", "_collect"):
-        monkeypatch.setattr(quickstart, name, lambda *a, **kw: None)
-    monkeypatch.setattr(quickstart, "_episodes", lambda d: ([], []))
-    pretrained = []
-    monkeypatch.setattr(quickstart, "_pretrain_vision", lambda trajectories, out, config, tok, steps:
-                        pretrained.append((trajectories, out, steps)))
-    starts = []
-    for overrides in ([], ["train.init_checkpoint=/models/other"]):
-        args = curve.parse_args(["--out", str(tmp_path), "--size", "small", "--steps", "40", *overrides])
-        config = curve.recipe_config(args)
-        starts.append(curve.with_recipe_start(config, curve.prepare_data(args, config, str(tmp_path))).train)
-    root = tmp_path / "data_root"
-    vision = str(root / "vision_depth_5_seed0")
-    assert pretrained == [(str(root / "trajectories"), vision, 5)]
-    assert [t.init_checkpoint for t in starts] == [vision, "/models/other"]
 
 
 def test_diagnose_reads_actions_back_from_simulator_poses():

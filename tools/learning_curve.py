@@ -145,20 +145,8 @@ def prepare_data(args, config, out: str) -> dict:
         quickstart._make_qa(folders[0], scenes, qa, config)
     val_trajectories = os.path.join(root, "val_trajectories")
     quickstart._collect(val_eps, scenes, val_trajectories, config)
-    steps = recipe_size(args)["vision_pretrain"]
-    vision = None  # the recipe's pretrained tower, unless train.init_checkpoint names the start
-    if steps and not config.train.init_checkpoint:
-        vision = os.path.join(root, f"vision_depth_{steps}_seed{config.train.seed}")
-        quickstart._pretrain_vision(folders[0], vision, config, tokenizer, steps)
     return {"tokenizer": tokenizer, "train_episodes": train_eps, "val_episodes": val_eps, "scenes": scenes,
-            "folders": folders, "qa": qa, "val_trajectories": val_trajectories, "vision": vision}
-
-
-def with_recipe_start(config, data: dict):
-    """The config whose training starts from the recipe's pretrained tower, where prepare_data made one."""
-    if not data["vision"]:
-        return config
-    return dataclasses.replace(config, train=dataclasses.replace(config.train, init_checkpoint=data["vision"]))
+            "folders": folders, "qa": qa, "val_trajectories": val_trajectories}
 
 
 def train_to(config, data: dict, out: str, step: int) -> float:
@@ -393,7 +381,6 @@ def run_curve(args) -> int:
         raise SystemExit(f"--eval-at {args.eval_at}: every step must be a multiple of {CHECKPOINT_EVERY} in "
                          f"1..{args.steps}")
     data = prepare_data(args, config, out)
-    config = with_recipe_start(config, data)
     rows = read_rows(out)
     done = {r["step"] for r in rows}
     train_seconds = max((r["train_seconds"] for r in rows), default=0.0)
