@@ -29,12 +29,12 @@ SIZES = {
     # within the budget.
     "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0,
                     start_turn=False, continue_lr=1.0, overrides=()),
-    # The best recipe the learning curves measured from a random vision tower on plain instructions
-    # (docs/quickstart_diagnosis.md, "Learning curves"): three times the scenes, a 4,000-step schedule, the
-    # shortest goals first for its first quarter (SR 27.8 % on its 216 held-out episodes; random order's 28.2 % is
-    # the same within the noise).
-    "medium": dict(scenes=72, episodes=12, rounds=(4000,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                   start_turn=False, continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
+    # The best recipe the learning curves measured (docs/quickstart_diagnosis.md, "Learning curves"): three times
+    # the scenes, the start turn named in the instructions, a 3,000-step schedule with the shortest goals first for
+    # its first 1,000 steps, from the trainer's random vision tower (SR 35.6 % on its 216 held-out episodes; the
+    # same recipe on 4,000 steps ends at 36.6 %, the same within the noise).
+    "medium": dict(scenes=72, episodes=12, rounds=(3000,), batch=8, max_steps=120, beta=0.5, noise=0.0,
+                   start_turn=True, continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
     "small": dict(scenes=2, episodes=6, rounds=(2,), batch=8, max_steps=24, beta=0.5, noise=0.3,
                   start_turn=False, continue_lr=1.0, overrides=()),  # the test
 }
@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
     parser.add_argument("--size", choices=sorted(SIZES), default="default",
                         help="default: the README run (~10 min on 2 cores); medium: the best recipe the learning curves "
-                             "measured from a random vision tower (README); small: a smoke run")
+                             "measured (~1 h on 2 cores, README); small: a smoke run")
     parser.add_argument("--config", default=None, help="model/training config (default: configs/tiny.yaml values)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rounds", default=None,

@@ -181,7 +181,7 @@ def test_medium_size_trains_the_learning_curve_recipe(tmp_path):
     bookkeeping = dict(checkpoint_every=1, keep_checkpoints=1)
     assert dataclasses.replace(measured, train=dataclasses.replace(measured.train, **bookkeeping)) == \
         dataclasses.replace(trained, train=dataclasses.replace(trained.train, **bookkeeping))
-    assert trained.data.curriculum_steps == 1000 and trained.train.steps == 4000
+    assert trained.data.curriculum_steps == 1000 and trained.train.steps == 3000 and medium["start_turn"]
     with pytest.raises(SystemExit):
         curve.parse_args(["--out", str(tmp_path), "--size", "huge"])
 
