@@ -57,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise", type=float, default=None,
                         help="a second oracle collection of the train episodes with an unrecorded random "
                              "perturbation before this share of turns (collect --noise); 0: none")
+    parser.add_argument("--start-turn", action=argparse.BooleanOptionalAction, default=None,
+                        help="instructions open with the turn from a start heading turned away from the path onto it "
+                             "(make-episodes --describe-start-turn; default: the size's, on for medium)")
     parser.add_argument("--cotrain", action="store_true",
                         help="co-train on navigation windows + GridWorld-QA video QA about the train trajectories")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
@@ -153,7 +156,7 @@ def _size(args) -> dict:
             raise UserError(f"--rounds {args.rounds!r}: expected comma-separated step counts, e.g. 300,150") from None
         if not all(v > 0 for v in size["rounds"]):
             raise UserError(f"--rounds {args.rounds!r}: every round needs at least one step")
-    for key in ("beta", "noise", "continue_lr"):
+    for key in ("beta", "noise", "continue_lr", "start_turn"):
         if getattr(args, key, None) is not None:
             size[key] = getattr(args, key)
     return size
@@ -198,16 +201,34 @@ def _default_config_path() -> str:
 
 
 def _make_data(out: str, size: dict, seed: int) -> None:
+    import json
     import os
 
+    from streamvln_jax.errors import UserError
     from streamvln_jax.sim.episodes_gen import make_dataset
+    from streamvln_jax.vlnce.files import atomic_write
 
+    # Short goals (3-8 m, about 15-35 oracle steps): a task a tiny model can learn in minutes on a CPU.
+    recipe = dict(scenes=size["scenes"], episodes_per_scene=size["episodes"], seed=seed, val_fraction=0.25,
+                  geodesic_range=[3.0, 8.0], describe_start_turn=size["start_turn"])
+    recipe_path = os.path.join(out, "recipe.json")
     if os.path.exists(os.path.join(out, "episodes", "val_unseen", "val_unseen.json.gz")):
+        if os.path.exists(recipe_path):
+            with open(recipe_path) as f:
+                made = json.load(f)
+            differ = sorted(k for k in recipe if made.get(k) != recipe[k])
+            if differ:
+                raise UserError(f"{recipe_path}: this folder's data were made with "
+                                + ", ".join(f"{k}={made.get(k)!r}" for k in differ) + "; this run asks for "
+                                + ", ".join(f"{k}={recipe[k]!r}" for k in differ)
+                                + ". Pass another --out, or the options that made it")
         print(f"reusing {out}")
         return
-    # Short goals (3-8 m, about 15-35 oracle steps): a task a tiny model can learn in minutes on a CPU.
-    summary = make_dataset(out, size["scenes"], size["episodes"], seed=seed, val_fraction=0.25,
-                           geodesic_range=(3.0, 8.0), describe_start_turn=size["start_turn"])
+    summary = make_dataset(out, size["scenes"], size["episodes"], seed=seed, val_fraction=recipe["val_fraction"],
+                           geodesic_range=tuple(recipe["geodesic_range"]),
+                           describe_start_turn=recipe["describe_start_turn"])
+    with atomic_write(recipe_path) as f:
+        json.dump(recipe, f, indent=1)
     print(f"{summary['train']} train and {summary['val_unseen']} val_unseen episodes on {summary['scenes']} scenes "
           f"(oracle success {summary['oracle_success']:.2f})")
 

@@ -50,6 +50,9 @@ def test_quickstart_small_end_to_end(tmp_path, capsys):
     assert quickstart.run(args) == 0
     again = json.loads((out / "quickstart.json").read_text())
     assert again["rows"] == report["rows"]
+    # ... but not data made for another recipe
+    with pytest.raises(UserError, match=r"data/recipe.json: .*describe_start_turn=False.*describe_start_turn=True"):
+        quickstart.run(argparse.Namespace(**vars(args), start_turn=True))
     # tools/learning_curve.py --measure evaluates a model exactly as the quickstart does
     curve = _tool_module("learning_curve")
     measure = ["--out", str(tmp_path / "measured"), "--size", "small", "--data", str(out), "--measure"]
@@ -111,9 +114,10 @@ def test_rounds_chain_models_and_trajectory_folders(tmp_path, monkeypatch):
 
 
 def test_rounds_beta_and_noise_options():
-    args = argparse.Namespace(size="default", rounds="300,150", beta=0.25, noise=0.1)
+    args = argparse.Namespace(size="default", rounds="300,150", beta=0.25, noise=0.1, start_turn=True)
     size = quickstart._size(args)
-    assert size["rounds"] == (300, 150) and size["beta"] == 0.25 and size["noise"] == 0.1
+    assert size["rounds"] == (300, 150) and size["beta"] == 0.25 and size["noise"] == 0.1 and size["start_turn"]
+    assert not quickstart._size(argparse.Namespace(size="medium", start_turn=False))["start_turn"]
     assert quickstart._size(argparse.Namespace(size="small"))["rounds"] == quickstart.SIZES["small"]["rounds"]
     for bad in ("300,x", "300,0"):
         with pytest.raises(UserError, match="--rounds"):
@@ -182,8 +186,11 @@ def test_medium_size_trains_the_learning_curve_recipe(tmp_path):
     assert dataclasses.replace(measured, train=dataclasses.replace(measured.train, **bookkeeping)) == \
         dataclasses.replace(trained, train=dataclasses.replace(trained.train, **bookkeeping))
     assert trained.data.curriculum_steps == 1000 and trained.train.steps == 3000 and medium["start_turn"]
-    with pytest.raises(SystemExit):
-        curve.parse_args(["--out", str(tmp_path), "--size", "huge"])
+    plain = curve.parse_args(["--out", str(tmp_path), "--size", "medium", "--no-start-turn"])
+    assert not curve.recipe_size(plain)["start_turn"]
+    for bad in (["--size", "huge"], ["--no-start-turn", "--data", str(tmp_path)]):
+        with pytest.raises(SystemExit):
+            curve.parse_args(["--out", str(tmp_path), *bad])
 
 
 def test_diagnose_reads_actions_back_from_simulator_poses():

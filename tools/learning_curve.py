@@ -70,9 +70,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "(default: the size's)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes per scene when --data is not given "
                         "(default: the size's)")
-    parser.add_argument("--start-turn", action="store_true",
+    parser.add_argument("--start-turn", action=argparse.BooleanOptionalAction, default=None,
                         help="when --data is not given: instructions open with the turn from a start heading turned "
-                             "away from the path onto it (make-episodes --describe-start-turn)")
+                             "away from the path onto it (make-episodes --describe-start-turn; default: the size's)")
     parser.add_argument("--noise", type=float, default=0.0,
                         help="also train on a noise-injected oracle collection with this share of perturbed turns")
     parser.add_argument("--dagger", default=None, metavar="MODEL_DIR",
@@ -94,7 +94,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not (args.plot or args.compare or args.out):
         parser.error("--out is required (or --plot, or --compare)")
-    if args.start_turn and args.data:
+    if args.start_turn is not None and args.data:
         parser.error("--start-turn shapes the data this tool makes; with --data the folder's episodes decide")
     return args
 
@@ -107,7 +107,8 @@ def recipe_size(args) -> dict:
     for key in ("scenes", "episodes"):
         if getattr(args, key) is not None:
             size[key] = getattr(args, key)
-    size["start_turn"] = size["start_turn"] or args.start_turn
+    if args.start_turn is not None:
+        size["start_turn"] = args.start_turn
     return size
 
 
