@@ -23,20 +23,21 @@ SIZES = {
     # trajectories on the train episodes with the previous round's model, then continues training it on all the
     # trajectories so far. noise: the share of turns preceded by an unrecorded random perturbation in a second
     # oracle collection (0: none). start_turn: instructions open with the turn from a start heading turned away from
-    # the path onto it (make-episodes --describe-start-turn). overrides: config overrides of the size's recipe (the
+    # the path onto it (make-episodes --describe-start-turn); turn_amount: that turn says how far
+    # (--name-turn-amount). overrides: config overrides of the size's recipe (the
     # command line's come after them). The default has neither DAgger nor noise: docs/quickstart_diagnosis.md
     # measured three DAgger variants, 600 steps with noise 0.3 and 800 oracle steps, and none beat 420 oracle steps
     # within the budget.
     "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                    start_turn=False, continue_lr=1.0, overrides=()),
+                    start_turn=False, turn_amount=False, continue_lr=1.0, overrides=()),
     # The best recipe the learning curves measured (docs/quickstart_diagnosis.md, "Learning curves"): three times
     # the scenes, the start turn named in the instructions, a 3,000-step schedule with the shortest goals first for
     # its first 1,000 steps, from the trainer's random vision tower (SR 35.6 % on its 216 held-out episodes; the
     # same recipe on 4,000 steps ends at 36.6 %, the same within the noise).
     "medium": dict(scenes=72, episodes=12, rounds=(3000,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                   start_turn=True, continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
+                   start_turn=True, turn_amount=False, continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
     "small": dict(scenes=2, episodes=6, rounds=(2,), batch=8, max_steps=24, beta=0.5, noise=0.3,
-                  start_turn=False, continue_lr=1.0, overrides=()),  # the test
+                  start_turn=False, turn_amount=False, continue_lr=1.0, overrides=()),  # the test
 }
 
 
@@ -210,7 +211,8 @@ def _make_data(out: str, size: dict, seed: int) -> None:
 
     # Short goals (3-8 m, about 15-35 oracle steps): a task a tiny model can learn in minutes on a CPU.
     recipe = dict(scenes=size["scenes"], episodes_per_scene=size["episodes"], seed=seed, val_fraction=0.25,
-                  geodesic_range=[3.0, 8.0], describe_start_turn=size["start_turn"])
+                  geodesic_range=[3.0, 8.0], describe_start_turn=size["start_turn"],
+                  name_turn_amount=size["turn_amount"])
     recipe_path = os.path.join(out, "recipe.json")
     if os.path.exists(os.path.join(out, "episodes", "val_unseen", "val_unseen.json.gz")):
         if os.path.exists(recipe_path):
@@ -226,7 +228,8 @@ def _make_data(out: str, size: dict, seed: int) -> None:
         return
     summary = make_dataset(out, size["scenes"], size["episodes"], seed=seed, val_fraction=recipe["val_fraction"],
                            geodesic_range=tuple(recipe["geodesic_range"]),
-                           describe_start_turn=recipe["describe_start_turn"])
+                           describe_start_turn=recipe["describe_start_turn"],
+                           name_turn_amount=recipe["name_turn_amount"])
     with atomic_write(recipe_path) as f:
         json.dump(recipe, f, indent=1)
     print(f"{summary['train']} train and {summary['val_unseen']} val_unseen episodes on {summary['scenes']} scenes "

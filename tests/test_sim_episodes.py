@@ -127,28 +127,40 @@ def test_a_described_start_turn_is_the_oracles_first_turn(tmp_path):
     """With describe_start_turn, an instruction opens with "turn/go left/right" exactly when the start heading is
     more than 30 degrees from the path's first segment, and that is the way the oracle turns first; nothing else
     changes (the episodes and the rest of their instructions are those made without it)."""
-    def made(folder, describe):
+    def made(folder, describe, amount=False):
         make_dataset(str(folder), num_scenes=3, episodes_per_scene=12, seed=3, val_fraction=0.0, progress=False,
-                     geodesic_range=(3.0, 8.0), describe_start_turn=describe)
+                     geodesic_range=(3.0, 8.0), describe_start_turn=describe, name_turn_amount=amount)
         return load_episodes(str(folder / "episodes/train/train.json.gz"))
 
     episodes, plain = made(tmp_path / "described", True), made(tmp_path / "plain", False)
-    described = 0
-    for e, p in zip(episodes, plain, strict=True):
-        assert (e.start_rotation, e.reference_path, e.gt_actions) == (p.start_rotation, p.reference_path, p.gt_actions)
-        assert e.instruction.lower().endswith(p.instruction.lower()), (e.instruction, p.instruction)
+    amounts = made(tmp_path / "amounts", True, amount=True)
+    described, amount_words = 0, set()
+    for e, p, a in zip(episodes, plain, amounts, strict=True):
+        for variant in (e, a):
+            assert (variant.start_rotation, variant.reference_path, variant.gt_actions) == \
+                (p.start_rotation, p.reference_path, p.gt_actions)
+            assert variant.instruction.lower().endswith(p.instruction.lower()), (variant.instruction, p.instruction)
         start_yaw = 2 * np.arctan2(e.start_rotation[1], e.start_rotation[3])
         d = np.subtract(e.reference_path[1], e.reference_path[0])
         offset = np.degrees(np.angle(np.exp(1j * (start_yaw - np.arctan2(-d[0], -d[2])))))  # wrapped to (-180, 180]
         words = e.instruction.lower().split()
         if abs(offset) <= 30:
             assert words[1].rstrip(",") not in ("left", "right"), e.instruction
+            assert a.instruction == e.instruction
             continue
         described += 1
         side = "right" if offset > 0 else "left"  # yaw grows turning left: the path lies to the right
         assert words[0] in ("turn", "go") and words[1] == side + ",", (offset, e.instruction)
+        amount = ["turn", "slightly", side] if abs(offset) <= 60 else ["turn", side] if abs(offset) <= 120 else \
+            ["turn", "around", "to", "the", side]
+        opening = a.instruction.lower().split(",")[0].split()
+        assert opening == amount, (offset, a.instruction)
+        amount_words.add(opening[1])
         assert e.gt_actions[0] == (3 if side == "right" else 2), (offset, e.gt_actions[:4])
     assert 0.2 < described / len(episodes) < 0.8  # half the starts are turned at random
+    assert amount_words == {"slightly", "left", "right", "around"}  # every amount was drawn
+    with pytest.raises(ValueError, match="needs describe_start_turn"):
+        made(tmp_path / "bad", False, amount=True)
 
 
 def test_make_episodes_cli_describes_start_turns(tmp_path, capsys):
@@ -160,3 +172,5 @@ def test_make_episodes_cli_describes_start_turns(tmp_path, capsys):
     openings = [e.instruction.lower().split(",")[0] for e in episodes]
     assert any(o in ("turn left", "go left", "turn right", "go right") for o in openings), openings
     assert "wrote 2 scenes" in capsys.readouterr().out
+    assert cli.main(["make-episodes", "--out", str(tmp_path / "bad"), "--name-turn-amount"]) == 2
+    assert "add --describe-start-turn" in capsys.readouterr().err

@@ -73,6 +73,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--start-turn", action=argparse.BooleanOptionalAction, default=None,
                         help="when --data is not given: instructions open with the turn from a start heading turned "
                              "away from the path onto it (make-episodes --describe-start-turn; default: the size's)")
+    parser.add_argument("--turn-amount", action="store_true",
+                        help="when --data is not given: the named start turn says how far (make-episodes "
+                             "--name-turn-amount)")
     parser.add_argument("--noise", type=float, default=0.0,
                         help="also train on a noise-injected oracle collection with this share of perturbed turns")
     parser.add_argument("--dagger", default=None, metavar="MODEL_DIR",
@@ -94,8 +97,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not (args.plot or args.compare or args.out):
         parser.error("--out is required (or --plot, or --compare)")
-    if args.start_turn is not None and args.data:
-        parser.error("--start-turn shapes the data this tool makes; with --data the folder's episodes decide")
+    if (args.start_turn is not None or args.turn_amount) and args.data:
+        parser.error("--[no-]start-turn and --turn-amount shape the data this tool makes; with --data the folder's "
+                     "episodes decide")
+    if args.turn_amount and not (SIZES[args.size]["start_turn"] if args.start_turn is None else args.start_turn):
+        parser.error("--turn-amount names the amount of the named start turn: add --start-turn")
     return args
 
 
@@ -109,6 +115,7 @@ def recipe_size(args) -> dict:
             size[key] = getattr(args, key)
     if args.start_turn is not None:
         size["start_turn"] = args.start_turn
+    size["turn_amount"] = size["turn_amount"] or args.turn_amount
     return size
 
 

@@ -17,6 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--describe-start-turn", action="store_true",
                         help="open an instruction whose start heading is turned away from the path with the turn "
                              "onto it (\"Turn right, walk out of the bedroom, ...\")")
+    parser.add_argument("--name-turn-amount", action="store_true",
+                        help="with --describe-start-turn: the turn says how far (\"turn slightly left\", \"turn "
+                             "right\", \"turn around to the right\": up to 60, 120, 180 degrees)")
 
 
 def run(args) -> int:
@@ -28,10 +31,13 @@ def run(args) -> int:
         raise UserError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
     if not 0.5 <= args.geodesic[0] < args.geodesic[1]:
         raise UserError(f"--geodesic MIN MAX needs 0.5 <= MIN < MAX, got {args.geodesic[0]} {args.geodesic[1]}")
+    if args.name_turn_amount and not args.describe_start_turn:
+        raise UserError("--name-turn-amount names the amount of the described start turn: add --describe-start-turn")
     from streamvln_jax.sim.episodes_gen import make_dataset
 
     summary = make_dataset(args.out, args.num_scenes, args.episodes_per_scene, args.seed, args.val_fraction,
-                           geodesic_range=tuple(args.geodesic), describe_start_turn=args.describe_start_turn)
+                           geodesic_range=tuple(args.geodesic), describe_start_turn=args.describe_start_turn,
+                           name_turn_amount=args.name_turn_amount)
     print(
         f"wrote {summary['scenes']} scenes, {summary['train']} train and {summary['val_unseen']} val_unseen episodes "
         f"to {args.out} (oracle success {summary['oracle_success']:.3f}, SPL {summary['oracle_spl']:.3f}, "

@@ -28,6 +28,10 @@ START_TURN_DEGREES = 30.0  # with describe_start_turn, a start heading farther t
 OPENINGS_OUT = ("walk out of the {room}", "exit the {room}", "leave the {room}")
 OPENINGS_IN = ("walk through the {room}", "go forward in the {room}")
 TURNS = {"left": ("turn left", "go left"), "right": ("turn right", "go right")}
+# With name_turn_amount, the opening turn says how far, by the start heading's angle to the path (degrees, at
+# most). Its words are outside instruction_corpus(), so that the tiny tokenizer stays the one of every other run;
+# the byte-level tokenizer spells them from pieces.
+START_TURN_AMOUNTS = ((60.0, "turn slightly {side}"), (120.0, "turn {side}"), (180.0, "turn around to the {side}"))
 PASS = ("past the {obj}", "go past the {obj}", "walk by the {obj}")
 ENTER = ("enter the {room}", "go into the {room}")
 STOP_NEAR = ("stop next to the {obj}", "wait by the {obj}")
@@ -185,6 +189,11 @@ def start_turn(yaw: float, viewpoints_xz: np.ndarray) -> str | None:
     return "right" if offset > 0 else "left"
 
 
+def start_turn_phrase(offset_degrees: float, side: str) -> str:
+    """The opening turn naming its amount (START_TURN_AMOUNTS) for a start heading `offset_degrees` from the path."""
+    return next(p for limit, p in START_TURN_AMOUNTS if abs(offset_degrees) <= limit).format(side=side)
+
+
 def make_instruction(rng, scene, dense_xz: np.ndarray, viewpoints_xz: np.ndarray, opening: str | None = None) -> str:
     """"Walk out of the bedroom, turn left, go past the red sofa and stop next to the wooden table." The clauses
     follow the order in which rooms, turns and landmarks are met, after `opening` if given (the turn onto the path,
@@ -261,9 +270,10 @@ def scene_id(name: str) -> str:
 
 def generate_scene_episodes(rng, scene, name: str, count: int, first_id: int, words: list,
                             geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC),
-                            describe_start_turn: bool = False) -> list:
+                            describe_start_turn: bool = False, name_turn_amount: bool = False) -> list:
     """`count` Episodes (without gt) in `scene`, ids from `first_id`; with describe_start_turn, an instruction
-    whose start heading is turned away from the path opens with the turn onto it."""
+    whose start heading is turned away from the path opens with the turn onto it, and with name_turn_amount that
+    turn says how far ("turn slightly left", "turn around to the right")."""
 
     graph = grid_graph(np.asarray(scene.navigable), float(scene.res))
     component = main_component(scene)
@@ -279,7 +289,10 @@ def generate_scene_episodes(rng, scene, name: str, count: int, first_id: int, wo
         eid = first_id + len(episodes)
         side = start_turn(yaw, viewpoints) if describe_start_turn else None
         # the phrase is drawn from its own stream: the option changes no episode's path or other clauses
-        opening = TURNS[side][int(np.random.default_rng(eid).integers(2))] if side else None
+        if side and name_turn_amount:
+            opening = start_turn_phrase(math.degrees(start_offset(yaw, viewpoints)), side)
+        else:
+            opening = TURNS[side][int(np.random.default_rng(eid).integers(2))] if side else None
         text = make_instruction(rng, scene, dense, viewpoints, opening)
         episodes.append(
             Episode(
@@ -337,14 +350,18 @@ def _batched_oracle(params, goal_radius: float):
 
 def make_dataset(out_dir: str, num_scenes: int = 10, episodes_per_scene: int = 10, seed: int = 0,
                  val_fraction: float = 0.2, params=None, progress: bool = True,
-                 geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC), describe_start_turn: bool = False) -> dict:
+                 geodesic_range: tuple = (MIN_GEODESIC, MAX_GEODESIC), describe_start_turn: bool = False,
+                 name_turn_amount: bool = False) -> dict:
     """Writes scenes to {out}/scenes/gridworld/<name>/<name>.npz and episodes to {out}/episodes/{train,val_unseen}
     in the R2R-CE schema ({split}/{split}.json.gz + _gt) and the RxR-CE schema ({split}_guide.json.gz + _gt).
-    train and val_unseen never share a scene. describe_start_turn: see generate_scene_episodes. Returns a summary
-    dict."""
+    train and val_unseen never share a scene. describe_start_turn, name_turn_amount: see generate_scene_episodes.
+    Returns a summary dict."""
     from tqdm import tqdm
 
     from streamvln_jax.sim import core
+
+    if name_turn_amount and not describe_start_turn:
+        raise ValueError("name_turn_amount names the amount of the described start turn: it needs describe_start_turn")
 
     params = core.EnvParams.from_config(params, render=False)
     rng = np.random.default_rng(seed)
@@ -359,7 +376,7 @@ def make_dataset(out_dir: str, num_scenes: int = 10, episodes_per_scene: int = 1
         split = "val_unseen" if k >= num_scenes - num_val else "train"
         first = k * episodes_per_scene
         episodes = generate_scene_episodes(rng, scene, name, episodes_per_scene, first, words, geodesic_range,
-                                           describe_start_turn)
+                                           describe_start_turn, name_turn_amount)
         scores += attach_oracle_gt(params, scene, episodes)
         splits[split].extend(episodes)
     episode_dir = os.path.join(out_dir, "episodes")
