@@ -152,7 +152,9 @@ def test_the_curves_success_breakdown_counts_by_start_heading_and_goal_distance(
     episodes[2].gt_actions, records[2]["actions"] = [2, 2, 2, 1, 0], [2, 2, 2, 2, 2, 1, 0]
     episodes[3].gt_actions, records[3]["actions"] = [3] * 12 + [1, 0], [2, 2, 2, 2, 3]
     episodes[1].gt_actions, records[1]["actions"] = [2, 1, 0], [2, 1, 0]  # facing the path: not counted
-    assert curve.start_turns(records, episodes) == {"turned_away": 2, "same_way": 1, "opening_turns": (5.0, 3.0)}
+    assert curve.start_turns(records, episodes) == {"turned_away": 2, "same_way": 1, "opening_turns": (5.0, 3.0),
+                                                    "model_turns_by_oracle_turns": {"1-4": 5.0, "5-8": None,
+                                                                                    "9-12": None}}
 
 
 def test_curves_pair_on_episodes_with_mcnemars_exact_test():

@@ -283,19 +283,29 @@ def leading_turns(actions: list[int]) -> tuple[int, int]:
     return actions[0], next((i for i, a in enumerate(actions) if a != actions[0]), len(actions))
 
 
+# The oracle's opening turns of 15 degrees, grouped: a start heading up to 60, 120 and 180 degrees from the path.
+OPENING_TURN_BINS = ((1, 4), (5, 8), (9, 12))
+
+
 def start_turns(records: list[dict], episodes) -> dict:
     """Of the evaluated turned-away starts: how many the model opens by turning the oracle's way (the episodes'
-    gt_actions), and on those the mean count of that opening turn, the model's and the oracle's."""
+    gt_actions); on those the mean count of that opening turn, the model's and the oracle's, and the model's by
+    the oracle's count (OPENING_TURN_BINS; None where no start falls)."""
     by_id = {e.episode_id: e for e in episodes}
     same_way, model_turns, oracle_turns = 0, 0, 0
+    by_bin = {f"{lo}-{hi}": [] for lo, hi in OPENING_TURN_BINS}
     turned = [(r, by_id[r["episode_id"]]) for r in records if turned_away(by_id[r["episode_id"]])]
     for record, episode in turned:
         (model_side, model_count), (oracle_side, oracle_count) = (leading_turns(record["actions"]),
                                                                   leading_turns(episode.gt_actions))
         if oracle_side and model_side == oracle_side:
             same_way, model_turns, oracle_turns = same_way + 1, model_turns + model_count, oracle_turns + oracle_count
+            for lo, hi in OPENING_TURN_BINS:
+                if lo <= oracle_count <= hi:
+                    by_bin[f"{lo}-{hi}"].append(model_count)
     return {"turned_away": len(turned), "same_way": same_way,
-            "opening_turns": (model_turns / max(same_way, 1), oracle_turns / max(same_way, 1))}
+            "opening_turns": (model_turns / max(same_way, 1), oracle_turns / max(same_way, 1)),
+            "model_turns_by_oracle_turns": {k: float(np.mean(v)) if v else None for k, v in by_bin.items()}}
 
 
 def format_breakdown(out: str, steps: list[int], episodes) -> str:
@@ -308,10 +318,13 @@ def format_breakdown(out: str, steps: list[int], episodes) -> str:
         records = read_results(os.path.join(out, "eval", f"step_{step}"))
         groups, turns = success_breakdown(records, episodes), start_turns(records, episodes)
         if not lines:
+            bins = " / ".join(turns["model_turns_by_oracle_turns"])
             lines = ["| step | " + " | ".join(f"SR {n}" for n in groups) + " | turned away: opens with the oracle's "
-                     "turn | its opening turns, model / oracle |", "|" + "---|" * (len(groups) + 3)]
+                     f"turn | its opening turns, model / oracle | the model's where the oracle's are {bins} |",
+                     "|" + "---|" * (len(groups) + 4)]
         cells = [f"{100 * k / max(n, 1):.1f} ({k} / {n})" for k, n in groups.values()]
-        cells += [f"{turns['same_way']} / {turns['turned_away']}", "%.1f / %.1f" % turns["opening_turns"]]
+        cells += [f"{turns['same_way']} / {turns['turned_away']}", "%.1f / %.1f" % turns["opening_turns"],
+                  " / ".join("-" if v is None else f"{v:.1f}" for v in turns["model_turns_by_oracle_turns"].values())]
         lines.append(f"| {step} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
