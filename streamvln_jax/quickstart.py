@@ -31,11 +31,11 @@ SIZES = {
     "default": dict(scenes=24, episodes=12, rounds=(420,), batch=8, max_steps=120, beta=0.5, noise=0.0,
                     start_turn=False, turn_amount=False, continue_lr=1.0, overrides=()),
     # The best recipe the learning curves measured (docs/quickstart_diagnosis.md, "Learning curves"): three times
-    # the scenes, the start turn named in the instructions, a 3,000-step schedule with the shortest goals first for
-    # its first 1,000 steps, from the trainer's random vision tower (SR 35.6 % on its 216 held-out episodes; the
-    # same recipe on 4,000 steps ends at 36.6 %, the same within the noise).
+    # the scenes, the start turn named in the instructions with how far it goes, a 3,000-step schedule with the
+    # shortest goals first for its first 1,000 steps, from the trainer's random vision tower (SR 42.1 % on its 216
+    # held-out episodes; 35.6 % with the turn's side alone).
     "medium": dict(scenes=72, episodes=12, rounds=(3000,), batch=8, max_steps=120, beta=0.5, noise=0.0,
-                   start_turn=True, turn_amount=False, continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
+                   start_turn=True, turn_amount=True, continue_lr=1.0, overrides=("data.curriculum_steps=1000",)),
     "small": dict(scenes=2, episodes=6, rounds=(2,), batch=8, max_steps=24, beta=0.5, noise=0.3,
                   start_turn=False, turn_amount=False, continue_lr=1.0, overrides=()),  # the test
 }
@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
     parser.add_argument("--size", choices=sorted(SIZES), default="default",
                         help="default: the README run (~10 min on 2 cores); medium: the best recipe the learning curves "
-                             "measured (~1 h on 2 cores, README); small: a smoke run")
+                             "measured (~45 min on 2 cores, README); small: a smoke run")
     parser.add_argument("--config", default=None, help="model/training config (default: configs/tiny.yaml values)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rounds", default=None,
@@ -61,6 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start-turn", action=argparse.BooleanOptionalAction, default=None,
                         help="instructions open with the turn from a start heading turned away from the path onto it "
                              "(make-episodes --describe-start-turn; default: the size's, on for medium)")
+    parser.add_argument("--turn-amount", action=argparse.BooleanOptionalAction, default=None,
+                        help="the named start turn says how far: \"turn slightly left\", \"turn around to the right\" "
+                             "(make-episodes --name-turn-amount; default: the size's, on for medium)")
     parser.add_argument("--cotrain", action="store_true",
                         help="co-train on navigation windows + GridWorld-QA video QA about the train trajectories")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
@@ -157,9 +160,13 @@ def _size(args) -> dict:
             raise UserError(f"--rounds {args.rounds!r}: expected comma-separated step counts, e.g. 300,150") from None
         if not all(v > 0 for v in size["rounds"]):
             raise UserError(f"--rounds {args.rounds!r}: every round needs at least one step")
-    for key in ("beta", "noise", "continue_lr", "start_turn"):
+    for key in ("beta", "noise", "continue_lr", "start_turn", "turn_amount"):
         if getattr(args, key, None) is not None:
             size[key] = getattr(args, key)
+    if not size["start_turn"]:
+        if getattr(args, "turn_amount", None):
+            raise UserError("--turn-amount names the amount of the named start turn: add --start-turn")
+        size["turn_amount"] = False  # no start turn named, no amount to name
     return size
 
 

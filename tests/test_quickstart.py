@@ -117,7 +117,10 @@ def test_rounds_beta_and_noise_options():
     args = argparse.Namespace(size="default", rounds="300,150", beta=0.25, noise=0.1, start_turn=True)
     size = quickstart._size(args)
     assert size["rounds"] == (300, 150) and size["beta"] == 0.25 and size["noise"] == 0.1 and size["start_turn"]
-    assert not quickstart._size(argparse.Namespace(size="medium", start_turn=False))["start_turn"]
+    plain = quickstart._size(argparse.Namespace(size="medium", start_turn=False))
+    assert not plain["start_turn"] and not plain["turn_amount"]  # no start turn named, no amount
+    with pytest.raises(UserError, match="--turn-amount .* add --start-turn"):
+        quickstart._size(argparse.Namespace(size="default", turn_amount=True))
     assert quickstart._size(argparse.Namespace(size="small"))["rounds"] == quickstart.SIZES["small"]["rounds"]
     for bad in ("300,x", "300,0"):
         with pytest.raises(UserError, match="--rounds"):
@@ -187,10 +190,13 @@ def test_medium_size_trains_the_learning_curve_recipe(tmp_path):
     bookkeeping = dict(checkpoint_every=1, keep_checkpoints=1)
     assert dataclasses.replace(measured, train=dataclasses.replace(measured.train, **bookkeeping)) == \
         dataclasses.replace(trained, train=dataclasses.replace(trained.train, **bookkeeping))
-    assert trained.data.curriculum_steps == 1000 and trained.train.steps == 3000 and medium["start_turn"]
+    assert trained.data.curriculum_steps == 1000 and trained.train.steps == 3000 and medium["start_turn"] and \
+        medium["turn_amount"]
     plain = curve.parse_args(["--out", str(tmp_path), "--size", "medium", "--no-start-turn"])
-    assert not curve.recipe_size(plain)["start_turn"]
-    for bad in (["--size", "huge"], ["--no-start-turn", "--data", str(tmp_path)]):
+    assert not curve.recipe_size(plain)["start_turn"] and not curve.recipe_size(plain)["turn_amount"]
+    side_only = curve.parse_args(["--out", str(tmp_path), "--size", "medium", "--no-turn-amount"])
+    assert curve.recipe_size(side_only)["start_turn"] and not curve.recipe_size(side_only)["turn_amount"]
+    for bad in (["--size", "huge"], ["--no-start-turn", "--data", str(tmp_path)], ["--turn-amount"]):
         with pytest.raises(SystemExit):
             curve.parse_args(["--out", str(tmp_path), *bad])
 

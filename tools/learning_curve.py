@@ -73,9 +73,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--start-turn", action=argparse.BooleanOptionalAction, default=None,
                         help="when --data is not given: instructions open with the turn from a start heading turned "
                              "away from the path onto it (make-episodes --describe-start-turn; default: the size's)")
-    parser.add_argument("--turn-amount", action="store_true",
+    parser.add_argument("--turn-amount", action=argparse.BooleanOptionalAction, default=None,
                         help="when --data is not given: the named start turn says how far (make-episodes "
-                             "--name-turn-amount)")
+                             "--name-turn-amount; default: the size's)")
     parser.add_argument("--noise", type=float, default=0.0,
                         help="also train on a noise-injected oracle collection with this share of perturbed turns")
     parser.add_argument("--dagger", default=None, metavar="MODEL_DIR",
@@ -97,7 +97,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not (args.plot or args.compare or args.out):
         parser.error("--out is required (or --plot, or --compare)")
-    if (args.start_turn is not None or args.turn_amount) and args.data:
+    if (args.start_turn is not None or args.turn_amount is not None) and args.data:
         parser.error("--[no-]start-turn and --turn-amount shape the data this tool makes; with --data the folder's "
                      "episodes decide")
     if args.turn_amount and not (SIZES[args.size]["start_turn"] if args.start_turn is None else args.start_turn):
@@ -106,16 +106,15 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def recipe_size(args) -> dict:
-    """The quickstart size of the recipe, with one round of --steps and the data sizes of --scenes/--episodes."""
+    """The quickstart size of the recipe (with --[no-]start-turn and --[no-]turn-amount), one round of --steps and
+    the data sizes of --scenes/--episodes."""
     from streamvln_jax import quickstart
 
-    size = dict(quickstart.SIZES[args.size], rounds=(args.steps,))
+    size = dict(quickstart._size(argparse.Namespace(size=args.size, start_turn=args.start_turn,
+                                                    turn_amount=args.turn_amount)), rounds=(args.steps,))
     for key in ("scenes", "episodes"):
         if getattr(args, key) is not None:
             size[key] = getattr(args, key)
-    if args.start_turn is not None:
-        size["start_turn"] = args.start_turn
-    size["turn_amount"] = size["turn_amount"] or args.turn_amount
     return size
 
 
