@@ -58,16 +58,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise", type=float, default=None,
                         help="a second oracle collection of the train episodes with an unrecorded random "
                              "perturbation before this share of turns (collect --noise); 0: none")
-    parser.add_argument("--start-turn", action=argparse.BooleanOptionalAction, default=None,
-                        help="instructions open with the turn from a start heading turned away from the path onto it "
-                             "(make-episodes --describe-start-turn; default: the size's, on for medium)")
-    parser.add_argument("--turn-amount", action=argparse.BooleanOptionalAction, default=None,
-                        help="the named start turn says how far: \"turn slightly left\", \"turn around to the right\" "
-                             "(make-episodes --name-turn-amount; default: the size's, on for medium)")
+    add_start_turn_arguments(parser)
     parser.add_argument("--cotrain", action="store_true",
                         help="co-train on navigation windows + GridWorld-QA video QA about the train trajectories")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                         help="config overrides, e.g. train.learning_rate=5e-4")
+
+
+def add_start_turn_arguments(parser: argparse.ArgumentParser, when: str = "") -> None:
+    """--[no-]start-turn and --[no-]turn-amount (None: the size's), for the data; `when` prefixes their help."""
+    parser.add_argument("--start-turn", action=argparse.BooleanOptionalAction, default=None,
+                        help=f"{when}instructions open with the turn from a start heading turned away from the path "
+                             "onto it (make-episodes --describe-start-turn; default: the size's, on for medium)")
+    parser.add_argument("--turn-amount", action=argparse.BooleanOptionalAction, default=None,
+                        help=f"{when}the named start turn says how far: \"turn slightly left\", \"turn around to the "
+                             "right\" (make-episodes --name-turn-amount; default: the size's, on for medium)")
 
 
 def run(args) -> int:

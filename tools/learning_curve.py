@@ -57,7 +57,7 @@ CHECKPOINT_EVERY = 20
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    from streamvln_jax.quickstart import SIZES
+    from streamvln_jax.quickstart import SIZES, add_start_turn_arguments
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", help="the curve's folder")
@@ -70,12 +70,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "(default: the size's)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes per scene when --data is not given "
                         "(default: the size's)")
-    parser.add_argument("--start-turn", action=argparse.BooleanOptionalAction, default=None,
-                        help="when --data is not given: instructions open with the turn from a start heading turned "
-                             "away from the path onto it (make-episodes --describe-start-turn; default: the size's)")
-    parser.add_argument("--turn-amount", action=argparse.BooleanOptionalAction, default=None,
-                        help="when --data is not given: the named start turn says how far (make-episodes "
-                             "--name-turn-amount; default: the size's)")
+    add_start_turn_arguments(parser, when="when --data is not given: ")
     parser.add_argument("--noise", type=float, default=0.0,
                         help="also train on a noise-injected oracle collection with this share of perturbed turns")
     parser.add_argument("--dagger", default=None, metavar="MODEL_DIR",
